@@ -1,0 +1,1 @@
+"""Graph backends of hybridloc (installed as ``hybridloc.backends``)."""

@@ -1,0 +1,1 @@
+"""Filter frontends of hybridloc (installed as ``hybridloc.frontends``)."""

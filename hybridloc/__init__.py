@@ -1,0 +1,15 @@
+"""hybridloc: monocular camera localization from CNN pose estimates, refined by an SE(3)
+particle filter and smoothed by a sliding-window iSAM2 factor graph.
+
+Poses are camera-to-world ``(R, t)``; tangent vectors and covariances use gtsam's
+``[rotation, translation]`` body-frame chart everywhere (see :mod:`hybridloc.geometry`).
+"""
+from __future__ import annotations
+
+from .errors import BackendError, ConfigError, HybridlocError, InputError
+from .trajectory import Trajectory, read_trajectory, write_tum
+
+__version__ = "0.1.0"
+
+__all__ = ["BackendError", "ConfigError", "HybridlocError", "InputError", "Trajectory",
+           "read_trajectory", "write_tum", "__version__"]

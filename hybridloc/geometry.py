@@ -1,0 +1,339 @@
+"""Batched SO(3) and SE(3) in float64, equal to gtsam's ``Rot3`` / ``Pose3``.
+
+Conventions (the only ones in the public API):
+
+* A pose is a pair ``(R, t)`` with ``R`` of shape ``(..., 3, 3)`` and ``t`` of shape ``(..., 3)``;
+  it maps body coordinates to world coordinates, ``p_world = R @ p_body + t`` (for a camera:
+  camera-to-world, as TUM stores it).
+* A tangent vector is gtsam's ``xi = [omega, v]`` of shape ``(..., 6)``: rotation first, in the
+  body frame, so that ``retract(x, xi) = x * Exp(xi)`` and
+  ``local(a, b) = Log(a^-1 * b)`` (gtsam's ``Pose3.localCoordinates`` with the Expmap chart).
+* Covariances of poses are 6x6 in that chart: ``x = mean * Exp(xi)``, ``xi ~ N(0, P)``.
+
+The paper's vectors (``[x, y, z, roll, pitch, yaw]``, translation first) appear only through the
+named converters at the bottom of this module.
+
+Every function is vectorized over leading dimensions; none loops over poses in Python.
+"""
+from __future__ import annotations
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+Array = NDArray[np.float64]
+
+# Below this angle (rad) the closed forms are replaced by Taylor series accurate to ~1e-18.
+_SMALL = 1e-3
+# Above this angle (cos < _NEAR_PI_COS) the rotation axis is read from the symmetric part.
+_NEAR_PI_COS = -0.9
+
+
+def _f64(x: ArrayLike) -> Array:
+    return np.asarray(x, dtype=np.float64)
+
+
+# ----------------------------------------------------------------------------------------- SO(3)
+
+def hat(w: ArrayLike) -> Array:
+    """Skew-symmetric matrix of ``w`` (..., 3) -> (..., 3, 3), ``hat(w) @ u == cross(w, u)``."""
+    w = _f64(w)
+    z = np.zeros(w.shape[:-1])
+    return np.stack([
+        np.stack([z, -w[..., 2], w[..., 1]], -1),
+        np.stack([w[..., 2], z, -w[..., 0]], -1),
+        np.stack([-w[..., 1], w[..., 0], z], -1),
+    ], -2)
+
+
+def vee(W: ArrayLike) -> Array:
+    """Inverse of :func:`hat` for skew-symmetric (..., 3, 3) -> (..., 3) (antisymmetric part)."""
+    W = _f64(W)
+    return 0.5 * np.stack([W[..., 2, 1] - W[..., 1, 2],
+                           W[..., 0, 2] - W[..., 2, 0],
+                           W[..., 1, 0] - W[..., 0, 1]], -1)
+
+
+def _angle_coeffs(theta: Array) -> tuple[Array, Array, Array]:
+    """``a = sin t / t``, ``b = (1 - cos t) / t^2``, ``c = (t - sin t) / t^3``, stable at 0."""
+    small = theta < _SMALL
+    t = np.where(small, 1.0, theta)
+    t2 = theta * theta
+    a = np.where(small, 1 - t2 / 6 + t2 * t2 / 120, np.sin(t) / t)
+    b = np.where(small, 0.5 - t2 / 24 + t2 * t2 / 720, (1 - np.cos(t)) / (t * t))
+    c = np.where(small, 1 / 6 - t2 / 120 + t2 * t2 / 5040, (t - np.sin(t)) / (t * t * t))
+    return a, b, c
+
+
+def so3_exp(w: ArrayLike) -> Array:
+    """Rotation matrix of a rotation vector (axis times angle, rad): (..., 3) -> (..., 3, 3)."""
+    w = _f64(w)
+    theta = np.linalg.norm(w, axis=-1)
+    a, b, _ = _angle_coeffs(theta)
+    W = hat(w)
+    return np.eye(3) + a[..., None, None] * W + b[..., None, None] * (W @ W)
+
+
+def so3_log(R: ArrayLike) -> Array:
+    """Rotation vector of a rotation matrix, angle in [0, pi]: (..., 3, 3) -> (..., 3).
+
+    Stable near 0 (series) and near pi (axis from the symmetric part, sign from the skew part).
+    """
+    R = _f64(R)
+    s = vee(R)                                    # sin(theta) * axis
+    cos = np.clip((np.trace(R, axis1=-2, axis2=-1) - 1) / 2, -1.0, 1.0)
+    sin = np.linalg.norm(s, axis=-1)
+    theta = np.arctan2(sin, cos)
+    small = theta < _SMALL
+    t2 = theta * theta
+    ratio = np.where(small, 1 + t2 / 6 + 7 * t2 * t2 / 360,
+                     theta / np.where(small, 1.0, np.maximum(sin, 1e-300)))
+    w = ratio[..., None] * s
+    near_pi = cos < _NEAR_PI_COS
+    if np.any(near_pi):
+        Rp, sp, cp, tp = R[near_pi], s[near_pi], cos[near_pi], theta[near_pi]
+        B = 0.5 * (Rp + np.swapaxes(Rp, -1, -2)) - cp[:, None, None] * np.eye(3)
+        diag = np.diagonal(B, axis1=-2, axis2=-1)
+        k = np.argmax(diag, axis=-1)
+        col = np.take_along_axis(B, k[:, None, None], axis=-1)[..., 0]   # (1-c) a a_k
+        axis = col / np.sqrt((1 - cp)[:, None] * np.take_along_axis(diag, k[:, None], -1))
+        sign = np.where(np.einsum("ni,ni->n", axis, sp) < 0, -1.0, 1.0)
+        w[near_pi] = (sign * tp)[:, None] * axis
+    return w
+
+
+def so3_left_jacobian(w: ArrayLike) -> Array:
+    """Left Jacobian ``V(w) = sum_k hat(w)^k / (k+1)!`` of SO(3): (..., 3) -> (..., 3, 3).
+
+    It is the matrix with ``SE3 Exp([w, v]).t = V(w) v``.
+    """
+    w = _f64(w)
+    theta = np.linalg.norm(w, axis=-1)
+    _, b, c = _angle_coeffs(theta)
+    W = hat(w)
+    return np.eye(3) + b[..., None, None] * W + c[..., None, None] * (W @ W)
+
+
+def so3_left_jacobian_inv(w: ArrayLike) -> Array:
+    """Inverse of :func:`so3_left_jacobian`, stable at 0 and at pi: (..., 3) -> (..., 3, 3)."""
+    w = _f64(w)
+    theta = np.linalg.norm(w, axis=-1)
+    small = theta < _SMALL
+    t = np.where(small, 1.0, theta)
+    t2 = theta * theta
+    d = np.where(small, 1 / 12 + t2 / 720 + t2 * t2 / 30240,
+                 (1 - t * np.sin(t) / (2 * (1 - np.cos(t)))) / (t * t))
+    W = hat(w)
+    return np.eye(3) - 0.5 * W + d[..., None, None] * (W @ W)
+
+
+def project_to_so3(M: ArrayLike) -> Array:
+    """Nearest rotation (Frobenius norm) to each (..., 3, 3) matrix, by SVD with det fixed to +1."""
+    M = _f64(M)
+    U, _, Vt = np.linalg.svd(M)
+    d = np.sign(np.linalg.det(U @ Vt))
+    D = np.ones(M.shape[:-2] + (3,))
+    D[..., 2] = d
+    return (U * D[..., None, :]) @ Vt
+
+
+def rotation_angle(R: ArrayLike) -> Array:
+    """Rotation angle in [0, pi] of each (..., 3, 3) rotation, accurate at 0 and at pi."""
+    R = _f64(R)
+    sin = np.linalg.norm(vee(R), axis=-1)
+    cos = (np.trace(R, axis1=-2, axis2=-1) - 1) / 2
+    return np.arctan2(sin, cos)
+
+
+# ----------------------------------------------------------------------- Euler angles (eq. 2)
+
+def euler_zyx_to_matrix(rpy: ArrayLike) -> Array:
+    """The paper's eq. (2): ``R = Rz(yaw) @ Ry(pitch) @ Rx(roll)``; ``rpy = [roll, pitch, yaw]``.
+
+    (..., 3) -> (..., 3, 3); equals ``gtsam.Rot3.Ypr(yaw, pitch, roll)`` and
+    ``gtsam.Rot3.RzRyRx(roll, pitch, yaw)``.
+    """
+    rpy = _f64(rpy)
+    cr, sr = np.cos(rpy[..., 0]), np.sin(rpy[..., 0])
+    cp, sp = np.cos(rpy[..., 1]), np.sin(rpy[..., 1])
+    cy, sy = np.cos(rpy[..., 2]), np.sin(rpy[..., 2])
+    return np.stack([
+        np.stack([cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr], -1),
+        np.stack([sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr], -1),
+        np.stack([-sp, cp * sr, cp * cr], -1),
+    ], -2)
+
+
+def matrix_to_euler_zyx(R: ArrayLike) -> Array:
+    """Inverse of :func:`euler_zyx_to_matrix`: (..., 3, 3) -> ``[roll, pitch, yaw]`` (..., 3).
+
+    Pitch in [-pi/2, pi/2], roll and yaw in (-pi, pi]; undefined at gimbal lock (|pitch| = pi/2).
+    """
+    R = _f64(R)
+    roll = np.arctan2(R[..., 2, 1], R[..., 2, 2])
+    pitch = np.arctan2(-R[..., 2, 0], np.hypot(R[..., 2, 1], R[..., 2, 2]))
+    yaw = np.arctan2(R[..., 1, 0], R[..., 0, 0])
+    return np.stack([roll, pitch, yaw], -1)
+
+
+# -------------------------------------------------------------------------------- quaternions
+
+def quat_wxyz_to_matrix(q: ArrayLike) -> Array:
+    """Rotation of a unit quaternion ``[w, x, y, z]`` (..., 4) -> (..., 3, 3); q is normalized."""
+    q = _f64(q)
+    q = q / np.linalg.norm(q, axis=-1, keepdims=True)
+    w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
+    return np.stack([
+        np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], -1),
+        np.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], -1),
+        np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1),
+    ], -2)
+
+
+def matrix_to_quat_wxyz(R: ArrayLike) -> Array:
+    """Unit quaternion ``[w, x, y, z]`` with ``w >= 0`` of each rotation (..., 3, 3) -> (..., 4)."""
+    w = so3_log(R)
+    theta = np.linalg.norm(w, axis=-1)
+    small = theta < _SMALL
+    t = np.where(small, 1.0, theta)
+    half_sinc = np.where(small, 0.5 - theta * theta / 48, np.sin(t / 2) / t)
+    return np.concatenate([np.cos(theta / 2)[..., None], half_sinc[..., None] * w], -1)
+
+
+def quat_xyzw_to_matrix(q: ArrayLike) -> Array:
+    """Rotation of a unit quaternion in TUM / scipy order ``[x, y, z, w]`` (..., 4)."""
+    q = _f64(q)
+    return quat_wxyz_to_matrix(np.concatenate([q[..., 3:4], q[..., :3]], -1))
+
+
+def matrix_to_quat_xyzw(R: ArrayLike) -> Array:
+    """Unit quaternion ``[x, y, z, w]`` (TUM order) with ``w >= 0`` of each rotation."""
+    q = matrix_to_quat_wxyz(R)
+    return np.concatenate([q[..., 1:], q[..., :1]], -1)
+
+
+# ----------------------------------------------------------------------------------------- SE(3)
+
+def compose(Ra: ArrayLike, ta: ArrayLike, Rb: ArrayLike, tb: ArrayLike) -> tuple[Array, Array]:
+    """``a * b``: ``(Ra Rb, Ra tb + ta)``; broadcasts over leading dimensions."""
+    Ra, ta, Rb, tb = _f64(Ra), _f64(ta), _f64(Rb), _f64(tb)
+    return Ra @ Rb, np.einsum("...ij,...j->...i", Ra, tb) + ta
+
+
+def inverse(R: ArrayLike, t: ArrayLike) -> tuple[Array, Array]:
+    """``x^-1 = (R^T, -R^T t)``."""
+    R, t = _f64(R), _f64(t)
+    Rt = np.swapaxes(R, -1, -2)
+    return Rt, -np.einsum("...ij,...j->...i", Rt, t)
+
+
+def between(Ra: ArrayLike, ta: ArrayLike, Rb: ArrayLike, tb: ArrayLike) -> tuple[Array, Array]:
+    """``a^-1 * b`` (gtsam ``a.between(b)``): b expressed in a's frame."""
+    Ri, ti = inverse(Ra, ta)
+    return compose(Ri, ti, Rb, tb)
+
+
+def transform_points(R: ArrayLike, t: ArrayLike, p: ArrayLike) -> Array:
+    """``R p + t`` for points p (..., 3)."""
+    return np.einsum("...ij,...j->...i", _f64(R), _f64(p)) + _f64(t)
+
+
+def se3_exp(xi: ArrayLike) -> tuple[Array, Array]:
+    """gtsam ``Pose3.Expmap``: ``xi = [omega, v]`` (..., 6) -> ``(R, t)``, ``t = V(omega) v``."""
+    xi = _f64(xi)
+    w, v = xi[..., :3], xi[..., 3:]
+    return so3_exp(w), np.einsum("...ij,...j->...i", so3_left_jacobian(w), v)
+
+
+def se3_log(R: ArrayLike, t: ArrayLike) -> Array:
+    """gtsam ``Pose3.Logmap``: ``(R, t)`` -> ``xi = [omega, v]`` (..., 6)."""
+    w = so3_log(R)
+    v = np.einsum("...ij,...j->...i", so3_left_jacobian_inv(w), _f64(t))
+    return np.concatenate([w, v], -1)
+
+
+def retract(R: ArrayLike, t: ArrayLike, xi: ArrayLike) -> tuple[Array, Array]:
+    """``x * Exp(xi)`` (gtsam ``Pose3.retract`` with the Expmap chart), xi body-frame [omega, v]."""
+    dR, dt = se3_exp(xi)
+    return compose(R, t, dR, dt)
+
+
+def local_coordinates(Ra: ArrayLike, ta: ArrayLike, Rb: ArrayLike, tb: ArrayLike) -> Array:
+    """``Log(a^-1 * b)`` (gtsam ``a.localCoordinates(b)``), [omega, v] in a's body frame."""
+    return se3_log(*between(Ra, ta, Rb, tb))
+
+
+def adjoint(R: ArrayLike, t: ArrayLike) -> Array:
+    """gtsam ``Pose3.AdjointMap`` for ``[omega, v]``: ``[[R, 0], [hat(t) R, R]]`` (..., 6, 6).
+
+    ``Ad_x @ xi`` maps a body-frame tangent at x to the world frame:
+    ``x * Exp(xi) = Exp(Ad_x xi) * x``; a body covariance P becomes ``Ad P Ad^T``.
+    """
+    R, t = _f64(R), _f64(t)
+    out = np.zeros(R.shape[:-2] + (6, 6))
+    out[..., :3, :3] = R
+    out[..., 3:, 3:] = R
+    out[..., 3:, :3] = hat(t) @ R
+    return out
+
+
+def as_matrix(R: ArrayLike, t: ArrayLike) -> Array:
+    """Homogeneous (..., 4, 4) matrices from ``(R, t)``."""
+    R, t = _f64(R), _f64(t)
+    T = np.zeros(R.shape[:-2] + (4, 4))
+    T[..., :3, :3] = R
+    T[..., :3, 3] = t
+    T[..., 3, 3] = 1.0
+    return T
+
+
+def from_matrix(T: ArrayLike) -> tuple[Array, Array]:
+    """``(R, t)`` from homogeneous (..., 4, 4) matrices (copies)."""
+    T = _f64(T)
+    return T[..., :3, :3].copy(), T[..., :3, 3].copy()
+
+
+# ---------------------------------------------------------------------------- gtsam bridging
+
+def to_pose3(R: ArrayLike, t: ArrayLike):
+    """One ``gtsam.Pose3`` from a single ``(R (3,3), t (3,))``."""
+    import gtsam
+    return gtsam.Pose3(gtsam.Rot3(_f64(R)), gtsam.Point3(*_f64(t)))
+
+
+def from_pose3(p) -> tuple[Array, Array]:
+    """``(R, t)`` of one ``gtsam.Pose3``."""
+    return np.array(p.rotation().matrix()), np.array(p.translation())
+
+
+# ------------------------------------------------------------ the paper's coordinates (named)
+
+def gtsam_to_paper_order(xi: ArrayLike) -> Array:
+    """``[omega, v]`` -> ``[v, omega]`` (translation first, as the paper and pypose order it)."""
+    xi = _f64(xi)
+    return np.concatenate([xi[..., 3:], xi[..., :3]], -1)
+
+
+def paper_to_gtsam_order(xi_paper: ArrayLike) -> Array:
+    """``[v, omega]`` -> gtsam's ``[omega, v]``."""
+    return gtsam_to_paper_order(xi_paper)
+
+
+def paper_twist(R: ArrayLike, t: ArrayLike) -> Array:
+    """The paper's twist coordinates of a pose: the SE(3) log, translation first ``[v, omega]``."""
+    return gtsam_to_paper_order(se3_log(R, t))
+
+
+def pose_to_xyzrpy(R: ArrayLike, t: ArrayLike) -> Array:
+    """The paper's state vector ``[x, y, z, roll, pitch, yaw]`` (eq. 2 angles), (..., 6)."""
+    return np.concatenate([_f64(t), matrix_to_euler_zyx(R)], -1)
+
+
+def xyzrpy_to_pose(c: ArrayLike) -> tuple[Array, Array]:
+    """Inverse of :func:`pose_to_xyzrpy`: ``[x, y, z, roll, pitch, yaw]`` -> ``(R, t)``."""
+    c = _f64(c)
+    return euler_zyx_to_matrix(c[..., 3:]), c[..., :3].copy()
+
+
+def wrap_angle(a: ArrayLike) -> Array:
+    """Angles wrapped to [-pi, pi)."""
+    return np.mod(_f64(a) + np.pi, 2 * np.pi) - np.pi

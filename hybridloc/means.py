@@ -1,0 +1,98 @@
+"""Means and covariances of weighted sets of poses.
+
+Two estimators:
+
+* :func:`paper_mean_cov`: the paper's eqs. (7) and (8). Each pose becomes the 6-vector
+  ``[x, y, z, r1, r2, r3]`` (position, then the rotation vector ``Log(R)``, as the authors'
+  code builds it); the mean is the weighted average of the position and a per-component
+  circular mean of the rotation vector; the covariance is the weighted (population) covariance
+  of the differences, angle components wrapped to [-pi, pi). Paper order: translation first.
+* :func:`karcher_mean`: the weighted Frechet mean on SE(3) under gtsam's chart,
+  ``mu = argmin sum w_i |Log(mu^-1 x_i)|^2``, and the covariance of ``Log(mu^-1 x_i)``,
+  ``[omega, v]`` in mu's body frame: what a ``gtsam.PriorFactorPose3`` at mu expects.
+"""
+from __future__ import annotations
+
+import numpy as np
+from numpy.typing import ArrayLike
+
+from .geometry import Array, local_coordinates, retract, so3_exp, so3_log, wrap_angle
+
+
+def _weights(n: int, weights: ArrayLike | None) -> Array:
+    if weights is None:
+        return np.full(n, 1.0 / n)
+    w = np.asarray(weights, dtype=np.float64)
+    return w / w.sum()
+
+
+def circular_mean(angles: ArrayLike, weights: ArrayLike | None = None, axis: int = 0) -> Array:
+    """Weighted circular mean ``atan2(sum w sin a, sum w cos a)`` along ``axis`` (eq. 7)."""
+    a = np.asarray(angles, dtype=np.float64)
+    w = _weights(a.shape[axis], weights)
+    shape = [1] * a.ndim
+    shape[axis] = -1
+    w = w.reshape(shape)
+    return np.arctan2((w * np.sin(a)).sum(axis), (w * np.cos(a)).sum(axis))
+
+
+def paper_mean_cov(R: ArrayLike, t: ArrayLike, weights: ArrayLike | None = None
+                   ) -> tuple[Array, Array]:
+    """The paper's estimate of N poses ``R (N,3,3), t (N,3)``: eq. (7) mean and eq. (8) covariance.
+
+    Returns ``mean (6,)`` as ``[x, y, z, r1, r2, r3]`` (position, rotation vector) and the
+    ``(6, 6)`` covariance in that order. The pose of the mean is
+    ``(so3_exp(mean[3:]), mean[:3])``.
+    """
+    t = np.asarray(t, dtype=np.float64)
+    rv = so3_log(R)
+    w = _weights(len(t), weights)
+    mean = np.concatenate([w @ t, circular_mean(rv, w, axis=0)])
+    d = np.concatenate([t, rv], -1) - mean
+    d[:, 3:] = wrap_angle(d[:, 3:])
+    cov = (d * w[:, None]).T @ d
+    return mean, cov
+
+
+def paper_mean_pose(mean: ArrayLike) -> tuple[Array, Array]:
+    """``(R, t)`` of a :func:`paper_mean_cov` mean vector."""
+    mean = np.asarray(mean, dtype=np.float64)
+    return so3_exp(mean[3:]), mean[:3].copy()
+
+
+def karcher_mean(R: ArrayLike, t: ArrayLike, weights: ArrayLike | None = None,
+                 init: tuple[ArrayLike, ArrayLike] | None = None, iterations: int = 20,
+                 tol: float = 1e-12) -> tuple[Array, Array, Array]:
+    """Weighted Frechet mean on SE(3) and its covariance in gtsam's chart at the mean.
+
+    ``R (N,3,3)``, ``t (N,3)``, ``weights (N,)`` (normalized here). Iterates
+    ``mu <- mu * Exp(sum_i w_i Log(mu^-1 x_i))`` from ``init`` (default: the highest-weight pose)
+    until the step is below ``tol``. Returns ``(R_mu (3,3), t_mu (3,), P (6,6))`` with
+    ``P = sum_i w_i xi_i xi_i^T``, ``xi_i = Log(mu^-1 x_i) = [omega, v]`` (body frame at mu).
+    """
+    R = np.asarray(R, dtype=np.float64)
+    t = np.asarray(t, dtype=np.float64)
+    w = _weights(len(t), weights)
+    if init is None:
+        k = int(np.argmax(w))
+        Rm, tm = R[k], t[k]
+    else:
+        Rm, tm = np.asarray(init[0], dtype=np.float64), np.asarray(init[1], dtype=np.float64)
+    xi = local_coordinates(Rm, tm, R, t)
+    for _ in range(iterations):
+        step = w @ xi
+        Rm, tm = retract(Rm, tm, step)
+        xi = local_coordinates(Rm, tm, R, t)
+        if np.linalg.norm(step) < tol:
+            break
+    P = (xi * w[:, None]).T @ xi
+    return Rm, tm, 0.5 * (P + P.T)
+
+
+def sample_cov_in_chart(R_mu: ArrayLike, t_mu: ArrayLike, R: ArrayLike, t: ArrayLike,
+                        weights: ArrayLike | None = None) -> Array:
+    """Weighted second moment of ``Log(mu^-1 x_i)`` about a given mean mu: (6, 6), [omega, v]."""
+    xi = local_coordinates(R_mu, t_mu, R, t)
+    w = _weights(len(xi), weights)
+    P = (xi * w[:, None]).T @ xi
+    return 0.5 * (P + P.T)
