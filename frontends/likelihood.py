@@ -1,0 +1,50 @@
+"""Measurement log-likelihoods of particles, one signature for all:
+``(R (N,3,3), t (N,3), R_z (3,3), t_z (3,), cov (6,6)) -> log-likelihood (N,)``.
+
+Constants that do not depend on the particle are dropped, so every value is <= 0.
+
+* :func:`paper_twist`: the paper's. Particle and measurement are mapped to twist coordinates by
+  the SE(3) log (``[v, omega]``, translation first); the measurement's twist is scored under a
+  normal centred at the particle's twist, covariance ``cov`` in that paper order (I6 in the paper).
+* :func:`relative_gaussian`: left-invariant; ``e = Log(x^-1 z)`` in gtsam's ``[omega, v]`` body
+  chart, ``cov`` in that chart (per frame when the source supplies one).
+* :func:`relative_student_t`: the same residual under a multivariate Student-t (``dof``), heavy
+  tailed so that an outlier measurement moves the weights little.
+"""
+from __future__ import annotations
+
+from typing import Callable
+
+import numpy as np
+
+from hybridloc.geometry import local_coordinates, paper_twist as _paper_twist
+
+Likelihood = Callable[..., np.ndarray]
+
+
+def _mahalanobis2(e: np.ndarray, cov: np.ndarray) -> np.ndarray:
+    L = np.linalg.cholesky(cov)
+    z = np.linalg.solve(L, e.T)          # (6, N)
+    return (z * z).sum(0)
+
+
+def paper_twist(R, t, R_z, t_z, cov, **_) -> np.ndarray:
+    """``-0.5 |twist(z) - twist(x)|^2_cov`` with twists ``[v, omega]`` of the SE(3) log."""
+    e = _paper_twist(R, t) - _paper_twist(R_z, t_z)
+    return -0.5 * _mahalanobis2(e, cov)
+
+
+def relative_gaussian(R, t, R_z, t_z, cov, **_) -> np.ndarray:
+    """``-0.5 e^T cov^-1 e``, ``e = Log(x^-1 z)`` (gtsam chart, body frame of the particle)."""
+    return -0.5 * _mahalanobis2(local_coordinates(R, t, R_z, t_z), cov)
+
+
+def relative_student_t(R, t, R_z, t_z, cov, dof: float = 4.0, **_) -> np.ndarray:
+    """``-(dof + 6) / 2 log(1 + m^2 / dof)`` with ``m^2`` the Mahalanobis distance of ``e``."""
+    m2 = _mahalanobis2(local_coordinates(R, t, R_z, t_z), cov)
+    return -0.5 * (dof + 6) * np.log1p(m2 / dof)
+
+
+LIKELIHOODS: dict[str, Likelihood] = {"paper-twist": paper_twist,
+                                      "relative": relative_gaussian,
+                                      "student-t": relative_student_t}

@@ -1,0 +1,163 @@
+"""Motion inputs, the two motion models that apply them to particles, and motion sources.
+
+A :class:`MotionInput` is the motion from frame k-1 to frame k in two forms:
+
+* body frame (gtsam): the relative pose ``U = x_{k-1}^-1 x_k`` and its 6x6 covariance in
+  gtsam's ``[omega, v]`` chart (``x_k = x_{k-1} U Exp(xi)``, ``xi ~ N(0, cov)``): what a
+  ``BetweenFactorPose3`` takes and what the body motion model applies;
+* the paper's input ``C = [dx, dy, dz, droll, dpitch, dyaw]``: the world-frame translation
+  difference and the eq. (2) angles of ``R_{k-1}^T R_k`` (eq. 3: ``R <- R Rin``, ``t <- t + tin``).
+
+Motion sources (``oracle``, ``constant-velocity``, odometry from a file) make the inputs.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Literal, Protocol, Sequence
+
+import numpy as np
+
+from hybridloc.geometry import (between, compose, euler_zyx_to_matrix, matrix_to_euler_zyx,
+                                se3_exp)
+from hybridloc.trajectory import Trajectory
+
+NoiseReading = Literal["std", "variance"]
+
+
+@dataclass(frozen=True)
+class MotionInput:
+    """Motion from frame k-1 to k: body ``(R, t)`` = ``x_{k-1}^-1 x_k`` with ``cov`` (6x6, gtsam
+    chart), and the paper's ``paper = [dx, dy, dz, droll, dpitch, dyaw]`` (world translation)."""
+
+    R: np.ndarray
+    t: np.ndarray
+    paper: np.ndarray
+    cov: np.ndarray
+
+
+def paper_noise_std(c: np.ndarray, fraction: float = 0.05, reading: NoiseReading = "std"
+                    ) -> np.ndarray:
+    """Per-component standard deviation of the paper's motion noise, "5% of the input value".
+
+    ``reading="std"`` (the default, as the authors' code: ``normal(0, 0.05 |c|)``): the standard
+    deviation is ``fraction * |c|``. ``reading="variance"``: the variance is ``fraction * |c|``.
+    """
+    a = np.abs(np.asarray(c, dtype=np.float64))
+    return fraction * a if reading == "std" else np.sqrt(fraction * a)
+
+
+def motion_from_poses(Ra: np.ndarray, ta: np.ndarray, Rb: np.ndarray, tb: np.ndarray,
+                      cov: np.ndarray) -> MotionInput:
+    """The input that takes pose a to pose b (both camera-to-world)."""
+    R, t = between(Ra, ta, Rb, tb)
+    paper = np.concatenate([tb - ta, matrix_to_euler_zyx(R)])
+    return MotionInput(R, t, paper, np.asarray(cov, dtype=np.float64))
+
+
+def paper_cov_in_chart(paper: np.ndarray, Rb: np.ndarray, fraction: float,
+                       reading: NoiseReading, floor: tuple[float, float]) -> np.ndarray:
+    """Approximate body-chart covariance of the paper's noisy input (for a between factor).
+
+    Angle noise is taken as body rotation noise (small-angle), world translation noise is rotated
+    into the frame of the pose reached, ``Rb^T diag(s^2) Rb``; ``floor = (rad, m)`` standard
+    deviations are added so that a zero input still gives a positive-definite covariance.
+    """
+    s = paper_noise_std(paper, fraction, reading)
+    cov = np.zeros((6, 6))
+    cov[:3, :3] = np.diag(s[3:] ** 2 + floor[0] ** 2)
+    cov[3:, 3:] = Rb.T @ np.diag(s[:3] ** 2) @ Rb + floor[1] ** 2 * np.eye(3)
+    return cov
+
+
+# ------------------------------------------------------------------------ motion models
+
+def apply_paper_motion(R: np.ndarray, t: np.ndarray, paper: np.ndarray, rng: np.random.Generator,
+                       fraction: float = 0.05, reading: NoiseReading = "std"
+                       ) -> tuple[np.ndarray, np.ndarray]:
+    """The paper's eq. (3) on N particles ``R (N,3,3), t (N,3)``: each particle draws
+    ``c = C + N(0, diag(s^2))`` (:func:`paper_noise_std`), then ``R <- R eq2(c[3:])``,
+    ``t <- t + c[:3]``."""
+    n = len(t)
+    c = paper + rng.normal(size=(n, 6)) * paper_noise_std(paper, fraction, reading)
+    return R @ euler_zyx_to_matrix(c[:, 3:]), t + c[:, :3]
+
+
+def apply_body_motion(R: np.ndarray, t: np.ndarray, U_R: np.ndarray, U_t: np.ndarray,
+                      cov: np.ndarray, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """Body-frame odometry on N particles: ``x <- x U Exp(xi)``, ``xi ~ N(0, cov)`` (gtsam chart)."""
+    n = len(t)
+    xi = rng.normal(size=(n, 6)) @ np.linalg.cholesky(cov).T
+    dR, dt = se3_exp(xi)
+    R1, t1 = compose(R, t, U_R, U_t)
+    return compose(R1, t1, dR, dt)
+
+
+# ----------------------------------------------------------------------- motion sources
+
+class MotionSource(Protocol):
+    """Makes the motion input into frame k (k >= 1) of a stream, or None when it has none.
+
+    ``history`` holds the filter's estimates ``(R, t)`` of frames 0..k-1 (sources that read
+    ground truth or a file ignore it).
+    """
+
+    name: str
+
+    def motion(self, k: int, history: Sequence[tuple[np.ndarray, np.ndarray]]
+               ) -> MotionInput | None: ...
+
+
+@dataclass
+class OracleMotion:
+    """Differences of consecutive ground-truth poses (the paper's experiment). It reads ground
+    truth: results with it are not a deployable localizer's. No input across a segment start."""
+
+    groundtruth: Trajectory
+    fraction: float = 0.05
+    reading: NoiseReading = "std"
+    floor: tuple[float, float] = (1e-3, 1e-3)
+    name: str = "oracle"
+
+    def motion(self, k, history=()):
+        g = self.groundtruth
+        if k < 1 or k >= len(g) or g.segments[k] != g.segments[k - 1]:
+            return None
+        m = motion_from_poses(g.R[k - 1], g.t[k - 1], g.R[k], g.t[k], np.eye(6))
+        cov = paper_cov_in_chart(m.paper, g.R[k], self.fraction, self.reading, self.floor)
+        return MotionInput(m.R, m.t, m.paper, cov)
+
+
+@dataclass
+class ConstantVelocityMotion:
+    """The last relative motion of the filter's own estimates applied again (no ground truth):
+    ``U_k = x_{k-2}^-1 x_{k-1}``; identity before two estimates exist. ``cov`` in gtsam chart."""
+
+    cov: np.ndarray
+    name: str = "constant-velocity"
+
+    def motion(self, k, history=()):
+        if k < 1:
+            return None
+        if len(history) < 2:
+            I = np.eye(3)
+            return MotionInput(I, np.zeros(3), np.zeros(6), self.cov)
+        (Ra, ta), (Rb, tb) = history[-2], history[-1]
+        U_R, U_t = between(Ra, ta, Rb, tb)
+        R_next, t_next = compose(Rb, tb, U_R, U_t)
+        return motion_from_poses(Rb, tb, R_next, t_next, self.cov)
+
+
+@dataclass
+class OdometryMotion:
+    """Relative motion between consecutive poses of an odometry trajectory (same frame count as
+    the stream), with covariance ``cov`` in gtsam chart. No input across a segment start."""
+
+    odometry: Trajectory
+    cov: np.ndarray
+    name: str = "odometry"
+
+    def motion(self, k, history=()):
+        o = self.odometry
+        if k < 1 or k >= len(o) or o.segments[k] != o.segments[k - 1]:
+            return None
+        return motion_from_poses(o.R[k - 1], o.t[k - 1], o.R[k], o.t[k], self.cov)

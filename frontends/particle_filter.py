@@ -1,0 +1,416 @@
+"""The paper's SE(3) SIR particle filter (Section 2.2, Algorithms 1 and 2), vectorized, and the
+options that go beyond it.
+
+Particles are poses stored as arrays ``R (N,3,3)`` and ``t (N,3)`` (camera-to-world); every step
+is vectorized over particles. One step (Algorithm 1):
+
+1. predict: apply the motion input to every particle (paper model, eq. 3, or body odometry);
+2. update: multiply the weights by the measurement likelihood and normalize (linear weights as the
+   paper, or log-weights with log-sum-exp);
+3. estimate: the paper's mean and covariance (eqs. 7, 8) and the covariance in gtsam's chart about
+   the chosen mean (the paper's mean, or the weighted Karcher mean on SE(3));
+4. resample (Algorithm 2, or another scheme) when ``n_eff = 1 / sum w^2 < threshold * N``.
+
+Covariances handed on (``FilterEstimate.cov``) are 6x6 in gtsam's ``[omega, v]`` body chart at the
+mean: what ``gtsam.PriorFactorPose3`` expects.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import asdict, dataclass, field, replace
+from typing import Literal, Sequence
+
+import numpy as np
+
+from hybridloc.errors import ConfigError, InputError
+from hybridloc.geometry import euler_zyx_to_matrix, local_coordinates, retract, to_pose3
+from hybridloc.means import karcher_mean, paper_mean_cov, paper_mean_pose, sample_cov_in_chart
+from hybridloc.trajectory import ORTHONORMAL_TOL, Trajectory
+
+from .likelihood import LIKELIHOODS
+from .motion import (MotionInput, MotionSource, NoiseReading, apply_body_motion,
+                     apply_paper_motion)
+from .resampling import RESAMPLERS
+
+MAX_PARTICLES = 10 ** 7
+
+
+@dataclass(frozen=True)
+class PFConfig:
+    """Particle filter settings. Angles in degrees where the name says so, lengths in metres.
+
+    ``likelihood``: ``paper-twist`` (the paper), ``relative`` (Gaussian on ``Log(x^-1 z)``) or
+    ``student-t``. ``measurement_cov``: 6x6, in paper order ``[v, omega]`` for ``paper-twist``,
+    in gtsam's chart for the others; a per-frame covariance from the source replaces it for the
+    relative likelihoods. ``motion_model``: ``paper`` (eq. 3 with noise ``motion_noise_fraction``
+    of the input, read as ``motion_noise_reading``) or ``body`` (the input's relative pose and
+    covariance). ``init``: ``uniform`` (the paper: a box of ``+-init_translation`` m and
+    ``+-init_rotation_deg`` per Euler angle) or ``gaussian`` (``z Exp(xi)``, ``xi ~ N(0,
+    init_cov_scale * cov)`` with the measurement covariance in gtsam chart).
+    ``estimator``: ``paper`` (eqs. 7, 8) or ``karcher``; ``weighted_mean``: whether the paper's
+    eqs. (7, 8) use the particle weights (the paper and its authors' code average the particles
+    with equal weight; the Karcher mean is always weighted). ``on_underflow``: what a
+    step does when every particle's likelihood is zero in float64: ``skip`` the update (predict
+    only) or ``reinit`` around the measurement; either is reported in the step's events.
+    """
+
+    n_particles: int = 200
+    init: Literal["uniform", "gaussian"] = "uniform"
+    init_translation: float = 0.25
+    init_rotation_deg: float = 45.0
+    init_cov_scale: float = 4.0
+    motion_model: Literal["paper", "body"] = "paper"
+    motion_noise_fraction: float = 0.05
+    motion_noise_reading: NoiseReading = "std"
+    likelihood: str = "paper-twist"
+    measurement_cov: tuple[float, ...] | None = None   # 36 numbers, row major; None: I6
+    student_dof: float = 4.0
+    log_weights: bool = False
+    on_underflow: Literal["skip", "reinit"] = "skip"
+    resampler: str = "systematic"
+    resample_threshold: float = 1.0 / 3.0
+    roughening: float = 0.0
+    estimator: Literal["paper", "karcher"] = "paper"
+    weighted_mean: bool = False
+    augmented_mcl: bool = False
+    alpha_slow: float = 0.05
+    alpha_fast: float = 0.5
+    injection_cov_scale: float = 1.0
+
+    def validate(self) -> "PFConfig":
+        if not isinstance(self.n_particles, (int, np.integer)) or self.n_particles < 1:
+            raise ConfigError(f"n_particles must be a positive integer, got {self.n_particles!r}")
+        if self.n_particles > MAX_PARTICLES:
+            raise ConfigError(f"n_particles {self.n_particles} exceeds {MAX_PARTICLES}")
+        if self.likelihood not in LIKELIHOODS:
+            raise ConfigError(f"unknown likelihood {self.likelihood!r}; one of "
+                              f"{', '.join(LIKELIHOODS)}")
+        if self.resampler not in RESAMPLERS:
+            raise ConfigError(f"unknown resampler {self.resampler!r}; one of "
+                              f"{', '.join(RESAMPLERS)}")
+        for name, allowed in (("motion_model", ("paper", "body")),
+                              ("estimator", ("paper", "karcher")), ("init", ("uniform", "gaussian")),
+                              ("on_underflow", ("skip", "reinit")),
+                              ("motion_noise_reading", ("std", "variance"))):
+            if getattr(self, name) not in allowed:
+                raise ConfigError(f"{name} must be one of {allowed}, got {getattr(self, name)!r}")
+        if not 0 < self.resample_threshold <= 1:
+            raise ConfigError("resample_threshold must be in (0, 1]")
+        if self.measurement_cov is not None:
+            check_covariance(np.reshape(self.measurement_cov, (6, 6)), "measurement_cov")
+        return self
+
+    def cov_matrix(self) -> np.ndarray:
+        return np.eye(6) if self.measurement_cov is None else \
+            np.reshape(np.asarray(self.measurement_cov, dtype=np.float64), (6, 6))
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def _diag_cov(rot_std: float, trans_std: float) -> tuple[float, ...]:
+    return tuple(np.diag([rot_std ** 2] * 3 + [trans_std ** 2] * 3).ravel().tolist())
+
+
+#: Named presets. ``paper`` is Section 2.2 exactly; ``default`` the improved filter.
+PRESETS: dict[str, PFConfig] = {
+    "paper": PFConfig(),
+    "default": PFConfig(n_particles=1000, init="gaussian", motion_model="body",
+                        likelihood="student-t", measurement_cov=_diag_cov(0.03, 0.03),
+                        student_dof=2.0, log_weights=True, on_underflow="reinit",
+                        estimator="karcher", weighted_mean=True, roughening=0.1),
+}
+
+
+def preset(name: str, **overrides) -> PFConfig:
+    """A named preset (``paper`` or ``default``) with fields replaced by ``overrides``."""
+    if name not in PRESETS:
+        raise ConfigError(f"unknown preset {name!r}; one of {', '.join(PRESETS)}")
+    return replace(PRESETS[name], **overrides).validate()
+
+
+def check_covariance(cov: np.ndarray, what: str = "covariance", frame: int | None = None
+                     ) -> np.ndarray:
+    """Raise :class:`InputError` unless ``cov`` is a finite symmetric positive-definite 6x6."""
+    cov = np.asarray(cov, dtype=np.float64)
+    if cov.shape != (6, 6) or not np.isfinite(cov).all():
+        raise InputError(f"{what} must be a finite 6x6 matrix, got shape {cov.shape}", frame=frame)
+    if np.abs(cov - cov.T).max() > 1e-9 * max(1.0, np.abs(cov).max()):
+        raise InputError(f"{what} is not symmetric", frame=frame)
+    try:
+        np.linalg.cholesky(cov)
+    except np.linalg.LinAlgError:
+        raise InputError(f"{what} is not positive definite (eigenvalues "
+                         f"{np.linalg.eigvalsh(cov).round(12).tolist()})", frame=frame) from None
+    return cov
+
+
+def check_measurement(R: np.ndarray, t: np.ndarray, frame: int | None = None) -> None:
+    """Raise :class:`InputError` for a NaN/inf pose or a rotation that is not orthonormal."""
+    if not (np.isfinite(R).all() and np.isfinite(t).all()):
+        raise InputError("measurement has NaN or inf", frame=frame)
+    err = np.abs(R.T @ R - np.eye(3)).max()
+    if err > ORTHONORMAL_TOL or np.linalg.det(R) < 0:
+        raise InputError(f"measurement rotation is not orthonormal (max |R^T R - I| = {err:.2e}, "
+                         f"tolerance {ORTHONORMAL_TOL:g})", frame=frame)
+
+
+@dataclass
+class FilterEstimate:
+    """The filter's output at one frame.
+
+    ``R, t``: the chosen mean (camera-to-world); ``cov``: 6x6 in gtsam's chart at that mean;
+    ``paper_mean``: eq. (7) ``[x, y, z, r1, r2, r3]`` (position, rotation vector);
+    ``paper_cov``: eq. (8) in that order; ``n_eff`` after the update; ``resampled``;
+    ``events``: what happened out of the ordinary (``underflow``, ``reinit``, ``inject:<n>``,
+    ``no-measurement``, ``no-motion``).
+    """
+
+    R: np.ndarray
+    t: np.ndarray
+    cov: np.ndarray
+    paper_mean: np.ndarray
+    paper_cov: np.ndarray
+    n_eff: float
+    resampled: bool
+    events: list[str] = field(default_factory=list)
+
+    def pose3(self):
+        """The mean as a ``gtsam.Pose3``."""
+        return to_pose3(self.R, self.t)
+
+
+@dataclass
+class FilterResult:
+    """A whole run: per-frame estimates and the same as arrays (``trajectory``, ``covs (N,6,6)``
+    in gtsam chart, ``paper_means (N,6)``, ``paper_covs (N,6,6)``, ``n_eff``, ``resampled``),
+    the motion inputs used (``motions[k]`` into frame k, None for k = 0) and seconds per step."""
+
+    estimates: list[FilterEstimate]
+    trajectory: Trajectory
+    motions: list[MotionInput | None]
+    step_seconds: np.ndarray
+
+    @property
+    def covs(self) -> np.ndarray:
+        return np.array([e.cov for e in self.estimates])
+
+    @property
+    def paper_means(self) -> np.ndarray:
+        return np.array([e.paper_mean for e in self.estimates])
+
+    @property
+    def paper_covs(self) -> np.ndarray:
+        return np.array([e.paper_cov for e in self.estimates])
+
+    @property
+    def n_eff(self) -> np.ndarray:
+        return np.array([e.n_eff for e in self.estimates])
+
+    @property
+    def resampled(self) -> np.ndarray:
+        return np.array([e.resampled for e in self.estimates])
+
+    def events(self) -> dict[int, list[str]]:
+        return {k: e.events for k, e in enumerate(self.estimates) if e.events}
+
+
+class ParticleFilter:
+    """SE(3) SIR particle filter. ``seed`` (or ``rng``) makes every run reproducible."""
+
+    def __init__(self, config: PFConfig | None = None, seed: int | None = 0,
+                 rng: np.random.Generator | None = None) -> None:
+        self.config = (config or PFConfig()).validate()
+        self.rng = rng if rng is not None else np.random.default_rng(seed)
+        self.likelihood = LIKELIHOODS[self.config.likelihood]
+        self.resampler = RESAMPLERS[self.config.resampler]
+        self.R: np.ndarray | None = None
+        self.t: np.ndarray | None = None
+        self.logw: np.ndarray | None = None
+        self.w_slow = self.w_fast = None
+        self._frame = 0
+
+    # ---------------------------------------------------------------- particle set
+    @property
+    def n(self) -> int:
+        return self.config.n_particles
+
+    @property
+    def weights(self) -> np.ndarray:
+        w = np.exp(self.logw - self.logw.max())
+        return w / w.sum()
+
+    def initialize(self, R0: np.ndarray, t0: np.ndarray, cov: np.ndarray | None = None) -> None:
+        """Particles around ``(R0, t0)``. ``uniform``: each translation component within
+        ``+-init_translation`` m, each of roll, pitch, yaw within ``+-init_rotation_deg``,
+        rotation right-multiplied (``R = R0 eq2(rpy)``), translation added. ``gaussian``:
+        ``x0 Exp(xi)``, ``xi ~ N(0, init_cov_scale * cov)`` (gtsam chart)."""
+        c = self.config
+        if c.init == "gaussian" and c.likelihood != "paper-twist":
+            cov = self._measurement_cov(cov)
+            xi = self.rng.normal(size=(self.n, 6)) @ np.linalg.cholesky(c.init_cov_scale * cov).T
+            self.R, self.t = retract(np.asarray(R0), np.asarray(t0), xi)
+            self.logw = np.full(self.n, -np.log(self.n))
+            return
+        a = np.radians(c.init_rotation_deg)
+        rpy = self.rng.uniform(-a, a, size=(self.n, 3))
+        dt = self.rng.uniform(-c.init_translation, c.init_translation, size=(self.n, 3))
+        self.R = np.asarray(R0) @ euler_zyx_to_matrix(rpy)
+        self.t = np.asarray(t0) + dt
+        self.logw = np.full(self.n, -np.log(self.n))
+
+    def _inject_around(self, R_z, t_z, cov, count: int) -> None:
+        """Replace ``count`` random particles by draws ``z Exp(xi)``, ``xi ~ N(0, cov)``."""
+        idx = self.rng.choice(self.n, size=count, replace=False)
+        xi = self.rng.normal(size=(count, 6)) @ np.linalg.cholesky(cov).T
+        self.R[idx], self.t[idx] = retract(R_z, t_z, xi)
+        self.logw = np.full(self.n, -np.log(self.n))
+
+    # ---------------------------------------------------------------------- steps
+    def predict(self, motion: MotionInput) -> None:
+        """Move every particle by the input (the configured motion model, noise per particle)."""
+        c = self.config
+        if c.motion_model == "paper":
+            self.R, self.t = apply_paper_motion(self.R, self.t, motion.paper, self.rng,
+                                                c.motion_noise_fraction, c.motion_noise_reading)
+        else:
+            self.R, self.t = apply_body_motion(self.R, self.t, motion.R, motion.t, motion.cov,
+                                               self.rng)
+
+    def _measurement_cov(self, cov: np.ndarray | None) -> np.ndarray:
+        if cov is not None and self.config.likelihood != "paper-twist":
+            return cov
+        return self.config.cov_matrix()
+
+    def update(self, R_z: np.ndarray, t_z: np.ndarray, cov: np.ndarray | None = None
+               ) -> tuple[float, list[str]]:
+        """Weight the particles by the measurement ``(R_z, t_z)``; returns ``(n_eff, events)``."""
+        c = self.config
+        events: list[str] = []
+        cov = self._measurement_cov(cov)
+        ll = self.likelihood(self.R, self.t, R_z, t_z, cov, dof=c.student_dof)
+        if c.augmented_mcl:
+            w_avg = float(np.mean(np.exp(ll)))
+            if self.w_slow is None:
+                self.w_slow = self.w_fast = w_avg
+            self.w_slow += c.alpha_slow * (w_avg - self.w_slow)
+            self.w_fast += c.alpha_fast * (w_avg - self.w_fast)
+        if c.log_weights:
+            underflow = ll.max() < -745.0       # exp() of every value is 0 in float64
+            if not underflow:
+                logw = self.logw + ll
+                m = logw.max()
+                self.logw = logw - (m + np.log(np.exp(logw - m).sum()))
+        else:
+            w = np.exp(self.logw) * np.exp(ll)
+            s = w.sum()
+            underflow = not (s > 0 and np.isfinite(s))
+            if not underflow:
+                with np.errstate(divide="ignore"):
+                    self.logw = np.log(w / s)
+        if underflow:
+            events.append("underflow")
+            if c.on_underflow == "reinit":
+                self.initialize(R_z, t_z, cov)
+                events.append("reinit")
+        elif c.augmented_mcl and self.w_slow > 0:
+            p = max(0.0, 1.0 - self.w_fast / self.w_slow)
+            count = int(round(p * self.n))
+            if count > 0:
+                self._inject_around(R_z, t_z, c.injection_cov_scale * cov, count)
+                events.append(f"inject:{count}")
+        w = self.weights
+        return float(1.0 / np.sum(w * w)), events
+
+    def estimate(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """``(R, t, cov_chart, paper_mean, paper_cov)`` of the weighted particle set."""
+        w = self.weights
+        pm, pc = paper_mean_cov(self.R, self.t, w if self.config.weighted_mean else None)
+        Rp, tp = paper_mean_pose(pm)
+        if self.config.estimator == "karcher":
+            R, t, cov = karcher_mean(self.R, self.t, w, init=(Rp, tp), iterations=10, tol=1e-10)
+        else:
+            R, t = Rp, tp
+            cov = sample_cov_in_chart(R, t, self.R, self.t, w)
+        return R, t, cov, pm, pc
+
+    def resample(self) -> None:
+        """Draw N particles by the configured scheme; roughen when asked; weights reset."""
+        idx = self.resampler(self.weights, self.n, self.rng)
+        self.R, self.t = self.R[idx], self.t[idx]
+        self.logw = np.full(self.n, -np.log(self.n))
+        k = self.config.roughening
+        if k > 0:
+            # Gordon et al.: jitter of std K * (spread per tangent axis) * N^(-1/6), in the chart
+            Rm, tm = self.R[0], self.t[0]
+            xi = local_coordinates(Rm, tm, self.R, self.t)
+            spread = xi.max(0) - xi.min(0)
+            jitter = self.rng.normal(size=xi.shape) * (k * spread * self.n ** (-1 / 6))
+            self.R, self.t = retract(self.R, self.t, jitter)
+
+    def step(self, measurement: tuple[np.ndarray, np.ndarray] | None,
+             motion: MotionInput | None, cov: np.ndarray | None = None) -> FilterEstimate:
+        """One frame: predict (when there is motion), update (when there is a measurement),
+        estimate, resample when due. The first call initializes around the measurement."""
+        k = self._frame
+        events: list[str] = []
+        if measurement is not None:
+            check_measurement(*measurement, frame=k)
+        if cov is not None:
+            check_covariance(cov, "measurement covariance", frame=k)
+        if self.R is None:
+            if measurement is None:
+                raise InputError("the first frame needs a measurement to initialize", frame=k)
+            self.initialize(*measurement, cov)
+        elif motion is not None:
+            self.predict(motion)
+        else:
+            events.append("no-motion")
+        if measurement is not None:
+            n_eff, ev = self.update(*measurement, cov)
+            events += ev
+        else:
+            events.append("no-measurement")
+            w = self.weights
+            n_eff = float(1.0 / np.sum(w * w))
+        R, t, cov_c, pm, pc = self.estimate()
+        resampled = n_eff < self.config.resample_threshold * self.n
+        if resampled:
+            self.resample()
+        self._frame += 1
+        return FilterEstimate(R, t, cov_c, pm, pc, n_eff, resampled, events)
+
+    def run(self, measurements: Trajectory, motion: MotionSource,
+            covs: Sequence[np.ndarray | None] | np.ndarray | None = None,
+            valid: np.ndarray | None = None, progress: bool = False) -> FilterResult:
+        """Filter a whole stream. ``valid[k] = False`` marks a missing measurement (predict
+        only); ``covs[k]`` a per-frame measurement covariance (gtsam chart). A new segment
+        re-initializes the filter around its first measurement."""
+        n = len(measurements)
+        ests: list[FilterEstimate] = []
+        motions: list[MotionInput | None] = []
+        secs = np.zeros(n)
+        history: list[tuple[np.ndarray, np.ndarray]] = []
+        starts = measurements.segment_starts()
+        it = range(n)
+        if progress:
+            from tqdm import tqdm
+            it = tqdm(it, desc="particle filter", unit="frame", leave=False)
+        for k in it:
+            t0 = time.perf_counter()
+            if starts[k] and k > 0:
+                self.R = None
+                self._frame = k
+                history = []
+            mi = None if starts[k] else motion.motion(k, history)
+            meas = None if (valid is not None and not valid[k]) else \
+                (measurements.R[k], measurements.t[k])
+            e = self.step(meas, mi, None if covs is None else covs[k])
+            secs[k] = time.perf_counter() - t0
+            ests.append(e)
+            motions.append(mi)
+            history.append((e.R, e.t))
+        traj = Trajectory(measurements.timestamps, np.array([e.R for e in ests]),
+                          np.array([e.t for e in ests]), measurements.names,
+                          measurements.segments)
+        return FilterResult(ests, traj, motions, secs)

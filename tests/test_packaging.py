@@ -1,0 +1,33 @@
+"""The wheel installs frontends/ and backends/ as hybridloc.frontends / hybridloc.backends only."""
+from __future__ import annotations
+
+import subprocess
+import sys
+import zipfile
+from pathlib import Path
+
+import pytest
+
+from conftest import ROOT
+
+
+@pytest.mark.slow
+def test_wheel_imports_subpackages(tmp_path):
+    dist = tmp_path / "dist"
+    subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation",
+                    "-q", "-w", str(dist), str(ROOT)], check=True, cwd=tmp_path)
+    wheel = next(dist.glob("hybridloc-*.whl"))
+    names = zipfile.ZipFile(wheel).namelist()
+    assert "hybridloc/frontends/__init__.py" in names and "hybridloc/backends/__init__.py" in names
+    tops = {n.split("/")[0] for n in names}
+    assert "frontends" not in tops and "backends" not in tops
+    target = tmp_path / "site"
+    subprocess.run([sys.executable, "-m", "pip", "install", "--no-deps", "-q", "--target",
+                    str(target), str(wheel)], check=True)
+    code = ("import sys; sys.path.insert(0, %r); import hybridloc.frontends as f, "
+            "hybridloc.backends as b, hybridloc; print(f.__file__); print(b.__file__); "
+            "import importlib.util as u; print(u.find_spec('backends') is None or "
+            "'site-packages' in str(u.find_spec('backends').origin))" % str(target))
+    out = subprocess.run([sys.executable, "-c", code], check=True, capture_output=True,
+                         text=True, cwd=tmp_path).stdout.split()
+    assert out[0].startswith(str(target)) and out[1].startswith(str(target))

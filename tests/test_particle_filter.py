@@ -1,0 +1,263 @@
+"""The particle filter: the paper's steps against per-particle references, gtsam and scipy;
+the options beyond the paper; reproducibility; bad input; the paper's experiment."""
+from __future__ import annotations
+
+import gtsam
+import numpy as np
+import pytest
+from scipy import stats as sst
+
+from hybridloc import geometry as G
+from hybridloc.errors import ConfigError, InputError
+from hybridloc.frontends.likelihood import paper_twist, relative_gaussian, relative_student_t
+from hybridloc.frontends.motion import (ConstantVelocityMotion, OracleMotion, apply_paper_motion,
+                                        motion_from_poses, paper_noise_std)
+from hybridloc.frontends.particle_filter import ParticleFilter, PFConfig, preset
+from hybridloc.frontends.resampling import RESAMPLERS, residual, systematic
+from hybridloc.metrics import paper_statistics
+from hybridloc.trajectory import Trajectory, read_npy
+
+
+def cloud(rng, n, scale=0.3):
+    return G.se3_exp(rng.normal(scale=scale, size=(n, 6)))
+
+
+# ---------------------------------------------------------------------------- resampling
+
+@pytest.mark.parametrize("name", ["systematic", "stratified", "multinomial", "residual"])
+def test_resamplers_unbiased(name, rng):
+    w = rng.random(50) ** 3
+    w /= w.sum()
+    counts = np.zeros(50)
+    reps = 4000
+    for _ in range(reps):
+        idx = RESAMPLERS[name](w, 50, rng)
+        assert idx.shape == (50,) and idx.min() >= 0 and idx.max() < 50
+        counts += np.bincount(idx, minlength=50)
+    # mean count equals n w; multinomial std per cell ~ sqrt(n w (1 - w) / reps)
+    tol = 5 * np.sqrt(50 * w * (1 - w) / reps) + 1e-3
+    assert np.all(np.abs(counts / reps - 50 * w) < tol)
+
+
+def test_systematic_and_residual_counts_are_floor_or_ceil(rng):
+    w = rng.random(30)
+    w /= w.sum()
+    for _ in range(100):
+        c = np.bincount(systematic(w, 30, rng), minlength=30)
+        assert np.all((c >= np.floor(30 * w) - 1e-9 - 1) & (c <= np.ceil(30 * w) + 1))
+        assert np.all(np.bincount(residual(w, 30, rng), minlength=30) >= np.floor(30 * w))
+
+
+def test_systematic_is_algorithm_2():
+    """Algorithm 2 written as the paper's loop, against the vectorized scheme, same r."""
+    w = np.array([0.1, 0.4, 0.05, 0.25, 0.2])
+    n = 5
+    r = np.random.default_rng(3).random() / n
+    W, count, ref = np.cumsum(w), 0, []
+    for j in range(n):
+        u = r + j / n
+        while u > W[count]:
+            count += 1
+        ref.append(count)
+    assert systematic(w, n, np.random.default_rng(3)).tolist() == ref
+
+
+# ----------------------------------------------------------------- motion and likelihood
+
+def test_paper_motion_equals_per_particle_loop(rng):
+    R, t = cloud(rng, 40)
+    C = np.array([0.02, -0.01, 0.03, 0.01, -0.02, 0.015])
+    R1, t1 = apply_paper_motion(R, t, C, np.random.default_rng(7))
+    noise = np.random.default_rng(7).normal(size=(40, 6)) * 0.05 * np.abs(C)
+    for i in range(40):
+        c = C + noise[i]
+        Rin = gtsam.Rot3.Ypr(c[5], c[4], c[3]).matrix()          # eq. (2)
+        assert np.allclose(R1[i], R[i] @ Rin, atol=1e-12)       # eq. (3)
+        assert np.allclose(t1[i], t[i] + c[:3], atol=1e-12)
+
+
+def test_noise_readings():
+    c = np.array([0.04, -0.09, 0, 1, 2, 3])
+    assert np.allclose(paper_noise_std(c, 0.05, "std"), 0.05 * np.abs(c))
+    assert np.allclose(paper_noise_std(c, 0.05, "variance") ** 2, 0.05 * np.abs(c))
+
+
+def test_oracle_input_reproduces_ground_truth(rng):
+    R, t = cloud(rng, 2, 1.0)
+    m = motion_from_poses(R[0], t[0], R[1], t[1], np.eye(6))
+    R1, t1 = apply_paper_motion(R[:1], t[:1], m.paper, rng, fraction=0.0)
+    assert np.allclose(R1[0], R[1]) and np.allclose(t1[0], t[1])
+    assert np.allclose(G.compose(R[0], t[0], m.R, m.t)[1], t[1])
+
+
+def test_likelihoods_against_gtsam_and_scipy(rng):
+    R, t = cloud(rng, 30)
+    Rz, tz = cloud(rng, 1)
+    Rz, tz = Rz[0], tz[0]
+    A = rng.normal(size=(6, 6))
+    cov = A @ A.T + 0.5 * np.eye(6)
+    z = G.to_pose3(Rz, tz)
+    e = np.array([G.to_pose3(R[i], t[i]).localCoordinates(z) for i in range(30)])
+    ref_g = sst.multivariate_normal(np.zeros(6), cov).logpdf(e)
+    ref_t = sst.multivariate_t(np.zeros(6), cov, df=3.0).logpdf(e)
+    for mine, ref in ((relative_gaussian(R, t, Rz, tz, cov), ref_g),
+                      (relative_student_t(R, t, Rz, tz, cov, dof=3.0), ref_t)):
+        d = mine - ref                                   # equal up to a constant
+        assert np.ptp(d) < 1e-9 and np.all(mine <= 0)
+    tw = np.array([gtsam.Pose3.Logmap(G.to_pose3(R[i], t[i])) for i in range(30)])
+    twz = gtsam.Pose3.Logmap(z)
+    ref = sst.multivariate_normal(np.r_[twz[3:], twz[:3]], np.eye(6)).logpdf(
+        np.c_[tw[:, 3:], tw[:, :3]])
+    assert np.ptp(paper_twist(R, t, Rz, tz, np.eye(6)) - ref) < 1e-9
+
+
+# --------------------------------------------------------------------------- the filter
+
+def straight_line(n=30, step=0.05):
+    xi = np.zeros((n, 6))
+    xi[:, 3] = np.arange(n) * step
+    xi[:, 0] = np.arange(n) * 0.02
+    R = G.so3_exp(xi[:, :3])
+    return Trajectory(np.arange(n, dtype=float), R, xi[:, 3:].copy())
+
+
+def noisy(gt: Trajectory, rng, sigma=0.03):
+    R, t = G.retract(gt.R, gt.t, rng.normal(scale=sigma, size=(len(gt), 6)))
+    return Trajectory(gt.timestamps, R, t)
+
+
+def test_same_seed_same_trajectory(rng):
+    gt = straight_line()
+    z = noisy(gt, rng)
+    for name in ("paper", "default"):
+        a = ParticleFilter(preset(name), seed=5).run(z, OracleMotion(gt)).trajectory
+        b = ParticleFilter(preset(name), seed=5).run(z, OracleMotion(gt)).trajectory
+        c = ParticleFilter(preset(name), seed=6).run(z, OracleMotion(gt)).trajectory
+        assert np.array_equal(a.t, b.t) and np.array_equal(a.R, b.R)
+        assert not np.array_equal(a.t, c.t)
+
+
+def test_output_fields_and_pose3(rng):
+    gt = straight_line(10)
+    res = ParticleFilter(preset("default", n_particles=300), seed=0).run(noisy(gt, rng),
+                                                                         OracleMotion(gt))
+    e = res.estimates[-1]
+    assert isinstance(e.pose3(), gtsam.Pose3)
+    assert e.cov.shape == (6, 6) and np.all(np.linalg.eigvalsh(e.cov) > 0)
+    assert e.paper_mean.shape == (6,) and e.paper_cov.shape == (6, 6)
+    assert 1 <= e.n_eff <= 300 and isinstance(e.resampled, (bool, np.bool_))
+    assert res.covs.shape == (10, 6, 6) and res.motions[0] is None
+
+
+def test_filter_beats_measurements_and_constant_velocity_runs(rng):
+    gt = straight_line(40)
+    z = noisy(gt, rng, 0.03)
+    raw = paper_statistics(z, gt)["translation"]["mean"]
+    pf = ParticleFilter(preset("default"), seed=1).run(z, OracleMotion(gt))
+    assert paper_statistics(pf.trajectory, gt)["translation"]["mean"] < 0.6 * raw
+    cv = ConstantVelocityMotion(np.diag([0.02 ** 2] * 3 + [0.03 ** 2] * 3))
+    pf2 = ParticleFilter(preset("default"), seed=1).run(z, cv)
+    assert paper_statistics(pf2.trajectory, gt)["translation"]["mean"] < raw
+
+
+def test_underflow_is_recovered_never_nan(rng):
+    gt = straight_line(12)
+    z = noisy(gt, rng, 0.01)
+    z.t[6] += 1000.0                                  # every likelihood is 0 in float64
+    res = ParticleFilter(preset("default", likelihood="relative"), seed=0).run(z, OracleMotion(gt))
+    assert res.estimates[6].events[:2] == ["underflow", "reinit"]
+    assert np.isfinite(res.trajectory.t).all() and np.isfinite(res.covs).all()
+    # the heavy-tailed likelihood never underflows: the outlier barely moves the weights
+    res = ParticleFilter(preset("default"), seed=0).run(z, OracleMotion(gt))
+    assert not res.estimates[6].events
+    assert np.linalg.norm(res.trajectory.t[6] - gt.t[6]) < 0.05
+    res = ParticleFilter(preset("paper"), seed=0).run(z, OracleMotion(gt))
+    assert res.estimates[6].events == ["underflow"]   # paper: update skipped, predict only
+    assert np.isfinite(res.trajectory.t).all()
+    assert np.linalg.norm(res.trajectory.t[6] - gt.t[6]) < 0.5
+
+
+def test_student_t_downweights_outlier_more_than_gaussian(rng):
+    gt = straight_line(20)
+    z = noisy(gt, rng, 0.01)
+    z.t[10] += 0.5
+    err = {}
+    for lik in ("relative", "student-t"):
+        cfg = preset("default", likelihood=lik)
+        res = ParticleFilter(cfg, seed=0).run(z, OracleMotion(gt))
+        err[lik] = np.linalg.norm(res.trajectory.t[10] - gt.t[10])
+    assert err["student-t"] < 0.5 * err["relative"]
+
+
+def test_kidnapped_recovery_with_augmented_mcl(rng):
+    gt = straight_line(40)
+    z = noisy(gt, rng, 0.01)
+    # the camera is carried 1.5 m away at frame 20 and the motion input does not know it
+    jump = np.array([0.0, 1.5, 0.0])
+    z.t[20:] += jump
+    truth = Trajectory(gt.timestamps, gt.R, gt.t.copy())
+    truth.t[20:] += jump
+    final = {}
+    for mcl in (False, True):
+        cfg = preset("default", augmented_mcl=mcl)
+        res = ParticleFilter(cfg, seed=0).run(z, OracleMotion(gt))
+        final[mcl] = np.linalg.norm(res.trajectory.t[-5:] - truth.t[-5:], axis=1).max()
+        if mcl:
+            assert any(e.startswith("inject") for ev in res.events().values() for e in ev)
+    assert final[True] < 0.1 < 1.0 < final[False]
+
+
+def test_missing_measurement_predicts_only(rng):
+    gt = straight_line(10)
+    z = noisy(gt, rng, 0.01)
+    valid = np.ones(10, bool)
+    valid[5] = False
+    res = ParticleFilter(preset("default"), seed=0).run(z, OracleMotion(gt), valid=valid)
+    assert "no-measurement" in res.estimates[5].events
+    assert np.linalg.norm(res.trajectory.t[5] - gt.t[5]) < 0.1
+
+
+@pytest.mark.parametrize("n", [10, 100_000])
+def test_particle_counts(n, rng):
+    gt = straight_line(4)
+    res = ParticleFilter(preset("default", n_particles=n), seed=0).run(noisy(gt, rng),
+                                                                       OracleMotion(gt))
+    assert np.isfinite(res.trajectory.t).all()
+
+
+def test_bad_input(rng):
+    for n in (0, -5):
+        with pytest.raises(ConfigError, match="n_particles"):
+            PFConfig(n_particles=n).validate()
+    with pytest.raises(ConfigError, match="unknown preset"):
+        preset("nope")
+    pf = ParticleFilter(preset("default"), seed=0)
+    pf.step((np.eye(3), np.zeros(3)), None)
+    with pytest.raises(InputError, match="frame 1: measurement has NaN"):
+        pf.step((np.eye(3), np.array([np.nan, 0, 0])), None)
+    with pytest.raises(InputError, match="not orthonormal"):
+        pf.step((2 * np.eye(3), np.zeros(3)), None)
+    bad = np.eye(6)
+    bad[0, 0] = -1
+    with pytest.raises(InputError, match="positive definite"):
+        pf.step((np.eye(3), np.zeros(3)), None, cov=bad)
+    with pytest.raises(InputError, match="symmetric"):
+        pf.step((np.eye(3), np.zeros(3)), None, cov=np.eye(6) + np.triu(np.ones((6, 6)), 1))
+
+
+# ------------------------------------------------------------------- the paper's experiment
+
+def test_paper_preset_lands_in_papers_range_and_default_beats_best_run(floor_dir):
+    gt = read_npy(floor_dir / "groundtruth.npy")
+    z = read_npy(floor_dir / "fused.npy")
+    paper = [paper_statistics(ParticleFilter(preset("paper"), seed=s).run(z, OracleMotion(gt))
+                              .trajectory, gt) for s in range(10)]
+    tmean = np.array([p["translation"]["mean"] for p in paper])
+    rmean = np.array([p["rotation"]["mean"] for p in paper])
+    # the paper: PF mean translation 0.025..0.113 m, chordal 0.137..0.397 over its 10 runs
+    assert 0.025 <= np.median(tmean) <= 0.113 and 0.137 <= np.median(rmean) <= 0.397
+    assert np.mean((tmean >= 0.025) & (tmean <= 0.113)) >= 0.9
+    for s in range(3):
+        st = paper_statistics(ParticleFilter(preset("default"), seed=s).run(
+            z, OracleMotion(gt)).trajectory, gt)
+        assert st["translation"]["mean"] < 0.025 and st["rotation"]["mean"] < 0.137
