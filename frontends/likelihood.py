@@ -23,14 +23,17 @@ Likelihood = Callable[..., np.ndarray]
 
 
 def _mahalanobis2(e: np.ndarray, cov: np.ndarray) -> np.ndarray:
-    L = np.linalg.cholesky(cov)
-    z = np.linalg.solve(L, e.T)          # (6, N)
-    return (z * z).sum(0)
+    """``e_i^T cov^-1 e_i`` for rows of ``e`` (N, 6): one BLAS product with the whitening matrix."""
+    W = np.linalg.inv(np.linalg.cholesky(cov))
+    z = e @ W.T
+    return (z * z).sum(1)
 
 
-def paper_twist(R, t, R_z, t_z, cov, **_) -> np.ndarray:
-    """``-0.5 |twist(z) - twist(x)|^2_cov`` with twists ``[v, omega]`` of the SE(3) log."""
-    e = _paper_twist(R, t) - _paper_twist(R_z, t_z)
+def paper_twist(R, t, R_z, t_z, cov, omega=None, **_) -> np.ndarray:
+    """``-0.5 |twist(z) - twist(x)|^2_cov`` with twists ``[v, omega]`` of the SE(3) log.
+
+    ``omega``: the particles' ``so3_log(R)`` when the caller has it already."""
+    e = _paper_twist(R, t, omega) - _paper_twist(R_z, t_z)
     return -0.5 * _mahalanobis2(e, cov)
 
 

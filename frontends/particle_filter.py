@@ -23,7 +23,8 @@ from typing import Literal, Sequence
 import numpy as np
 
 from hybridloc.errors import ConfigError, InputError
-from hybridloc.geometry import euler_zyx_to_matrix, local_coordinates, retract, to_pose3
+from hybridloc.geometry import (euler_zyx_to_matrix, local_coordinates, retract, so3_log,
+                                to_pose3)
 from hybridloc.means import karcher_mean, paper_mean_cov, paper_mean_pose, sample_cov_in_chart
 from hybridloc.trajectory import ORTHONORMAL_TOL, Trajectory
 
@@ -229,6 +230,8 @@ class ParticleFilter:
         self.logw: np.ndarray | None = None
         self.w_slow = self.w_fast = None
         self._frame = 0
+        self._rv_of: np.ndarray | None = None
+        self._rv: np.ndarray | None = None
 
     # ---------------------------------------------------------------- particle set
     @property
@@ -263,7 +266,9 @@ class ParticleFilter:
         """Replace ``count`` random particles by draws ``z Exp(xi)``, ``xi ~ N(0, cov)``."""
         idx = self.rng.choice(self.n, size=count, replace=False)
         xi = self.rng.normal(size=(count, 6)) @ np.linalg.cholesky(cov).T
-        self.R[idx], self.t[idx] = retract(R_z, t_z, xi)
+        R, t = self.R.copy(), self.t.copy()          # new arrays: the cached so3_log is stale
+        R[idx], t[idx] = retract(R_z, t_z, xi)
+        self.R, self.t = R, t
         self.logw = np.full(self.n, -np.log(self.n))
 
     # ---------------------------------------------------------------------- steps
@@ -288,7 +293,8 @@ class ParticleFilter:
         c = self.config
         events: list[str] = []
         cov = self._measurement_cov(cov)
-        ll = self.likelihood(self.R, self.t, R_z, t_z, cov, dof=c.student_dof)
+        ll = self.likelihood(self.R, self.t, R_z, t_z, cov, dof=c.student_dof,
+                             omega=self._rotvec())
         if c.augmented_mcl:
             w_avg = float(np.mean(np.exp(ll)))
             if self.w_slow is None:
@@ -322,10 +328,17 @@ class ParticleFilter:
         w = self.weights
         return float(1.0 / np.sum(w * w)), events
 
+    def _rotvec(self) -> np.ndarray:
+        """``so3_log`` of the particle rotations, computed once per particle set."""
+        if self._rv_of is not self.R:
+            self._rv, self._rv_of = so3_log(self.R), self.R
+        return self._rv
+
     def estimate(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """``(R, t, cov_chart, paper_mean, paper_cov)`` of the weighted particle set."""
         w = self.weights
-        pm, pc = paper_mean_cov(self.R, self.t, w if self.config.weighted_mean else None)
+        pm, pc = paper_mean_cov(self.R, self.t, w if self.config.weighted_mean else None,
+                                rotvec=self._rotvec())
         Rp, tp = paper_mean_pose(pm)
         if self.config.estimator == "karcher":
             R, t, cov = karcher_mean(self.R, self.t, w, init=(Rp, tp), iterations=10, tol=1e-10)

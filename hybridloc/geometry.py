@@ -37,12 +37,48 @@ def _f64(x: ArrayLike) -> Array:
 def hat(w: ArrayLike) -> Array:
     """Skew-symmetric matrix of ``w`` (..., 3) -> (..., 3, 3), ``hat(w) @ u == cross(w, u)``."""
     w = _f64(w)
-    z = np.zeros(w.shape[:-1])
-    return np.stack([
-        np.stack([z, -w[..., 2], w[..., 1]], -1),
-        np.stack([w[..., 2], z, -w[..., 0]], -1),
-        np.stack([-w[..., 1], w[..., 0], z], -1),
-    ], -2)
+    out = np.zeros(w.shape[:-1] + (3, 3))
+    x, y, z = w[..., 0], w[..., 1], w[..., 2]
+    out[..., 0, 1], out[..., 0, 2], out[..., 1, 2] = -z, y, -x
+    out[..., 1, 0], out[..., 2, 0], out[..., 2, 1] = z, -y, x
+    return out
+
+
+def cross(a: ArrayLike, b: ArrayLike) -> Array:
+    """Cross product over the last axis (..., 3), broadcasting."""
+    a, b = _f64(a), _f64(b)
+    a0, a1, a2 = a[..., 0], a[..., 1], a[..., 2]
+    b0, b1, b2 = b[..., 0], b[..., 1], b[..., 2]
+    return np.stack([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0], -1)
+
+
+def dot3(a: ArrayLike, b: ArrayLike) -> Array:
+    """Dot product over a last axis of length 3 (faster than a reduction over a tiny axis)."""
+    return a[..., 0] * b[..., 0] + a[..., 1] * b[..., 1] + a[..., 2] * b[..., 2]
+
+
+def _trace(R: Array) -> Array:
+    return R[..., 0, 0] + R[..., 1, 1] + R[..., 2, 2]
+
+
+def matmul(A: ArrayLike, B: ArrayLike) -> Array:
+    """``A @ B`` for stacks of 3x3 matrices; one BLAS product when either side is a single
+    matrix (numpy's batched matmul loops over the stack)."""
+    A, B = _f64(A), _f64(B)
+    if A.ndim == 2 and B.ndim > 2:
+        Bt = np.swapaxes(B, -1, -2)
+        return np.swapaxes((Bt.reshape(-1, 3) @ A.T).reshape(Bt.shape), -1, -2)
+    if B.ndim == 2 and A.ndim > 2:
+        return (A.reshape(-1, 3) @ B).reshape(A.shape)
+    return A @ B
+
+
+def matvec(A: ArrayLike, v: ArrayLike) -> Array:
+    """``A @ v`` for stacks of 3x3 matrices and 3-vectors, broadcasting."""
+    A, v = _f64(A), _f64(v)
+    if A.ndim == 2:
+        return v @ A.T
+    return np.einsum("...ij,...j->...i", A, v)
 
 
 def vee(W: ArrayLike) -> Array:
@@ -65,12 +101,50 @@ def _angle_coeffs(theta: Array) -> tuple[Array, Array, Array]:
 
 
 def so3_exp(w: ArrayLike) -> Array:
-    """Rotation matrix of a rotation vector (axis times angle, rad): (..., 3) -> (..., 3, 3)."""
+    """Rotation matrix of a rotation vector (axis times angle, rad): (..., 3) -> (..., 3, 3).
+
+    Rodrigues: ``R = cos(t) I + (sin t / t) hat(w) + ((1 - cos t) / t^2) w w^T``.
+    """
     w = _f64(w)
-    theta = np.linalg.norm(w, axis=-1)
+    theta = np.sqrt(dot3(w, w))
     a, b, _ = _angle_coeffs(theta)
-    W = hat(w)
-    return np.eye(3) + a[..., None, None] * W + b[..., None, None] * (W @ W)
+    c = np.cos(theta)
+    x, y, z = w[..., 0], w[..., 1], w[..., 2]
+    bxy, bxz, byz = b * x * y, b * x * z, b * y * z
+    ax, ay, az = a * x, a * y, a * z
+    out = np.empty(w.shape[:-1] + (3, 3))
+    out[..., 0, 0] = c + b * x * x
+    out[..., 0, 1] = bxy - az
+    out[..., 0, 2] = bxz + ay
+    out[..., 1, 0] = bxy + az
+    out[..., 1, 1] = c + b * y * y
+    out[..., 1, 2] = byz - ax
+    out[..., 2, 0] = bxz - ay
+    out[..., 2, 1] = byz + ax
+    out[..., 2, 2] = c + b * z * z
+    return out
+
+
+def _left_jacobian_apply(w: Array, v: Array, inverse: bool) -> Array:
+    """``V(w) v`` or ``V(w)^-1 v`` without forming matrices, using
+    ``hat(w)^2 v = w (w . v) - |w|^2 v``."""
+    t2 = dot3(w, w)
+    theta = np.sqrt(t2)
+    wxv = cross(w, v)
+    ww_v = w * dot3(w, v)[..., None] - t2[..., None] * v
+    if inverse:
+        d = _jinv_coeff(theta)
+        return v - 0.5 * wxv + d[..., None] * ww_v
+    _, b, c = _angle_coeffs(theta)
+    return v + b[..., None] * wxv + c[..., None] * ww_v
+
+
+def _jinv_coeff(theta: Array) -> Array:
+    small = theta < _SMALL
+    t = np.where(small, 1.0, theta)
+    t2 = theta * theta
+    return np.where(small, 1 / 12 + t2 / 720 + t2 * t2 / 30240,
+                    (1 - t * np.sin(t) / (2 * (1 - np.cos(t)))) / (t * t))
 
 
 def so3_log(R: ArrayLike) -> Array:
@@ -80,8 +154,8 @@ def so3_log(R: ArrayLike) -> Array:
     """
     R = _f64(R)
     s = vee(R)                                    # sin(theta) * axis
-    cos = np.clip((np.trace(R, axis1=-2, axis2=-1) - 1) / 2, -1.0, 1.0)
-    sin = np.linalg.norm(s, axis=-1)
+    cos = np.clip((_trace(R) - 1) / 2, -1.0, 1.0)
+    sin = np.sqrt(dot3(s, s))
     theta = np.arctan2(sin, cos)
     small = theta < _SMALL
     t2 = theta * theta
@@ -116,12 +190,7 @@ def so3_left_jacobian(w: ArrayLike) -> Array:
 def so3_left_jacobian_inv(w: ArrayLike) -> Array:
     """Inverse of :func:`so3_left_jacobian`, stable at 0 and at pi: (..., 3) -> (..., 3, 3)."""
     w = _f64(w)
-    theta = np.linalg.norm(w, axis=-1)
-    small = theta < _SMALL
-    t = np.where(small, 1.0, theta)
-    t2 = theta * theta
-    d = np.where(small, 1 / 12 + t2 / 720 + t2 * t2 / 30240,
-                 (1 - t * np.sin(t) / (2 * (1 - np.cos(t)))) / (t * t))
+    d = _jinv_coeff(np.linalg.norm(w, axis=-1))
     W = hat(w)
     return np.eye(3) - 0.5 * W + d[..., None, None] * (W @ W)
 
@@ -140,7 +209,7 @@ def rotation_angle(R: ArrayLike) -> Array:
     """Rotation angle in [0, pi] of each (..., 3, 3) rotation, accurate at 0 and at pi."""
     R = _f64(R)
     sin = np.linalg.norm(vee(R), axis=-1)
-    cos = (np.trace(R, axis1=-2, axis2=-1) - 1) / 2
+    cos = (_trace(R) - 1) / 2
     return np.arctan2(sin, cos)
 
 
@@ -156,11 +225,17 @@ def euler_zyx_to_matrix(rpy: ArrayLike) -> Array:
     cr, sr = np.cos(rpy[..., 0]), np.sin(rpy[..., 0])
     cp, sp = np.cos(rpy[..., 1]), np.sin(rpy[..., 1])
     cy, sy = np.cos(rpy[..., 2]), np.sin(rpy[..., 2])
-    return np.stack([
-        np.stack([cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr], -1),
-        np.stack([sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr], -1),
-        np.stack([-sp, cp * sr, cp * cr], -1),
-    ], -2)
+    out = np.empty(rpy.shape[:-1] + (3, 3))
+    out[..., 0, 0] = cy * cp
+    out[..., 0, 1] = cy * sp * sr - sy * cr
+    out[..., 0, 2] = cy * sp * cr + sy * sr
+    out[..., 1, 0] = sy * cp
+    out[..., 1, 1] = sy * sp * sr + cy * cr
+    out[..., 1, 2] = sy * sp * cr - cy * sr
+    out[..., 2, 0] = -sp
+    out[..., 2, 1] = cp * sr
+    out[..., 2, 2] = cp * cr
+    return out
 
 
 def matrix_to_euler_zyx(R: ArrayLike) -> Array:
@@ -215,15 +290,13 @@ def matrix_to_quat_xyzw(R: ArrayLike) -> Array:
 
 def compose(Ra: ArrayLike, ta: ArrayLike, Rb: ArrayLike, tb: ArrayLike) -> tuple[Array, Array]:
     """``a * b``: ``(Ra Rb, Ra tb + ta)``; broadcasts over leading dimensions."""
-    Ra, ta, Rb, tb = _f64(Ra), _f64(ta), _f64(Rb), _f64(tb)
-    return Ra @ Rb, np.einsum("...ij,...j->...i", Ra, tb) + ta
+    return matmul(Ra, Rb), matvec(Ra, tb) + _f64(ta)
 
 
 def inverse(R: ArrayLike, t: ArrayLike) -> tuple[Array, Array]:
     """``x^-1 = (R^T, -R^T t)``."""
-    R, t = _f64(R), _f64(t)
-    Rt = np.swapaxes(R, -1, -2)
-    return Rt, -np.einsum("...ij,...j->...i", Rt, t)
+    Rt = np.swapaxes(_f64(R), -1, -2)
+    return Rt, -matvec(Rt, t)
 
 
 def between(Ra: ArrayLike, ta: ArrayLike, Rb: ArrayLike, tb: ArrayLike) -> tuple[Array, Array]:
@@ -234,21 +307,23 @@ def between(Ra: ArrayLike, ta: ArrayLike, Rb: ArrayLike, tb: ArrayLike) -> tuple
 
 def transform_points(R: ArrayLike, t: ArrayLike, p: ArrayLike) -> Array:
     """``R p + t`` for points p (..., 3)."""
-    return np.einsum("...ij,...j->...i", _f64(R), _f64(p)) + _f64(t)
+    return matvec(R, p) + _f64(t)
 
 
 def se3_exp(xi: ArrayLike) -> tuple[Array, Array]:
     """gtsam ``Pose3.Expmap``: ``xi = [omega, v]`` (..., 6) -> ``(R, t)``, ``t = V(omega) v``."""
     xi = _f64(xi)
     w, v = xi[..., :3], xi[..., 3:]
-    return so3_exp(w), np.einsum("...ij,...j->...i", so3_left_jacobian(w), v)
+    return so3_exp(w), _left_jacobian_apply(w, v, inverse=False)
 
 
-def se3_log(R: ArrayLike, t: ArrayLike) -> Array:
-    """gtsam ``Pose3.Logmap``: ``(R, t)`` -> ``xi = [omega, v]`` (..., 6)."""
-    w = so3_log(R)
-    v = np.einsum("...ij,...j->...i", so3_left_jacobian_inv(w), _f64(t))
-    return np.concatenate([w, v], -1)
+def se3_log(R: ArrayLike, t: ArrayLike, omega: ArrayLike | None = None) -> Array:
+    """gtsam ``Pose3.Logmap``: ``(R, t)`` -> ``xi = [omega, v]`` (..., 6).
+
+    ``omega``: ``so3_log(R)`` when the caller has it already (it is not recomputed)."""
+    w = so3_log(R) if omega is None else _f64(omega)
+    t = np.broadcast_to(_f64(t), w.shape)
+    return np.concatenate([w, _left_jacobian_apply(w, t, inverse=True)], -1)
 
 
 def retract(R: ArrayLike, t: ArrayLike, xi: ArrayLike) -> tuple[Array, Array]:
@@ -318,9 +393,11 @@ def paper_to_gtsam_order(xi_paper: ArrayLike) -> Array:
     return gtsam_to_paper_order(xi_paper)
 
 
-def paper_twist(R: ArrayLike, t: ArrayLike) -> Array:
-    """The paper's twist coordinates of a pose: the SE(3) log, translation first ``[v, omega]``."""
-    return gtsam_to_paper_order(se3_log(R, t))
+def paper_twist(R: ArrayLike, t: ArrayLike, omega: ArrayLike | None = None) -> Array:
+    """The paper's twist coordinates of a pose: the SE(3) log, translation first ``[v, omega]``.
+
+    ``omega``: ``so3_log(R)`` when the caller has it already."""
+    return gtsam_to_paper_order(se3_log(R, t, omega))
 
 
 def pose_to_xyzrpy(R: ArrayLike, t: ArrayLike) -> Array:

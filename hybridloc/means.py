@@ -36,16 +36,16 @@ def circular_mean(angles: ArrayLike, weights: ArrayLike | None = None, axis: int
     return np.arctan2((w * np.sin(a)).sum(axis), (w * np.cos(a)).sum(axis))
 
 
-def paper_mean_cov(R: ArrayLike, t: ArrayLike, weights: ArrayLike | None = None
-                   ) -> tuple[Array, Array]:
+def paper_mean_cov(R: ArrayLike, t: ArrayLike, weights: ArrayLike | None = None,
+                   rotvec: ArrayLike | None = None) -> tuple[Array, Array]:
     """The paper's estimate of N poses ``R (N,3,3), t (N,3)``: eq. (7) mean and eq. (8) covariance.
 
     Returns ``mean (6,)`` as ``[x, y, z, r1, r2, r3]`` (position, rotation vector) and the
     ``(6, 6)`` covariance in that order. The pose of the mean is
-    ``(so3_exp(mean[3:]), mean[:3])``.
+    ``(so3_exp(mean[3:]), mean[:3])``. ``rotvec``: ``so3_log(R)`` when the caller has it.
     """
     t = np.asarray(t, dtype=np.float64)
-    rv = so3_log(R)
+    rv = so3_log(R) if rotvec is None else np.asarray(rotvec, dtype=np.float64)
     w = _weights(len(t), weights)
     mean = np.concatenate([w @ t, circular_mean(rv, w, axis=0)])
     d = np.concatenate([t, rv], -1) - mean
