@@ -1,0 +1,77 @@
+"""Batch reference: Levenberg-Marquardt over the whole trajectory with the same factors as the
+sliding window (for comparison and tests), marginal covariances from ``gtsam.Marginals``."""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import gtsam
+import numpy as np
+
+from hybridloc.errors import BackendError
+
+from .factors import (BackendResult, GraphInput, SmoothedStream, X, frame_factors,
+                      initial_guess, poses_to_trajectory)
+from .isam2 import REANCHOR_SIGMAS
+
+
+@dataclass(frozen=True)
+class BatchConfig:
+    robust: str = "none"
+    robust_threshold: float = 1.345
+    max_iterations: int = 100
+    relative_error_tol: float = 1e-12
+    absolute_error_tol: float = 1e-12
+    reanchor: bool = True
+    covariances: bool = True
+
+
+def build_graph(g: GraphInput, robust: str = "none", threshold: float = 1.345,
+                reanchor: bool = True) -> tuple["gtsam.NonlinearFactorGraph", "gtsam.Values",
+                                                dict[int, list[str]]]:
+    """All frames' factors and initial values in one graph."""
+    graph, values, events = gtsam.NonlinearFactorGraph(), gtsam.Values(), {}
+    previous = None
+    for k in range(len(g)):
+        factors, linked = frame_factors(g, k, robust, threshold)
+        for f in factors:
+            graph.add(f)
+        guess = initial_guess(g, k, previous if linked else None)
+        if not g.valid[k] and not linked:
+            if not reanchor:
+                raise BackendError("no prior and no motion input: the frame is unconstrained",
+                                   frame=k)
+            sig = np.r_[[REANCHOR_SIGMAS[0]] * 3, [REANCHOR_SIGMAS[1]] * 3]
+            graph.add(gtsam.PriorFactorPose3(X(k), guess, gtsam.noiseModel.Diagonal.Sigmas(sig)))
+            events.setdefault(k, []).append("re-anchored")
+        values.insert(X(k), guess)
+        previous = guess
+    return graph, values, events
+
+
+class BatchSmoother:
+    """Full-trajectory Levenberg-Marquardt; the stream is named ``batch``."""
+
+    def __init__(self, config: BatchConfig | None = None) -> None:
+        self.config = config or BatchConfig()
+
+    def run(self, g: GraphInput, progress: bool = False) -> BackendResult:
+        c = self.config
+        t0 = time.perf_counter()
+        graph, values, events = build_graph(g, c.robust, c.robust_threshold, c.reanchor)
+        p = gtsam.LevenbergMarquardtParams()
+        p.setMaxIterations(c.max_iterations)
+        p.setRelativeErrorTol(c.relative_error_tol)
+        p.setAbsoluteErrorTol(c.absolute_error_tol)
+        try:
+            est = gtsam.LevenbergMarquardtOptimizer(graph, values, p).optimize()
+            poses = [est.atPose3(X(k)) for k in range(len(g))]
+            covs = np.full((len(g), 6, 6), np.nan)
+            if c.covariances:
+                m = gtsam.Marginals(graph, est)
+                covs = np.array([m.marginalCovariance(X(k)) for k in range(len(g))])
+        except RuntimeError as e:
+            raise BackendError(f"batch optimization could not solve: {e}") from None
+        secs = np.full(len(g), (time.perf_counter() - t0) / max(1, len(g)))
+        return BackendResult({"batch": SmoothedStream(poses_to_trajectory(poses, g.priors), covs)},
+                             secs, events)

@@ -1,0 +1,128 @@
+"""Factors shared by the backends: a ``PriorFactorPose3`` per frame from the frontend's mean and
+covariance, a ``BetweenFactorPose3`` per motion input, optional robust kernels on the priors.
+
+Covariances are 6x6 in gtsam's ``[rotation, translation]`` body-frame chart, which is what
+``gtsam.noiseModel.Gaussian.Covariance`` means for a ``Pose3`` factor (tested by sampling).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Sequence
+
+import gtsam
+import numpy as np
+
+from hybridloc.errors import ConfigError, InputError
+from hybridloc.geometry import to_pose3
+from hybridloc.trajectory import Trajectory
+
+ROBUST_KERNELS = ("none", "huber", "cauchy", "tukey", "geman-mcclure", "dcs", "welsch")
+
+
+def X(k: int) -> int:
+    """The key of frame k's pose variable."""
+    return gtsam.symbol("x", k)
+
+
+def robust_kernel(name: str, threshold: float):
+    """A gtsam m-estimator by name, ``threshold`` in whitened units (standard deviations)."""
+    m = gtsam.noiseModel.mEstimator
+    table = {"huber": m.Huber, "cauchy": m.Cauchy, "tukey": m.Tukey,
+             "geman-mcclure": m.GemanMcClure, "dcs": m.DCS, "welsch": m.Welsch}
+    if name not in table:
+        raise ConfigError(f"unknown robust kernel {name!r}; one of {', '.join(ROBUST_KERNELS)}")
+    return table[name].Create(float(threshold))
+
+
+def check_cov(cov: np.ndarray, what: str, frame: int) -> np.ndarray:
+    """A finite, symmetric positive-definite 6x6 or :class:`InputError` naming the frame."""
+    cov = np.asarray(cov, dtype=np.float64)
+    if cov.shape != (6, 6) or not np.isfinite(cov).all():
+        raise InputError(f"{what} covariance must be a finite 6x6 matrix", frame=frame)
+    if np.abs(cov - cov.T).max() > 1e-9 * max(1.0, np.abs(cov).max()):
+        raise InputError(f"{what} covariance is not symmetric", frame=frame)
+    if np.linalg.eigvalsh(0.5 * (cov + cov.T)).min() <= 0:
+        raise InputError(f"{what} covariance is not positive definite", frame=frame)
+    return 0.5 * (cov + cov.T)
+
+
+@dataclass
+class GraphInput:
+    """What a backend smooths: per frame k a prior ``(priors.R[k], priors.t[k])`` with
+    ``prior_covs[k]`` (gtsam chart) when ``valid[k]``, and ``motions[k]`` (the relative pose
+    ``x_{k-1}^-1 x_k`` with its covariance, or None). Segments of ``priors`` are separate chains:
+    no between factor crosses a segment start."""
+
+    priors: Trajectory
+    prior_covs: np.ndarray
+    motions: Sequence[object | None]
+    valid: np.ndarray = field(default=None)  # type: ignore[assignment]
+
+    def __post_init__(self) -> None:
+        n = len(self.priors)
+        if self.valid is None:
+            self.valid = np.ones(n, dtype=bool)
+        self.prior_covs = np.asarray(self.prior_covs, dtype=np.float64)
+        if self.prior_covs.shape != (n, 6, 6):
+            raise InputError(f"prior covariances of shape {self.prior_covs.shape}, expected "
+                             f"({n}, 6, 6)")
+        if len(self.motions) != n:
+            raise InputError(f"{len(self.motions)} motion inputs for {n} frames")
+
+    def __len__(self) -> int:
+        return len(self.priors)
+
+
+def frame_factors(g: GraphInput, k: int, robust: str = "none", threshold: float = 1.345
+                  ) -> tuple[list, bool]:
+    """The factors that frame k adds, and whether it has a between factor to frame k-1."""
+    factors = []
+    if g.valid[k]:
+        R, t = g.priors.R[k], g.priors.t[k]
+        if not (np.isfinite(R).all() and np.isfinite(t).all()):
+            raise InputError("prior pose has NaN or inf", frame=k)
+        noise = gtsam.noiseModel.Gaussian.Covariance(check_cov(g.prior_covs[k], "prior", k))
+        if robust != "none":
+            noise = gtsam.noiseModel.Robust.Create(robust_kernel(robust, threshold), noise)
+        factors.append(gtsam.PriorFactorPose3(X(k), to_pose3(R, t), noise))
+    m = g.motions[k]
+    new_segment = k == 0 or g.priors.segments[k] != g.priors.segments[k - 1]
+    linked = m is not None and not new_segment
+    if linked:
+        noise = gtsam.noiseModel.Gaussian.Covariance(check_cov(m.cov, "motion", k))
+        factors.append(gtsam.BetweenFactorPose3(X(k - 1), X(k), to_pose3(m.R, m.t), noise))
+    return factors, linked
+
+
+def initial_guess(g: GraphInput, k: int, previous) -> "gtsam.Pose3":
+    """Frame k's initial value: its prior, else the previous estimate moved by the motion."""
+    if g.valid[k]:
+        return to_pose3(g.priors.R[k], g.priors.t[k])
+    m = g.motions[k]
+    if previous is not None and m is not None:
+        return previous.compose(to_pose3(m.R, m.t))
+    return previous if previous is not None else gtsam.Pose3()
+
+
+@dataclass
+class SmoothedStream:
+    """One output stream of a backend: the trajectory and its marginal covariances (gtsam chart)."""
+
+    trajectory: Trajectory
+    covs: np.ndarray
+
+
+@dataclass
+class BackendResult:
+    """Streams by name (``isam2_causal``, ``isam2_lagged``, ``isam2_smoothed`` or ``batch``),
+    seconds per frame, and events by frame (``re-anchored``)."""
+
+    streams: dict[str, SmoothedStream]
+    step_seconds: np.ndarray
+    events: dict[int, list[str]] = field(default_factory=dict)
+
+
+def poses_to_trajectory(poses: Sequence["gtsam.Pose3"], like: Trajectory) -> Trajectory:
+    R = np.array([p.rotation().matrix() for p in poses])
+    t = np.array([p.translation() for p in poses])
+    return Trajectory(like.timestamps, R, t, like.names, like.segments)

@@ -1,0 +1,156 @@
+"""Sliding-window iSAM2 (gtsam ``IncrementalFixedLagSmoother``) over the filter's priors.
+
+Each frame adds a ``Pose3`` variable, its ``PriorFactorPose3`` and the ``BetweenFactorPose3`` of
+the motion input (see :mod:`hybridloc.backends.factors`). The window is given in frames
+(``lag_frames``: the smoother's clock is the frame index) or in seconds (``lag_seconds``: the
+stream's timestamps).
+
+Streams per frame k:
+
+* ``isam2_causal``: the estimate of x_k right after frame k is added (available online);
+* ``isam2_lagged``: the estimate of x_k once the window has moved past it (the last estimate
+  before it is marginalized), or at the end of the stream;
+* ``isam2_smoothed``: at the end, the final estimate of every frame: the window's variables from
+  the last solution, older ones from just before they left the window.
+
+Known gtsam traps handled here: ``findUnusedFactorSlots`` is always on (the factor graph grows
+without bound otherwise); gtsam's ``RuntimeError`` for an indeterminate system becomes
+:class:`~hybridloc.errors.BackendError` with the frame index, and a frame that would be
+unconstrained (no prior and no motion input) is re-anchored with a weak prior at its best guess
+when ``reanchor`` is on, reported in ``events``.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import gtsam
+import numpy as np
+
+from hybridloc.errors import BackendError, ConfigError
+
+from .factors import (BackendResult, GraphInput, SmoothedStream, X, frame_factors,
+                      initial_guess, poses_to_trajectory)
+
+#: Standard deviations (rad, m) of the weak prior that re-anchors an unconstrained frame.
+REANCHOR_SIGMAS = (np.pi, 100.0)
+
+
+@dataclass(frozen=True)
+class ISAM2Config:
+    """``lag_frames`` or ``lag_seconds`` (one of them); robust kernel on priors with its threshold
+    (whitened units); iSAM2 relinearization; ``final_iterations``: extra updates at the end."""
+
+    lag_frames: int | None = 30
+    lag_seconds: float | None = None
+    robust: str = "none"
+    robust_threshold: float = 1.345
+    relinearize_threshold: float = 0.01
+    relinearize_skip: int = 1
+    reanchor: bool = True
+    final_iterations: int = 3
+    covariances: bool = True
+
+    def validate(self) -> "ISAM2Config":
+        if (self.lag_frames is None) == (self.lag_seconds is None):
+            raise ConfigError("give exactly one of lag_frames and lag_seconds")
+        if self.lag_frames is not None and self.lag_frames < 1:
+            raise ConfigError(f"lag_frames must be >= 1, got {self.lag_frames}")
+        if self.lag_seconds is not None and self.lag_seconds <= 0:
+            raise ConfigError(f"lag_seconds must be > 0, got {self.lag_seconds}")
+        return self
+
+
+def isam2_params(cfg: ISAM2Config) -> "gtsam.ISAM2Params":
+    p = gtsam.ISAM2Params()
+    p.setRelinearizeThreshold(cfg.relinearize_threshold)
+    p.relinearizeSkip = cfg.relinearize_skip
+    p.findUnusedFactorSlots = True
+    return p
+
+
+class SlidingWindowISAM2:
+    """Fixed-lag iSAM2 smoother; :meth:`run` smooths a whole :class:`GraphInput`."""
+
+    def __init__(self, config: ISAM2Config | None = None) -> None:
+        self.config = (config or ISAM2Config()).validate()
+        c = self.config
+        self.lag = float(c.lag_frames - 1e-9 if c.lag_frames is not None else c.lag_seconds)
+        self.smoother = gtsam.IncrementalFixedLagSmoother(self.lag, isam2_params(c))
+
+    def _clock(self, g: GraphInput, k: int) -> float:
+        return float(k) if self.config.lag_frames is not None else float(g.priors.timestamps[k])
+
+    def run(self, g: GraphInput, progress: bool = False) -> BackendResult:
+        c = self.config
+        n = len(g)
+        causal: list = [None] * n
+        causal_cov = np.full((n, 6, 6), np.nan)
+        lagged: list = [None] * n
+        lagged_cov = np.full((n, 6, 6), np.nan)
+        secs = np.zeros(n)
+        events: dict[int, list[str]] = {}
+        in_window: list[int] = []
+        previous = None
+        it = range(n)
+        if progress:
+            from tqdm import tqdm
+            it = tqdm(it, desc="iSAM2", unit="frame", leave=False)
+        for k in it:
+            t0 = time.perf_counter()
+            factors, linked = frame_factors(g, k, c.robust, c.robust_threshold)
+            guess = initial_guess(g, k, previous if linked else None)
+            graph = gtsam.NonlinearFactorGraph()
+            for f in factors:
+                graph.add(f)
+            if not g.valid[k] and not linked:
+                if not c.reanchor:
+                    raise BackendError("no prior and no motion input: the frame is "
+                                       "unconstrained (reanchor is off)", frame=k)
+                sig = np.r_[[REANCHOR_SIGMAS[0]] * 3, [REANCHOR_SIGMAS[1]] * 3]
+                graph.add(gtsam.PriorFactorPose3(X(k), guess,
+                                                 gtsam.noiseModel.Diagonal.Sigmas(sig)))
+                events.setdefault(k, []).append("re-anchored")
+            values = gtsam.Values()
+            values.insert(X(k), guess)
+            stamps = gtsam.FixedLagSmootherKeyTimestampMap()
+            stamps.insert((X(k), self._clock(g, k)))
+            # the variables about to leave the window: record their last estimate now
+            now = self._clock(g, k)
+            leaving = [j for j in in_window if now - self._clock(g, j) > self.lag]
+            if leaving:
+                est = self.smoother.calculateEstimate()
+                for j in leaving:
+                    lagged[j] = est.atPose3(X(j))
+                    if c.covariances:
+                        lagged_cov[j] = self.smoother.marginalCovariance(X(j))
+                in_window = [j for j in in_window if j not in leaving]
+            try:
+                self.smoother.update(graph, values, stamps)
+                est = self.smoother.calculateEstimate()
+                causal[k] = est.atPose3(X(k))
+                if c.covariances:
+                    causal_cov[k] = self.smoother.marginalCovariance(X(k))
+            except RuntimeError as e:
+                raise BackendError(f"iSAM2 could not solve: {e}", frame=k) from None
+            in_window.append(k)
+            previous = causal[k]
+            secs[k] = time.perf_counter() - t0
+        try:
+            for _ in range(c.final_iterations):
+                self.smoother.update()
+            est = self.smoother.calculateEstimate()
+        except RuntimeError as e:
+            raise BackendError(f"iSAM2 could not solve at the end: {e}", frame=n - 1) from None
+        smoothed = list(lagged)
+        smoothed_cov = lagged_cov.copy()
+        for j in in_window:
+            smoothed[j] = lagged[j] = est.atPose3(X(j))
+            if c.covariances:
+                smoothed_cov[j] = lagged_cov[j] = self.smoother.marginalCovariance(X(j))
+        like = g.priors
+        return BackendResult({
+            "isam2_causal": SmoothedStream(poses_to_trajectory(causal, like), causal_cov),
+            "isam2_lagged": SmoothedStream(poses_to_trajectory(lagged, like), lagged_cov),
+            "isam2_smoothed": SmoothedStream(poses_to_trajectory(smoothed, like), smoothed_cov),
+        }, secs, events)

@@ -1,0 +1,186 @@
+"""Graph backends: the chart of the covariances (by sampling against gtsam's own factor), the
+fixed-lag smoother against the batch optimum, gtsam's traps, robust kernels, bad input."""
+from __future__ import annotations
+
+import gtsam
+import numpy as np
+import pytest
+
+from hybridloc import geometry as G
+from hybridloc.backends.batch import BatchSmoother
+from hybridloc.backends.factors import GraphInput, X
+from hybridloc.backends.isam2 import ISAM2Config, SlidingWindowISAM2, isam2_params
+from hybridloc.errors import BackendError, ConfigError, InputError
+from hybridloc.frontends.motion import MotionInput, motion_from_poses
+from hybridloc.frontends.particle_filter import ParticleFilter, preset
+from hybridloc.trajectory import Trajectory
+
+SIG_PRIOR = np.diag([0.03 ** 2] * 3 + [0.05 ** 2] * 3)
+SIG_MOTION = np.diag([0.01 ** 2] * 3 + [0.01 ** 2] * 3)
+
+
+def chain(rng, n=40, segments=None):
+    xi = np.cumsum(rng.normal(scale=[0.03] * 3 + [0.1] * 3, size=(n, 6)), 0)
+    R, t = G.se3_exp(xi)
+    gt = Trajectory(np.arange(n) * 0.1, R, t, segments=segments)
+    zR, zt = G.retract(R, t, rng.multivariate_normal(np.zeros(6), SIG_PRIOR, n))
+    priors = Trajectory(gt.timestamps, zR, zt, segments=gt.segments)
+    motions = [None]
+    for k in range(1, n):
+        Ra, ta = G.retract(R[k], t[k], rng.multivariate_normal(np.zeros(6), SIG_MOTION))
+        m = motion_from_poses(R[k - 1], t[k - 1], Ra, ta, SIG_MOTION)
+        motions.append(m)
+    return gt, GraphInput(priors, np.tile(SIG_PRIOR, (n, 1, 1)), motions)
+
+
+def test_filter_covariance_is_the_chart_of_gtsam_prior(rng):
+    """Particles drawn as mu.retract(xi), xi ~ N(0, P): the filter's emitted covariance, put in a
+    PriorFactorPose3, whitens the same samples to unit covariance (chi^2 with 6 dof)."""
+    mu = gtsam.Pose3.Expmap(np.array([0.3, -0.5, 1.0, 2.0, -1.0, 0.5]))
+    A = rng.normal(size=(6, 6))
+    P = 0.002 * (A @ A.T + np.eye(6))
+    xi = rng.multivariate_normal(np.zeros(6), P, 20000)
+    T = np.array([mu.retract(x).matrix() for x in xi])
+    pf = ParticleFilter(preset("default", n_particles=20000), seed=0)
+    pf.R, pf.t = T[:, :3, :3], T[:, :3, 3]
+    pf.logw = np.full(20000, -np.log(20000))
+    R, t, cov, _, _ = pf.estimate()
+    noise = gtsam.noiseModel.Gaussian.Covariance(cov)
+    f = gtsam.PriorFactorPose3(X(0), G.to_pose3(R, t), noise)
+    w = []
+    for Ti in T[:4000]:
+        v = gtsam.Values()
+        v.insert(X(0), gtsam.Pose3(Ti))
+        w.append(f.whitenedError(v))
+    w = np.array(w)
+    assert np.abs(np.cov(w.T) - np.eye(6)).max() < 0.1
+    # a wrong chart (translation first) does not whiten: the check can fail
+    perm = np.r_[3, 4, 5, 0, 1, 2]
+    bad = gtsam.PriorFactorPose3(X(0), G.to_pose3(R, t),
+                                 gtsam.noiseModel.Gaussian.Covariance(cov[np.ix_(perm, perm)]))
+    wb = []
+    for Ti in T[:2000]:
+        v = gtsam.Values()
+        v.insert(X(0), gtsam.Pose3(Ti))
+        wb.append(bad.whitenedError(v))
+    assert np.abs(np.cov(np.array(wb).T) - np.eye(6)).max() > 0.5
+
+
+def test_fixed_lag_with_long_window_equals_batch(rng):
+    gt, g = chain(rng, 40)
+    r = SlidingWindowISAM2(ISAM2Config(lag_frames=100, relinearize_threshold=0.0,
+                                       final_iterations=5)).run(g)
+    b = BatchSmoother().run(g).streams["batch"]
+    s = r.streams["isam2_smoothed"]
+    assert np.abs(s.trajectory.t - b.trajectory.t).max() < 1e-6
+    assert np.abs(s.trajectory.R - b.trajectory.R).max() < 1e-6
+    assert np.abs(s.covs - b.covs).max() < 1e-6
+    # smoothing helps: below the priors' error
+    err = lambda tr: np.linalg.norm(tr.t - gt.t, axis=1).mean()  # noqa: E731
+    assert err(b.trajectory) < 0.8 * err(g.priors)
+
+
+def test_causal_and_lagged_streams(rng):
+    gt, g = chain(rng, 60)
+    r = SlidingWindowISAM2(ISAM2Config(lag_frames=5)).run(g)
+    c, lag = r.streams["isam2_causal"], r.streams["isam2_lagged"]
+    assert np.isfinite(c.covs).all() and np.isfinite(lag.covs).all()
+    # the lagged estimate saw more data: on average closer, and more certain
+    e = lambda tr: np.linalg.norm(tr.t - gt.t, axis=1).mean()  # noqa: E731
+    assert e(lag.trajectory) < e(c.trajectory)
+    assert np.trace(lag.covs[10:50], axis1=1, axis2=2).mean() < \
+        np.trace(c.covs[10:50], axis1=1, axis2=2).mean()
+    # window in seconds (timestamps 0.1 s apart): 0.5 s = 5 frames gives the same result
+    r2 = SlidingWindowISAM2(ISAM2Config(lag_frames=None, lag_seconds=0.45)).run(g)
+    assert np.abs(r2.streams["isam2_lagged"].trajectory.t - lag.trajectory.t).max() < 1e-6
+
+
+def _graph_slots(find_unused: bool, n: int, rng) -> int:
+    _, g = chain(rng, n)
+    cfg = ISAM2Config(lag_frames=5)
+    p = isam2_params(cfg)
+    p.findUnusedFactorSlots = find_unused
+    s = gtsam.IncrementalFixedLagSmoother(5.0, p)
+    from hybridloc.backends.factors import frame_factors, initial_guess
+    for k in range(n):
+        fs, _ = frame_factors(g, k)
+        graph = gtsam.NonlinearFactorGraph()
+        for f in fs:
+            graph.add(f)
+        v = gtsam.Values()
+        v.insert(X(k), initial_guess(g, k, None))
+        ts = gtsam.FixedLagSmootherKeyTimestampMap()
+        ts.insert((X(k), float(k)))
+        s.update(graph, v, ts)
+    return s.getISAM2().getFactorsUnsafe().size()
+
+
+def test_find_unused_factor_slots_bounds_the_graph(rng):
+    small, big = _graph_slots(True, 60, rng), _graph_slots(True, 240, rng)
+    assert big <= small + 5                       # reused slots: the graph does not grow
+    assert _graph_slots(False, 240, rng) > 3 * small   # the trap is real without the flag
+    assert isam2_params(ISAM2Config()).findUnusedFactorSlots
+
+
+def test_unconstrained_frame_reanchors_or_raises_with_frame(rng):
+    gt, g = chain(rng, 20)
+    g.valid[8] = False
+    g.motions = list(g.motions)
+    g.motions[8] = None
+    r = SlidingWindowISAM2(ISAM2Config(lag_frames=5)).run(g)
+    assert r.events == {8: ["re-anchored"]}
+    with pytest.raises(BackendError, match="frame 8"):
+        SlidingWindowISAM2(ISAM2Config(lag_frames=5, reanchor=False)).run(g)
+    # a gap bridged by the motion input needs no anchor
+    g.motions[8] = motion_from_poses(gt.R[7], gt.t[7], gt.R[8], gt.t[8], SIG_MOTION)
+    r = SlidingWindowISAM2(ISAM2Config(lag_frames=5)).run(g)
+    assert not r.events and np.linalg.norm(r.streams["isam2_lagged"].trajectory.t[8]
+                                           - gt.t[8]) < 0.1
+
+
+def test_segments_are_separate_chains(rng):
+    seg = np.r_[np.zeros(20, int), np.ones(20, int)]
+    gt, g = chain(rng, 40, seg)
+    both = BatchSmoother().run(g).streams["batch"].trajectory
+    first = GraphInput(g.priors.subset(np.arange(20)), g.prior_covs[:20], g.motions[:20])
+    second_motions = [None] + list(g.motions[21:])
+    second = GraphInput(g.priors.subset(np.arange(20, 40)), g.prior_covs[20:], second_motions)
+    a = BatchSmoother().run(first).streams["batch"].trajectory
+    b = BatchSmoother().run(second).streams["batch"].trajectory
+    assert np.abs(both.t - np.r_[a.t, b.t]).max() < 1e-6
+
+
+@pytest.mark.parametrize("kernel", ["huber", "cauchy"])
+def test_robust_kernel_downweights_outlier_prior(rng, kernel):
+    gt, g = chain(rng, 30)
+    g.priors.t[15] += 2.0
+    plain = BatchSmoother().run(g).streams["batch"].trajectory
+    from hybridloc.backends.batch import BatchConfig
+    rob = BatchSmoother(BatchConfig(robust=kernel, robust_threshold=2.0)).run(g)
+    e_plain = np.linalg.norm(plain.t[15] - gt.t[15])
+    e_rob = np.linalg.norm(rob.streams["batch"].trajectory.t[15] - gt.t[15])
+    assert e_rob < 0.3 * e_plain
+    r = SlidingWindowISAM2(ISAM2Config(lag_frames=10, robust=kernel, robust_threshold=2.0)).run(g)
+    assert np.linalg.norm(r.streams["isam2_lagged"].trajectory.t[15] - gt.t[15]) < 0.3 * e_plain
+
+
+def test_bad_input(rng):
+    gt, g = chain(rng, 10)
+    covs = g.prior_covs.copy()
+    covs[4] = -np.eye(6)
+    with pytest.raises(InputError, match="frame 4: prior covariance is not positive definite"):
+        SlidingWindowISAM2().run(GraphInput(g.priors, covs, g.motions))
+    covs = g.prior_covs.copy()
+    covs[3, 0, 1] = 1.0
+    with pytest.raises(InputError, match="frame 3: prior covariance is not symmetric"):
+        BatchSmoother().run(GraphInput(g.priors, covs, g.motions))
+    p = Trajectory(g.priors.timestamps, g.priors.R, g.priors.t.copy())
+    p.t[6, 1] = np.nan
+    with pytest.raises(InputError, match="frame 6: prior pose has NaN"):
+        SlidingWindowISAM2().run(GraphInput(p, g.prior_covs, g.motions))
+    with pytest.raises(ConfigError):
+        ISAM2Config(lag_frames=0).validate()
+    with pytest.raises(ConfigError):
+        ISAM2Config(lag_frames=5, lag_seconds=1.0).validate()
+    with pytest.raises(InputError, match="motion inputs"):
+        GraphInput(g.priors, g.prior_covs, g.motions[:5])
