@@ -52,6 +52,9 @@ def build_graph(g: GraphInput, robust: str = "none", threshold: float = 1.345,
 class BatchSmoother:
     """Full-trajectory Levenberg-Marquardt; the stream is named ``batch``."""
 
+    backend_name = "batch"
+    config_class = BatchConfig
+
     def __init__(self, config: BatchConfig | None = None) -> None:
         self.config = config or BatchConfig()
 

@@ -72,17 +72,22 @@ def isam2_params(cfg: ISAM2Config) -> "gtsam.ISAM2Params":
 class SlidingWindowISAM2:
     """Fixed-lag iSAM2 smoother; :meth:`run` smooths a whole :class:`GraphInput`."""
 
+    backend_name = "isam2"
+    config_class = ISAM2Config
+
     def __init__(self, config: ISAM2Config | None = None) -> None:
         self.config = (config or ISAM2Config()).validate()
         c = self.config
         self.lag = float(c.lag_frames - 1e-9 if c.lag_frames is not None else c.lag_seconds)
-        self.smoother = gtsam.IncrementalFixedLagSmoother(self.lag, isam2_params(c))
+        self.smoother: gtsam.IncrementalFixedLagSmoother | None = None
 
     def _clock(self, g: GraphInput, k: int) -> float:
         return float(k) if self.config.lag_frames is not None else float(g.priors.timestamps[k])
 
     def run(self, g: GraphInput, progress: bool = False) -> BackendResult:
+        """Smooth ``g`` from scratch (a fresh gtsam smoother for every call)."""
         c = self.config
+        self.smoother = gtsam.IncrementalFixedLagSmoother(self.lag, isam2_params(c))
         n = len(g)
         causal: list = [None] * n
         causal_cov = np.full((n, 6, 6), np.nan)

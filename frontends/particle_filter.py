@@ -427,3 +427,19 @@ class ParticleFilter:
                           np.array([e.t for e in ests]), measurements.names,
                           measurements.segments)
         return FilterResult(ests, traj, motions, secs)
+
+
+class ParticleFilterFrontend:
+    """The particle filter as a pipeline frontend (``frontend_name = "pf"``): a fresh filter,
+    seeded, per run."""
+
+    frontend_name = "pf"
+    config_class = PFConfig
+
+    def __init__(self, config: PFConfig | None = None) -> None:
+        self.config = (config or PRESETS["default"]).validate()
+
+    def run(self, stream, motion: MotionSource, seed: int = 0, progress: bool = False
+            ) -> FilterResult:
+        return ParticleFilter(self.config, seed=seed).run(stream.frames, motion, stream.covs,
+                                                          stream.valid, progress=progress)

@@ -1,0 +1,89 @@
+"""The ``hybridloc`` command: ``run``, ``evaluate``, ``demo`` (commands import their work
+lazily so that ``hybridloc --help`` starts fast).
+
+Exit codes: 0 success, 2 bad input or configuration (one line on stderr naming the file and
+problem), 130 interrupted (finished runs are kept).
+"""
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+from typing import Sequence
+
+
+def _common(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--quiet", action="store_true", help="no progress bars, warnings only")
+    p.add_argument("--log-level", default="info",
+                   choices=["debug", "info", "warning", "error"], help="logging level")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="hybridloc", description="Monocular camera localization: "
+                                 "CNN poses, SE(3) particle filter, iSAM2 smoothing.")
+    sub = ap.add_subparsers(dest="command", required=True)
+
+    r = sub.add_parser("run", help="filter and smooth a pose stream, write a report")
+    r.add_argument("--config", help="TOML run configuration (flags override it)")
+    r.add_argument("--measurements", help="pose stream that feeds the filter (TUM, .npy, "
+                   "7-Scenes pose files or COLMAP-style list)")
+    r.add_argument("--fused", help="fused CNN stream (evaluated; feeds the filter by default)")
+    r.add_argument("--unfused", help="unfused CNN stream (evaluated)")
+    r.add_argument("--feed", choices=["fused", "unfused"], help="which of fused/unfused feeds "
+                   "the filter")
+    r.add_argument("--groundtruth", help="ground-truth trajectory")
+    r.add_argument("--format", choices=["auto", "tum", "npy", "7scenes", "colmap"],
+                   help="format of the measurement files (default: detected)")
+    r.add_argument("--groundtruth-format", choices=["auto", "tum", "npy", "7scenes", "colmap"])
+    r.add_argument("--motion", help="oracle | constant-velocity | TUM odometry FILE")
+    r.add_argument("--preset", help="particle filter preset: paper | default")
+    r.add_argument("--particles", type=int, help="number of particles")
+    r.add_argument("--backend", help="none | isam2 | batch, or several comma-separated")
+    r.add_argument("--lag", type=int, help="iSAM2 window in frames")
+    r.add_argument("--robust", help="robust kernel on the priors: none, huber, cauchy, ...")
+    r.add_argument("--runs", type=int, help="repetitions, seeds S..S+K-1")
+    r.add_argument("--seed", type=int, help="first seed S")
+    r.add_argument("--out", required=True, help="output folder")
+    _common(r)
+
+    e = sub.add_parser("evaluate", help="the paper's statistics and ATE/RPE of an estimate")
+    e.add_argument("--estimate", required=True)
+    e.add_argument("--groundtruth", required=True)
+    e.add_argument("--format", choices=["auto", "tum", "npy", "7scenes", "colmap"])
+    e.add_argument("--alignment", choices=["none", "se3", "sim3"], default="none")
+    e.add_argument("--json", help="also write the result to this JSON file")
+    _common(e)
+
+    d = sub.add_parser("demo", help="the embedded default: a generated sequence, PF + iSAM2, "
+                       "report")
+    d.add_argument("--out", default="demo_out", help="output folder (default demo_out)")
+    d.add_argument("--frames", type=int, default=300)
+    d.add_argument("--runs", type=int, default=3)
+    d.add_argument("--seed", type=int, default=0)
+    _common(d)
+    return ap
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    level = logging.WARNING if args.quiet else getattr(logging, args.log_level.upper())
+    logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s")
+    from hybridloc.errors import HybridlocError
+    try:
+        if args.command == "run":
+            from .run import command
+        elif args.command == "evaluate":
+            from .evaluate import command
+        else:
+            from .demo import command
+        return command(args)
+    except HybridlocError as e:
+        print(f"hybridloc {args.command}: error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"hybridloc {args.command}: interrupted; finished runs are kept", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,71 @@
+"""``hybridloc run``: configuration from TOML and flags, then the experiment."""
+from __future__ import annotations
+
+from pathlib import Path
+
+from hybridloc import config as C
+from hybridloc.errors import ConfigError, InputError
+
+
+def config_from_args(args) -> C.RunConfig:
+    cfg = C.load(args.config) if args.config else C.RunConfig()
+    inp = {k: getattr(args, k) for k in ("measurements", "fused", "unfused", "feed",
+                                          "groundtruth", "format", "groundtruth_format")
+           if getattr(args, k, None) is not None}
+    if inp.get("measurements"):
+        inp.setdefault("fused", None)
+        inp.setdefault("unfused", None)
+    motion = {"source": args.motion} if args.motion else {}
+    filt = dict(cfg.filter.overrides)
+    preset = args.preset or cfg.filter.preset
+    if args.particles is not None:
+        filt["n_particles"] = args.particles
+    backend = {}
+    if args.backend is not None:
+        backend["names"] = [b.strip() for b in args.backend.split(",") if b.strip()]
+    if args.lag is not None:
+        backend["lag_frames"] = args.lag
+    if args.robust is not None:
+        backend["robust"] = args.robust
+    from dataclasses import replace
+    cfg = replace(cfg, input=replace(cfg.input, **inp), motion=replace(cfg.motion, **motion),
+                  filter=C.FilterConfig(preset, filt), backend=replace(cfg.backend, **backend),
+                  runs=args.runs if args.runs is not None else cfg.runs,
+                  seed=args.seed if args.seed is not None else cfg.seed)
+    if cfg.runs < 1:
+        raise ConfigError(f"--runs must be >= 1, got {cfg.runs}")
+    # fail early, before any work, on names that do not exist
+    from hybridloc.experiment import make_backends, make_frontend
+    make_frontend(cfg)
+    make_backends(cfg)
+    return cfg
+
+
+def command(args) -> int:
+    from hybridloc.experiment import run_experiment
+    from hybridloc.sources import FileMeasurements
+    cfg = config_from_args(args)
+    for p in (cfg.input.measurements, cfg.input.fused, cfg.input.unfused, cfg.input.groundtruth):
+        if p and not Path(p).exists():
+            raise InputError("file not found", p)
+    if not cfg.input.groundtruth:
+        raise ConfigError("--groundtruth is needed to evaluate the run")
+    stream = FileMeasurements(cfg.input).load()
+    doc = run_experiment(cfg, stream, args.out, title=f"hybridloc run: {Path(args.out).name}",
+                         progress=not args.quiet)
+    if not args.quiet:
+        print(summary(doc, args.out))
+    return 0
+
+
+def summary(doc, out) -> str:
+    lines = [f"wrote {out}/ (metrics.json, report.md, figures); mean over "
+             f"{len(doc['runs'])} run(s):",
+             f"  {'stream':<16}{'mean dt (m)':>12}{'median dt':>11}{'max dt':>9}{'mean dR':>9}"]
+    for n in doc["runs"][0]["streams"]:
+        ss = [r["streams"][n] for r in doc["runs"]]
+        m = lambda a, b: sum(s[a][b] for s in ss) / len(ss)  # noqa: E731
+        lines.append(f"  {n:<16}{m('translation', 'mean'):>12.4f}"
+                     f"{m('translation', 'median'):>11.4f}{m('translation', 'max'):>9.3f}"
+                     f"{m('rotation', 'mean'):>9.4f}")
+    return "\n".join(lines)

@@ -1,0 +1,182 @@
+"""Run configuration: a typed dataclass tree, read from TOML (``tomllib``) and written back.
+
+```toml
+seed = 0
+runs = 10
+[input]
+fused = "floor/fused.npy"        # or measurements = "...", with unfused/fused optional
+unfused = "floor/unfused.npy"
+groundtruth = "floor/groundtruth.npy"
+[motion]
+source = "oracle"                # oracle | constant-velocity | path of a TUM odometry file
+[filter]
+preset = "paper"                 # paper | default, then any PFConfig field
+n_particles = 200
+[backend]
+names = ["isam2"]                # none | isam2 | batch (several allowed)
+lag_frames = 30
+```
+Unknown keys are errors (:class:`~hybridloc.errors.ConfigError`) naming the key.
+"""
+from __future__ import annotations
+
+import dataclasses
+import sys
+from dataclasses import dataclass, field, fields
+from pathlib import Path
+from typing import Any
+
+from .errors import ConfigError
+
+if sys.version_info >= (3, 11):
+    import tomllib
+else:  # pragma: no cover
+    import tomli as tomllib
+
+
+@dataclass
+class InputConfig:
+    """Files of a run. ``measurements`` feeds the filter; alternatively ``fused`` and ``unfused``
+    (both evaluated, ``feed`` says which feeds the filter). Formats: auto, tum, npy, 7scenes,
+    colmap. ``max_time_diff``: seconds for timestamp association."""
+
+    measurements: str | None = None
+    unfused: str | None = None
+    fused: str | None = None
+    feed: str = "fused"
+    groundtruth: str | None = None
+    format: str = "auto"
+    groundtruth_format: str = "auto"
+    max_time_diff: float = 0.02
+
+
+@dataclass
+class MotionConfig:
+    """``source``: ``oracle`` (ground-truth differences, the paper's experiment),
+    ``constant-velocity`` or the path of a TUM odometry trajectory. ``noise_fraction`` and
+    ``noise_reading``: the paper's 5% motion noise; ``rot_std`` (rad) and ``trans_std`` (m): the
+    per-frame standard deviations of the constant-velocity and odometry inputs; ``floor_rad`` and
+    ``floor_m``: the smallest standard deviations of an oracle input (for the between factors)."""
+
+    source: str = "oracle"
+    noise_fraction: float = 0.05
+    noise_reading: str = "std"
+    rot_std: float = 0.02
+    trans_std: float = 0.02
+    floor_rad: float = 1e-3
+    floor_m: float = 1e-3
+
+
+@dataclass
+class FilterConfig:
+    """A particle filter preset and field overrides (see ``PFConfig``)."""
+
+    preset: str = "default"
+    overrides: dict[str, Any] = field(default_factory=dict)
+
+
+@dataclass
+class BackendConfig:
+    """``names``: backends to run on the filter's output (empty or ``["none"]``: none)."""
+
+    names: list[str] = field(default_factory=lambda: ["isam2"])
+    lag_frames: int | None = 30
+    lag_seconds: float | None = None
+    robust: str = "none"
+    robust_threshold: float = 1.345
+
+
+@dataclass
+class RunConfig:
+    input: InputConfig = field(default_factory=InputConfig)
+    motion: MotionConfig = field(default_factory=MotionConfig)
+    filter: FilterConfig = field(default_factory=FilterConfig)
+    backend: BackendConfig = field(default_factory=BackendConfig)
+    runs: int = 1
+    seed: int = 0
+
+    def backends(self) -> list[str]:
+        return [b for b in self.backend.names if b not in ("none", "")]
+
+
+def _fill(cls, data: dict[str, Any], where: str):
+    names = {f.name for f in fields(cls)}
+    unknown = sorted(set(data) - names)
+    if unknown:
+        raise ConfigError(f"unknown key{'s' if len(unknown) > 1 else ''} "
+                          f"{', '.join(repr(k) for k in unknown)} in [{where}]; "
+                          f"expected {', '.join(sorted(names))}")
+    return cls(**data)
+
+
+def from_dict(d: dict[str, Any]) -> RunConfig:
+    """A :class:`RunConfig` from a TOML-shaped dict."""
+    d = dict(d)
+    sections = {"input": InputConfig, "motion": MotionConfig, "backend": BackendConfig}
+    kw: dict[str, Any] = {}
+    for name, cls in sections.items():
+        if name in d:
+            sec = d.pop(name)
+            if not isinstance(sec, dict):
+                raise ConfigError(f"[{name}] must be a table")
+            kw[name] = _fill(cls, sec, name)
+    if "filter" in d:
+        sec = dict(d.pop("filter"))
+        preset = sec.pop("preset", "default")
+        from hybridloc.frontends.particle_filter import PFConfig
+        allowed = {f.name for f in fields(PFConfig)}
+        bad = sorted(set(sec) - allowed)
+        if bad:
+            raise ConfigError(f"unknown key(s) {', '.join(map(repr, bad))} in [filter]")
+        kw["filter"] = FilterConfig(preset, sec)
+    unknown = sorted(set(d) - {"runs", "seed"})
+    if unknown:
+        raise ConfigError(f"unknown top-level key(s) {', '.join(map(repr, unknown))}")
+    cfg = RunConfig(**kw, **{k: d[k] for k in ("runs", "seed") if k in d})
+    if cfg.runs < 1:
+        raise ConfigError(f"runs must be >= 1, got {cfg.runs}")
+    return cfg
+
+
+def load(path: str | Path) -> RunConfig:
+    """Read a TOML run configuration."""
+    path = Path(path)
+    try:
+        with open(path, "rb") as f:
+            return from_dict(tomllib.load(f))
+    except FileNotFoundError:
+        raise ConfigError(f"{path}: config file not found") from None
+    except tomllib.TOMLDecodeError as e:
+        raise ConfigError(f"{path}: not valid TOML ({e})") from None
+
+
+def to_dict(cfg: RunConfig) -> dict[str, Any]:
+    d = dataclasses.asdict(cfg)
+    f = d.pop("filter")
+    d["filter"] = {"preset": f["preset"], **f["overrides"]}
+    return d
+
+
+def _toml_value(v: Any) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, (int, float)):
+        return repr(v) if not (isinstance(v, float) and v != v) else "nan"
+    if isinstance(v, str):
+        return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    if isinstance(v, (list, tuple)):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    raise TypeError(f"cannot write {type(v).__name__} to TOML")
+
+
+def dumps(cfg: RunConfig) -> str:
+    """TOML text of ``cfg`` (None values are left out: they mean "not given")."""
+    d = to_dict(cfg)
+    top = [f"{k} = {_toml_value(v)}" for k, v in d.items() if not isinstance(v, dict) and
+           v is not None]
+    out = ["# hybridloc run configuration, as run"] + top
+    for k, v in d.items():
+        if isinstance(v, dict):
+            out.append(f"\n[{k}]")
+            out += [f"{kk} = {_toml_value(vv)}" for kk, vv in v.items() if vv is not None]
+    return "\n".join(out) + "\n"

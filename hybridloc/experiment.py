@@ -1,0 +1,229 @@
+"""A whole experiment: K seeded runs of the pipeline and the output folder that records them.
+
+Output folder (every file written atomically; see docs/METRICS.md for the JSON schema)::
+
+    config.toml                 the configuration as run
+    groundtruth.txt             TUM, the frames of the stream
+    run_000/<stream>.txt        each estimate stream of run 0 as a TUM trajectory (evo reads it)
+    run_000/<stream>_cov.npy    its (N, 6, 6) covariances (gtsam chart), where it has them
+    metrics.json                statistics per run and stream, Table 1 rows, timings
+    report.md                   tables and the figures below
+    errors_per_frame.png  trajectory_3d.png  trajectory_top.png  trajectory_zoom.png
+    error_distributions.png
+
+``metrics.json`` and ``report.md`` are rewritten after every finished run, so an interrupted
+experiment keeps the runs it finished (``"complete": false`` says so).
+"""
+from __future__ import annotations
+
+import logging
+from dataclasses import replace
+from pathlib import Path
+from typing import Any, Callable, Sequence
+
+import numpy as np
+
+from . import config as cfgmod
+from .config import RunConfig
+from .files import atomic_write, write_json, write_text
+from .metrics import frame_errors
+from .pipeline import (MeasurementStream, PipelineResult, evaluate, make_backend, run_pipeline,
+                       table1_over_runs)
+from .trajectory import write_tum
+
+log = logging.getLogger("hybridloc")
+
+SCHEMA_VERSION = 1
+
+
+def make_frontend(cfg: RunConfig):
+    """The particle filter frontend of a configuration (preset plus overrides)."""
+    from hybridloc.frontends.particle_filter import ParticleFilterFrontend, preset
+    ov = dict(cfg.filter.overrides)
+    if "measurement_cov" in ov and ov["measurement_cov"] is not None:
+        ov["measurement_cov"] = tuple(float(x) for x in np.ravel(ov["measurement_cov"]))
+    return ParticleFilterFrontend(preset(cfg.filter.preset, **ov))
+
+
+def make_backends(cfg: RunConfig) -> list:
+    opts = {k: v for k, v in vars(cfg.backend).items() if k != "names"}
+    return [make_backend(n, opts) for n in cfg.backends()]
+
+
+def write_run(out: Path, k: int, r: PipelineResult) -> Path:
+    d = out / f"run_{k:03d}"
+    for name, s in r.streams.items():
+        write_tum(d / f"{name}.txt", s.evaluated())
+        if s.covs is not None:
+            covs = s.covs
+            atomic_write(d / f"{name}_cov.npy", lambda f, c=covs: np.save(f, c), binary=True)
+    return d
+
+
+def _mean_timings(results: Sequence[PipelineResult]) -> dict[str, float]:
+    keys = {k for r in results for k in r.timings_ms_per_frame}
+    return {k: float(np.mean([r.timings_ms_per_frame[k] for r in results
+                              if k in r.timings_ms_per_frame])) for k in sorted(keys)}
+
+
+def metrics_document(results: Sequence[PipelineResult], per_run: Sequence[dict], runs: int,
+                     stream: MeasurementStream, extra_timings: dict[str, float] | None = None
+                     ) -> dict[str, Any]:
+    timings = _mean_timings(results)
+    timings.update(extra_timings or {})
+    return {"schema_version": SCHEMA_VERSION,
+            "complete": len(results) == runs,
+            "runs_planned": runs,
+            "runs": [{"seed": r.seed, "streams": m} for r, m in zip(results, per_run)],
+            "table1": table1_over_runs(results),
+            "timings_ms_per_frame": timings,
+            "events": {str(r.seed): {k: {str(f): e for f, e in v.items()}
+                                     for k, v in r.events.items()} for r in results},
+            "info": stream.info}
+
+
+def _fmt(x: float) -> str:
+    return f"{x:.4f}" if abs(x) < 1000 else f"{x:.1f}"
+
+
+def report_markdown(doc: dict[str, Any], title: str, figures: Sequence[str]) -> str:
+    lines = [f"# {title}", ""]
+    if not doc["complete"]:
+        lines += [f"**Interrupted: {len(doc['runs'])} of {doc['runs_planned']} runs finished; "
+                  "the tables hold those runs.**", ""]
+    lines += [f"Runs: {len(doc['runs'])} (seeds {', '.join(str(r['seed']) for r in doc['runs'])})."
+              f" Frames: {doc['info'].get('frames', '?')}.", ""]
+    lines += ["## Table 1 (the paper's layout)", "",
+              "Translation error in metres (eq. 10), rotation as chordal distance (eq. 9); "
+              "`_upper` / `_lower`: the largest / smallest value of each statistic over the runs.",
+              "", "| row | min | max | mean | var |", "|---|---|---|---|---|"]
+    for row, v in doc["table1"].items():
+        lines.append(f"| {row} | " + " | ".join(_fmt(v[k]) for k in ("min", "max", "mean", "var"))
+                     + " |")
+    lines += ["", "## Per stream, mean over runs", "",
+              "| stream | mean Δt (m) | median Δt (m) | max Δt (m) | mean ΔR (chordal) | "
+              "median ΔR (deg) | ATE RMSE (m) | RPE RMSE (m) |", "|---|---|---|---|---|---|---|---|"]
+    names = list(doc["runs"][0]["streams"]) if doc["runs"] else []
+    for n in names:
+        ss = [r["streams"][n] for r in doc["runs"]]
+        m = lambda f: float(np.mean([f(s) for s in ss]))  # noqa: E731
+        lines.append(
+            f"| {n} | {_fmt(m(lambda s: s['translation']['mean']))} | "
+            f"{_fmt(m(lambda s: s['translation']['median']))} | "
+            f"{_fmt(m(lambda s: s['translation']['max']))} | "
+            f"{_fmt(m(lambda s: s['rotation']['mean']))} | "
+            f"{_fmt(m(lambda s: s['rotation_deg']['median']))} | "
+            f"{_fmt(m(lambda s: s['ate']['translation']['rmse']))} | "
+            f"{_fmt(m(lambda s: s['rpe']['translation']['rmse']) if ss[0]['rpe']['translation'] else float('nan'))} |")
+    lines += ["", "## Timings (ms per frame)", "", "| stage | ms/frame |", "|---|---|"]
+    lines += [f"| {k} | {v:.3f} |" for k, v in doc["timings_ms_per_frame"].items()]
+    lines += ["", "## Figures", ""]
+    lines += [f"![{f}]({f})" for f in figures]
+    return "\n".join(lines) + "\n"
+
+
+def write_figures(out: Path, r: PipelineResult, all_runs: Sequence[PipelineResult]) -> list[str]:
+    from . import plots
+    gt = r.groundtruth
+    errs, frames = {}, {}
+    for name, s in r.streams.items():
+        g = gt if s.valid is None else gt.subset(s.valid)
+        e = frame_errors(s.evaluated(), g)
+        errs[name] = e
+        frames[name] = np.arange(len(gt)) if s.valid is None else np.flatnonzero(s.valid)
+    est = {n: s.trajectory for n, s in r.streams.items() if s.valid is None}
+    raw = {n: s.trajectory for n, s in r.streams.items() if s.valid is not None}
+    n = len(gt)
+    primary = next((k for k in ("isam2_lagged", "batch", "pf") if k in est), None)
+    oriented = [primary] if primary else []
+    plots.errors_per_frame(errs, out / "errors_per_frame.png", frames,
+                           title=f"errors per frame (seed {r.seed})")
+    plots.trajectories_3d(gt, {**raw, **est}, out / "trajectory_3d.png", oriented=oriented,
+                          points_only=list(raw),
+                          title=f"trajectories; orientation of groundtruth and {primary} "
+                                "every fifth pose")
+    plots.top_view(gt, {**raw, **est}, out / "trajectory_top.png", title="top view",
+                   points_only=list(raw))
+    z0 = n // 3
+    z1 = min(n, z0 + max(10, n // 10))
+    plots.trajectories_3d(gt, {**raw, **est}, out / "trajectory_zoom.png", every=1,
+                          zoom=slice(z0, z1), oriented=oriented, points_only=list(raw),
+                          title=f"zoom: frames {z0}..{z1 - 1}")
+    dist: dict[str, dict[str, np.ndarray]] = {}
+    for name in r.streams:
+        parts = {"translation": [], "rotation": []}
+        for rr in all_runs:
+            s = rr.streams[name]
+            g = gt if s.valid is None else gt.subset(s.valid)
+            e = frame_errors(s.evaluated(), g)
+            for k in parts:
+                parts[k].append(e[k])
+        dist[name] = {k: np.concatenate(v) for k, v in parts.items()}
+    plots.error_distributions(dist, out / "error_distributions.png",
+                              title=f"error distributions over {len(all_runs)} run(s)")
+    return ["errors_per_frame.png", "trajectory_3d.png", "trajectory_top.png",
+            "trajectory_zoom.png", "error_distributions.png"]
+
+
+def run_experiment(cfg: RunConfig, stream: MeasurementStream, out: str | Path,
+                   title: str = "hybridloc run", progress: bool = True,
+                   extra_timings: dict[str, float] | None = None,
+                   on_run: Callable[[int, PipelineResult], None] | None = None
+                   ) -> dict[str, Any]:
+    """Run ``cfg.runs`` seeded repetitions (seeds ``cfg.seed + k``) on ``stream``, writing the
+    output folder as runs finish. Returns the metrics document. A KeyboardInterrupt leaves the
+    finished runs' results (``complete: false``) and is raised again."""
+    from .sources import make_motion
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    write_text(out / "config.toml", cfgmod.dumps(cfg))
+    if stream.groundtruth is None:
+        raise cfgmod.ConfigError("an experiment needs ground truth to evaluate against")
+    write_tum(out / "groundtruth.txt", stream.groundtruth)
+    frontend = make_frontend(cfg)
+    backends = make_backends(cfg)
+    results: list[PipelineResult] = []
+    per_run: list[dict] = []
+    figures: list[str] = []
+    it = range(cfg.runs)
+    if progress and cfg.runs > 1:
+        from tqdm import tqdm
+        it = tqdm(it, desc="runs", unit="run")
+    doc: dict[str, Any] = {}
+    try:
+        for k in it:
+            seed = cfg.seed + k
+            motion = make_motion(cfg.motion, stream)
+            r = run_pipeline(stream, motion, frontend, backends, seed, progress=progress)
+            results.append(r)
+            per_run.append(evaluate(r))
+            write_run(out, k, r)
+            if k == 0:
+                figures = write_figures(out, r, results)
+            doc = metrics_document(results, per_run, cfg.runs, stream, extra_timings)
+            write_json(out / "metrics.json", doc)
+            write_text(out / "report.md", report_markdown(doc, title, figures))
+            log.info("run %d (seed %d) done: pf mean translation error %.4f m", k, seed,
+                     per_run[-1]["pf"]["translation"]["mean"])
+            if on_run:
+                on_run(k, r)
+        if results:
+            figures = write_figures(out, results[0], results)
+            write_text(out / "report.md", report_markdown(doc, title, figures))
+    except KeyboardInterrupt:
+        if results:
+            doc = metrics_document(results, per_run, cfg.runs, stream, extra_timings)
+            write_json(out / "metrics.json", doc)
+            write_text(out / "report.md", report_markdown(doc, title, figures))
+        log.warning("interrupted: %d of %d runs finished and written to %s", len(results),
+                    cfg.runs, out)
+        raise
+    return doc
+
+
+def with_overrides(cfg: RunConfig, **sections: dict[str, Any]) -> RunConfig:
+    """A copy of ``cfg`` with fields of its sections replaced (``input={...}`` etc.)."""
+    kw = {}
+    for name, values in sections.items():
+        kw[name] = replace(getattr(cfg, name), **values)
+    return replace(cfg, **kw)

@@ -1,0 +1,108 @@
+"""Measurement and motion sources built from files and run configurations.
+
+Frames of a stream: the measurement file's frames, matched to ground truth by image name when
+both files carry names (7-Scenes / COLMAP lists), else by timestamp (nearest within
+``max_time_diff`` s). With names, a ground-truth frame the estimate lacks (the method failed
+there) stays in the stream as a frame without measurement (the filter predicts only).
+Measurement frames without ground truth are dropped, and counted in ``info``.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from .config import InputConfig, MotionConfig
+from .errors import ConfigError, InputError
+from .pipeline import MeasurementStream
+from .trajectory import Trajectory, associate, read_trajectory, read_tum
+
+
+def _fmt(f: str) -> str | None:
+    return None if f in (None, "auto") else f
+
+
+def _align_to_reference(est: Trajectory, ref: Trajectory, max_diff: float
+                        ) -> tuple[Trajectory, np.ndarray, Trajectory, int]:
+    """(estimate on the reference's frames, valid mask, reference frames, dropped count)."""
+    if est.names is not None and ref.names is not None:
+        where = {n: i for i, n in enumerate(est.names)}
+        idx = np.array([where.get(n, -1) for n in ref.names])
+        valid = idx >= 0
+        if not valid.any():
+            raise InputError("no image name of the estimate appears in the ground truth")
+        fill = np.where(valid, idx, idx[valid][0])
+        R, t = est.R[fill], est.t[fill]
+        # a frame without measurement holds the last valid pose (a placeholder, never used)
+        last = np.maximum.accumulate(np.where(valid, np.arange(len(ref)), 0))
+        R, t = R[last], t[last]
+        frames = Trajectory(ref.timestamps, R, t, ref.names, ref.segments)
+        return frames, valid, ref, len(est) - int(valid.sum())
+    i, j = associate(est.timestamps, ref.timestamps, max_diff)
+    if len(i) == 0:
+        raise InputError(f"no estimate timestamp is within {max_diff} s of a ground-truth one")
+    return est.subset(i), np.ones(len(i), bool), ref.subset(j), len(est) - len(i)
+
+
+@dataclass
+class FileMeasurements:
+    """Pose files as a measurement source (:class:`~hybridloc.pipeline.MeasurementSource`)."""
+
+    config: InputConfig
+
+    def load(self) -> MeasurementStream:
+        c = self.config
+        named = {k: getattr(c, k) for k in ("measurements", "unfused", "fused")
+                 if getattr(c, k)}
+        if not named:
+            raise ConfigError("no measurements given (measurements, or fused and/or unfused)")
+        if c.measurements and (c.fused or c.unfused):
+            raise ConfigError("give either measurements or fused/unfused, not both")
+        feed = "measurements" if c.measurements else (c.feed if c.feed in named else
+                                                      next(iter(named)))
+        trajs = {k: read_trajectory(p, _fmt(c.format)) for k, p in named.items()}
+        info: dict = {"feed": feed, "files": {k: str(p) for k, p in named.items()}}
+        fed = trajs[feed]
+        if not c.groundtruth:
+            return MeasurementStream(fed, np.ones(len(fed), bool), None, None,
+                                     {feed: fed}, info)
+        gt = read_trajectory(c.groundtruth, _fmt(c.groundtruth_format))
+        frames, valid, gt_al, dropped = _align_to_reference(fed, gt, c.max_time_diff)
+        info.update(groundtruth=str(c.groundtruth), frames=len(frames),
+                    frames_without_measurement=int((~valid).sum()),
+                    measurements_without_groundtruth=dropped)
+        extra = {}
+        for k, tr in trajs.items():
+            if k == feed:
+                extra[k] = frames
+                continue
+            other, ok, ref2, _ = _align_to_reference(tr, gt_al, c.max_time_diff)
+            if len(other) != len(frames) or not ok.all():
+                raise InputError(f"{named[k]}: its frames do not match those of {named[feed]}")
+            extra[k] = other
+        return MeasurementStream(frames, valid, None, gt_al, extra, info)
+
+
+def make_motion(cfg: MotionConfig, stream: MeasurementStream):
+    """The motion source a configuration names, for this stream."""
+    from hybridloc.frontends.motion import (ConstantVelocityMotion, OdometryMotion,
+                                            OracleMotion)
+    cov = np.diag([cfg.rot_std ** 2] * 3 + [cfg.trans_std ** 2] * 3)
+    if cfg.source == "oracle":
+        if stream.groundtruth is None:
+            raise ConfigError("oracle motion needs ground truth (--groundtruth)")
+        return OracleMotion(stream.groundtruth, cfg.noise_fraction, cfg.noise_reading,
+                            (cfg.floor_rad, cfg.floor_m))
+    if cfg.source == "constant-velocity":
+        return ConstantVelocityMotion(cov)
+    p = Path(cfg.source)
+    if not p.exists():
+        raise ConfigError(f"motion source {cfg.source!r} is neither oracle, constant-velocity "
+                          "nor an existing odometry file")
+    odo = read_tum(p)
+    i, j = associate(stream.frames.timestamps, odo.timestamps, 0.02)
+    if len(i) != len(stream):
+        raise InputError(f"odometry has poses for {len(i)} of {len(stream)} frames "
+                         "(timestamps within 0.02 s)", p)
+    return OdometryMotion(odo.subset(j), cov)
