@@ -1,0 +1,187 @@
+"""End-to-end tests of ``hybridloc run``, ``evaluate`` and ``demo``: the files exist, parse, hold
+the numbers the library API gives for the same input; error paths exit with code 2."""
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from hybridloc.cli.main import main
+from hybridloc.config import BackendConfig, FilterConfig, InputConfig, MotionConfig, RunConfig
+from hybridloc.experiment import make_backends, make_frontend
+from hybridloc.pipeline import evaluate, run_pipeline
+from hybridloc.sources import FileMeasurements, make_motion
+from hybridloc.trajectory import read_tum
+
+STATS = {"min", "max", "mean", "var", "median", "rmse"}
+
+
+def check_schema(doc: dict, streams: set[str]) -> None:
+    assert set(doc) >= {"runs", "table1", "timings_ms_per_frame"}
+    for run in doc["runs"]:
+        assert isinstance(run["seed"], int)
+        assert set(run["streams"]) == streams
+        for s in run["streams"].values():
+            for k in ("translation", "rotation", "rotation_deg"):
+                assert set(s[k]) == STATS and all(np.isfinite(list(s[k].values())))
+            assert "ate" in s and "rpe" in s and s["ate"]["translation"]["rmse"] >= 0
+    for row, v in doc["table1"].items():
+        assert set(v) == {"min", "max", "mean", "var"}, row
+    assert all(v >= 0 for v in doc["timings_ms_per_frame"].values())
+
+
+def test_run_on_floor_matches_library_api(floor_dir, tmp_path, capsys):
+    out = tmp_path / "out"
+    args = ["run", "--fused", str(floor_dir / "fused.npy"), "--unfused",
+            str(floor_dir / "unfused.npy"), "--groundtruth", str(floor_dir / "groundtruth.npy"),
+            "--motion", "oracle", "--preset", "paper", "--particles", "200", "--backend",
+            "isam2,batch", "--runs", "2", "--seed", "3", "--out", str(out), "--quiet"]
+    assert main(args) == 0
+    doc = json.loads((out / "metrics.json").read_text())
+    names = {"unfused", "fused", "pf", "isam2_causal", "isam2_lagged", "isam2_smoothed", "batch"}
+    check_schema(doc, names)
+    assert [r["seed"] for r in doc["runs"]] == [3, 4] and doc["complete"]
+    assert {"unfused.translation", "fused.rotation", "pf_upper.translation",
+            "pf_lower.rotation"} <= set(doc["table1"])
+    for f in ("report.md", "config.toml", "errors_per_frame.png", "trajectory_3d.png",
+              "trajectory_top.png", "trajectory_zoom.png", "error_distributions.png",
+              "groundtruth.txt"):
+        assert (out / f).stat().st_size > 0, f
+    # the same through the library API
+    cfg = RunConfig(InputConfig(fused=str(floor_dir / "fused.npy"),
+                                unfused=str(floor_dir / "unfused.npy"),
+                                groundtruth=str(floor_dir / "groundtruth.npy")),
+                    MotionConfig("oracle"), FilterConfig("paper", {"n_particles": 200}),
+                    BackendConfig(["isam2", "batch"]))
+    stream = FileMeasurements(cfg.input).load()
+    r = run_pipeline(stream, make_motion(cfg.motion, stream), make_frontend(cfg),
+                     make_backends(cfg), seed=4)
+    ev = evaluate(r)
+    for name in names:
+        assert doc["runs"][1]["streams"][name]["translation"]["mean"] == \
+            pytest.approx(ev[name]["translation"]["mean"], rel=1e-12)
+    pf = read_tum(out / "run_001" / "pf.txt")
+    assert np.abs(pf.t - r.streams["pf"].trajectory.t).max() < 1e-8
+    assert np.load(out / "run_001" / "pf_cov.npy").shape == (50, 6, 6)
+    # the config printed back runs again to the same numbers
+    out2 = tmp_path / "again"
+    assert main(["run", "--config", str(out / "config.toml"), "--out", str(out2), "--quiet"]) == 0
+    doc2 = json.loads((out2 / "metrics.json").read_text())
+    assert doc2["runs"] == doc["runs"]
+
+
+def test_evo_reads_outputs(floor_dir, tmp_path):
+    out = tmp_path / "o"
+    assert main(["run", "--measurements", str(floor_dir / "fused.npy"), "--groundtruth",
+                 str(floor_dir / "groundtruth.npy"), "--backend", "none", "--out", str(out),
+                 "--quiet"]) == 0
+    from evo.tools import file_interface
+    for f in ("groundtruth.txt", "run_000/pf.txt", "run_000/measurements.txt"):
+        assert file_interface.read_tum_trajectory_file(str(out / f)).num_poses == 50
+    evo_ape = Path(sys.executable).parent / "evo_ape"
+    if evo_ape.exists():
+        res = subprocess.run([str(evo_ape), "tum", str(out / "groundtruth.txt"),
+                              str(out / "run_000" / "pf.txt")], capture_output=True, text=True)
+        assert res.returncode == 0, res.stderr
+        doc = json.loads((out / "metrics.json").read_text())
+        rmse = doc["runs"][0]["streams"]["pf"]["ate"]["translation"]["rmse"]
+        assert f"{rmse:.6f}"[:7] in res.stdout
+
+
+def test_run_on_7scenes_stream(sevenscenes_dir, tmp_path):
+    out = tmp_path / "h"
+    assert main(["run", "--measurements", str(sevenscenes_dir / "estimates" / "heads_as.txt"),
+                 "--groundtruth", str(sevenscenes_dir / "groundtruth" / "heads_test.txt"),
+                 "--motion", "constant-velocity", "--particles", "200", "--backend", "isam2",
+                 "--out", str(out), "--quiet"]) == 0
+    doc = json.loads((out / "metrics.json").read_text())
+    assert doc["info"]["frames"] == 1000
+    raw = doc["runs"][0]["streams"]["measurements"]["translation"]
+    pf = doc["runs"][0]["streams"]["isam2_lagged"]["translation"]
+    assert pf["max"] < raw["max"]
+
+
+def test_evaluate_command(floor_dir, tmp_path, capsys):
+    j = tmp_path / "e.json"
+    assert main(["evaluate", "--estimate", str(floor_dir / "unfused.npy"), "--groundtruth",
+                 str(floor_dir / "groundtruth.npy"), "--json", str(j)]) == 0
+    res = json.loads(j.read_text())
+    from hybridloc.metrics import paper_statistics
+    from hybridloc.trajectory import read_npy
+    ref = paper_statistics(read_npy(floor_dir / "unfused.npy"), read_npy(floor_dir /
+                                                                         "groundtruth.npy"))
+    assert res["translation"]["mean"] == pytest.approx(ref["translation"]["mean"], rel=1e-12)
+    assert "ATE" in capsys.readouterr().out
+
+
+def test_demo_fast(tmp_path):
+    out = tmp_path / "d"
+    assert main(["demo", "--out", str(out), "--frames", "60", "--runs", "1", "--quiet"]) == 0
+    doc = json.loads((out / "metrics.json").read_text())
+    check_schema(doc, {"measurements", "pf", "isam2_causal", "isam2_lagged", "isam2_smoothed",
+                       "batch"})
+    s = doc["runs"][0]["streams"]
+    assert s["isam2_lagged"]["translation"]["max"] < 0.2 * s["measurements"]["translation"]["max"]
+    assert (out / "inputs" / "measurements.txt").exists()
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["run", "--measurements", "/nonexistent.txt", "--groundtruth", "/nonexistent.txt"],
+     "/nonexistent.txt: file not found"),
+    (["run", "--measurements", "{bad}", "--groundtruth", "{gt}"], "{bad}:2: too few columns"),
+    (["run", "--measurements", "{gt}", "--groundtruth", "{gt}", "--preset", "nope"],
+     "unknown preset 'nope'"),
+    (["run", "--measurements", "{gt}", "--groundtruth", "{gt}", "--backend", "gpu"],
+     "unknown backend 'gpu'"),
+    (["run", "--measurements", "{gt}", "--groundtruth", "{gt}", "--particles", "0"],
+     "n_particles must be a positive integer"),
+    (["evaluate", "--estimate", "{bad}", "--groundtruth", "{gt}"], "too few columns"),
+])
+def test_error_paths_exit_2_with_message(tmp_path, argv, message):
+    gt = tmp_path / "gt.txt"
+    gt.write_text("".join(f"{k}.0 {k * 0.1} 0 0 0 0 0 1\n" for k in range(5)))
+    bad = tmp_path / "bad.txt"
+    bad.write_text("0.0 0 0 0 0 0 0 1\n1.0 0 0\n")
+    sub = {"{gt}": str(gt), "{bad}": str(bad)}
+    argv = [sub.get(a, a) for a in argv] + ["--out", str(tmp_path / "o")] * (argv[0] == "run")
+    message = message.replace("{bad}", str(bad))
+    res = subprocess.run([sys.executable, "-m", "hybridloc.cli.main", *argv],
+                         capture_output=True, text=True)
+    assert res.returncode == 2, res.stderr
+    lines = res.stderr.strip().splitlines()
+    assert len(lines) == 1 and message in lines[0], res.stderr
+
+
+def test_unknown_config_key_exits_2(tmp_path):
+    c = tmp_path / "c.toml"
+    c.write_text("[filter]\npreset = 'paper'\nparticles = 3\n")
+    res = subprocess.run([sys.executable, "-m", "hybridloc.cli.main", "run", "--config", str(c),
+                          "--out", str(tmp_path / "o")], capture_output=True, text=True)
+    assert res.returncode == 2 and "'particles'" in res.stderr
+
+
+def test_interrupted_run_keeps_finished_runs(floor_dir, tmp_path, monkeypatch):
+    from hybridloc.frontends import particle_filter as P
+    real = P.ParticleFilterFrontend.run
+    calls = {"n": 0}
+
+    def flaky(self, *a, **k):
+        calls["n"] += 1
+        if calls["n"] == 3:
+            raise KeyboardInterrupt
+        return real(self, *a, **k)
+    monkeypatch.setattr(P.ParticleFilterFrontend, "run", flaky)
+    out = tmp_path / "i"
+    code = main(["run", "--measurements", str(floor_dir / "fused.npy"), "--groundtruth",
+                 str(floor_dir / "groundtruth.npy"), "--backend", "none", "--runs", "5",
+                 "--out", str(out), "--quiet"])
+    assert code == 130
+    doc = json.loads((out / "metrics.json").read_text())
+    assert len(doc["runs"]) == 2 and doc["complete"] is False and doc["runs_planned"] == 5
+    assert "Interrupted: 2 of 5" in (out / "report.md").read_text()
+    assert (out / "run_001" / "pf.txt").exists() and not (out / "run_002").exists()
+    assert not list(out.rglob("*.tmp"))
