@@ -100,7 +100,7 @@ class SlidingWindowISAM2:
         it = range(n)
         if progress:
             from tqdm import tqdm
-            it = tqdm(it, desc="iSAM2", unit="frame", leave=False)
+            it = tqdm(it, desc="iSAM2", unit="frame", leave=False, delay=1.0)
         for k in it:
             t0 = time.perf_counter()
             factors, linked = frame_factors(g, k, c.robust, c.robust_threshold)

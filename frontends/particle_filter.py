@@ -408,7 +408,7 @@ class ParticleFilter:
         it = range(n)
         if progress:
             from tqdm import tqdm
-            it = tqdm(it, desc="particle filter", unit="frame", leave=False)
+            it = tqdm(it, desc="particle filter", unit="frame", leave=False, delay=1.0)
         for k in it:
             t0 = time.perf_counter()
             if starts[k] and k > 0:
