@@ -79,7 +79,8 @@ def main() -> None:
     ap.add_argument("--data", type=Path, default=Path("../shared/data"))
     ap.add_argument("--out", type=Path, default=Path("out/compare"))
     ap.add_argument("--runs", type=int, default=10)
-    ap.add_argument("--particles", type=int, default=500)
+    ap.add_argument("--particles", type=int, default=None,
+                    help="particles (default: the preset's, 1000)")
     ap.add_argument("--lag", type=int, default=10)
     ap.add_argument("--scenes", nargs="+", default=["chess", "fire", "heads", "office"])
     ap.add_argument("--methods", nargs="+", default=["dsac_rgb"],
@@ -90,8 +91,8 @@ def main() -> None:
     for name, inp in datasets(a.data, a.scenes, a.methods):
         stream = FileMeasurements(inp).load()
         for motion in a.motions:
-            cfg = RunConfig(inp, MotionConfig(motion, rot_std=0.02, trans_std=0.02),
-                            FilterConfig("default", {"n_particles": a.particles}),
+            ov = {} if a.particles is None else {"n_particles": a.particles}
+            cfg = RunConfig(inp, MotionConfig(motion), FilterConfig("default", ov),
                             BackendConfig(["isam2", "batch"], lag_frames=a.lag), a.runs, 0)
             doc = run_experiment(cfg, stream, a.out / name / motion, title=f"{name}, {motion}")
             key = f"{name}/{motion}"

@@ -18,7 +18,7 @@ from typing import Literal, Protocol, Sequence
 import numpy as np
 
 from hybridloc.geometry import (between, compose, euler_zyx_to_matrix, matrix_to_euler_zyx,
-                                se3_exp)
+                                se3_exp, se3_log)
 from hybridloc.trajectory import Trajectory
 
 NoiseReading = Literal["std", "variance"]
@@ -130,9 +130,11 @@ class OracleMotion:
 @dataclass
 class ConstantVelocityMotion:
     """The last relative motion of the filter's own estimates applied again (no ground truth):
-    ``U_k = x_{k-2}^-1 x_{k-1}``; identity before two estimates exist. ``cov`` in gtsam chart."""
+    ``U_k = Exp(mean_j Log(x_{j-1}^-1 x_j))`` over the last ``window`` frames (``window=1``: the
+    last relative motion alone); identity before two estimates exist. ``cov`` in gtsam chart."""
 
     cov: np.ndarray
+    window: int = 1
     name: str = "constant-velocity"
 
     def motion(self, k, history=()):
@@ -141,10 +143,13 @@ class ConstantVelocityMotion:
         if len(history) < 2:
             I = np.eye(3)
             return MotionInput(I, np.zeros(3), np.zeros(6), self.cov)
-        (Ra, ta), (Rb, tb) = history[-2], history[-1]
-        U_R, U_t = between(Ra, ta, Rb, tb)
-        R_next, t_next = compose(Rb, tb, U_R, U_t)
-        return motion_from_poses(Rb, tb, R_next, t_next, self.cov)
+        h = history[-(self.window + 1):]
+        R = np.array([p[0] for p in h])
+        t = np.array([p[1] for p in h])
+        xi = se3_log(*between(R[:-1], t[:-1], R[1:], t[1:])).mean(0)
+        U_R, U_t = se3_exp(xi)
+        R_next, t_next = compose(R[-1], t[-1], U_R, U_t)
+        return motion_from_poses(R[-1], t[-1], R_next, t_next, self.cov)
 
 
 @dataclass

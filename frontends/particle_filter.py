@@ -50,7 +50,16 @@ class PFConfig:
     init_cov_scale * cov)`` with the measurement covariance in gtsam chart).
     ``estimator``: ``paper`` (eqs. 7, 8) or ``karcher``; ``weighted_mean``: whether the paper's
     eqs. (7, 8) use the particle weights (the paper and its authors' code average the particles
-    with equal weight; the Karcher mean is always weighted). ``on_underflow``: what a
+    with equal weight; the Karcher mean is always weighted). ``augmented_mcl``: inject particles drawn around the measurement (covariance
+    ``injection_cov_scale * cov``) when the short-term average likelihood (``alpha_fast``) falls
+    below the long-term one (``alpha_slow``), at most ``max_injection`` of the set per frame; they
+    join after the frame's estimate, so they must explain the next measurement to survive.
+    ``recover_after``: when that many consecutive measurements fail the gate
+    ``e^T (P + cov)^-1 e <= recover_gate`` (``e = Log(estimate^-1 z)``, P the filter's chart
+    covariance; 22.46 is the 0.999 quantile of chi^2 with 6 dof), re-initialize around the
+    measurement (event ``recover``); 0 turns it off. Isolated outliers and short bursts never
+    trigger it; a filter that drifted away from consistent measurements does.
+    ``on_underflow``: what a
     step does when every particle's likelihood is zero in float64: ``skip`` the update (predict
     only) or ``reinit`` around the measurement; either is reported in the step's events.
     """
@@ -77,6 +86,9 @@ class PFConfig:
     alpha_slow: float = 0.05
     alpha_fast: float = 0.5
     injection_cov_scale: float = 1.0
+    max_injection: float = 0.1
+    recover_after: int = 0
+    recover_gate: float = 22.46
 
     def validate(self) -> "PFConfig":
         if not isinstance(self.n_particles, (int, np.integer)) or self.n_particles < 1:
@@ -231,6 +243,9 @@ class ParticleFilter:
         self.w_slow = self.w_fast = None
         self._frame = 0
         self._rv_of: np.ndarray | None = None
+        self._pending: tuple | None = None
+        self._gated_out = 0
+        self._last: tuple | None = None
         self._rv: np.ndarray | None = None
 
     # ---------------------------------------------------------------- particle set
@@ -263,7 +278,8 @@ class ParticleFilter:
         self.logw = np.full(self.n, -np.log(self.n))
 
     def _inject_around(self, R_z, t_z, cov, count: int) -> None:
-        """Replace ``count`` random particles by draws ``z Exp(xi)``, ``xi ~ N(0, cov)``."""
+        """Replace ``count`` random particles by draws ``z Exp(xi)``, ``xi ~ N(0, cov)``
+        (augmented MCL); the weights become uniform."""
         idx = self.rng.choice(self.n, size=count, replace=False)
         xi = self.rng.normal(size=(count, 6)) @ np.linalg.cholesky(cov).T
         R, t = self.R.copy(), self.t.copy()          # new arrays: the cached so3_log is stale
@@ -320,10 +336,12 @@ class ParticleFilter:
                 self.initialize(R_z, t_z, cov)
                 events.append("reinit")
         elif c.augmented_mcl and self.w_slow > 0:
-            p = max(0.0, 1.0 - self.w_fast / self.w_slow)
+            # injected after this frame's estimate: the new particles must explain the next
+            # measurement to survive, so a lone outlier does not pull the estimate
+            p = min(c.max_injection, max(0.0, 1.0 - self.w_fast / self.w_slow))
             count = int(round(p * self.n))
             if count > 0:
-                self._inject_around(R_z, t_z, c.injection_cov_scale * cov, count)
+                self._pending = (R_z, t_z, c.injection_cov_scale * cov, count)
                 events.append(f"inject:{count}")
         w = self.weights
         return float(1.0 / np.sum(w * w)), events
@@ -361,6 +379,21 @@ class ParticleFilter:
             jitter = self.rng.normal(size=xi.shape) * (k * spread * self.n ** (-1 / 6))
             self.R, self.t = retract(self.R, self.t, jitter)
 
+    def _check_recovery(self, measurement, cov) -> bool:
+        """Count consecutive measurements outside the gate around the last estimate."""
+        c = self.config
+        if c.recover_after <= 0 or self._last is None:
+            return False
+        R, t, P = self._last
+        S = P + self._measurement_cov(cov)
+        e = local_coordinates(R, t, *measurement)
+        m2 = float(e @ np.linalg.solve(S, e))
+        self._gated_out = self._gated_out + 1 if m2 > c.recover_gate else 0
+        if self._gated_out >= c.recover_after:
+            self._gated_out = 0
+            return True
+        return False
+
     def step(self, measurement: tuple[np.ndarray, np.ndarray] | None,
              motion: MotionInput | None, cov: np.ndarray | None = None) -> FilterEstimate:
         """One frame: predict (when there is motion), update (when there is a measurement),
@@ -379,6 +412,9 @@ class ParticleFilter:
             self.predict(motion)
         else:
             events.append("no-motion")
+        if measurement is not None and self._check_recovery(measurement, cov):
+            self.initialize(*measurement, cov)
+            events.append("recover")
         if measurement is not None:
             n_eff, ev = self.update(*measurement, cov)
             events += ev
@@ -387,9 +423,13 @@ class ParticleFilter:
             w = self.weights
             n_eff = float(1.0 / np.sum(w * w))
         R, t, cov_c, pm, pc = self.estimate()
+        self._last = (R, t, cov_c)
         resampled = n_eff < self.config.resample_threshold * self.n
         if resampled:
             self.resample()
+        if self._pending is not None:
+            self._inject_around(*self._pending)
+            self._pending = None
         self._frame += 1
         return FilterEstimate(R, t, cov_c, pm, pc, n_eff, resampled, events)
 
@@ -414,6 +454,7 @@ class ParticleFilter:
             if starts[k] and k > 0:
                 self.R = None
                 self._frame = k
+                self._last = None
                 history = []
             mi = None if starts[k] else motion.motion(k, history)
             meas = None if (valid is not None and not valid[k]) else \
@@ -422,6 +463,8 @@ class ParticleFilter:
             secs[k] = time.perf_counter() - t0
             ests.append(e)
             motions.append(mi)
+            if "recover" in e.events or "reinit" in e.events:
+                history = []          # the jump is no motion: restart the velocity estimate
             history.append((e.R, e.t))
         traj = Trajectory(measurements.timestamps, np.array([e.R for e in ests]),
                           np.array([e.t for e in ests]), measurements.names,

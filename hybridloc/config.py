@@ -55,14 +55,17 @@ class MotionConfig:
     """``source``: ``oracle`` (ground-truth differences, the paper's experiment),
     ``constant-velocity`` or the path of a TUM odometry trajectory. ``noise_fraction`` and
     ``noise_reading``: the paper's 5% motion noise; ``rot_std`` (rad) and ``trans_std`` (m): the
-    per-frame standard deviations of the constant-velocity and odometry inputs; ``floor_rad`` and
+    standard deviations of the constant-velocity and odometry inputs over one second, scaled to
+    a frame by ``sqrt(dt)`` (dt: the stream's median frame interval); ``cv_window``:
+    frames whose relative motions the constant-velocity source averages; ``floor_rad`` and
     ``floor_m``: the smallest standard deviations of an oracle input (for the between factors)."""
 
     source: str = "oracle"
     noise_fraction: float = 0.05
     noise_reading: str = "std"
-    rot_std: float = 0.02
-    trans_std: float = 0.02
+    rot_std: float = 0.1
+    trans_std: float = 0.06
+    cv_window: int = 5
     floor_rad: float = 1e-3
     floor_m: float = 1e-3
 

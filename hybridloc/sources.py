@@ -88,14 +88,18 @@ def make_motion(cfg: MotionConfig, stream: MeasurementStream):
     """The motion source a configuration names, for this stream."""
     from hybridloc.frontends.motion import (ConstantVelocityMotion, OdometryMotion,
                                             OracleMotion)
-    cov = np.diag([cfg.rot_std ** 2] * 3 + [cfg.trans_std ** 2] * 3)
+    ts = stream.frames.timestamps
+    dt = float(np.median(np.diff(ts))) if len(ts) > 1 else 1.0
+    if not dt > 0:
+        dt = 1.0
+    cov = dt * np.diag([cfg.rot_std ** 2] * 3 + [cfg.trans_std ** 2] * 3)
     if cfg.source == "oracle":
         if stream.groundtruth is None:
             raise ConfigError("oracle motion needs ground truth (--groundtruth)")
         return OracleMotion(stream.groundtruth, cfg.noise_fraction, cfg.noise_reading,
                             (cfg.floor_rad, cfg.floor_m))
     if cfg.source == "constant-velocity":
-        return ConstantVelocityMotion(cov)
+        return ConstantVelocityMotion(cov, window=cfg.cv_window)
     p = Path(cfg.source)
     if not p.exists():
         raise ConfigError(f"motion source {cfg.source!r} is neither oracle, constant-velocity "

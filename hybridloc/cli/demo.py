@@ -22,7 +22,7 @@ def demo_config(runs: int, seed: int) -> C.RunConfig:
     return C.RunConfig(
         input=C.InputConfig(measurements="inputs/measurements.txt",
                             groundtruth="inputs/groundtruth.txt"),
-        motion=C.MotionConfig(source="constant-velocity", rot_std=0.03, trans_std=0.03),
+        motion=C.MotionConfig(source="constant-velocity"),
         filter=C.FilterConfig("default", {}),
         backend=C.BackendConfig(names=["isam2", "batch"], lag_frames=30, robust="cauchy",
                                 robust_threshold=2.0),
