@@ -261,3 +261,34 @@ def test_paper_preset_lands_in_papers_range_and_default_beats_best_run(floor_dir
         st = paper_statistics(ParticleFilter(preset("default"), seed=s).run(
             z, OracleMotion(gt)).trajectory, gt)
         assert st["translation"]["mean"] < 0.025 and st["rotation"]["mean"] < 0.137
+
+
+def test_constant_velocity_is_exact_on_a_constant_twist_path():
+    xi = np.array([0.01, -0.02, 0.03, 0.1, 0.0, 0.05])
+    R, t = [np.eye(3)], [np.zeros(3)]
+    for _ in range(8):
+        R1, t1 = G.compose(R[-1], t[-1], *G.se3_exp(xi))
+        R.append(R1)
+        t.append(t1)
+    for window in (1, 3, 5):
+        m = ConstantVelocityMotion(np.eye(6) * 1e-4, window=window).motion(8, list(zip(R, t)))
+        assert np.allclose(G.se3_log(m.R, m.t), xi, atol=1e-12)
+
+
+def test_recovery_after_consecutive_gated_measurements(rng):
+    gt = straight_line(40)
+    z = noisy(gt, rng, 0.01)
+    jump = np.array([0.0, 1.5, 0.0])
+    z.t[20:] += jump
+    truth_t = gt.t.copy()
+    truth_t[20:] += jump
+    res = ParticleFilter(preset("default", recover_after=3), seed=0).run(z, OracleMotion(gt))
+    k = next(k for k, ev in res.events().items() if "recover" in ev)
+    assert 22 <= k <= 24                                       # after 3 gated frames
+    assert np.linalg.norm(res.trajectory.t[-5:] - truth_t[-5:], axis=1).max() < 0.1
+    # a 2-frame burst of outliers does not trigger it
+    z2 = noisy(gt, rng, 0.01)
+    z2.t[15:17] += jump
+    res2 = ParticleFilter(preset("default", recover_after=3), seed=0).run(z2, OracleMotion(gt))
+    assert not any("recover" in ev for ev in res2.events().values())
+    assert np.linalg.norm(res2.trajectory.t[15:17] - gt.t[15:17], axis=1).max() < 0.1
