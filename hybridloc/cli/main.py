@@ -1,4 +1,4 @@
-"""The ``hybridloc`` command: ``run``, ``evaluate``, ``demo`` (commands import their work
+"""The ``hybridloc`` command: ``run``, ``evaluate``, ``synth``, ``demo`` (commands import their work
 lazily so that ``hybridloc --help`` starts fast).
 
 Exit codes: 0 success, 2 bad input or configuration (one line on stderr naming the file and
@@ -54,6 +54,16 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--json", help="also write the result to this JSON file")
     _common(e)
 
+    y = sub.add_parser("synth", help="render a photo-textured room along a training and a "
+                       "query path (TUM RGB-D folders)")
+    y.add_argument("--out", required=True, help="output folder (gets train/ and query/)")
+    y.add_argument("--seed", type=int, default=0)
+    y.add_argument("--frames", type=int, default=200, help="frames per path (train: 2 loops)")
+    y.add_argument("--size", default="320x240", help="WxH, default 320x240")
+    y.add_argument("--noise", type=float, default=2.0, help="pixel noise (grey levels)")
+    y.add_argument("--no-blur", action="store_true", help="no motion blur")
+    _common(y)
+
     d = sub.add_parser("demo", help="the embedded default: a generated sequence, PF + iSAM2, "
                        "report")
     d.add_argument("--out", default="demo_out", help="output folder (default demo_out)")
@@ -74,6 +84,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             from .run import command
         elif args.command == "evaluate":
             from .evaluate import command
+        elif args.command == "synth":
+            from .synth import command
         else:
             from .demo import command
         return command(args)
