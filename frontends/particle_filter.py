@@ -43,7 +43,9 @@ class PFConfig:
     ``likelihood``: ``paper-twist`` (the paper), ``relative`` (Gaussian on ``Log(x^-1 z)``) or
     ``student-t``. ``measurement_cov``: 6x6, in paper order ``[v, omega]`` for ``paper-twist``,
     in gtsam's chart for the others; a per-frame covariance from the source replaces it for the
-    relative likelihoods. ``motion_model``: ``paper`` (eq. 3 with noise ``motion_noise_fraction``
+    relative likelihoods, plus ``measurement_cov_floor^2`` on the diagonal (rad, m: a per-frame
+    covariance far sharper than the particle cloud leaves every particle in the flat tail).
+    ``motion_model``: ``paper`` (eq. 3 with noise ``motion_noise_fraction``
     of the input, read as ``motion_noise_reading``) or ``body`` (the input's relative pose and
     covariance). ``init``: ``uniform`` (the paper: a box of ``+-init_translation`` m and
     ``+-init_rotation_deg`` per Euler angle) or ``gaussian`` (``z Exp(xi)``, ``xi ~ N(0,
@@ -74,6 +76,7 @@ class PFConfig:
     motion_noise_reading: NoiseReading = "std"
     likelihood: str = "paper-twist"
     measurement_cov: tuple[float, ...] | None = None   # 36 numbers, row major; None: I6
+    measurement_cov_floor: float = 0.0
     student_dof: float = 4.0
     log_weights: bool = False
     on_underflow: Literal["skip", "reinit"] = "skip"
@@ -133,6 +136,10 @@ PRESETS: dict[str, PFConfig] = {
                         student_dof=2.0, log_weights=True, on_underflow="reinit",
                         estimator="karcher", weighted_mean=True, roughening=0.1),
 }
+
+
+#: For CNN streams with per-frame covariances: a floor on them, and recovery from drift.
+PRESETS["cnn"] = replace(PRESETS["default"], measurement_cov_floor=0.01, recover_after=3)
 
 
 def preset(name: str, **overrides) -> PFConfig:
@@ -300,7 +307,8 @@ class ParticleFilter:
 
     def _measurement_cov(self, cov: np.ndarray | None) -> np.ndarray:
         if cov is not None and self.config.likelihood != "paper-twist":
-            return cov
+            f = self.config.measurement_cov_floor
+            return cov + f * f * np.eye(6) if f > 0 else cov
         return self.config.cov_matrix()
 
     def update(self, R_z: np.ndarray, t_z: np.ndarray, cov: np.ndarray | None = None
@@ -438,13 +446,15 @@ class ParticleFilter:
             valid: np.ndarray | None = None, progress: bool = False) -> FilterResult:
         """Filter a whole stream. ``valid[k] = False`` marks a missing measurement (predict
         only); ``covs[k]`` a per-frame measurement covariance (gtsam chart). A new segment
-        re-initializes the filter around its first measurement."""
+        re-initializes the filter around its first measurement; frames of a segment before its
+        first measurement take that first estimate (event ``before-first-measurement``)."""
         n = len(measurements)
         ests: list[FilterEstimate] = []
         motions: list[MotionInput | None] = []
         secs = np.zeros(n)
         history: list[tuple[np.ndarray, np.ndarray]] = []
         starts = measurements.segment_starts()
+        waiting: list[int] = []
         it = range(n)
         if progress:
             from tqdm import tqdm
@@ -452,6 +462,8 @@ class ParticleFilter:
         for k in it:
             t0 = time.perf_counter()
             if starts[k] and k > 0:
+                if waiting:
+                    raise InputError("a segment has no measurement at all", frame=waiting[0])
                 self.R = None
                 self._frame = k
                 self._last = None
@@ -459,13 +471,26 @@ class ParticleFilter:
             mi = None if starts[k] else motion.motion(k, history)
             meas = None if (valid is not None and not valid[k]) else \
                 (measurements.R[k], measurements.t[k])
+            if self.R is None and meas is None:          # nothing to start from yet
+                waiting.append(k)
+                ests.append(None)                         # type: ignore[arg-type]
+                motions.append(None)
+                self._frame += 1
+                continue
             e = self.step(meas, mi, None if covs is None else covs[k])
+            for j in waiting:
+                ests[j] = FilterEstimate(e.R, e.t, e.cov, e.paper_mean, e.paper_cov, e.n_eff,
+                                         False, ["before-first-measurement"])
+            waiting = []
             secs[k] = time.perf_counter() - t0
             ests.append(e)
             motions.append(mi)
             if "recover" in e.events or "reinit" in e.events:
                 history = []          # the jump is no motion: restart the velocity estimate
             history.append((e.R, e.t))
+        if waiting:
+            raise InputError("the stream's last segment has no measurement at all",
+                             frame=waiting[0])
         traj = Trajectory(measurements.timestamps, np.array([e.R for e in ests]),
                           np.array([e.t for e in ests]), measurements.names,
                           measurements.segments)

@@ -37,10 +37,13 @@ else:  # pragma: no cover
 @dataclass
 class InputConfig:
     """Files of a run. ``measurements`` feeds the filter; alternatively ``fused`` and ``unfused``
-    (both evaluated, ``feed`` says which feeds the filter). Formats: auto, tum, npy, 7scenes,
+    (both evaluated, ``feed`` says which feeds the filter), or ``images`` (a TUM RGB-D query
+    folder with ground truth) through the CNN of ``model`` (``cnn_fused`` or ``cnn_unfused``). Formats: auto, tum, npy, 7scenes,
     colmap. ``max_time_diff``: seconds for timestamp association."""
 
     measurements: str | None = None
+    images: str | None = None
+    model: str | None = None
     unfused: str | None = None
     fused: str | None = None
     feed: str = "fused"

@@ -33,8 +33,9 @@ class MeasurementStream:
     ``frames``: the measurement of each frame (camera-to-world; where ``valid[k]`` is False the
     frame has none and its pose is a placeholder); ``covs``: per-frame 6x6 gtsam-chart
     covariances or None; ``groundtruth``: aligned to the frames, or None; ``extra``: further
-    streams to evaluate, aligned to the frames (``unfused``/``fused`` or ``measurements``);
-    ``info``: what loading found (dropped frames and the like).
+    streams to evaluate, aligned to the frames (``unfused``/``fused`` or ``measurements``),
+    each evaluated on the frames of ``extra_valid[name]`` (default: ``valid``); ``info``: what
+    loading found (dropped frames and the like).
     """
 
     frames: Trajectory
@@ -43,6 +44,7 @@ class MeasurementStream:
     groundtruth: Trajectory | None = None
     extra: dict[str, Trajectory] = field(default_factory=dict)
     info: dict[str, Any] = field(default_factory=dict)
+    extra_valid: dict[str, np.ndarray] = field(default_factory=dict)
 
     def __len__(self) -> int:
         return len(self.frames)
@@ -145,7 +147,8 @@ def run_pipeline(stream: MeasurementStream, motion, frontend, backends: Sequence
     that have one), the frontend's (named by its ``frontend_name``), and each backend's.
     """
     from hybridloc.backends.factors import GraphInput
-    streams: dict[str, Stream] = {name: Stream(tr, None, stream.valid)
+    streams: dict[str, Stream] = {name: Stream(tr, None, stream.extra_valid.get(name,
+                                                                                stream.valid))
                                   for name, tr in stream.extra.items()}
     n = max(1, len(stream))
     timings: dict[str, float] = {}
@@ -190,7 +193,8 @@ def evaluate(result: PipelineResult) -> dict[str, dict[str, Any]]:
 
 
 def table1_over_runs(results: Sequence[PipelineResult], single=("unfused", "fused",
-                                                                 "measurements")
+                                                                 "measurements", "cnn_unfused",
+                                                                 "cnn_fused")
                      ) -> dict[str, dict[str, float]]:
     """The paper's Table 1 over repeated runs: rows for the single measurement streams, and an
     upper and lower bound over runs for every other stream (``pf_upper``, ``isam2_lagged_lower``,

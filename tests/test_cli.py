@@ -133,7 +133,8 @@ def test_evaluate_command(floor_dir, tmp_path, capsys):
 
 def test_demo_fast(tmp_path):
     out = tmp_path / "d"
-    assert main(["demo", "--out", str(out), "--frames", "60", "--runs", "1", "--quiet"]) == 0
+    assert main(["demo", "--out", str(out), "--frames", "60", "--runs", "1", "--quiet",
+                 "--poses-only"]) == 0
     doc = json.loads((out / "metrics.json").read_text())
     check_schema(doc, {"measurements", "pf", "isam2_causal", "isam2_lagged", "isam2_smoothed",
                        "batch"})

@@ -292,3 +292,16 @@ def test_recovery_after_consecutive_gated_measurements(rng):
     res2 = ParticleFilter(preset("default", recover_after=3), seed=0).run(z2, OracleMotion(gt))
     assert not any("recover" in ev for ev in res2.events().values())
     assert np.linalg.norm(res2.trajectory.t[15:17] - gt.t[15:17], axis=1).max() < 0.1
+
+
+def test_frames_before_the_first_measurement_take_the_first_estimate(rng):
+    gt = straight_line(10)
+    z = noisy(gt, rng, 0.01)
+    valid = np.ones(10, bool)
+    valid[:2] = False
+    res = ParticleFilter(preset("default"), seed=0).run(z, OracleMotion(gt), valid=valid)
+    assert res.estimates[0].events == ["before-first-measurement"]
+    assert np.array_equal(res.trajectory.t[0], res.trajectory.t[2])
+    with pytest.raises(InputError, match="no measurement at all"):
+        ParticleFilter(preset("default"), seed=0).run(z, OracleMotion(gt),
+                                                      valid=np.zeros(10, bool))

@@ -1,7 +1,11 @@
-"""``hybridloc demo``: the embedded default. It generates a hand-held camera sequence with
-CNN-like measurement errors (no files needed), runs the particle filter with constant-velocity
-motion (no ground truth in the loop), iSAM2 and the batch reference, and writes the report.
-The generated inputs are kept in ``OUT/inputs/`` so ``hybridloc run`` can be pointed at them."""
+"""``hybridloc demo``: the embedded default, no files needed.
+
+It renders a photo-textured room along a training and a query path (``OUT/data/``), trains a
+small descriptor network briefly (``OUT/model/``), localizes the query images with the CNN
+frontend (``cnn_unfused``, ``cnn_fused``), filters them with the particle filter under
+constant-velocity motion (no ground truth in the loop), smooths with iSAM2 and the batch
+reference, and writes the report. ``--poses-only`` skips the images: a generated hand-held
+trajectory with CNN-like errors and outliers goes straight to the filter (a few seconds)."""
 from __future__ import annotations
 
 import logging
@@ -18,33 +22,75 @@ from hybridloc.trajectory import write_tum
 log = logging.getLogger("hybridloc")
 
 
-def demo_config(runs: int, seed: int) -> C.RunConfig:
-    return C.RunConfig(
-        input=C.InputConfig(measurements="inputs/measurements.txt",
-                            groundtruth="inputs/groundtruth.txt"),
-        motion=C.MotionConfig(source="constant-velocity"),
-        filter=C.FilterConfig("default", {}),
-        backend=C.BackendConfig(names=["isam2", "batch"], lag_frames=30, robust="cauchy",
-                                robust_threshold=2.0),
-        runs=runs, seed=seed)
+def demo_config(runs: int, seed: int, images: bool) -> C.RunConfig:
+    if images:
+        inp = C.InputConfig(images="data/query", model="model")
+        motion = C.MotionConfig(source="constant-velocity", rot_std=0.3, trans_std=0.2)
+        filt = C.FilterConfig("cnn", {})
+    else:
+        inp = C.InputConfig(measurements="inputs/measurements.txt",
+                            groundtruth="inputs/groundtruth.txt")
+        motion = C.MotionConfig(source="constant-velocity")
+        filt = C.FilterConfig("default", {})
+    return C.RunConfig(input=inp, motion=motion, filter=filt,
+                       backend=C.BackendConfig(names=["isam2", "batch"], lag_frames=30,
+                                               robust="cauchy", robust_threshold=2.0),
+                       runs=runs, seed=seed)
+
+
+def poses_only_stream(out: Path, frames: int, seed: int) -> MeasurementStream:
+    gt = handheld_path(frames, seed=seed)
+    z, outliers = cnn_like_measurements(gt, seed=seed)
+    write_tum(out / "inputs" / "groundtruth.txt", gt)
+    write_tum(out / "inputs" / "measurements.txt", z)
+    return MeasurementStream(z, np.ones(len(z), bool), None, gt, {"measurements": z},
+                             {"frames": len(z), "generated": True, "seed": seed,
+                              "outlier_frames": int(outliers.sum())})
+
+
+def image_stream(out: Path, frames: int, seed: int, progress: bool, cfg: C.RunConfig):
+    from hybridloc.frontends.cnn import CNNConfig, CNNMeasurements
+    from hybridloc.frontends.descriptor import NetConfig
+    from hybridloc.frontends.training import TrainConfig, train
+    from hybridloc.synth import SynthConfig, synthesize
+    t0 = time.perf_counter()
+    synthesize(out / "data", SynthConfig(seed=seed, frames=frames), progress=progress)
+    t1 = time.perf_counter()
+    log.info("rendered %d frames in %.1f s", 3 * frames, t1 - t0)
+    hist = train(out / "data" / "train", out / "model", NetConfig(),
+                 TrainConfig(epochs=4, pairs_per_epoch=512, seed=seed), resume=False,
+                 progress=progress)["history"]
+    t2 = time.perf_counter()
+    log.info("trained in %.1f s: validation recall@1 %.2f", t2 - t1, hist[-1]["val_recall_at_1"])
+    stream = CNNMeasurements(out / "data" / "query", out / "model", CNNConfig(),
+                             progress=progress).load()
+    log.info("localized %d query frames in %.1f s", len(stream), time.perf_counter() - t2)
+    stream.info.update(train_history=hist, render_seconds=t1 - t0, train_seconds=t2 - t1)
+    return stream
 
 
 def command(args) -> int:
-    from hybridloc.experiment import run_experiment
     from hybridloc.cli.run import summary
+    from hybridloc.experiment import run_experiment
     t0 = time.perf_counter()
     out = Path(args.out)
-    gt = handheld_path(args.frames, seed=args.seed)
-    z, outliers = cnn_like_measurements(gt, seed=args.seed)
-    write_tum(out / "inputs" / "groundtruth.txt", gt)
-    write_tum(out / "inputs" / "measurements.txt", z)
-    stream = MeasurementStream(z, np.ones(len(z), bool), None, gt, {"measurements": z},
-                               {"frames": len(z), "generated": True, "seed": args.seed,
-                                "outlier_frames": int(outliers.sum())})
-    cfg = demo_config(args.runs, args.seed)
-    doc = run_experiment(cfg, stream, out, title="hybridloc demo (generated sequence)",
-                         progress=not args.quiet)
+    images = not args.poses_only
+    cfg = demo_config(args.runs, args.seed, images)
+    if images:
+        stream = image_stream(out, args.frames, args.seed, not args.quiet, cfg)
+        extra = {f"cnn_{k}": v for k, v in stream.info["cnn_ms_per_frame"].items()}
+        title = "hybridloc demo: rendered room, CNN -> PF -> iSAM2"
+    else:
+        stream = poses_only_stream(out, args.frames, args.seed)
+        extra, title = None, "hybridloc demo: generated poses -> PF -> iSAM2"
+    doc = run_experiment(cfg, stream, out, title=title, progress=not args.quiet,
+                         extra_timings=extra)
     if not args.quiet:
         print(summary(doc, out))
+        if images:
+            i = stream.info
+            print(f"CNN: retrieval recall@1 {i['retrieval_recall_at_1']:.2f}, locator failure "
+                  f"rate {i['locator_failure_rate']:.2f}, "
+                  f"{sum(i['cnn_ms_per_frame'].values()):.0f} ms per query frame")
         print(f"demo took {time.perf_counter() - t0:.1f} s")
     return 0

@@ -1,4 +1,4 @@
-"""The ``hybridloc`` command: ``run``, ``evaluate``, ``synth``, ``demo`` (commands import their work
+"""The ``hybridloc`` command: ``run``, ``evaluate``, ``synth``, ``train``, ``demo`` (commands import their work
 lazily so that ``hybridloc --help`` starts fast).
 
 Exit codes: 0 success, 2 bad input or configuration (one line on stderr naming the file and
@@ -29,9 +29,15 @@ def build_parser() -> argparse.ArgumentParser:
                    "7-Scenes pose files or COLMAP-style list)")
     r.add_argument("--fused", help="fused CNN stream (evaluated; feeds the filter by default)")
     r.add_argument("--unfused", help="unfused CNN stream (evaluated)")
-    r.add_argument("--feed", choices=["fused", "unfused"], help="which of fused/unfused feeds "
-                   "the filter")
+    r.add_argument("--feed", choices=["fused", "unfused"], help="which of fused/unfused (or "
+                   "cnn_fused/cnn_unfused) feeds the filter")
     r.add_argument("--groundtruth", help="ground-truth trajectory")
+    r.add_argument("--images", help="TUM RGB-D query folder: localize its images with the CNN "
+                   "(ground truth from its groundtruth.txt)")
+    r.add_argument("--model", help="model folder of 'hybridloc train' (with --images)")
+    r.add_argument("--train-data", help="with --images: train the model on this TUM RGB-D "
+                   "folder first when --model holds none")
+    r.add_argument("--device", default="cpu", help="torch device for the CNN (cpu, cuda)")
     r.add_argument("--format", choices=["auto", "tum", "npy", "7scenes", "colmap"],
                    help="format of the measurement files (default: detected)")
     r.add_argument("--groundtruth-format", choices=["auto", "tum", "npy", "7scenes", "colmap"])
@@ -54,6 +60,21 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--json", help="also write the result to this JSON file")
     _common(e)
 
+    t = sub.add_parser("train", help="train the CNN descriptor on a posed TUM RGB-D folder")
+    t.add_argument("--data", required=True, help="TUM RGB-D folder with groundtruth.txt")
+    t.add_argument("--out", required=True, help="model folder (checkpoint, database)")
+    t.add_argument("--epochs", type=int, default=6)
+    t.add_argument("--pairs", type=int, default=1024, help="pairs per epoch")
+    t.add_argument("--batch", type=int, default=32)
+    t.add_argument("--lr", type=float, default=1e-3)
+    t.add_argument("--input-size", default="60x80", help="HxW network input, default 60x80")
+    t.add_argument("--width", type=float, default=0.25, help="channel multiplier (1.0: GoogLeNet)")
+    t.add_argument("--seed", type=int, default=0)
+    t.add_argument("--device", default="cpu")
+    t.add_argument("--no-resume", action="store_true", help="start over even if a checkpoint "
+                   "exists")
+    _common(t)
+
     y = sub.add_parser("synth", help="render a photo-textured room along a training and a "
                        "query path (TUM RGB-D folders)")
     y.add_argument("--out", required=True, help="output folder (gets train/ and query/)")
@@ -67,7 +88,10 @@ def build_parser() -> argparse.ArgumentParser:
     d = sub.add_parser("demo", help="the embedded default: a generated sequence, PF + iSAM2, "
                        "report")
     d.add_argument("--out", default="demo_out", help="output folder (default demo_out)")
-    d.add_argument("--frames", type=int, default=300)
+    d.add_argument("--frames", type=int, default=None,
+                   help="query frames (default 100; 300 with --poses-only)")
+    d.add_argument("--poses-only", action="store_true", help="no images: generated poses with "
+                   "CNN-like errors straight into the filter")
     d.add_argument("--runs", type=int, default=3)
     d.add_argument("--seed", type=int, default=0)
     _common(d)
@@ -86,8 +110,12 @@ def main(argv: Sequence[str] | None = None) -> int:
             from .evaluate import command
         elif args.command == "synth":
             from .synth import command
+        elif args.command == "train":
+            from .train import command
         else:
             from .demo import command
+            if args.frames is None:
+                args.frames = 300 if args.poses_only else 100
         return command(args)
     except HybridlocError as e:
         print(f"hybridloc {args.command}: error: {e}", file=sys.stderr)

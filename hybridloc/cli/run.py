@@ -10,7 +10,8 @@ from hybridloc.errors import ConfigError, InputError
 def config_from_args(args) -> C.RunConfig:
     cfg = C.load(args.config) if args.config else C.RunConfig()
     inp = {k: getattr(args, k) for k in ("measurements", "fused", "unfused", "feed",
-                                          "groundtruth", "format", "groundtruth_format")
+                                          "groundtruth", "format", "groundtruth_format",
+                                          "images", "model")
            if getattr(args, k, None) is not None}
     if inp.get("measurements"):
         inp.setdefault("fused", None)
@@ -41,6 +42,22 @@ def config_from_args(args) -> C.RunConfig:
     return cfg
 
 
+def cnn_stream(cfg: C.RunConfig, device: str = "cpu", train_data: str | None = None,
+               progress: bool = True):
+    """The CNN measurement stream of ``--images`` (training the model first when asked)."""
+    from hybridloc.frontends.cnn import CNNConfig, CNNMeasurements
+    if not cfg.input.model:
+        raise ConfigError("--images needs --model (a folder of 'hybridloc train')")
+    if not Path(cfg.input.images).is_dir():
+        raise InputError("folder not found", cfg.input.images)
+    if train_data and not (Path(cfg.input.model) / "model.json").exists():
+        from hybridloc.frontends.training import TrainConfig, train
+        train(train_data, cfg.input.model, cfg=TrainConfig(device=device), progress=progress)
+    feed = cfg.input.feed if cfg.input.feed in ("fused", "unfused") else "fused"
+    return CNNMeasurements(cfg.input.images, cfg.input.model, CNNConfig(feed=feed), device,
+                           progress).load()
+
+
 def command(args) -> int:
     from hybridloc.experiment import run_experiment
     from hybridloc.sources import FileMeasurements
@@ -48,11 +65,16 @@ def command(args) -> int:
     for p in (cfg.input.measurements, cfg.input.fused, cfg.input.unfused, cfg.input.groundtruth):
         if p and not Path(p).exists():
             raise InputError("file not found", p)
-    if not cfg.input.groundtruth:
-        raise ConfigError("--groundtruth is needed to evaluate the run")
-    stream = FileMeasurements(cfg.input).load()
+    extra = None
+    if cfg.input.images:
+        stream = cnn_stream(cfg, args.device, args.train_data, not args.quiet)
+        extra = {f"cnn_{k}": v for k, v in stream.info["cnn_ms_per_frame"].items()}
+    else:
+        if not cfg.input.groundtruth:
+            raise ConfigError("--groundtruth is needed to evaluate the run")
+        stream = FileMeasurements(cfg.input).load()
     doc = run_experiment(cfg, stream, args.out, title=f"hybridloc run: {Path(args.out).name}",
-                         progress=not args.quiet)
+                         progress=not args.quiet, extra_timings=extra)
     if not args.quiet:
         print(summary(doc, args.out))
     return 0

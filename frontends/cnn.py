@@ -1,0 +1,183 @@
+"""The CNN frontend as a measurement source: query images -> descriptor -> retrieval ->
+geometric locator ("unfused" pose and covariance) -> motion fusion ("fused" pose).
+
+:class:`CNNMeasurements` loads a query TUM RGB-D folder and a model folder (``hybridloc train``)
+and yields a :class:`~hybridloc.pipeline.MeasurementStream` whose evaluated streams are
+``cnn_unfused`` (frames where the locator succeeded) and ``cnn_fused``; the filter is fed one
+of them (``feed``) with the per-frame covariances. Timings per stage are in ``info``.
+"""
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from hybridloc.datasets import ImageDataset, read_tum_rgbd
+from hybridloc.errors import ConfigError, InputError
+from hybridloc.pipeline import MeasurementStream
+from hybridloc.trajectory import Trajectory
+
+from .fusion import MotionFusion
+from .locator import GeometricLocator, LocatorConfig, extract
+from .training import load_model
+
+log = logging.getLogger("hybridloc")
+
+CNN_STAGES = ("descriptor", "retrieval", "matching", "triangulation", "refinement", "fusion")
+
+
+@dataclass
+class CNNConfig:
+    """``candidates``: diverse retrieval candidates tried in order until the locator succeeds;
+    ``feed``: ``fused`` or ``unfused``; ``rot_std``/``trans_std``: the fusion's constant-velocity
+    process noise per frame (rad, m)."""
+
+    candidates: int = 3
+    feed: str = "fused"
+    rot_std: float = 0.05
+    trans_std: float = 0.05
+    locator: LocatorConfig = field(default_factory=LocatorConfig)
+
+
+@dataclass
+class CNNResult:
+    """Per query frame: unfused and fused poses with covariances, flags, the nearest database
+    frame (``nearest``) and the candidate the locator succeeded with (``retrieved``)."""
+
+    unfused: list
+    fused: list
+    nearest: np.ndarray
+    retrieved: np.ndarray
+    seconds: dict[str, float]
+
+
+def check_images(ds: ImageDataset, model_camera, where: str) -> None:
+    img = ds.image(0)
+    if img.ndim != 3 or img.shape[2] != 3:
+        raise InputError("expected 3-channel colour images", ds.frames[0].rgb)
+    if (model_camera.width, model_camera.height) != (ds.camera.width, ds.camera.height):
+        raise InputError(f"{where} images are {ds.camera.width}x{ds.camera.height}, the model's "
+                         f"training images {model_camera.width}x{model_camera.height}", ds.root)
+
+
+class CNNLocalizer:
+    """Descriptor + retrieval + geometric locator + fusion over a model folder."""
+
+    def __init__(self, model_dir: str | Path, config: CNNConfig = CNNConfig(),
+                 device: str = "cpu", train_data: str | Path | None = None) -> None:
+        self.model = load_model(model_dir, device, train_data)
+        self.config = config
+        if config.feed not in ("fused", "unfused"):
+            raise ConfigError(f"feed must be fused or unfused, got {config.feed!r}")
+        train = read_tum_rgbd(self.model.data)
+        by_name = {f.name: i for i, f in enumerate(train.frames)}
+        missing = [n for n in self.model.names if n not in by_name]
+        if missing:
+            raise InputError(f"{len(missing)} database images are not in the training folder "
+                             f"(first: {missing[0]})", self.model.data)
+        self.train = train.subset([by_name[n] for n in self.model.names])
+        self.locator = GeometricLocator(self.model.database.poses, self.train.gray,
+                                        self.train.camera, config.locator)
+
+    def localize(self, ds: ImageDataset, progress: bool = False) -> CNNResult:
+        c = self.config
+        check_images(ds, self.train.camera, "query")
+        n = len(ds)
+        secs = {s: 0.0 for s in CNN_STAGES}
+        t0 = time.perf_counter()
+        desc = np.concatenate([self.model.describe_images([ds.image(i) for i in
+                                                           range(s, min(n, s + 32))])
+                               for s in range(0, n, 32)])
+        secs["descriptor"] = time.perf_counter() - t0
+        Q = np.diag([c.rot_std ** 2] * 3 + [c.trans_std ** 2] * 3)
+        fusion = MotionFusion(Q)
+        unfused, fused = [], []
+        nearest, retrieved = np.zeros(n, dtype=np.int64), np.zeros(n, dtype=np.int64)
+        it = range(n)
+        if progress:
+            from tqdm import tqdm
+            it = tqdm(it, desc="CNN localization", unit="frame", leave=False, delay=1.0)
+        for k in it:
+            t1 = time.perf_counter()
+            cands = self.model.database.candidates(desc[k], k=c.candidates)
+            secs["retrieval"] += time.perf_counter() - t1
+            nearest[k] = retrieved[k] = cands[0]
+            gray = ds.gray(k)
+            q = extract(gray, ds.camera, self.locator.sift)
+            res = None
+            for r in cands:
+                res = self.locator.locate(gray, r, q)
+                for s in ("matching", "triangulation", "refinement"):
+                    secs[s] += res.seconds.get(s, 0.0)
+                if res.ok:
+                    retrieved[k] = r
+                    break
+            unfused.append(res)
+            t2 = time.perf_counter()
+            fused.append(fusion.step((res.R, res.t, res.cov) if res and res.ok else None))
+            secs["fusion"] += time.perf_counter() - t2
+        return CNNResult(unfused, fused, nearest, retrieved, {k: v / max(1, n) * 1e3
+                                                     for k, v in secs.items()})
+
+
+def _trajectory(ts, poses, names) -> tuple[Trajectory, np.ndarray]:
+    ok = np.array([p is not None for p in poses])
+    first = next((p for p in poses if p is not None), None)
+    if first is None:
+        raise InputError("the CNN localized no query frame")
+    R = np.array([(p if p is not None else first)[0] for p in poses])
+    t = np.array([(p if p is not None else first)[1] for p in poses])
+    last = np.maximum.accumulate(np.where(ok, np.arange(len(ok)), 0))
+    return Trajectory(ts, R[last], t[last], names), ok
+
+
+@dataclass
+class CNNMeasurements:
+    """Query images through the CNN frontend (:class:`~hybridloc.pipeline.MeasurementSource`)."""
+
+    images: str | Path
+    model: str | Path
+    config: CNNConfig = field(default_factory=CNNConfig)
+    device: str = "cpu"
+    progress: bool = False
+
+    def load(self) -> MeasurementStream:
+        ds = read_tum_rgbd(self.images)
+        keep = np.flatnonzero(ds.has_pose())
+        if len(keep) == 0:
+            raise InputError("no query frame has ground truth (groundtruth.txt)", self.images)
+        ds = ds.subset(keep)
+        loc = CNNLocalizer(self.model, self.config, self.device)
+        res = loc.localize(ds, self.progress)
+        ts = np.array([f.timestamp for f in ds.frames])
+        names = [f.name for f in ds.frames]
+        un_p = [(r.R, r.t) if r.ok else None for r in res.unfused]
+        fu_p = [(f.R, f.t) if f.R is not None else None for f in res.fused]
+        un, un_ok = _trajectory(ts, un_p, names)
+        fu, fu_ok = _trajectory(ts, fu_p, names)
+        big = np.diag([1.0] * 3 + [1.0] * 3)
+        un_cov = np.array([r.cov if r.ok else big for r in res.unfused])
+        fu_cov = np.array([f.cov if f.cov is not None else big for f in res.fused])
+        feed = self.config.feed
+        frames, valid, covs = (fu, fu_ok, fu_cov) if feed == "fused" else (un, un_ok, un_cov)
+        gt = ds.poses()
+        flags = [f.flag for f in res.fused]
+        info = {"feed": f"cnn_{feed}", "images": str(self.images), "model": str(self.model),
+                "frames": len(ds), "locator_failures": int((~un_ok).sum()),
+                "locator_failure_rate": float((~un_ok).mean()),
+                "fusion_flags": {k: flags.count(k) for k in sorted(set(flags))},
+                "failure_reasons": sorted({r.reason for r in res.unfused if not r.ok}),
+                "cnn_ms_per_frame": res.seconds,
+                "retrieval_recall_at_1": _recall(loc, res, gt)}
+        return MeasurementStream(frames, valid, covs, gt, {"cnn_unfused": un, "cnn_fused": fu},
+                                 info, {"cnn_unfused": un_ok, "cnn_fused": fu_ok})
+
+
+def _recall(loc: CNNLocalizer, res: CNNResult, gt: Trajectory) -> float:
+    """Fraction of queries whose first retrieval candidate is within 0.4 m and 20 degrees."""
+    from .retrieval import similar_poses
+    P = loc.model.database.poses
+    return float(np.mean(similar_poses(gt.R, gt.t, P.R[res.nearest], P.t[res.nearest])))

@@ -1,0 +1,275 @@
+"""The geometric locator of the CNN frontend: from a retrieved training frame to the query's
+"unfused" camera pose with a 6x6 covariance.
+
+1. Keyframes: about 7 training frames around the retrieved one whose poses score well on a
+   baseline of about 0.1 m and a small viewing-angle difference.
+2. SIFT (OpenCV) matches query-keyframe with a ratio test, outliers removed by a fundamental
+   matrix (RANSAC); a keyframe with too few matches is dropped; fewer than 3 keyframes: failure.
+3. Feature tracks seen by the query and at least two keyframes are triangulated from the
+   keyframes' known poses (linear multi-view DLT, so the points are metric); points with a mean
+   reprojection error of 5 px or more, or behind a keyframe, are dropped.
+4. The query pose: ``solvePnPRansac`` from the retrieved frame's pose, then refinement of the
+   reprojection error with a Huber loss (1 px): gtsam projection factors with the points as
+   variables held by priors from their triangulation (``refine="gtsam"``), or OpenCV's
+   Levenberg-Marquardt (``refine="opencv"``). The covariance is gtsam's marginal of the pose at
+   the result, in gtsam's [rotation, translation] body chart.
+
+Poses are camera-to-world, camera frame as TUM/gtsam (x right, y down, z forward).
+"""
+from __future__ import annotations
+
+import time
+from collections import OrderedDict
+from dataclasses import dataclass, field
+from typing import Callable
+
+import cv2
+import gtsam
+import numpy as np
+
+from hybridloc.geometry import from_pose3, inverse, rotation_angle, to_pose3
+from hybridloc.render import Camera
+from hybridloc.trajectory import Trajectory
+
+STAGES = ("matching", "triangulation", "refinement")
+
+
+@dataclass(frozen=True)
+class LocatorConfig:
+    n_keyframes: int = 7
+    baseline: float = 0.1
+    max_keyframe_dist: float = 1.0
+    max_keyframe_deg: float = 30.0
+    n_features: int = 1500
+    ratio: float = 0.8
+    ransac_px: float = 1.0
+    min_matches: int = 20
+    min_keyframes: int = 3
+    max_reprojection: float = 5.0
+    pnp_px: float = 3.0
+    min_points: int = 12
+    huber_px: float = 1.0
+    refine: str = "gtsam"
+
+
+@dataclass
+class Features:
+    """Undistorted keypoint positions (N, 2) in pixels and SIFT descriptors (N, 128)."""
+
+    pts: np.ndarray
+    desc: np.ndarray
+
+
+@dataclass
+class LocatorResult:
+    """``ok``; the pose ``(R, t)`` (camera-to-world) and ``cov`` (6x6, gtsam chart) when ok;
+    ``reason`` when not; counts and per-stage seconds."""
+
+    ok: bool
+    R: np.ndarray | None = None
+    t: np.ndarray | None = None
+    cov: np.ndarray | None = None
+    reason: str = ""
+    keyframes: list[int] = field(default_factory=list)
+    n_points: int = 0
+    n_inliers: int = 0
+    seconds: dict[str, float] = field(default_factory=dict)
+
+
+def extract(gray: np.ndarray, camera: Camera, sift) -> Features:
+    """SIFT keypoints (undistorted when the camera has distortion) and descriptors."""
+    kp, desc = sift.detectAndCompute(gray, None)
+    if desc is None or not kp:
+        return Features(np.zeros((0, 2)), np.zeros((0, 128), np.float32))
+    pts = np.float64([k.pt for k in kp])
+    if any(camera.dist):
+        pts = cv2.undistortPoints(pts[:, None], camera.K, np.array(camera.dist),
+                                  P=camera.K)[:, 0].astype(np.float64)
+    return Features(pts, desc)
+
+
+def select_keyframes(poses: Trajectory, r: int, cfg: LocatorConfig) -> list[int]:
+    """Training frames around frame r: within the distance and angle limits, ranked by
+    ``|d - baseline| / baseline + angle / max_angle`` (the retrieved frame itself included)."""
+    d = np.linalg.norm(poses.t - poses.t[r], axis=1)
+    ang = np.degrees(rotation_angle(np.swapaxes(poses.R, 1, 2) @ poses.R[r]))
+    ok = (d < cfg.max_keyframe_dist) & (ang < cfg.max_keyframe_deg)
+    score = np.abs(d - cfg.baseline) / cfg.baseline + ang / cfg.max_keyframe_deg
+    score[r] = -1.0
+    idx = np.flatnonzero(ok)
+    return [int(i) for i in idx[np.argsort(score[idx])][:cfg.n_keyframes]]
+
+
+def projection_matrices(R: np.ndarray, t: np.ndarray, K: np.ndarray) -> np.ndarray:
+    """``K [R^T | -R^T t]`` for camera-to-world poses (N, 3, 3), (N, 3) -> (N, 3, 4)."""
+    Rw, tw = inverse(R, t)
+    return K @ np.concatenate([Rw, tw[..., None]], -1)
+
+
+def triangulate(P: np.ndarray, uv: np.ndarray, seen: np.ndarray) -> np.ndarray:
+    """Linear multi-view triangulation (DLT), batched: ``P (K, 3, 4)`` projection matrices,
+    ``uv (T, K, 2)`` observations, ``seen (T, K)`` which views observe each track.
+    Returns points (T, 3). Rows of unseen views are zero, which leaves the SVD solution as is."""
+    u, v = uv[..., 0:1], uv[..., 1:2]
+    A1 = u * P[None, :, 2] - P[None, :, 0]
+    A2 = v * P[None, :, 2] - P[None, :, 1]
+    A = np.concatenate([A1, A2], 1) * np.concatenate([seen, seen], 1)[..., None]
+    _, _, Vt = np.linalg.svd(A)
+    X = Vt[:, -1]
+    return X[:, :3] / X[:, 3:4]
+
+
+def reprojection(P: np.ndarray, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Pixels (T, K, 2) and depths (T, K) of points X (T, 3) in cameras P (K, 3, 4)."""
+    Xh = np.concatenate([X, np.ones((len(X), 1))], 1)
+    x = np.einsum("kij,tj->tki", P, Xh)
+    return x[..., :2] / x[..., 2:3], x[..., 2]
+
+
+class GeometricLocator:
+    """Localizes query images against posed training images (the database's frames)."""
+
+    def __init__(self, poses: Trajectory, image: Callable[[int], np.ndarray], camera: Camera,
+                 config: LocatorConfig = LocatorConfig(), cache: int = 64) -> None:
+        self.poses, self.image, self.camera, self.cfg = poses, image, camera, config
+        self.sift = cv2.SIFT_create(nfeatures=config.n_features)
+        self.matcher = cv2.BFMatcher(cv2.NORM_L2)
+        self._cache: OrderedDict[int, Features] = OrderedDict()
+        self._cache_size = cache
+
+    def features(self, i: int) -> Features:
+        """Features of training frame i (cached)."""
+        if i in self._cache:
+            self._cache.move_to_end(i)
+            return self._cache[i]
+        f = extract(self.image(i), self.camera, self.sift)
+        self._cache[i] = f
+        if len(self._cache) > self._cache_size:
+            self._cache.popitem(last=False)
+        return f
+
+    def _match(self, q: Features, k: Features) -> tuple[np.ndarray, np.ndarray]:
+        """Query and keyframe keypoint indices of the ratio-test matches that fit one F."""
+        if len(q.desc) < 2 or len(k.desc) < 2:
+            return np.zeros(0, int), np.zeros(0, int)
+        pairs = self.matcher.knnMatch(q.desc, k.desc, k=2)
+        good = [m[0] for m in pairs if len(m) == 2 and m[0].distance < self.cfg.ratio * m[1].distance]
+        if len(good) < 8:
+            return np.zeros(0, int), np.zeros(0, int)
+        qi = np.array([m.queryIdx for m in good])
+        ki = np.array([m.trainIdx for m in good])
+        _, mask = cv2.findFundamentalMat(q.pts[qi], k.pts[ki], cv2.FM_RANSAC,
+                                         self.cfg.ransac_px, 0.999)
+        if mask is None:
+            return np.zeros(0, int), np.zeros(0, int)
+        ok = mask.ravel().astype(bool)
+        return qi[ok], ki[ok]
+
+    def locate(self, gray: np.ndarray, retrieved: int, query: Features | None = None
+               ) -> LocatorResult:
+        """The query's pose from the keyframes around training frame ``retrieved``."""
+        cfg, cam = self.cfg, self.camera
+        secs = {s: 0.0 for s in STAGES}
+        t0 = time.perf_counter()
+        q = query if query is not None else extract(gray, cam, self.sift)
+        kfs = select_keyframes(self.poses, retrieved, cfg)
+        obs: dict[int, dict[int, np.ndarray]] = {}
+        used = []
+        for j in kfs:
+            f = self.features(j)
+            qi, ki = self._match(q, f)
+            if len(qi) < cfg.min_matches:
+                continue
+            used.append(j)
+            for a, b in zip(qi, ki):
+                obs.setdefault(int(a), {})[j] = f.pts[b]
+        secs["matching"] = time.perf_counter() - t0
+        if len(used) < cfg.min_keyframes:
+            return LocatorResult(False, reason=f"only {len(used)} keyframe(s) with "
+                                 f">= {cfg.min_matches} matches", keyframes=used, seconds=secs)
+        t1 = time.perf_counter()
+        tracks = [a for a, o in obs.items() if len(o) >= 2]
+        if len(tracks) < cfg.min_points:
+            return LocatorResult(False, reason=f"{len(tracks)} tracks seen by two keyframes",
+                                 keyframes=used, seconds=secs)
+        col = {j: c for c, j in enumerate(used)}
+        uv = np.zeros((len(tracks), len(used), 2))
+        seen = np.zeros((len(tracks), len(used)))
+        for r, a in enumerate(tracks):
+            for j, p in obs[a].items():
+                uv[r, col[j]] = p
+                seen[r, col[j]] = 1
+        P = projection_matrices(self.poses.R[used], self.poses.t[used], cam.K)
+        X = triangulate(P, uv, seen)
+        px, z = reprojection(P, X)
+        err = np.linalg.norm(px - uv, axis=-1) * seen
+        mean_err = err.sum(1) / seen.sum(1)
+        front = ((z > 0.05) | (seen == 0)).all(1)
+        keep = (mean_err < cfg.max_reprojection) & front & np.isfinite(X).all(1)
+        X, mean_err = X[keep], mean_err[keep]
+        q_uv = q.pts[np.array(tracks)[keep]] if keep.any() else np.zeros((0, 2))
+        secs["triangulation"] = time.perf_counter() - t1
+        if len(X) < cfg.min_points:
+            return LocatorResult(False, reason=f"{len(X)} points after triangulation",
+                                 keyframes=used, seconds=secs)
+        t2 = time.perf_counter()
+        res = self._pose(X, q_uv, mean_err, retrieved)
+        secs["refinement"] = time.perf_counter() - t2
+        res.keyframes, res.n_points, res.seconds = used, len(X), secs
+        return res
+
+    def _pose(self, X: np.ndarray, uv: np.ndarray, tri_err: np.ndarray, retrieved: int
+              ) -> LocatorResult:
+        cfg, cam = self.cfg, self.camera
+        Rw, tw = inverse(self.poses.R[retrieved], self.poses.t[retrieved])
+        rvec = cv2.Rodrigues(Rw)[0]
+        ok, rvec, tvec, inl = cv2.solvePnPRansac(
+            X, uv, cam.K, None, rvec.copy(), tw.reshape(3, 1).copy(), useExtrinsicGuess=True,
+            iterationsCount=200, reprojectionError=cfg.pnp_px, confidence=0.999,
+            flags=cv2.SOLVEPNP_ITERATIVE)
+        if not ok or inl is None or len(inl) < cfg.min_points:
+            return LocatorResult(False, reason="PnP RANSAC found too few inliers")
+        inl = inl.ravel()
+        X, uv, tri_err = X[inl], uv[inl], tri_err[inl]
+        if cfg.refine == "opencv":
+            rvec, tvec = cv2.solvePnPRefineLM(X, uv, cam.K, None, rvec, tvec)
+        Rcw = cv2.Rodrigues(rvec)[0]
+        R, t = inverse(Rcw, tvec.ravel())
+        try:
+            R, t, cov = self._gtsam(X, uv, tri_err, R, t, optimize=cfg.refine == "gtsam")
+        except RuntimeError as e:
+            return LocatorResult(False, reason=f"refinement failed: {e}")
+        return LocatorResult(True, R, t, cov, n_inliers=len(inl))
+
+    def _gtsam(self, X, uv, tri_err, R, t, optimize: bool):
+        """Huber (1 px) projection factors on the pose and points held by triangulation priors;
+        optimized with LM when ``optimize``; returns the pose and its marginal covariance."""
+        cam = self.camera
+        K = gtsam.Cal3_S2(cam.fx, cam.fy, 0.0, cam.cx, cam.cy)
+        huber = gtsam.noiseModel.Robust.Create(
+            gtsam.noiseModel.mEstimator.Huber.Create(self.cfg.huber_px),
+            gtsam.noiseModel.Isotropic.Sigma(2, 1.0))
+        graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
+        xk = gtsam.symbol("x", 0)
+        pose = to_pose3(R, t)
+        values.insert(xk, pose)
+        depth = (X - t) @ R[:, 2]
+        for i, (Xi, m) in enumerate(zip(X, uv)):
+            lk = gtsam.symbol("l", i)
+            graph.add(gtsam.GenericProjectionFactorCal3_S2(gtsam.Point2(*m), huber, xk, lk, K))
+            # lateral uncertainty of a triangulated point: its reprojection error at its depth
+            s = max(float(tri_err[i]), 0.5) * max(float(depth[i]), 0.1) / cam.fx
+            graph.add(gtsam.PriorFactorPoint3(lk, gtsam.Point3(*Xi),
+                                              gtsam.noiseModel.Isotropic.Sigma(3, 2.0 * s)))
+            values.insert(lk, gtsam.Point3(*Xi))
+        if optimize:
+            p = gtsam.LevenbergMarquardtParams()
+            p.setMaxIterations(30)
+            values = gtsam.LevenbergMarquardtOptimizer(graph, values, p).optimize()
+        cov = gtsam.Marginals(graph, values).marginalCovariance(xk)
+        Rr, tr = from_pose3(values.atPose3(xk))
+        return Rr, tr, 0.5 * (cov + cov.T)
+
+
+__all__ = ["GeometricLocator", "LocatorConfig", "LocatorResult", "extract", "select_keyframes",
+           "triangulate", "projection_matrices", "reprojection"]

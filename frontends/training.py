@@ -1,0 +1,224 @@
+"""Training the descriptor network with contrastive pairs drawn from posed training frames, and
+model folders (checkpoint with its configuration, the retrieval database)."""
+from __future__ import annotations
+
+import json
+import logging
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from hybridloc.datasets import ImageDataset, read_tum_rgbd
+from hybridloc.errors import ConfigError, InputError
+from hybridloc.files import atomic_write, write_json
+from hybridloc.trajectory import Trajectory
+
+from .descriptor import NetConfig, Siamese, contrastive_loss, preprocess
+from .retrieval import Database, similar_poses
+
+log = logging.getLogger("hybridloc")
+
+MODEL_FORMAT = 1
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """``epochs`` x ``pairs_per_epoch`` pairs, half similar (< ``max_dist`` m and < ``max_deg``
+    degrees apart, drawn within ``positive_window`` frames of the anchor) and half dissimilar;
+    every ``val_every``-th frame is held out for recall@1."""
+
+    epochs: int = 6
+    pairs_per_epoch: int = 1024
+    batch: int = 32
+    lr: float = 1e-3
+    margin: float = 1.0
+    max_dist: float = 0.4
+    max_deg: float = 20.0
+    positive_window: int = 8
+    val_every: int = 10
+    seed: int = 0
+    device: str = "cpu"
+
+
+def load_images(ds: ImageDataset, size: tuple[int, int], progress: bool = False) -> torch.Tensor:
+    """All images of ``ds`` at the network's input size, (N, 3, h, w) float in [0, 1]."""
+    out = []
+    it = range(0, len(ds), 64)
+    if progress:
+        from tqdm import tqdm
+        it = tqdm(it, desc="load images", unit="batch", leave=False, delay=1.0)
+    for s in it:
+        out.append(preprocess([ds.image(i) for i in range(s, min(len(ds), s + 64))], size))
+    return torch.cat(out)
+
+
+def sample_pairs(poses: Trajectory, idx: np.ndarray, n: int, cfg: TrainConfig,
+                 rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``n`` pairs of indices into ``idx`` with labels: similar pairs near the anchor in the
+    sequence, dissimilar pairs at random among the frames not similar to the anchor."""
+    R, t = poses.R[idx], poses.t[idx]
+    sim = similar_poses(R[:, None], t[:, None], R[None], t[None], cfg.max_dist, cfg.max_deg)
+    m = len(idx)
+    a = rng.integers(0, m, n)
+    b = np.empty(n, dtype=np.int64)
+    y = np.zeros(n, dtype=np.int64)
+    for k in range(n):
+        i = a[k]
+        if k % 2 == 0:
+            near = np.arange(max(0, i - cfg.positive_window), min(m, i + cfg.positive_window + 1))
+            near = near[(near != i) & sim[i, near]]
+            if len(near):
+                b[k], y[k] = rng.choice(near), 1
+                continue
+        far = np.flatnonzero(~sim[i])
+        b[k] = rng.choice(far) if len(far) else rng.integers(0, m)
+        y[k] = int(sim[i, b[k]])
+    return a, b, y
+
+
+def describe(net: Siamese, images: torch.Tensor, device: str = "cpu", batch: int = 64
+             ) -> np.ndarray:
+    """Descriptors (N, dim) of preprocessed images, in evaluation mode."""
+    net.eval()
+    out = []
+    with torch.no_grad():
+        for s in range(0, len(images), batch):
+            out.append(net.branch(images[s:s + batch].to(device)).cpu().numpy())
+    return np.concatenate(out).astype(np.float64)
+
+
+def recall_at_1(db_desc: np.ndarray, db_poses: Trajectory, q_desc: np.ndarray,
+                q_poses: Trajectory, max_dist: float = 0.4, max_deg: float = 20.0) -> float:
+    """Fraction of queries whose nearest database descriptor is a similar pose."""
+    nn_ = Database(db_desc, db_poses).nearest(q_desc)
+    ok = similar_poses(q_poses.R, q_poses.t, db_poses.R[nn_], db_poses.t[nn_], max_dist, max_deg)
+    return float(ok.mean())
+
+
+def _save_checkpoint(path: Path, net, opt, epoch: int, net_cfg: NetConfig, cfg: TrainConfig,
+                     data: Path, history: list) -> None:
+    state = {"format": MODEL_FORMAT, "net": net_cfg.to_dict(), "train": asdict(cfg),
+             "data": str(data.resolve()), "epoch": epoch, "history": history,
+             "state_dict": net.state_dict(), "optimizer": opt.state_dict()}
+    atomic_write(path, lambda f: torch.save(state, f), binary=True)
+
+
+def train(data: str | Path, out: str | Path, net_cfg: NetConfig = NetConfig(),
+          cfg: TrainConfig = TrainConfig(), resume: bool = True, progress: bool = True) -> dict:
+    """Train on the posed frames of a TUM RGB-D folder ``data``; write ``out/checkpoint.pt``
+    after every epoch (resumed when present and compatible), then ``out/database.npz`` and
+    ``out/model.json``. Returns the training history."""
+    data, out = Path(data), Path(out)
+    ds = read_tum_rgbd(data)
+    keep = np.flatnonzero(ds.has_pose())
+    if len(keep) < 10:
+        raise InputError(f"only {len(keep)} training frames have ground truth", data)
+    ds = ds.subset(keep)
+    poses = ds.poses()
+    torch.manual_seed(cfg.seed)
+    rng = np.random.default_rng(cfg.seed)
+    images = load_images(ds, net_cfg.input_size, progress)
+    n = len(ds)
+    val = np.arange(0, n, cfg.val_every)
+    tr = np.setdiff1d(np.arange(n), val)
+    net = Siamese(net_cfg).to(cfg.device)
+    opt = torch.optim.Adam(net.parameters(), lr=cfg.lr)
+    ckpt = out / "checkpoint.pt"
+    start, history = 0, []
+    if resume and ckpt.exists():
+        state = torch.load(ckpt, map_location=cfg.device, weights_only=False)
+        if NetConfig.from_dict(state["net"]) != net_cfg:
+            raise ConfigError(f"{ckpt}: checkpoint of another network configuration "
+                              f"({state['net']}); use another --out or --no-resume")
+        net.load_state_dict(state["state_dict"])
+        opt.load_state_dict(state["optimizer"])
+        start, history = state["epoch"], state["history"]
+        log.info("resuming from %s at epoch %d", ckpt, start)
+    steps = cfg.pairs_per_epoch // cfg.batch
+    for epoch in range(start, cfg.epochs):
+        net.train()
+        a, b, y = sample_pairs(poses, tr, steps * cfg.batch, cfg, rng)
+        it = range(steps)
+        if progress:
+            from tqdm import tqdm
+            it = tqdm(it, desc=f"epoch {epoch + 1}/{cfg.epochs}", unit="batch", leave=False)
+        t0, losses = time.perf_counter(), []
+        for s in it:
+            sl = slice(s * cfg.batch, (s + 1) * cfg.batch)
+            xa = images[tr[a[sl]]].to(cfg.device)
+            xb = images[tr[b[sl]]].to(cfg.device)
+            gain = 1 + 0.1 * torch.randn(len(xa), 1, 1, 1, device=cfg.device)
+            da, db = net(torch.clamp(xa * gain, 0, 1), torch.clamp(xb * gain, 0, 1))
+            loss = contrastive_loss(da, db, torch.from_numpy(y[sl]).to(cfg.device), cfg.margin)
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+            losses.append(loss.item())
+            if progress:
+                it.set_postfix(loss=f"{np.mean(losses[-10:]):.4f}")
+        secs = time.perf_counter() - t0
+        desc = describe(net, images, cfg.device)
+        rec = recall_at_1(desc[tr], poses.subset(tr), desc[val], poses.subset(val),
+                          cfg.max_dist, cfg.max_deg)
+        history.append({"epoch": epoch + 1, "loss": float(np.mean(losses)),
+                        "val_recall_at_1": rec, "pairs_per_second": steps * cfg.batch / secs})
+        log.info("epoch %d: loss %.4f, validation recall@1 %.3f, %.0f pairs/s", epoch + 1,
+                 history[-1]["loss"], rec, history[-1]["pairs_per_second"])
+        _save_checkpoint(ckpt, net, opt, epoch + 1, net_cfg, cfg, data, history)
+    desc = describe(net, images, cfg.device)
+    atomic_write(out / "database.npz", lambda f: np.savez(
+        f, descriptors=desc, timestamps=poses.timestamps, R=poses.R, t=poses.t,
+        names=np.array(poses.names)), binary=True)
+    write_json(out / "model.json", {"format": MODEL_FORMAT, "net": net_cfg.to_dict(),
+                                    "train": asdict(cfg), "data": str(data.resolve()),
+                                    "history": history})
+    return {"history": history, "frames": n}
+
+
+@dataclass
+class Model:
+    """A trained model folder: the network (eval mode), its config and the database."""
+
+    net: Siamese
+    config: NetConfig
+    database: Database
+    data: Path
+    names: list[str]
+    device: str = "cpu"
+
+    def describe_images(self, images: list[np.ndarray]) -> np.ndarray:
+        return describe(self.net, preprocess(images, self.config.input_size), self.device)
+
+
+def load_model(folder: str | Path, device: str = "cpu", data: str | Path | None = None) -> Model:
+    """Load ``checkpoint.pt``, ``model.json`` and ``database.npz`` from a model folder; ``data``
+    overrides where the training images are (for matching)."""
+    folder = Path(folder)
+    meta_p, ckpt_p, db_p = folder / "model.json", folder / "checkpoint.pt", folder / "database.npz"
+    for p in (meta_p, ckpt_p, db_p):
+        if not p.exists():
+            raise InputError("not found: is this a model folder written by 'hybridloc train'?", p)
+    meta = json.loads(meta_p.read_text())
+    if meta.get("format") != MODEL_FORMAT:
+        raise InputError(f"model format {meta.get('format')!r}, expected {MODEL_FORMAT}", meta_p)
+    cfg = NetConfig.from_dict(meta["net"])
+    state = torch.load(ckpt_p, map_location=device, weights_only=False)
+    if NetConfig.from_dict(state["net"]) != cfg:
+        raise InputError("checkpoint and model.json describe different networks", ckpt_p)
+    net = Siamese(cfg).to(device)
+    try:
+        net.load_state_dict(state["state_dict"])
+    except RuntimeError as e:
+        raise InputError(f"weights do not fit the configured network: {e}", ckpt_p) from None
+    net.eval()
+    z = np.load(db_p)
+    names = [str(n) for n in z["names"]]
+    poses = Trajectory(z["timestamps"], z["R"], z["t"], names)
+    if z["descriptors"].shape[1] != cfg.dim:
+        raise InputError(f"database descriptors of size {z['descriptors'].shape[1]}, the network "
+                         f"makes {cfg.dim}", db_p)
+    return Model(net, cfg, Database(z["descriptors"], poses), Path(data or meta["data"]), names,
+                 device)

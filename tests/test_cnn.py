@@ -1,0 +1,208 @@
+"""CNN frontend: the GoogLeNet trunk's widths, the contrastive loss and a training step,
+retrieval, triangulation against a closed form, the locator on rendered images with exact
+keyframe poses, information-form fusion by hand, fallbacks and bad input."""
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from hybridloc import geometry as G
+from hybridloc.cli.main import main
+from hybridloc.datasets import read_tum_rgbd
+from hybridloc.errors import ConfigError, InputError
+from hybridloc.frontends.descriptor import (INCEPTION, GoogLeNetDescriptor, Inception, NetConfig,
+                                            Siamese, contrastive_loss)
+from hybridloc.frontends.fusion import MotionFusion, fuse_information
+from hybridloc.frontends.locator import (GeometricLocator, LocatorConfig, projection_matrices,
+                                         reprojection, triangulate)
+from hybridloc.frontends.retrieval import Database, similar_poses
+from hybridloc.synth import SynthConfig, synthesize
+from hybridloc.trajectory import Trajectory
+
+
+@pytest.fixture(scope="module")
+def rendered(tmp_path_factory):
+    out = tmp_path_factory.mktemp("syn")
+    synthesize(out, SynthConfig(frames=40, seed=1), progress=False)
+    return read_tum_rgbd(out / "train"), read_tum_rgbd(out / "query"), out
+
+
+def test_inception_widths_are_googlenets():
+    """At width 1 the nine modules output GoogLeNet's channels (Szegedy et al. 2015, Table 1)."""
+    expected = {"3a": 256, "3b": 480, "4a": 512, "4b": 512, "4c": 512, "4d": 528, "4e": 832,
+                "5a": 832, "5b": 1024}
+    cin = 192
+    for name, out in expected.items():
+        m = Inception(cin, INCEPTION[name], 1.0)
+        assert m.out_channels == out
+        cin = out
+    net = GoogLeNetDescriptor(NetConfig(input_size=(224, 224), width=1.0))
+    assert net.head[1].in_features == 1024 and net.head[1].out_features == 2048
+    convs = [m for m in net.trunk.modules() if isinstance(m, torch.nn.Conv2d)]
+    assert convs[0].kernel_size == (7, 7) and convs[0].stride == (2, 2)
+
+
+def test_descriptor_shapes_and_shared_weights():
+    net = Siamese(NetConfig(input_size=(60, 80), width=0.125)).eval()
+    x = torch.rand(3, 3, 60, 80)
+    a, b = net(x, x)
+    assert a.shape == (3, 128) and torch.allclose(a, b)
+    assert torch.allclose(a.norm(dim=1), torch.ones(3), atol=1e-5)
+
+
+def test_contrastive_loss_closed_form():
+    da = torch.tensor([[0.0, 0.0], [0.0, 0.0]])
+    db = torch.tensor([[0.3, 0.4], [0.6, 0.0]])          # distances 0.5 and 0.6
+    loss = contrastive_loss(da, db, torch.tensor([1, 0]), margin=1.0)
+    assert float(loss) == pytest.approx((0.25 + 0.4 ** 2) / 2)
+
+
+def test_gradient_step_lowers_the_loss():
+    torch.manual_seed(0)
+    net = Siamese(NetConfig(input_size=(60, 80), width=0.125, dropout=0.0))
+    xa, xb = torch.rand(16, 3, 60, 80), torch.rand(16, 3, 60, 80)
+    y = torch.randint(0, 2, (16,))
+    opt = torch.optim.Adam(net.parameters(), lr=1e-3)
+    net.train()
+    first = contrastive_loss(*net(xa, xb), y).item()
+    for _ in range(5):
+        loss = contrastive_loss(*net(xa, xb), y)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    assert contrastive_loss(*net(xa, xb), y).item() < first
+
+
+def test_retrieval_nearest_and_diverse(rendered):
+    train, _, _ = rendered
+    P = train.poses()
+    rng = np.random.default_rng(0)
+    desc = rng.normal(size=(len(P), 128))
+    db = Database(desc, P)
+    assert np.array_equal(db.nearest(desc[[3, 17, 40]]), [3, 17, 40])
+    c = db.candidates(desc[5], k=5)
+    assert c[0] == 5
+    for i in c:
+        for j in c:
+            if i != j:
+                assert not similar_poses(P.R[i], P.t[i], P.R[j], P.t[j], 1.6, 40.0)
+    with pytest.raises(InputError, match="empty"):
+        Database(np.zeros((0, 128)), Trajectory(np.zeros(0), np.zeros((0, 3, 3)), np.zeros((0, 3))))
+
+
+def test_triangulation_closed_form(rng):
+    K = np.array([[300.0, 0, 160], [0, 300, 120], [0, 0, 1]])
+    X = rng.uniform([-1, -1, 3], [1, 1, 5], size=(20, 3))
+    R = G.so3_exp(rng.normal(scale=0.05, size=(3, 3)))
+    t = np.array([[0, 0, 0], [0.1, 0, 0], [0.05, 0.08, 0.0]])
+    P = projection_matrices(R, t, K)
+    uv, z = reprojection(P, X)
+    assert (z > 0).all()
+    seen = np.ones((20, 3))
+    seen[::2, 2] = 0                                      # some tracks seen by two views only
+    Xt = triangulate(P, uv, seen)
+    assert np.abs(Xt - X).max() < 1e-8
+    # the projection is the textbook one: u = fx x / z + cx in the camera frame
+    xc = (X - t[1]) @ R[1]
+    assert np.allclose(uv[:, 1, 0], K[0, 0] * xc[:, 0] / xc[:, 2] + K[0, 2])
+
+
+def test_locator_recovers_rendered_pose_with_exact_keyframes(rendered):
+    train, query, _ = rendered
+    P, Q = train.poses(), query.poses()
+    loc = GeometricLocator(P, train.gray, train.camera, LocatorConfig())
+    good = 0
+    for k in range(0, len(query), 8):
+        d = np.linalg.norm(P.t - Q.t[k], axis=1) + np.degrees(
+            G.rotation_angle(np.swapaxes(P.R, 1, 2) @ Q.R[k])) / 40
+        res = loc.locate(query.gray(k), int(np.argmin(d)))
+        if res.ok:
+            et = np.linalg.norm(res.t - Q.t[k])
+            er = np.degrees(G.rotation_angle(res.R.T @ Q.R[k]))
+            good += et < 0.02 and er < 1.0
+            assert np.all(np.linalg.eigvalsh(res.cov) > 0) and res.cov.shape == (6, 6)
+    assert good >= 4, good
+
+
+def test_failing_locator_says_so(rendered):
+    train, _, _ = rendered
+    loc = GeometricLocator(train.poses(), train.gray, train.camera)
+    res = loc.locate(np.full((240, 320), 128, np.uint8), 0)
+    assert not res.ok and "keyframe" in res.reason
+
+
+def test_information_fusion_by_hand():
+    """Equal rotations, diagonal covariances, an offset in x: the fused translation is the
+    inverse-variance weighted mean and its variance the harmonic combination (rotation variance
+    tiny, so that the SE(3) coupling of rotation and translation is below the tolerance)."""
+    I = np.eye(3)
+    Pa = np.diag([1e-12] * 3 + [0.04, 0.01, 0.01])
+    Pb = np.diag([1e-12] * 3 + [0.01, 0.01, 0.01])
+    R, t, P = fuse_information(I, np.zeros(3), Pa, I, np.array([0.1, 0, 0]), Pb)
+    wa, wb = 1 / 0.04, 1 / 0.01
+    assert np.allclose(t, [0.1 * wb / (wa + wb), 0, 0], atol=1e-9) and np.allclose(R, I)
+    assert P[3, 3] == pytest.approx(1 / (wa + wb), rel=1e-6)
+    assert P[4, 4] == pytest.approx(0.005, rel=1e-6)
+
+
+def test_fusion_falls_back_and_flags():
+    Q = np.diag([1e-4] * 3 + [1e-4] * 3)
+    f = MotionFusion(Q, max_misses=2)
+    cov = np.diag([1e-4] * 3 + [1e-4] * 3)
+    poses = [(np.eye(3), np.array([0.02 * k, 0, 0]), cov) for k in range(3)]
+    a = f.step(poses[0])
+    assert a.flag == "unfused-only"
+    b = f.step(poses[1])
+    assert b.flag == "fused" and 0 < b.t[0] < 0.02          # between prediction and pose
+    out = f.step(None)                                     # the locator failed: prediction
+    assert out.flag == "failed" and np.allclose(out.t, 2 * b.t - a.t)
+    far = (np.eye(3), np.array([5.0, 0, 0]), cov)
+    assert f.step(far).flag == "outlier"                   # Mahalanobis outlier
+    assert f.step(far).flag == "restart"                   # two misses: start over from it
+
+
+def test_train_and_run_images_cli(rendered, tmp_path):
+    _, _, syn = rendered
+    model = tmp_path / "model"
+    assert main(["train", "--data", str(syn / "train"), "--out", str(model), "--epochs", "1",
+                 "--pairs", "64", "--width", "0.125", "--quiet"]) == 0
+    meta = json.loads((model / "model.json").read_text())
+    assert meta["history"][0]["pairs_per_second"] > 0 and (model / "checkpoint.pt").exists()
+    # resume: a second call with more epochs continues from epoch 1
+    assert main(["train", "--data", str(syn / "train"), "--out", str(model), "--epochs", "2",
+                 "--pairs", "64", "--width", "0.125", "--quiet"]) == 0
+    assert [h["epoch"] for h in json.loads((model / "model.json").read_text())["history"]] == [1, 2]
+    out = tmp_path / "run"
+    assert main(["run", "--images", str(syn / "query"), "--model", str(model), "--motion",
+                 "constant-velocity", "--preset", "cnn", "--backend", "isam2", "--out", str(out),
+                 "--quiet"]) == 0
+    doc = json.loads((out / "metrics.json").read_text())
+    names = set(doc["runs"][0]["streams"])
+    assert {"cnn_unfused", "cnn_fused", "pf", "isam2_causal", "isam2_lagged"} <= names
+    assert {"cnn_descriptor", "cnn_matching", "cnn_refinement"} <= set(doc["timings_ms_per_frame"])
+    assert 0 <= doc["info"]["locator_failure_rate"] < 1
+    # another network configuration in the same model folder is refused
+    res = main(["train", "--data", str(syn / "train"), "--out", str(model), "--epochs", "3",
+                "--pairs", "64", "--width", "0.25", "--quiet"])
+    assert res == 2
+
+
+def test_bad_images_and_models(rendered, tmp_path):
+    _, _, syn = rendered
+    from hybridloc.frontends.training import load_model
+    with pytest.raises(InputError, match="model folder"):
+        load_model(tmp_path)
+    small = tmp_path / "small"
+    synthesize(small, SynthConfig(frames=10, width=160, height=120), progress=False)
+    model = tmp_path / "m"
+    main(["train", "--data", str(syn / "train"), "--out", str(model), "--epochs", "1",
+          "--pairs", "32", "--width", "0.125", "--quiet"])
+    from hybridloc.frontends.cnn import CNNMeasurements
+    with pytest.raises(InputError, match="160x120, the model's training images 320x240"):
+        CNNMeasurements(small / "query", model).load()
+    with pytest.raises(ConfigError):
+        from hybridloc.frontends.cnn import CNNConfig
+        CNNMeasurements(syn / "query", model, CNNConfig(feed="both")).load()
