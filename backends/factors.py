@@ -14,6 +14,7 @@ import numpy as np
 
 from hybridloc.errors import ConfigError, InputError
 from hybridloc.geometry import to_pose3
+from hybridloc.means import check_covariance
 from hybridloc.trajectory import Trajectory
 
 ROBUST_KERNELS = ("none", "huber", "cauchy", "tukey", "geman-mcclure", "dcs", "welsch")
@@ -32,18 +33,6 @@ def robust_kernel(name: str, threshold: float):
     if name not in table:
         raise ConfigError(f"unknown robust kernel {name!r}; one of {', '.join(ROBUST_KERNELS)}")
     return table[name].Create(float(threshold))
-
-
-def check_cov(cov: np.ndarray, what: str, frame: int) -> np.ndarray:
-    """A finite, symmetric positive-definite 6x6 or :class:`InputError` naming the frame."""
-    cov = np.asarray(cov, dtype=np.float64)
-    if cov.shape != (6, 6) or not np.isfinite(cov).all():
-        raise InputError(f"{what} covariance must be a finite 6x6 matrix", frame=frame)
-    if np.abs(cov - cov.T).max() > 1e-9 * max(1.0, np.abs(cov).max()):
-        raise InputError(f"{what} covariance is not symmetric", frame=frame)
-    if np.linalg.eigvalsh(0.5 * (cov + cov.T)).min() <= 0:
-        raise InputError(f"{what} covariance is not positive definite", frame=frame)
-    return 0.5 * (cov + cov.T)
 
 
 @dataclass
@@ -81,7 +70,8 @@ def frame_factors(g: GraphInput, k: int, robust: str = "none", threshold: float 
         R, t = g.priors.R[k], g.priors.t[k]
         if not (np.isfinite(R).all() and np.isfinite(t).all()):
             raise InputError("prior pose has NaN or inf", frame=k)
-        noise = gtsam.noiseModel.Gaussian.Covariance(check_cov(g.prior_covs[k], "prior", k))
+        cov = check_covariance(g.prior_covs[k], "prior covariance", k)
+        noise = gtsam.noiseModel.Gaussian.Covariance(cov)
         if robust != "none":
             noise = gtsam.noiseModel.Robust.Create(robust_kernel(robust, threshold), noise)
         factors.append(gtsam.PriorFactorPose3(X(k), to_pose3(R, t), noise))
@@ -89,7 +79,8 @@ def frame_factors(g: GraphInput, k: int, robust: str = "none", threshold: float 
     new_segment = k == 0 or g.priors.segments[k] != g.priors.segments[k - 1]
     linked = m is not None and not new_segment
     if linked:
-        noise = gtsam.noiseModel.Gaussian.Covariance(check_cov(m.cov, "motion", k))
+        cov = check_covariance(m.cov, "motion covariance", k)
+        noise = gtsam.noiseModel.Gaussian.Covariance(cov)
         factors.append(gtsam.BetweenFactorPose3(X(k - 1), X(k), to_pose3(m.R, m.t), noise))
     return factors, linked
 

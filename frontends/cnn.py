@@ -143,9 +143,12 @@ class CNNMeasurements:
     config: CNNConfig = field(default_factory=CNNConfig)
     device: str = "cpu"
     progress: bool = False
+    fraction: tuple[float, float] | None = None
 
     def load(self) -> MeasurementStream:
+        from .training import frame_range
         ds = read_tum_rgbd(self.images)
+        ds = ds.subset(frame_range(len(ds), self.fraction))
         keep = np.flatnonzero(ds.has_pose())
         if len(keep) == 0:
             raise InputError("no query frame has ground truth (groundtruth.txt)", self.images)

@@ -25,7 +25,8 @@ import numpy as np
 from hybridloc.errors import ConfigError, InputError
 from hybridloc.geometry import (euler_zyx_to_matrix, local_coordinates, retract, so3_log,
                                 to_pose3)
-from hybridloc.means import karcher_mean, paper_mean_cov, paper_mean_pose, sample_cov_in_chart
+from hybridloc.means import (check_covariance, karcher_mean, paper_mean_cov, paper_mean_pose,
+                             sample_cov_in_chart)
 from hybridloc.trajectory import ORTHONORMAL_TOL, Trajectory
 
 from .likelihood import LIKELIHOODS
@@ -147,22 +148,6 @@ def preset(name: str, **overrides) -> PFConfig:
     if name not in PRESETS:
         raise ConfigError(f"unknown preset {name!r}; one of {', '.join(PRESETS)}")
     return replace(PRESETS[name], **overrides).validate()
-
-
-def check_covariance(cov: np.ndarray, what: str = "covariance", frame: int | None = None
-                     ) -> np.ndarray:
-    """Raise :class:`InputError` unless ``cov`` is a finite symmetric positive-definite 6x6."""
-    cov = np.asarray(cov, dtype=np.float64)
-    if cov.shape != (6, 6) or not np.isfinite(cov).all():
-        raise InputError(f"{what} must be a finite 6x6 matrix, got shape {cov.shape}", frame=frame)
-    if np.abs(cov - cov.T).max() > 1e-9 * max(1.0, np.abs(cov).max()):
-        raise InputError(f"{what} is not symmetric", frame=frame)
-    try:
-        np.linalg.cholesky(cov)
-    except np.linalg.LinAlgError:
-        raise InputError(f"{what} is not positive definite (eigenvalues "
-                         f"{np.linalg.eigvalsh(cov).round(12).tolist()})", frame=frame) from None
-    return cov
 
 
 def check_measurement(R: np.ndarray, t: np.ndarray, frame: int | None = None) -> None:

@@ -106,13 +106,26 @@ def _save_checkpoint(path: Path, net, opt, epoch: int, net_cfg: NetConfig, cfg: 
     atomic_write(path, lambda f: torch.save(state, f), binary=True)
 
 
+def frame_range(n: int, fraction: tuple[float, float] | None) -> range:
+    """The frames ``[round(a n), round(b n))`` of ``fraction = (a, b)`` (all when None)."""
+    if fraction is None:
+        return range(n)
+    a, b = fraction
+    if not 0 <= a < b <= 1:
+        raise ConfigError(f"frame fraction must satisfy 0 <= a < b <= 1, got {fraction}")
+    return range(int(round(a * n)), int(round(b * n)))
+
+
 def train(data: str | Path, out: str | Path, net_cfg: NetConfig = NetConfig(),
-          cfg: TrainConfig = TrainConfig(), resume: bool = True, progress: bool = True) -> dict:
-    """Train on the posed frames of a TUM RGB-D folder ``data``; write ``out/checkpoint.pt``
-    after every epoch (resumed when present and compatible), then ``out/database.npz`` and
-    ``out/model.json``. Returns the training history."""
+          cfg: TrainConfig = TrainConfig(), resume: bool = True, progress: bool = True,
+          fraction: tuple[float, float] | None = None) -> dict:
+    """Train on the posed frames of a TUM RGB-D folder ``data`` (``fraction``: only that part
+    of its frames, in time order); write ``out/checkpoint.pt`` after every epoch (resumed when
+    present and compatible), then ``out/database.npz`` and ``out/model.json``. Returns the
+    training history."""
     data, out = Path(data), Path(out)
     ds = read_tum_rgbd(data)
+    ds = ds.subset(frame_range(len(ds), fraction))
     keep = np.flatnonzero(ds.has_pose())
     if len(keep) < 10:
         raise InputError(f"only {len(keep)} training frames have ground truth", data)

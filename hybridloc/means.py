@@ -16,7 +16,25 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import ArrayLike
 
+from .errors import InputError
 from .geometry import Array, local_coordinates, retract, so3_exp, so3_log, wrap_angle
+
+
+def check_covariance(cov: ArrayLike, what: str = "covariance", frame: int | None = None
+                     ) -> Array:
+    """``cov`` as a finite, symmetric (to 1e-9 relative), positive-definite 6x6 matrix, or
+    :class:`~hybridloc.errors.InputError` naming ``what`` and the frame."""
+    cov = np.asarray(cov, dtype=np.float64)
+    if cov.shape != (6, 6) or not np.isfinite(cov).all():
+        raise InputError(f"{what} must be a finite 6x6 matrix, got shape {cov.shape}", frame=frame)
+    if np.abs(cov - cov.T).max() > 1e-9 * max(1.0, np.abs(cov).max()):
+        raise InputError(f"{what} is not symmetric", frame=frame)
+    try:
+        np.linalg.cholesky(cov)
+    except np.linalg.LinAlgError:
+        raise InputError(f"{what} is not positive definite (eigenvalues "
+                         f"{np.linalg.eigvalsh(cov).round(12).tolist()})", frame=frame) from None
+    return 0.5 * (cov + cov.T)
 
 
 def _weights(n: int, weights: ArrayLike | None) -> Array:

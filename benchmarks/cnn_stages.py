@@ -1,0 +1,62 @@
+"""ms per query frame of each CNN-frontend stage (descriptor, retrieval, matching,
+triangulation, refinement, fusion) at 320x240 on a rendered sequence, for both refinements
+(gtsam and OpenCV), with their accuracy; and training throughput (pairs per second) on the CPU.
+
+    python benchmarks/cnn_stages.py [--frames 100] [--out /tmp/cnn_bench]
+"""
+from __future__ import annotations
+
+import argparse
+import time
+from pathlib import Path
+
+import numpy as np
+
+from hybridloc.datasets import read_tum_rgbd
+from hybridloc.frontends.cnn import CNNConfig, CNNLocalizer
+from hybridloc.frontends.descriptor import NetConfig
+from hybridloc.frontends.locator import LocatorConfig
+from hybridloc.frontends.training import TrainConfig, train
+from hybridloc.geometry import rotation_angle
+from hybridloc.synth import SynthConfig, synthesize
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--frames", type=int, default=100)
+    ap.add_argument("--out", type=Path, default=Path("/tmp/hybridloc_cnn_bench"))
+    ap.add_argument("--seed", type=int, default=0)
+    a = ap.parse_args()
+    synthesize(a.out / "data", SynthConfig(seed=a.seed, frames=a.frames), progress=False)
+    net = NetConfig()
+    t0 = time.perf_counter()
+    hist = train(a.out / "data" / "train", a.out / "model", net,
+                 TrainConfig(epochs=3, pairs_per_epoch=512, seed=a.seed), resume=False,
+                 progress=False)["history"]
+    print(f"training, input {net.input_size[0]}x{net.input_size[1]}, width {net.width}: "
+          f"{np.mean([h['pairs_per_second'] for h in hist]):.0f} pairs/s "
+          f"(3 epochs in {time.perf_counter() - t0:.1f} s incl. loading and validation)")
+    q = read_tum_rgbd(a.out / "data" / "query")
+    gt = q.poses()
+    print(f"\n{'refine':<8}" + "".join(f"{s:>14}" for s in
+                                         ("descriptor", "retrieval", "matching", "triangul.",
+                                          "refinement", "fusion", "total ms")) +
+          f"{'median dt':>11}{'median dR':>11}{'mean dt':>9}{'fail':>6}")
+    for refine in ("gtsam", "opencv"):
+        loc = CNNLocalizer(a.out / "model", CNNConfig(locator=LocatorConfig(refine=refine)))
+        loc.localize(q.subset(range(3)))                      # warm the feature cache
+        res = loc.localize(q)
+        ok = np.array([r.ok for r in res.unfused])
+        et = np.array([np.linalg.norm(r.t - gt.t[k]) for k, r in enumerate(res.unfused) if r.ok])
+        er = np.array([np.degrees(rotation_angle(r.R.T @ gt.R[k]))
+                       for k, r in enumerate(res.unfused) if r.ok])
+        s = res.seconds
+        print(f"{refine:<8}" + "".join(f"{s[k]:>14.2f}" for k in
+                                       ("descriptor", "retrieval", "matching", "triangulation",
+                                        "refinement", "fusion")) +
+              f"{sum(s.values()):>14.1f}{np.median(et):>11.4f}{np.median(er):>11.3f}"
+              f"{et.mean():>9.4f}{(~ok).mean():>6.2f}")
+
+
+if __name__ == "__main__":
+    main()

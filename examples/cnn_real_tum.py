@@ -1,0 +1,62 @@
+"""The CNN frontend on real images: TUM RGB-D fr1/rpy (every third frame, 10 Hz). Trains on the
+first 60% of the frames, localizes the rest, then filters (PF, constant-velocity and oracle
+motion) and smooths (iSAM2); prints retrieval recall@1, the locator's failure rate and the
+median/mean errors of every stream, and writes one report folder per motion.
+
+    python examples/cnn_real_tum.py ../shared/data/tum_fr1_rpy_10hz --out out/tum_rpy
+"""
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+from hybridloc.config import BackendConfig, FilterConfig, InputConfig, MotionConfig, RunConfig
+from hybridloc.experiment import run_experiment
+from hybridloc.frontends.cnn import CNNConfig, CNNMeasurements
+from hybridloc.frontends.descriptor import NetConfig
+from hybridloc.frontends.training import TrainConfig, train
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("data", type=Path)
+    ap.add_argument("--out", type=Path, default=Path("out/tum_rpy"))
+    ap.add_argument("--train-fraction", type=float, default=0.6)
+    ap.add_argument("--epochs", type=int, default=6)
+    ap.add_argument("--runs", type=int, default=3)
+    a = ap.parse_args()
+    model = a.out / "model"
+    hist = train(a.data, model, NetConfig(), TrainConfig(epochs=a.epochs), resume=False,
+                 fraction=(0.0, a.train_fraction))["history"]
+    stream = CNNMeasurements(a.data, model, CNNConfig(), progress=True,
+                             fraction=(a.train_fraction, 1.0)).load()
+    info = stream.info
+    summary = {"train_history": hist, "frames": info["frames"],
+               "retrieval_recall_at_1": info["retrieval_recall_at_1"],
+               "locator_failure_rate": info["locator_failure_rate"],
+               "failure_reasons": info["failure_reasons"],
+               "cnn_ms_per_frame": info["cnn_ms_per_frame"], "motions": {}}
+    extra = {f"cnn_{k}": v for k, v in info["cnn_ms_per_frame"].items()}
+    for motion in ("constant-velocity", "oracle"):
+        cfg = RunConfig(InputConfig(images=str(a.data), model=str(model)),
+                        MotionConfig(motion, rot_std=0.3, trans_std=0.2), FilterConfig("cnn", {}),
+                        BackendConfig(["isam2"], lag_frames=10), a.runs, 0)
+        doc = run_experiment(cfg, stream, a.out / motion, title=f"TUM fr1/rpy, CNN, {motion}",
+                             extra_timings=extra)
+        summary["motions"][motion] = {
+            n: {q: s[q] for q in ("translation", "rotation_deg")}
+            for n, s in doc["runs"][0]["streams"].items()}
+    (a.out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    print(f"\nTUM fr1/rpy: {info['frames']} query frames; recall@1 "
+          f"{info['retrieval_recall_at_1']:.3f}; locator failure rate "
+          f"{info['locator_failure_rate']:.3f}; reasons {info['failure_reasons'][:3]}")
+    for motion, streams in summary["motions"].items():
+        print(f"  {motion}:")
+        for n, s in streams.items():
+            print(f"    {n:<15} median {s['translation']['median']:.4f} m "
+                  f"{s['rotation_deg']['median']:.2f} deg   mean {s['translation']['mean']:.4f} m")
+
+
+if __name__ == "__main__":
+    main()
