@@ -62,6 +62,11 @@ class PFConfig:
     covariance; 22.46 is the 0.999 quantile of chi^2 with 6 dof), re-initialize around the
     measurement (event ``recover``); 0 turns it off. Isolated outliers and short bursts never
     trigger it; a filter that drifted away from consistent measurements does.
+    ``progressive_ess``: progressive correction (Oudjane and Musso) when > 0: the likelihood is
+    applied in up to ``progressive_stages`` tempered stages, each taking the largest fraction
+    that keeps n_eff above ``progressive_ess * N``, with resampling and roughening between
+    stages, so that a measurement much sharper than the particle cloud does not collapse the
+    weights onto a few particles.
     ``on_underflow``: what a
     step does when every particle's likelihood is zero in float64: ``skip`` the update (predict
     only) or ``reinit`` around the measurement; either is reported in the step's events.
@@ -93,6 +98,8 @@ class PFConfig:
     max_injection: float = 0.1
     recover_after: int = 0
     recover_gate: float = 22.46
+    progressive_ess: float = 0.0
+    progressive_stages: int = 4
 
     def validate(self) -> "PFConfig":
         if not isinstance(self.n_particles, (int, np.integer)) or self.n_particles < 1:
@@ -139,8 +146,10 @@ PRESETS: dict[str, PFConfig] = {
 }
 
 
-#: For CNN streams with per-frame covariances: a floor on them, and recovery from drift.
-PRESETS["cnn"] = replace(PRESETS["default"], measurement_cov_floor=0.01, recover_after=3)
+#: For CNN streams with per-frame covariances: a floor on them, progressive correction and
+#: recovery from drift.
+PRESETS["cnn"] = replace(PRESETS["default"], measurement_cov_floor=0.01, recover_after=3,
+                          progressive_ess=0.5)
 
 
 def preset(name: str, **overrides) -> PFConfig:
@@ -218,6 +227,19 @@ class FilterResult:
 
     def events(self) -> dict[int, list[str]]:
         return {k: e.events for k, e in enumerate(self.estimates) if e.events}
+
+
+def _normalized(logw: np.ndarray) -> np.ndarray:
+    """Log-weights normalized with log-sum-exp."""
+    m = logw.max()
+    return logw - (m + np.log(np.exp(logw - m).sum()))
+
+
+def _ess(logw: np.ndarray) -> float:
+    """n_eff = 1 / sum w^2 of unnormalized log-weights."""
+    w = np.exp(logw - logw.max())
+    w /= w.sum()
+    return float(1.0 / np.sum(w * w))
 
 
 class ParticleFilter:
@@ -312,10 +334,12 @@ class ParticleFilter:
             self.w_fast += c.alpha_fast * (w_avg - self.w_fast)
         if c.log_weights:
             underflow = ll.max() < -745.0       # exp() of every value is 0 in float64
-            if not underflow:
-                logw = self.logw + ll
-                m = logw.max()
-                self.logw = logw - (m + np.log(np.exp(logw - m).sum()))
+            if not underflow and c.progressive_ess > 0:
+                stages = self._progressive(ll, R_z, t_z, cov)
+                if stages > 1:
+                    events.append(f"progressive:{stages}")
+            elif not underflow:
+                self.logw = _normalized(self.logw + ll)
         else:
             w = np.exp(self.logw) * np.exp(ll)
             s = w.sum()
@@ -344,6 +368,28 @@ class ParticleFilter:
         if self._rv_of is not self.R:
             self._rv, self._rv_of = so3_log(self.R), self.R
         return self._rv
+
+    def _progressive(self, ll: np.ndarray, R_z, t_z, cov) -> int:
+        """Apply the log-likelihood in tempered stages (see ``progressive_ess``)."""
+        c = self.config
+        target = c.progressive_ess * self.n
+        remaining = 1.0
+        for stage in range(1, c.progressive_stages + 1):
+            beta = remaining
+            if stage < c.progressive_stages and _ess(self.logw + beta * ll) < target:
+                lo, hi = 0.0, remaining
+                for _ in range(30):
+                    mid = 0.5 * (lo + hi)
+                    lo, hi = (mid, hi) if _ess(self.logw + mid * ll) >= target else (lo, mid)
+                beta = max(lo, 1e-3 * remaining)
+            self.logw = _normalized(self.logw + beta * ll)
+            remaining -= beta
+            if remaining <= 1e-9:
+                return stage
+            self.resample()
+            ll = self.likelihood(self.R, self.t, R_z, t_z, cov, dof=c.student_dof,
+                                 omega=self._rotvec())
+        return c.progressive_stages
 
     def estimate(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """``(R, t, cov_chart, paper_mean, paper_cov)`` of the weighted particle set."""

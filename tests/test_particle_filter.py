@@ -305,3 +305,26 @@ def test_frames_before_the_first_measurement_take_the_first_estimate(rng):
     with pytest.raises(InputError, match="no measurement at all"):
         ParticleFilter(preset("default"), seed=0).run(z, OracleMotion(gt),
                                                       valid=np.zeros(10, bool))
+
+
+def test_progressive_correction_beats_plain_update_on_a_sharp_measurement(rng):
+    """A cloud 10 cm / 0.1 rad wide and a measurement with 2 mm / 2 mrad standard deviation:
+    the plain update collapses onto the least-bad particle; progressive correction reaches the
+    measurement much more closely, with a larger n_eff."""
+    sharp = np.diag([0.002 ** 2] * 6)
+    err, neff = {}, {}
+    for pe in (0.0, 0.5):
+        e_all, n_all = [], []
+        for seed in range(5):
+            pf = ParticleFilter(preset("default", progressive_ess=pe, n_particles=500), seed=seed)
+            pf.rng = np.random.default_rng(seed)
+            xi = pf.rng.normal(scale=0.1, size=(500, 6))
+            pf.R, pf.t = G.se3_exp(xi)
+            pf.logw = np.full(500, -np.log(500))
+            n, _ = pf.update(np.eye(3), np.zeros(3), sharp)
+            R, t, *_ = pf.estimate()
+            e_all.append(np.linalg.norm(G.se3_log(R, t)))
+            n_all.append(n)
+        err[pe], neff[pe] = np.mean(e_all), np.mean(n_all)
+    assert err[0.5] < 0.5 * err[0.0]
+    assert neff[0.5] > 5 * neff[0.0]
