@@ -22,10 +22,24 @@ from hybridloc.geometry import local_coordinates, paper_twist as _paper_twist
 Likelihood = Callable[..., np.ndarray]
 
 
+_WHITEN: dict[bytes, np.ndarray] = {}
+
+
+def whitening(cov: np.ndarray) -> np.ndarray:
+    """``L^-1`` with ``cov = L L^T`` (cached: a filter scores many frames with one covariance)."""
+    key = np.ascontiguousarray(cov, dtype=np.float64).tobytes()
+    W = _WHITEN.get(key)
+    if W is None:
+        W = np.linalg.inv(np.linalg.cholesky(cov))
+        if len(_WHITEN) > 256:
+            _WHITEN.clear()
+        _WHITEN[key] = W
+    return W
+
+
 def _mahalanobis2(e: np.ndarray, cov: np.ndarray) -> np.ndarray:
     """``e_i^T cov^-1 e_i`` for rows of ``e`` (N, 6): one BLAS product with the whitening matrix."""
-    W = np.linalg.inv(np.linalg.cholesky(cov))
-    z = e @ W.T
+    z = e @ whitening(cov).T
     return (z * z).sum(1)
 
 

@@ -17,7 +17,6 @@ experiment keeps the runs it finished (``"complete": false`` says so).
 from __future__ import annotations
 
 import logging
-from dataclasses import replace
 from pathlib import Path
 from typing import Any, Callable, Sequence
 
@@ -219,11 +218,3 @@ def run_experiment(cfg: RunConfig, stream: MeasurementStream, out: str | Path,
                     cfg.runs, out)
         raise
     return doc
-
-
-def with_overrides(cfg: RunConfig, **sections: dict[str, Any]) -> RunConfig:
-    """A copy of ``cfg`` with fields of its sections replaced (``input={...}`` etc.)."""
-    kw = {}
-    for name, values in sections.items():
-        kw[name] = replace(getattr(cfg, name), **values)
-    return replace(cfg, **kw)

@@ -89,7 +89,6 @@ class Room:
 def _sample_images() -> list[np.ndarray]:
     """Photographs and data images that ship with matplotlib, as RGB uint8."""
     import matplotlib
-    from matplotlib import cm
     root = Path(matplotlib.get_data_path()) / "sample_data"
     out = []
     for name in ("grace_hopper.jpg", "Minduka_Present_Blue_Pack.png", "logo2.png"):
@@ -104,9 +103,7 @@ def _sample_images() -> list[np.ndarray]:
         if p.exists():
             z = np.load(p)[key].astype(np.float64)
             z = (z - z.min()) / max(np.ptp(z), 1e-9)
-            out.append((cm.get_cmap(cmap)(z)[..., :3] * 255).astype(np.uint8)
-                       if hasattr(cm, "get_cmap") else
-                       (matplotlib.colormaps[cmap](z)[..., :3] * 255).astype(np.uint8))
+            out.append((matplotlib.colormaps[cmap](z)[..., :3] * 255).astype(np.uint8))
     return out
 
 

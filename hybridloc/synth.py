@@ -17,7 +17,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from .files import atomic_write, write_text
+from .files import write_text
 from .geometry import so3_exp
 from .render import FREIBURG1, Camera, Renderer, Room, apply_effects, make_room
 from .synthetic import look_at
@@ -163,7 +163,3 @@ def synthesize(out: str | Path, cfg: SynthConfig = SynthConfig(), progress: bool
                for name, tr in paths(room, cfg).items()}
     write_text(out / "synth.json", json.dumps(asdict(cfg), indent=2) + "\n")
     return written
-
-
-__all__ = ["SynthConfig", "catmull_rom", "handheld_loop", "paths", "synthesize",
-           "write_tum_rgbd", "atomic_write"]

@@ -11,7 +11,7 @@ from hybridloc.backends.batch import BatchSmoother
 from hybridloc.backends.factors import GraphInput, X
 from hybridloc.backends.isam2 import ISAM2Config, SlidingWindowISAM2, isam2_params
 from hybridloc.errors import BackendError, ConfigError, InputError
-from hybridloc.frontends.motion import MotionInput, motion_from_poses
+from hybridloc.frontends.motion import motion_from_poses
 from hybridloc.frontends.particle_filter import ParticleFilter, preset
 from hybridloc.trajectory import Trajectory
 

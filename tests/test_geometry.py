@@ -3,7 +3,6 @@ from __future__ import annotations
 
 import gtsam
 import numpy as np
-import pytest
 from hypothesis import given, settings, strategies as st
 
 from hybridloc import geometry as G

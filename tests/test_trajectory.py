@@ -1,8 +1,6 @@
 """Trajectory file formats: round trips, evo reading what we write, and every bad-input case."""
 from __future__ import annotations
 
-import math
-from pathlib import Path
 
 import numpy as np
 import pytest

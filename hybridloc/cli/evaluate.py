@@ -1,8 +1,6 @@
 """``hybridloc evaluate``: the paper's statistics and evo-equal ATE/RPE of one estimate."""
 from __future__ import annotations
 
-import json
-
 from hybridloc.errors import InputError
 from hybridloc.files import write_json
 from hybridloc.metrics import ate_rpe_summary, paper_statistics
@@ -50,5 +48,3 @@ def command(args) -> int:
     print(f"wrote {args.json}")
     return 0
 
-
-__all__ = ["command", "evaluate_files", "json"]

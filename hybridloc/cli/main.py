@@ -42,6 +42,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="format of the measurement files (default: detected)")
     r.add_argument("--groundtruth-format", choices=["auto", "tum", "npy", "7scenes", "colmap"])
     r.add_argument("--motion", help="oracle | constant-velocity | TUM odometry FILE")
+    r.add_argument("--motion-rot-std", type=float, help="constant-velocity/odometry rotation "
+                   "noise, rad per sqrt(s)")
+    r.add_argument("--motion-trans-std", type=float, help="constant-velocity/odometry "
+                   "translation noise, m per sqrt(s)")
     r.add_argument("--preset", help="particle filter preset: paper | default")
     r.add_argument("--particles", type=int, help="number of particles")
     r.add_argument("--backend", help="none | isam2 | batch, or several comma-separated")

@@ -17,6 +17,10 @@ def config_from_args(args) -> C.RunConfig:
         inp.setdefault("fused", None)
         inp.setdefault("unfused", None)
     motion = {"source": args.motion} if args.motion else {}
+    if args.motion_rot_std is not None:
+        motion["rot_std"] = args.motion_rot_std
+    if args.motion_trans_std is not None:
+        motion["trans_std"] = args.motion_trans_std
     filt = dict(cfg.filter.overrides)
     preset = args.preset or cfg.filter.preset
     if args.particles is not None:
