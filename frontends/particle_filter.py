@@ -148,8 +148,8 @@ PRESETS: dict[str, PFConfig] = {
 
 #: For CNN streams with per-frame covariances: a floor on them, progressive correction and
 #: recovery from drift.
-PRESETS["cnn"] = replace(PRESETS["default"], measurement_cov_floor=0.01, recover_after=3,
-                          progressive_ess=0.5)
+PRESETS["cnn"] = replace(PRESETS["default"], n_particles=5000, measurement_cov_floor=0.01,
+                          recover_after=3, progressive_ess=0.5)
 
 
 def preset(name: str, **overrides) -> PFConfig:
