@@ -183,14 +183,20 @@ def make_room(seed: int = 0, size: tuple[float, float, float] = (6.0, 5.0, 2.8),
     lo = np.array([-size[0] / 2, -size[1] / 2, 0.0])
     hi = np.array([size[0] / 2, size[1] / 2, size[2]])
     boxes = []
-    # furniture near the walls and a couple in the room, several depths and heights
-    spots = [(-0.8, -0.75), (0.75, -0.8), (-0.75, 0.8), (0.8, 0.75), (0.15, 0.05)]
+    # furniture: in the four corners (clear of the camera rings) at several heights, one box
+    # near the middle of the room (parallax), sizes and heights drawn from the seed
+    corners = [(-1, -1), (1, -1), (-1, 1), (1, 1)]
     for k in range(n_boxes):
-        fx, fy = spots[k % len(spots)]
-        cx = fx * (hi[0] - 0.6) + rng.uniform(-0.2, 0.2)
-        cy = fy * (hi[1] - 0.6) + rng.uniform(-0.2, 0.2)
-        sx, sy = rng.uniform(0.4, 0.9, 2) * (0.6 if k == 4 else 1.0)
-        sz = rng.uniform(0.4, 1.6) * (0.5 if k == 4 else 1.0)
+        sx, sy = rng.uniform(0.4, 0.9, 2)
+        if k < 4:
+            ex, ey = corners[k]
+            cx = ex * (hi[0] - sx / 2 - rng.uniform(0.05, 0.25))
+            cy = ey * (hi[1] - sy / 2 - rng.uniform(0.05, 0.25))
+            sz = rng.uniform(0.4, 1.6)
+        else:
+            sx, sy = sx * 0.6, sy * 0.6
+            cx, cy = rng.uniform(-0.3, 0.3, 2)
+            sz = rng.uniform(0.2, 0.8)
         boxes.append([[cx - sx / 2, cy - sy / 2, 0.0], [cx + sx / 2, cy + sy / 2, sz]])
     room = Room(lo, hi, np.array(boxes))
     faces: list[Face] = []

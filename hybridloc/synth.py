@@ -17,6 +17,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from .errors import HybridlocError
 from .files import write_text
 from .geometry import so3_exp
 from .render import FREIBURG1, Camera, Renderer, Room, apply_effects, make_room
@@ -62,8 +63,24 @@ def handheld_loop(room: Room, n: int, rng: np.random.Generator, radius: float, h
     R = R @ so3_exp(np.stack([np.zeros(n), np.zeros(n), look[:, 2]], 1))
     free = room.free(p, margin=0.25)
     if not free.all():
-        raise RuntimeError(f"camera path enters furniture at {int((~free).sum())} frames")
+        raise PathBlocked(f"camera path comes within 0.25 m of furniture at "
+                          f"{int((~free).sum())} frames")
     return Trajectory(t0 + np.arange(n) / hz, R, p)
+
+
+class PathBlocked(HybridlocError):
+    """A drawn camera path passes through furniture (another draw is tried)."""
+
+
+def free_loop(room: Room, rng: np.random.Generator, attempts: int = 50, **kw) -> Trajectory:
+    """:func:`handheld_loop` redrawn until its path keeps clear of the furniture."""
+    for _ in range(attempts):
+        try:
+            return handheld_loop(room, rng=rng, **kw)
+        except PathBlocked:
+            continue
+    raise HybridlocError(f"no camera path clear of the furniture in {attempts} draws; "
+                         "try another seed")
 
 
 @dataclass(frozen=True)
@@ -86,11 +103,11 @@ def paths(room: Room, cfg: SynthConfig) -> dict[str, Trajectory]:
     another height and phase)."""
     rng = np.random.default_rng(cfg.seed + 17)
     n = cfg.frames
-    a = handheld_loop(room, n, rng, radius=0.42, height=1.35, loops=1, hz=cfg.hz)
-    b = handheld_loop(room, n, rng, radius=0.62, height=1.55, loops=1, phase=0.3, hz=cfg.hz,
-                      t0=1000.0 + n / cfg.hz + 100.0)   # a gap: another segment
-    q = handheld_loop(room, n, rng, radius=0.52, height=1.45, loops=1, phase=0.15, hz=cfg.hz,
-                      t0=5000.0)
+    a = free_loop(room, rng, n=n, radius=0.42, height=1.35, loops=1, hz=cfg.hz)
+    b = free_loop(room, rng, n=n, radius=0.62, height=1.55, loops=1, phase=0.3, hz=cfg.hz,
+                  t0=1000.0 + n / cfg.hz + 100.0)   # a gap: another segment
+    q = free_loop(room, rng, n=n, radius=0.52, height=1.45, loops=1, phase=0.15, hz=cfg.hz,
+                  t0=5000.0)
     train = Trajectory(np.r_[a.timestamps, b.timestamps], np.r_[a.R, b.R], np.r_[a.t, b.t],
                        segments=np.r_[np.zeros(n, int), np.ones(n, int)])
     return {"train": train, "query": q}

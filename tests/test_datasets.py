@@ -98,3 +98,12 @@ def test_bad_input_names_the_path(tmp_path):
         read_tum_rgbd(other)
     with pytest.raises(InputError, match="no seq-XX folders"):
         read_7scenes(tmp_path)
+
+
+def test_synth_paths_keep_clear_of_furniture_for_many_seeds():
+    from hybridloc.render import make_room
+    from hybridloc.synth import SynthConfig, paths
+    for seed in range(12):
+        room = make_room(seed)
+        for name, tr in paths(room, SynthConfig(seed=seed, frames=200)).items():
+            assert room.free(tr.t, margin=0.25).all(), (seed, name)
