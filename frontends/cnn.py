@@ -18,7 +18,7 @@ import numpy as np
 from hybridloc.datasets import ImageDataset, read_tum_rgbd
 from hybridloc.errors import ConfigError, InputError
 from hybridloc.pipeline import MeasurementStream
-from hybridloc.trajectory import Trajectory
+from hybridloc.trajectory import Trajectory, fill_missing
 
 from .fusion import MotionFusion
 from .locator import GeometricLocator, LocatorConfig, extract
@@ -124,14 +124,15 @@ class CNNLocalizer:
 
 
 def _trajectory(ts, poses, names) -> tuple[Trajectory, np.ndarray]:
+    """A stream of optional poses as a trajectory (placeholders where None) and its mask."""
     ok = np.array([p is not None for p in poses])
-    first = next((p for p in poses if p is not None), None)
-    if first is None:
+    if not ok.any():
         raise InputError("the CNN localized no query frame")
-    R = np.array([(p if p is not None else first)[0] for p in poses])
-    t = np.array([(p if p is not None else first)[1] for p in poses])
-    last = np.maximum.accumulate(np.where(ok, np.arange(len(ok)), 0))
-    return Trajectory(ts, R[last], t[last], names), ok
+    first = next(p for p in poses if p is not None)
+    R = np.array([(p or first)[0] for p in poses])
+    t = np.array([(p or first)[1] for p in poses])
+    R, t = fill_missing(R, t, ok)
+    return Trajectory(ts, R, t, names), ok
 
 
 @dataclass

@@ -16,27 +16,26 @@ import numpy as np
 from .config import InputConfig, MotionConfig
 from .errors import ConfigError, InputError
 from .pipeline import MeasurementStream
-from .trajectory import Trajectory, associate, read_trajectory, read_tum
+from .trajectory import Trajectory, associate, fill_missing, read_trajectory, read_tum
 
 
 def _fmt(f: str) -> str | None:
     return None if f in (None, "auto") else f
 
 
-def _align_to_reference(est: Trajectory, ref: Trajectory, max_diff: float
-                        ) -> tuple[Trajectory, np.ndarray, Trajectory, int]:
-    """(estimate on the reference's frames, valid mask, reference frames, dropped count)."""
+def align_to_reference(est: Trajectory, ref: Trajectory, max_diff: float
+                       ) -> tuple[Trajectory, np.ndarray, Trajectory, int]:
+    """(estimate on the reference's frames, valid mask, reference frames, dropped count).
+
+    By name when both have names (a reference frame the estimate lacks is kept, invalid, with a
+    placeholder pose), else by timestamp within ``max_diff`` s."""
     if est.names is not None and ref.names is not None:
         where = {n: i for i, n in enumerate(est.names)}
         idx = np.array([where.get(n, -1) for n in ref.names])
         valid = idx >= 0
         if not valid.any():
             raise InputError("no image name of the estimate appears in the ground truth")
-        fill = np.where(valid, idx, idx[valid][0])
-        R, t = est.R[fill], est.t[fill]
-        # a frame without measurement holds the last valid pose (a placeholder, never used)
-        last = np.maximum.accumulate(np.where(valid, np.arange(len(ref)), 0))
-        R, t = R[last], t[last]
+        R, t = fill_missing(est.R[np.maximum(idx, 0)], est.t[np.maximum(idx, 0)], valid)
         frames = Trajectory(ref.timestamps, R, t, ref.names, ref.segments)
         return frames, valid, ref, len(est) - int(valid.sum())
     i, j = associate(est.timestamps, ref.timestamps, max_diff)
@@ -68,7 +67,7 @@ class FileMeasurements:
             return MeasurementStream(fed, np.ones(len(fed), bool), None, None,
                                      {feed: fed}, info)
         gt = read_trajectory(c.groundtruth, _fmt(c.groundtruth_format))
-        frames, valid, gt_al, dropped = _align_to_reference(fed, gt, c.max_time_diff)
+        frames, valid, gt_al, dropped = align_to_reference(fed, gt, c.max_time_diff)
         info.update(groundtruth=str(c.groundtruth), frames=len(frames),
                     frames_without_measurement=int((~valid).sum()),
                     measurements_without_groundtruth=dropped)
@@ -77,7 +76,7 @@ class FileMeasurements:
             if k == feed:
                 extra[k] = frames
                 continue
-            other, ok, ref2, _ = _align_to_reference(tr, gt_al, c.max_time_diff)
+            other, ok, ref2, _ = align_to_reference(tr, gt_al, c.max_time_diff)
             if len(other) != len(frames) or not ok.all():
                 raise InputError(f"{named[k]}: its frames do not match those of {named[feed]}")
             extra[k] = other

@@ -413,6 +413,18 @@ def align_pair(est: Trajectory, ref: Trajectory, max_diff: float = 0.01
     return est.subset(i), ref.subset(j)
 
 
+def fill_missing(R: Array, t: Array, valid: np.ndarray) -> tuple[Array, Array]:
+    """Poses where ``valid`` is False replaced by the last valid one before them (the first
+    valid one for leading frames): placeholders for frames without a measurement."""
+    valid = np.asarray(valid, dtype=bool)
+    if not valid.any():
+        raise InputError("no valid pose to fill from")
+    idx = np.arange(len(valid))
+    last = np.maximum.accumulate(np.where(valid, idx, -1))
+    last = np.where(last < 0, int(np.flatnonzero(valid)[0]), last)
+    return np.asarray(R)[last], np.asarray(t)[last]
+
+
 def concatenate(trajs: Iterable[Trajectory]) -> Trajectory:
     """One trajectory of several, in order; each input keeps its segment ids."""
     trajs = list(trajs)

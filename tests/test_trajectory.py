@@ -171,3 +171,12 @@ def test_tum_parser_fuzz_parses_or_raises_input_error(tmp_path_factory, text):
         return
     assert len(tr) > 0 and np.isfinite(tr.t).all() and np.isfinite(tr.R).all()
     assert np.all(np.diff(tr.timestamps) > 0)
+
+
+def test_fill_missing_takes_the_last_valid_pose():
+    from hybridloc.trajectory import fill_missing
+    R = np.stack([G.so3_exp(np.array([0.0, 0.0, a])) for a in range(5)])
+    t = np.arange(15.0).reshape(5, 3)
+    valid = np.array([False, True, False, False, True])
+    R2, t2 = fill_missing(R, t, valid)
+    assert np.array_equal(t2[:, 0], t[[1, 1, 1, 1, 4], 0]) and np.array_equal(R2[3], R[1])

@@ -4,7 +4,7 @@ from __future__ import annotations
 from hybridloc.errors import InputError
 from hybridloc.files import write_json
 from hybridloc.metrics import ate_rpe_summary, paper_statistics
-from hybridloc.sources import _align_to_reference
+from hybridloc.sources import align_to_reference
 from hybridloc.trajectory import read_trajectory
 
 
@@ -12,7 +12,7 @@ def evaluate_files(estimate: str, groundtruth: str, fmt: str | None = None,
                    alignment: str = "none") -> dict:
     est = read_trajectory(estimate, None if fmt in (None, "auto") else fmt)
     gt = read_trajectory(groundtruth)
-    frames, valid, gt_al, dropped = _align_to_reference(est, gt, 0.02)
+    frames, valid, gt_al, dropped = align_to_reference(est, gt, 0.02)
     frames, gt_al = frames.subset(valid), gt_al.subset(valid)
     if len(frames) < 2:
         raise InputError(f"only {len(frames)} frame(s) match the ground truth", estimate)
