@@ -1,0 +1,60 @@
+"""Every example and benchmark runs end to end with small arguments and prints its figures
+(they are not timed here: speed is what the benchmarks print, not what tests assert)."""
+from __future__ import annotations
+
+import subprocess
+import sys
+
+import pytest
+
+from conftest import ROOT, shared
+
+
+def run(script: str, *args: str, cwd=None) -> str:
+    res = subprocess.run([sys.executable, str(ROOT / script), *args], capture_output=True,
+                         text=True, cwd=cwd or ROOT, timeout=600)
+    assert res.returncode == 0, res.stderr[-3000:]
+    return res.stdout
+
+
+@pytest.mark.slow
+def test_reproduce_paper(tmp_path):
+    out = run("examples/reproduce_paper.py", str(shared("floor_cnn_estimates")), "--out",
+              str(tmp_path), "--runs", "2")
+    assert "pf_upper.translation" in out and (tmp_path / "paper" / "report.md").exists()
+    assert (tmp_path / "summary.json").exists()
+
+
+@pytest.mark.slow
+def test_compare_and_bound(tmp_path):
+    data = shared()
+    out = run("examples/compare_pf_vs_smoothed.py", "--data", str(data), "--out", str(tmp_path),
+              "--runs", "1", "--scenes", "heads", "--motions", "oracle", "--particles", "300")
+    assert "heads_dsac_rgb/oracle" in out and (tmp_path / "compare_max.png").exists()
+    out = run("examples/smoothing_bound.py", "--data", str(data / "7scenes_relocalizer_estimates"),
+              "--scenes", "heads")
+    assert "heads_dsac_rgb" in out
+
+
+@pytest.mark.slow
+def test_ablation():
+    out = run("examples/pf_ablation.py", str(shared("floor_cnn_estimates")), "--runs", "1")
+    assert "augmented MCL" in out and "progressive correction" in out
+
+
+@pytest.mark.slow
+def test_cnn_real_tum(tmp_path):
+    out = run("examples/cnn_real_tum.py", str(shared("tum_fr1_rpy_10hz")), "--out", str(tmp_path),
+              "--train-fraction", "0.9", "--epochs", "1", "--runs", "1")
+    assert "recall@1" in out and (tmp_path / "summary.json").exists()
+
+
+@pytest.mark.slow
+def test_benchmarks_run(tmp_path):
+    assert "ratio loop / vectorized" in run("benchmarks/pf_throughput.py", "--steps", "2",
+                                            "--max-particles", "1000", "--loop-steps", "1")
+    assert "ratio" in run("benchmarks/backend_cost.py", "--lengths", "200", "--windows", "10",
+                          "--repeats", "1")
+    assert "frames/s" in run("benchmarks/synth_speed.py", "--frames", "10")
+    assert "total ms" in run("benchmarks/cnn_stages.py", "--frames", "10", "--out",
+                             str(tmp_path))
