@@ -184,6 +184,11 @@ def test_train_and_run_images_cli(rendered, tmp_path):
     assert {"cnn_unfused", "cnn_fused", "pf", "isam2_causal", "isam2_lagged"} <= names
     assert {"cnn_descriptor", "cnn_matching", "cnn_refinement"} <= set(doc["timings_ms_per_frame"])
     assert 0 <= doc["info"]["locator_failure_rate"] < 1
+    # without --preset an --images run takes the cnn preset
+    out2 = tmp_path / "run2"
+    assert main(["run", "--images", str(syn / "query"), "--model", str(model), "--backend",
+                 "none", "--out", str(out2), "--quiet"]) == 0
+    assert 'preset = "cnn"' in (out2 / "config.toml").read_text()
     # another network configuration in the same model folder is refused
     res = main(["train", "--data", str(syn / "train"), "--out", str(model), "--epochs", "3",
                 "--pairs", "64", "--width", "0.25", "--quiet"])

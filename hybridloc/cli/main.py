@@ -46,7 +46,8 @@ def build_parser() -> argparse.ArgumentParser:
                    "noise, rad per sqrt(s)")
     r.add_argument("--motion-trans-std", type=float, help="constant-velocity/odometry "
                    "translation noise, m per sqrt(s)")
-    r.add_argument("--preset", help="particle filter preset: paper | default")
+    r.add_argument("--preset", help="particle filter preset: paper | default | cnn (default: "
+                   "'default', 'cnn' with --images)")
     r.add_argument("--particles", type=int, help="number of particles")
     r.add_argument("--backend", help="none | isam2 | batch, or several comma-separated")
     r.add_argument("--lag", type=int, help="iSAM2 window in frames")

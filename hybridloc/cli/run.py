@@ -22,7 +22,10 @@ def config_from_args(args) -> C.RunConfig:
     if args.motion_trans_std is not None:
         motion["trans_std"] = args.motion_trans_std
     filt = dict(cfg.filter.overrides)
-    preset = args.preset or cfg.filter.preset
+    # CNN streams come with sharp per-frame covariances: without a preset named on the command
+    # line or in a config file, --images runs take the 'cnn' preset (the 'default' preset's
+    # 1000 particles collapse under them)
+    preset = args.preset or (cfg.filter.preset if args.config or not args.images else "cnn")
     if args.particles is not None:
         filt["n_particles"] = args.particles
     backend = {}
