@@ -121,15 +121,16 @@ def report_markdown(doc: dict[str, Any], title: str, figures: Sequence[str]) -> 
     return "\n".join(lines) + "\n"
 
 
-def write_figures(out: Path, r: PipelineResult, all_runs: Sequence[PipelineResult]) -> list[str]:
+def write_figures(out: Path, all_runs: Sequence[PipelineResult]) -> list[str]:
+    """The figures of the first run, and the error distributions over all runs."""
     from . import plots
+    r = all_runs[0]
     gt = r.groundtruth
-    errs, frames = {}, {}
-    for name, s in r.streams.items():
-        g = gt if s.valid is None else gt.subset(s.valid)
-        e = frame_errors(s.evaluated(), g)
-        errs[name] = e
-        frames[name] = np.arange(len(gt)) if s.valid is None else np.flatnonzero(s.valid)
+    per_run = [{name: frame_errors(s.evaluated(), s.reference(gt))
+                for name, s in rr.streams.items()} for rr in all_runs]
+    errs = per_run[0]
+    frames = {name: np.arange(len(gt)) if s.valid is None else np.flatnonzero(s.valid)
+              for name, s in r.streams.items()}
     est = {n: s.trajectory for n, s in r.streams.items() if s.valid is None}
     raw = {n: s.trajectory for n, s in r.streams.items() if s.valid is not None}
     n = len(gt)
@@ -148,16 +149,8 @@ def write_figures(out: Path, r: PipelineResult, all_runs: Sequence[PipelineResul
     plots.trajectories_3d(gt, {**raw, **est}, out / "trajectory_zoom.png", every=1,
                           zoom=slice(z0, z1), oriented=oriented, points_only=list(raw),
                           title=f"zoom: frames {z0}..{z1 - 1}")
-    dist: dict[str, dict[str, np.ndarray]] = {}
-    for name in r.streams:
-        parts = {"translation": [], "rotation": []}
-        for rr in all_runs:
-            s = rr.streams[name]
-            g = gt if s.valid is None else gt.subset(s.valid)
-            e = frame_errors(s.evaluated(), g)
-            for k in parts:
-                parts[k].append(e[k])
-        dist[name] = {k: np.concatenate(v) for k, v in parts.items()}
+    dist = {name: {k: np.concatenate([e[name][k] for e in per_run])
+                   for k in ("translation", "rotation")} for name in r.streams}
     plots.error_distributions(dist, out / "error_distributions.png",
                               title=f"error distributions over {len(all_runs)} run(s)")
     return ["errors_per_frame.png", "trajectory_3d.png", "trajectory_top.png",
@@ -198,7 +191,7 @@ def run_experiment(cfg: RunConfig, stream: MeasurementStream, out: str | Path,
             per_run.append(evaluate(r))
             write_run(out, k, r)
             if k == 0:
-                figures = write_figures(out, r, results)
+                figures = write_figures(out, results)
             doc = metrics_document(results, per_run, cfg.runs, stream, extra_timings)
             write_json(out / "metrics.json", doc)
             write_text(out / "report.md", report_markdown(doc, title, figures))
@@ -207,7 +200,7 @@ def run_experiment(cfg: RunConfig, stream: MeasurementStream, out: str | Path,
             if on_run:
                 on_run(k, r)
         if results:
-            figures = write_figures(out, results[0], results)
+            figures = write_figures(out, results)
             write_text(out / "report.md", report_markdown(doc, title, figures))
     except KeyboardInterrupt:
         if results:

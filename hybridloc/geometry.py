@@ -305,11 +305,6 @@ def between(Ra: ArrayLike, ta: ArrayLike, Rb: ArrayLike, tb: ArrayLike) -> tuple
     return compose(Ri, ti, Rb, tb)
 
 
-def transform_points(R: ArrayLike, t: ArrayLike, p: ArrayLike) -> Array:
-    """``R p + t`` for points p (..., 3)."""
-    return matvec(R, p) + _f64(t)
-
-
 def se3_exp(xi: ArrayLike) -> tuple[Array, Array]:
     """gtsam ``Pose3.Expmap``: ``xi = [omega, v]`` (..., 6) -> ``(R, t)``, ``t = V(omega) v``."""
     xi = _f64(xi)

@@ -125,7 +125,12 @@ class Stream:
     valid: np.ndarray | None = None
 
     def evaluated(self) -> Trajectory:
+        """The poses that are evaluated: all, or those of the frames in ``valid``."""
         return self.trajectory if self.valid is None else self.trajectory.subset(self.valid)
+
+    def reference(self, gt: Trajectory) -> Trajectory:
+        """The ground truth of the frames :meth:`evaluated` returns."""
+        return gt if self.valid is None else gt.subset(self.valid)
 
 
 @dataclass
@@ -187,8 +192,7 @@ def evaluate(result: PipelineResult) -> dict[str, dict[str, Any]]:
     if result.groundtruth is None:
         raise ConfigError("evaluation needs ground truth")
     gt = result.groundtruth
-    return {name: evaluate_stream(s.evaluated(),
-                                  gt if s.valid is None else gt.subset(s.valid))
+    return {name: evaluate_stream(s.evaluated(), s.reference(gt))
             for name, s in result.streams.items()}
 
 
@@ -210,8 +214,7 @@ def table1_over_runs(results: Sequence[PipelineResult], single=("unfused", "fuse
             s = first.streams[name]
             singles[name] = s
     for name, s in singles.items():
-        rows.update(table1({name: s.evaluated()}, [],
-                           gt if s.valid is None else gt.subset(s.valid)))
+        rows.update(table1({name: s.evaluated()}, [], s.reference(gt)))
     for name in first.streams:
         if name in singles:
             continue
