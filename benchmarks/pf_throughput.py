@@ -1,8 +1,10 @@
 """ms per particle-filter step (predict + update + estimate + resampling when due) for 200 to
-10^6 particles, and, in the same run, a straightforward per-particle loop of the paper preset
-at 200 particles (the reference, kept here only), with the ratio.
+10^6 particles on each array backend (numpy float64; torch on the cpu in float64 and float32;
+torch on cuda when there is a GPU), and, in the same run, a straightforward per-particle loop
+of the paper preset at 200 particles (the reference, kept here only), with the ratio.
 
     python benchmarks/pf_throughput.py [--steps 20] [--max-particles 1000000]
+        [--backends numpy,torch:cpu:float64,torch:cpu:float32]
 """
 from __future__ import annotations
 
@@ -27,13 +29,43 @@ def scene(steps: int, rng):
     return z, motions
 
 
+def _sync(cfg) -> None:
+    if cfg.backend == "torch" and cfg.device.startswith("cuda"):
+        import torch
+        torch.cuda.synchronize()
+
+
 def time_filter(cfg, z, motions) -> float:
     pf = ParticleFilter(cfg, seed=0)
     pf.step((z[0][0], z[1][0]), None)
+    pf.step((z[0][1], z[1][1]), motions[1])        # warm-up (torch allocators, cuda kernels)
+    _sync(cfg)
     t0 = time.perf_counter()
-    for k in range(1, len(motions)):
+    for k in range(2, len(motions)):
         pf.step((z[0][k], z[1][k]), motions[k])
-    return (time.perf_counter() - t0) / (len(motions) - 1) * 1e3
+    _sync(cfg)
+    return (time.perf_counter() - t0) / (len(motions) - 2) * 1e3
+
+
+def backend_settings(spec: str) -> dict:
+    """``numpy`` or ``torch:DEVICE:DTYPE`` as PFConfig fields."""
+    if spec == "numpy":
+        return {}
+    kind, device, dtype = (spec.split(":") + ["cpu", "float64"])[:3]
+    if kind != "torch":
+        raise SystemExit(f"backend {spec!r}: numpy or torch:DEVICE:DTYPE")
+    return {"backend": "torch", "device": device, "dtype": dtype}
+
+
+def default_backends() -> str:
+    specs = ["numpy", "torch:cpu:float64", "torch:cpu:float32"]
+    try:
+        import torch
+        if torch.cuda.is_available():
+            specs += ["torch:cuda:float64", "torch:cuda:float32"]
+    except ImportError:
+        specs = specs[:1]
+    return ",".join(specs)
 
 
 class LoopPaperFilter:
@@ -104,26 +136,41 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=20)
     ap.add_argument("--loop-steps", type=int, default=5)
     ap.add_argument("--max-particles", type=int, default=10 ** 6)
+    ap.add_argument("--backends", default=None, help="comma-separated: numpy, "
+                    "torch:DEVICE:DTYPE (default: numpy and torch cpu float64/float32, plus "
+                    "cuda when torch sees a GPU)")
     a = ap.parse_args()
     rng = np.random.default_rng(0)
-    z, motions = scene(a.steps, rng)
+    z, motions = scene(max(a.steps, 2) + 1, rng)
     counts = [n for n in (200, 10 ** 3, 10 ** 4, 10 ** 5, 10 ** 6) if n <= a.max_particles]
-    print(f"{'particles':>10} {'paper ms/step':>14} {'default ms/step':>16} {'paper us/particle':>18}")
-    rows = {}
-    for n in counts:
+    specs = (a.backends or default_backends()).split(",")
+    print(f"{'backend':<19} {'particles':>10} {'paper ms/step':>14} {'default ms/step':>16} "
+          f"{'paper us/particle':>18}")
+    rows: dict[str, dict[int, tuple[float, float]]] = {}
+    for n in counts:                 # backends side by side per count: one noise level each
         steps = a.steps if n <= 10 ** 5 else max(3, a.steps // 5)
-        ms_p = time_filter(preset("paper", n_particles=n), z, motions[:steps + 1])
-        ms_d = time_filter(preset("default", n_particles=n), z, motions[:steps + 1])
-        rows[n] = (ms_p, ms_d)
-        print(f"{n:>10} {ms_p:>14.3f} {ms_d:>16.3f} {ms_p / n * 1e3:>18.3f}")
+        for spec in specs:
+            be = backend_settings(spec)
+            ms_p = time_filter(preset("paper", n_particles=n, **be), z, motions[:steps + 2])
+            ms_d = time_filter(preset("default", n_particles=n, **be), z, motions[:steps + 2])
+            rows.setdefault(spec, {})[n] = (ms_p, ms_d)
+            print(f"{spec:<19} {n:>10} {ms_p:>14.3f} {ms_d:>16.3f} {ms_p / n * 1e3:>18.3f}",
+                  flush=True)
+    base = rows[specs[0]]
+    for spec in specs[1:]:
+        print(f"speed-up of {spec} over {specs[0]} (paper / default preset): " +
+              ", ".join(f"{n}: {base[n][0] / rows[spec][n][0]:.2f} / "
+                        f"{base[n][1] / rows[spec][n][1]:.2f}" for n in counts))
     loop = time_loop(z, motions, a.loop_steps)
     print(f"\nper-particle loop reference, paper preset, 200 particles: {loop:.1f} ms/step")
-    print(f"ratio loop / vectorized at 200 particles: {loop / rows[200][0]:.0f}x")
-    if 10 ** 4 in rows and counts[-1] > 10 ** 4:
+    print(f"ratio loop / vectorized ({specs[0]}) at 200 particles: {loop / base[200][0]:.0f}x")
+    if 10 ** 4 in base and counts[-1] > 10 ** 4:
         big = counts[-1]
-        print(f"linearity: ms/step ratio {big} vs 10^4 particles = "
-              f"{rows[big][0] / rows[10 ** 4][0]:.1f} (paper), "
-              f"{rows[big][1] / rows[10 ** 4][1]:.1f} (default); linear = {big / 10 ** 4:.0f}")
+        for spec in specs:
+            r = rows[spec]
+            print(f"linearity ({spec}): ms/step ratio {big} vs 10^4 particles = "
+                  f"{r[big][0] / r[10 ** 4][0]:.1f} (paper), "
+                  f"{r[big][1] / r[10 ** 4][1]:.1f} (default); linear = {big / 10 ** 4:.0f}")
 
 
 if __name__ == "__main__":

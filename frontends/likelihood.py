@@ -1,7 +1,8 @@
 """Measurement log-likelihoods of particles, one signature for all:
 ``(R (N,3,3), t (N,3), R_z (3,3), t_z (3,), cov (6,6)) -> log-likelihood (N,)``.
 
-Constants that do not depend on the particle are dropped, so every value is <= 0.
+Constants that do not depend on the particle are dropped, so every value is <= 0. Particles may
+be numpy arrays or torch tensors (:mod:`hybridloc.arrays`); the result is of the same kind.
 
 * :func:`paper_twist`: the paper's. Particle and measurement are mapped to twist coordinates by
   the SE(3) log (``[v, omega]``, translation first); the measurement's twist is scored under a
@@ -17,6 +18,7 @@ from typing import Callable
 
 import numpy as np
 
+from hybridloc.arrays import like_of, namespace
 from hybridloc.geometry import local_coordinates, paper_twist as _paper_twist
 
 Likelihood = Callable[..., np.ndarray]
@@ -37,9 +39,9 @@ def whitening(cov: np.ndarray) -> np.ndarray:
     return W
 
 
-def _mahalanobis2(e: np.ndarray, cov: np.ndarray) -> np.ndarray:
+def mahalanobis2(e: np.ndarray, cov: np.ndarray) -> np.ndarray:
     """``e_i^T cov^-1 e_i`` for rows of ``e`` (N, 6): one BLAS product with the whitening matrix."""
-    z = e @ whitening(cov).T
+    z = e @ like_of(whitening(cov).T, e)
     return (z * z).sum(1)
 
 
@@ -47,19 +49,25 @@ def paper_twist(R, t, R_z, t_z, cov, omega=None, **_) -> np.ndarray:
     """``-0.5 |twist(z) - twist(x)|^2_cov`` with twists ``[v, omega]`` of the SE(3) log.
 
     ``omega``: the particles' ``so3_log(R)`` when the caller has it already."""
-    e = _paper_twist(R, t, omega) - _paper_twist(R_z, t_z)
-    return -0.5 * _mahalanobis2(e, cov)
+    x = _paper_twist(R, t, omega)
+    e = x - like_of(_paper_twist(R_z, t_z), x)
+    return -0.5 * mahalanobis2(e, cov)
 
 
-def relative_gaussian(R, t, R_z, t_z, cov, **_) -> np.ndarray:
-    """``-0.5 e^T cov^-1 e``, ``e = Log(x^-1 z)`` (gtsam chart, body frame of the particle)."""
-    return -0.5 * _mahalanobis2(local_coordinates(R, t, R_z, t_z), cov)
+def relative_gaussian(R, t, R_z, t_z, cov, residual=None, **_) -> np.ndarray:
+    """``-0.5 e^T cov^-1 e``, ``e = Log(x^-1 z)`` (gtsam chart, body frame of the particle).
+
+    ``residual``: ``e`` when the caller has it already."""
+    e = local_coordinates(R, t, R_z, t_z) if residual is None else residual
+    return -0.5 * mahalanobis2(e, cov)
 
 
-def relative_student_t(R, t, R_z, t_z, cov, dof: float = 4.0, **_) -> np.ndarray:
+def relative_student_t(R, t, R_z, t_z, cov, dof: float = 4.0, residual=None, **_
+                       ) -> np.ndarray:
     """``-(dof + 6) / 2 log(1 + m^2 / dof)`` with ``m^2`` the Mahalanobis distance of ``e``."""
-    m2 = _mahalanobis2(local_coordinates(R, t, R_z, t_z), cov)
-    return -0.5 * (dof + 6) * np.log1p(m2 / dof)
+    e = local_coordinates(R, t, R_z, t_z) if residual is None else residual
+    m2 = mahalanobis2(e, cov)
+    return -0.5 * (dof + 6) * namespace(m2).log1p(m2 / dof)
 
 
 LIKELIHOODS: dict[str, Likelihood] = {"paper-twist": paper_twist,

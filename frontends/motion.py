@@ -17,6 +17,7 @@ from typing import Literal, Protocol, Sequence
 
 import numpy as np
 
+from hybridloc.arrays import like_of
 from hybridloc.geometry import (between, compose, euler_zyx_to_matrix, matrix_to_euler_zyx,
                                 se3_exp, se3_log)
 from hybridloc.trajectory import Trajectory
@@ -78,7 +79,8 @@ def apply_paper_motion(R: np.ndarray, t: np.ndarray, paper: np.ndarray, rng: np.
     ``c = C + N(0, diag(s^2))`` (:func:`paper_noise_std`), then ``R <- R eq2(c[3:])``,
     ``t <- t + c[:3]``."""
     n = len(t)
-    c = paper + rng.normal(size=(n, 6)) * paper_noise_std(paper, fraction, reading)
+    s = like_of(paper_noise_std(paper, fraction, reading), t)
+    c = like_of(paper, t) + rng.normal(size=(n, 6)) * s
     return R @ euler_zyx_to_matrix(c[:, 3:]), t + c[:, :3]
 
 
@@ -86,7 +88,7 @@ def apply_body_motion(R: np.ndarray, t: np.ndarray, U_R: np.ndarray, U_t: np.nda
                       cov: np.ndarray, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
     """Body-frame odometry on N particles: ``x <- x U Exp(xi)``, ``xi ~ N(0, cov)`` (gtsam chart)."""
     n = len(t)
-    xi = rng.normal(size=(n, 6)) @ np.linalg.cholesky(cov).T
+    xi = rng.normal(size=(n, 6)) @ like_of(np.linalg.cholesky(cov).T, t)
     dR, dt = se3_exp(xi)
     R1, t1 = compose(R, t, U_R, U_t)
     return compose(R1, t1, dR, dt)
@@ -131,11 +133,17 @@ class OracleMotion:
 class ConstantVelocityMotion:
     """The last relative motion of the filter's own estimates applied again (no ground truth):
     ``U_k = Exp(mean_j Log(x_{j-1}^-1 x_j))`` over the last ``window`` frames (``window=1``: the
-    last relative motion alone); identity before two estimates exist. ``cov`` in gtsam chart."""
+    last relative motion alone); identity before two estimates exist. ``cov`` in gtsam chart.
+
+    ``adaptive``: the input's covariance is ``cov`` plus the covariance that the window's own
+    relative motions show about their mean, times ``1 + 1/n`` for n motions (covariance
+    matching: the error of predicting the next relative motion by the mean of n), so that the
+    input says when the camera's motion is erratic; needs at least 3 relative motions."""
 
     cov: np.ndarray
     window: int = 1
     name: str = "constant-velocity"
+    adaptive: bool = False
 
     def motion(self, k, history=()):
         if k < 1:
@@ -146,10 +154,15 @@ class ConstantVelocityMotion:
         h = history[-(self.window + 1):]
         R = np.array([p[0] for p in h])
         t = np.array([p[1] for p in h])
-        xi = se3_log(*between(R[:-1], t[:-1], R[1:], t[1:])).mean(0)
+        steps = se3_log(*between(R[:-1], t[:-1], R[1:], t[1:]))
+        xi = steps.mean(0)
+        cov = self.cov
+        if self.adaptive and len(steps) >= 3:
+            d = steps - xi
+            cov = cov + (1 + 1 / len(steps)) * (d.T @ d) / (len(steps) - 1)
         U_R, U_t = se3_exp(xi)
         R_next, t_next = compose(R[-1], t[-1], U_R, U_t)
-        return motion_from_poses(R[-1], t[-1], R_next, t_next, self.cov)
+        return motion_from_poses(R[-1], t[-1], R_next, t_next, cov)
 
 
 @dataclass

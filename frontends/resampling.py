@@ -1,6 +1,9 @@
 """Resampling schemes, all with one signature: ``(weights (N,), n, rng) -> indices (n,)``.
 
 ``weights`` are normalized probabilities; the returned indices select the surviving particles.
+``weights`` may be a numpy array (``rng`` a ``numpy.random.Generator``) or a torch tensor (``rng``
+a :class:`~hybridloc.frontends.devices.TorchRandom` on its device); the indices are of the same
+kind.
 """
 from __future__ import annotations
 
@@ -8,40 +11,52 @@ from typing import Callable
 
 import numpy as np
 
+from hybridloc.arrays import arange, is_tensor, namespace
+
 Resampler = Callable[[np.ndarray, int, np.random.Generator], np.ndarray]
 
 
-def _inverse_cdf(weights: np.ndarray, u: np.ndarray) -> np.ndarray:
+def _inverse_cdf(weights, u):
     """Indices k with cumsum(w)[k-1] < u <= cumsum(w)[k] for sorted u in [0, 1)."""
-    c = np.cumsum(weights)
+    xp = namespace(weights)
+    c = xp.cumsum(weights, 0)
     c[-1] = 1.0  # guard against round-off leaving the last bin short
-    return np.minimum(np.searchsorted(c, u, side="right"), len(weights) - 1)
+    k = np.searchsorted(c, u, side="right") if xp is np else xp.searchsorted(c, u, right=True)
+    return xp.clip(k, None, len(weights) - 1)
 
 
-def systematic(weights: np.ndarray, n: int, rng: np.random.Generator) -> np.ndarray:
+def systematic(weights, n: int, rng) -> np.ndarray:
     """Low-variance resampling (the paper's Algorithm 2): one ``r ~ U(0, 1/n)``,
     ``u_j = r + j / n``."""
-    return _inverse_cdf(weights, (rng.random() + np.arange(n)) / n)
+    return _inverse_cdf(weights, (rng.random() + arange(n, weights)) / n)
 
 
-def stratified(weights: np.ndarray, n: int, rng: np.random.Generator) -> np.ndarray:
+def stratified(weights, n: int, rng) -> np.ndarray:
     """One uniform per stratum: ``u_j = (j + U_j) / n``."""
-    return _inverse_cdf(weights, (np.arange(n) + rng.random(n)) / n)
+    return _inverse_cdf(weights, (arange(n, weights) + rng.random(n)) / n)
 
 
-def multinomial(weights: np.ndarray, n: int, rng: np.random.Generator) -> np.ndarray:
+def _sorted(u):
+    return namespace(u).sort(u)[0] if is_tensor(u) else np.sort(u)
+
+
+def multinomial(weights, n: int, rng) -> np.ndarray:
     """n independent draws from the weights (sorted uniforms, inverse CDF)."""
-    return _inverse_cdf(weights, np.sort(rng.random(n)))
+    return _inverse_cdf(weights, _sorted(rng.random(n)))
 
 
-def residual(weights: np.ndarray, n: int, rng: np.random.Generator) -> np.ndarray:
+def residual(weights, n: int, rng) -> np.ndarray:
     """``floor(n w_k)`` copies of each particle, the rest drawn multinomially from the residuals."""
-    counts = np.floor(n * weights).astype(np.int64)
-    idx = np.repeat(np.arange(len(weights)), counts)
+    xp = namespace(weights)
+    counts = xp.floor(n * weights)
+    if xp is np:
+        idx = np.repeat(np.arange(len(weights)), counts.astype(np.int64))
+    else:
+        idx = xp.repeat_interleave(xp.arange(len(weights), device=weights.device), counts.long())
     rest = n - len(idx)
     if rest > 0:
         r = n * weights - counts
-        idx = np.concatenate([idx, multinomial(r / r.sum(), rest, rng)])
+        idx = xp.concatenate([idx, multinomial(r / r.sum(), rest, rng)])
     return idx
 
 

@@ -14,22 +14,39 @@ The paper's vectors (``[x, y, z, roll, pitch, yaw]``, translation first) appear 
 named converters at the bottom of this module.
 
 Every function is vectorized over leading dimensions; none loops over poses in Python.
+
+The functions a particle filter step needs (products, Exp/Log, Euler angles, composition,
+between, retract, local coordinates, the paper's twist) also take torch tensors: a tensor
+argument keeps its device and dtype (float32 or float64), other arguments are converted to it,
+and the result is a tensor. Everything else is numpy float64 only.
 """
 from __future__ import annotations
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from .arrays import as_array as _arr, as_arrays as _arrays, empty as _empty, eye3 as _eye3, \
+    is_tensor as _is_tensor, namespace as _xp, torch_module as _torch
+
 Array = NDArray[np.float64]
 
-# Below this angle (rad) the closed forms are replaced by Taylor series accurate to ~1e-18.
+# Below this angle (rad) the closed forms are replaced by Taylor series accurate to ~1e-18 in
+# float64; in float32 the closed forms lose digits to cancellation much earlier (1 - cos t), so
+# the series (truncation error below 1e-9 there) take over below 0.1.
 _SMALL = 1e-3
+_SMALL_F32 = 0.1
 # Above this angle (cos < _NEAR_PI_COS) the rotation axis is read from the symmetric part.
 _NEAR_PI_COS = -0.9
 
 
 def _f64(x: ArrayLike) -> Array:
     return np.asarray(x, dtype=np.float64)
+
+
+def _small(x) -> float:
+    if type(x) is np.ndarray or not _is_tensor(x):
+        return _SMALL                             # numpy here is always float64
+    return _SMALL if x.dtype is _torch().float64 else _SMALL_F32
 
 
 # ----------------------------------------------------------------------------------------- SO(3)
@@ -46,10 +63,10 @@ def hat(w: ArrayLike) -> Array:
 
 def cross(a: ArrayLike, b: ArrayLike) -> Array:
     """Cross product over the last axis (..., 3), broadcasting."""
-    a, b = _f64(a), _f64(b)
+    a, b = _arrays(a, b)
     a0, a1, a2 = a[..., 0], a[..., 1], a[..., 2]
     b0, b1, b2 = b[..., 0], b[..., 1], b[..., 2]
-    return np.stack([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0], -1)
+    return _xp(a).stack([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0], -1)
 
 
 def dot3(a: ArrayLike, b: ArrayLike) -> Array:
@@ -64,10 +81,13 @@ def _trace(R: Array) -> Array:
 def matmul(A: ArrayLike, B: ArrayLike) -> Array:
     """``A @ B`` for stacks of 3x3 matrices; one BLAS product when either side is a single
     matrix (numpy's batched matmul loops over the stack)."""
-    A, B = _f64(A), _f64(B)
+    A, B = _arrays(A, B)
+    xp = _xp(A)
     if A.ndim == 2 and B.ndim > 2:
-        Bt = np.swapaxes(B, -1, -2)
-        return np.swapaxes((Bt.reshape(-1, 3) @ A.T).reshape(Bt.shape), -1, -2)
+        if xp is not np:                          # torch makes this one matrix product itself
+            return xp.einsum("ij,...jk->...ik", A, B)
+        Bt = xp.swapaxes(B, -1, -2)
+        return xp.swapaxes((Bt.reshape(-1, 3) @ A.T).reshape(Bt.shape), -1, -2)
     if B.ndim == 2 and A.ndim > 2:
         return (A.reshape(-1, 3) @ B).reshape(A.shape)
     return A @ B
@@ -75,28 +95,29 @@ def matmul(A: ArrayLike, B: ArrayLike) -> Array:
 
 def matvec(A: ArrayLike, v: ArrayLike) -> Array:
     """``A @ v`` for stacks of 3x3 matrices and 3-vectors, broadcasting."""
-    A, v = _f64(A), _f64(v)
+    A, v = _arrays(A, v)
     if A.ndim == 2:
         return v @ A.T
-    return np.einsum("...ij,...j->...i", A, v)
+    return _xp(A).einsum("...ij,...j->...i", A, v)
 
 
 def vee(W: ArrayLike) -> Array:
     """Inverse of :func:`hat` for skew-symmetric (..., 3, 3) -> (..., 3) (antisymmetric part)."""
-    W = _f64(W)
-    return 0.5 * np.stack([W[..., 2, 1] - W[..., 1, 2],
+    W = _arr(W)
+    return 0.5 * _xp(W).stack([W[..., 2, 1] - W[..., 1, 2],
                            W[..., 0, 2] - W[..., 2, 0],
                            W[..., 1, 0] - W[..., 0, 1]], -1)
 
 
 def _angle_coeffs(theta: Array) -> tuple[Array, Array, Array]:
     """``a = sin t / t``, ``b = (1 - cos t) / t^2``, ``c = (t - sin t) / t^3``, stable at 0."""
-    small = theta < _SMALL
-    t = np.where(small, 1.0, theta)
+    xp = _xp(theta)
+    small = theta < _small(theta)
+    t = xp.where(small, 1.0, theta)
     t2 = theta * theta
-    a = np.where(small, 1 - t2 / 6 + t2 * t2 / 120, np.sin(t) / t)
-    b = np.where(small, 0.5 - t2 / 24 + t2 * t2 / 720, (1 - np.cos(t)) / (t * t))
-    c = np.where(small, 1 / 6 - t2 / 120 + t2 * t2 / 5040, (t - np.sin(t)) / (t * t * t))
+    a = xp.where(small, 1 - t2 / 6 + t2 * t2 / 120, xp.sin(t) / t)
+    b = xp.where(small, 0.5 - t2 / 24 + t2 * t2 / 720, (1 - xp.cos(t)) / (t * t))
+    c = xp.where(small, 1 / 6 - t2 / 120 + t2 * t2 / 5040, (t - xp.sin(t)) / (t * t * t))
     return a, b, c
 
 
@@ -105,14 +126,15 @@ def so3_exp(w: ArrayLike) -> Array:
 
     Rodrigues: ``R = cos(t) I + (sin t / t) hat(w) + ((1 - cos t) / t^2) w w^T``.
     """
-    w = _f64(w)
-    theta = np.sqrt(dot3(w, w))
+    w = _arr(w)
+    xp = _xp(w)
+    theta = xp.sqrt(dot3(w, w))
     a, b, _ = _angle_coeffs(theta)
-    c = np.cos(theta)
+    c = xp.cos(theta)
     x, y, z = w[..., 0], w[..., 1], w[..., 2]
     bxy, bxz, byz = b * x * y, b * x * z, b * y * z
     ax, ay, az = a * x, a * y, a * z
-    out = np.empty(w.shape[:-1] + (3, 3))
+    out = _empty(w.shape[:-1] + (3, 3), w)
     out[..., 0, 0] = c + b * x * x
     out[..., 0, 1] = bxy - az
     out[..., 0, 2] = bxz + ay
@@ -129,7 +151,7 @@ def _left_jacobian_apply(w: Array, v: Array, inverse: bool) -> Array:
     """``V(w) v`` or ``V(w)^-1 v`` without forming matrices, using
     ``hat(w)^2 v = w (w . v) - |w|^2 v``."""
     t2 = dot3(w, w)
-    theta = np.sqrt(t2)
+    theta = _xp(w).sqrt(t2)
     wxv = cross(w, v)
     ww_v = w * dot3(w, v)[..., None] - t2[..., None] * v
     if inverse:
@@ -140,11 +162,12 @@ def _left_jacobian_apply(w: Array, v: Array, inverse: bool) -> Array:
 
 
 def _jinv_coeff(theta: Array) -> Array:
-    small = theta < _SMALL
-    t = np.where(small, 1.0, theta)
+    xp = _xp(theta)
+    small = theta < _small(theta)
+    t = xp.where(small, 1.0, theta)
     t2 = theta * theta
-    return np.where(small, 1 / 12 + t2 / 720 + t2 * t2 / 30240,
-                    (1 - t * np.sin(t) / (2 * (1 - np.cos(t)))) / (t * t))
+    return xp.where(small, 1 / 12 + t2 / 720 + t2 * t2 / 30240,
+                    (1 - t * xp.sin(t) / (2 * (1 - xp.cos(t)))) / (t * t))
 
 
 def so3_log(R: ArrayLike) -> Array:
@@ -152,25 +175,27 @@ def so3_log(R: ArrayLike) -> Array:
 
     Stable near 0 (series) and near pi (axis from the symmetric part, sign from the skew part).
     """
-    R = _f64(R)
+    R = _arr(R)
+    xp = _xp(R)
     s = vee(R)                                    # sin(theta) * axis
-    cos = np.clip((_trace(R) - 1) / 2, -1.0, 1.0)
-    sin = np.sqrt(dot3(s, s))
-    theta = np.arctan2(sin, cos)
-    small = theta < _SMALL
+    cos = xp.clip((_trace(R) - 1) / 2, -1.0, 1.0)
+    sin = xp.sqrt(dot3(s, s))
+    theta = xp.arctan2(sin, cos)
+    small = theta < _small(theta)
     t2 = theta * theta
-    ratio = np.where(small, 1 + t2 / 6 + 7 * t2 * t2 / 360,
-                     theta / np.where(small, 1.0, np.maximum(sin, 1e-300)))
+    ratio = xp.where(small, 1 + t2 / 6 + 7 * t2 * t2 / 360,
+                     theta / xp.where(small, 1.0, xp.clip(sin, 1e-300, None)))
     w = ratio[..., None] * s
     near_pi = cos < _NEAR_PI_COS
-    if np.any(near_pi):
+    if xp.any(near_pi):
         Rp, sp, cp, tp = R[near_pi], s[near_pi], cos[near_pi], theta[near_pi]
-        B = 0.5 * (Rp + np.swapaxes(Rp, -1, -2)) - cp[:, None, None] * np.eye(3)
-        diag = np.diagonal(B, axis1=-2, axis2=-1)
-        k = np.argmax(diag, axis=-1)
-        col = np.take_along_axis(B, k[:, None, None], axis=-1)[..., 0]   # (1-c) a a_k
-        axis = col / np.sqrt((1 - cp)[:, None] * np.take_along_axis(diag, k[:, None], -1))
-        sign = np.where(np.einsum("ni,ni->n", axis, sp) < 0, -1.0, 1.0)
+        B = 0.5 * (Rp + xp.swapaxes(Rp, -1, -2)) - cp[:, None, None] * _eye3(R)
+        diag = xp.stack([B[:, 0, 0], B[:, 1, 1], B[:, 2, 2]], -1)
+        k = xp.argmax(diag, -1)
+        rows = xp.arange(len(k)) if xp is np else xp.arange(len(k), device=R.device)
+        col = B[rows, :, k]                                        # (1-c) a a_k
+        axis = col / xp.sqrt((1 - cp) * diag[rows, k])[:, None]
+        sign = xp.where(dot3(axis, sp) < 0, -1.0, 1.0)
         w[near_pi] = (sign * tp)[:, None] * axis
     return w
 
@@ -221,11 +246,12 @@ def euler_zyx_to_matrix(rpy: ArrayLike) -> Array:
     (..., 3) -> (..., 3, 3); equals ``gtsam.Rot3.Ypr(yaw, pitch, roll)`` and
     ``gtsam.Rot3.RzRyRx(roll, pitch, yaw)``.
     """
-    rpy = _f64(rpy)
-    cr, sr = np.cos(rpy[..., 0]), np.sin(rpy[..., 0])
-    cp, sp = np.cos(rpy[..., 1]), np.sin(rpy[..., 1])
-    cy, sy = np.cos(rpy[..., 2]), np.sin(rpy[..., 2])
-    out = np.empty(rpy.shape[:-1] + (3, 3))
+    rpy = _arr(rpy)
+    xp = _xp(rpy)
+    cr, sr = xp.cos(rpy[..., 0]), xp.sin(rpy[..., 0])
+    cp, sp = xp.cos(rpy[..., 1]), xp.sin(rpy[..., 1])
+    cy, sy = xp.cos(rpy[..., 2]), xp.sin(rpy[..., 2])
+    out = _empty(rpy.shape[:-1] + (3, 3), rpy)
     out[..., 0, 0] = cy * cp
     out[..., 0, 1] = cy * sp * sr - sy * cr
     out[..., 0, 2] = cy * sp * cr + sy * sr
@@ -290,12 +316,14 @@ def matrix_to_quat_xyzw(R: ArrayLike) -> Array:
 
 def compose(Ra: ArrayLike, ta: ArrayLike, Rb: ArrayLike, tb: ArrayLike) -> tuple[Array, Array]:
     """``a * b``: ``(Ra Rb, Ra tb + ta)``; broadcasts over leading dimensions."""
-    return matmul(Ra, Rb), matvec(Ra, tb) + _f64(ta)
+    Ra, ta, Rb, tb = _arrays(Ra, ta, Rb, tb)
+    return matmul(Ra, Rb), matvec(Ra, tb) + ta
 
 
 def inverse(R: ArrayLike, t: ArrayLike) -> tuple[Array, Array]:
     """``x^-1 = (R^T, -R^T t)``."""
-    Rt = np.swapaxes(_f64(R), -1, -2)
+    R, t = _arrays(R, t)
+    Rt = _xp(R).swapaxes(R, -1, -2)
     return Rt, -matvec(Rt, t)
 
 
@@ -307,7 +335,7 @@ def between(Ra: ArrayLike, ta: ArrayLike, Rb: ArrayLike, tb: ArrayLike) -> tuple
 
 def se3_exp(xi: ArrayLike) -> tuple[Array, Array]:
     """gtsam ``Pose3.Expmap``: ``xi = [omega, v]`` (..., 6) -> ``(R, t)``, ``t = V(omega) v``."""
-    xi = _f64(xi)
+    xi = _arr(xi)
     w, v = xi[..., :3], xi[..., 3:]
     return so3_exp(w), _left_jacobian_apply(w, v, inverse=False)
 
@@ -316,9 +344,11 @@ def se3_log(R: ArrayLike, t: ArrayLike, omega: ArrayLike | None = None) -> Array
     """gtsam ``Pose3.Logmap``: ``(R, t)`` -> ``xi = [omega, v]`` (..., 6).
 
     ``omega``: ``so3_log(R)`` when the caller has it already (it is not recomputed)."""
-    w = so3_log(R) if omega is None else _f64(omega)
-    t = np.broadcast_to(_f64(t), w.shape)
-    return np.concatenate([w, _left_jacobian_apply(w, t, inverse=True)], -1)
+    R, t = _arrays(R, t)
+    w = so3_log(R) if omega is None else _arrays(omega, R)[0]
+    xp = _xp(w)
+    t = xp.broadcast_to(t, w.shape)
+    return xp.concatenate([w, _left_jacobian_apply(w, t, inverse=True)], -1)
 
 
 def retract(R: ArrayLike, t: ArrayLike, xi: ArrayLike) -> tuple[Array, Array]:
@@ -379,8 +409,8 @@ def from_pose3(p) -> tuple[Array, Array]:
 
 def gtsam_to_paper_order(xi: ArrayLike) -> Array:
     """``[omega, v]`` -> ``[v, omega]`` (translation first, as the paper and pypose order it)."""
-    xi = _f64(xi)
-    return np.concatenate([xi[..., 3:], xi[..., :3]], -1)
+    xi = _arr(xi)
+    return _xp(xi).concatenate([xi[..., 3:], xi[..., :3]], -1)
 
 
 def paper_to_gtsam_order(xi_paper: ArrayLike) -> Array:
@@ -408,4 +438,7 @@ def xyzrpy_to_pose(c: ArrayLike) -> tuple[Array, Array]:
 
 def wrap_angle(a: ArrayLike) -> Array:
     """Angles wrapped to [-pi, pi)."""
-    return np.mod(_f64(a) + np.pi, 2 * np.pi) - np.pi
+    a = _arr(a)
+    xp = _xp(a)
+    mod = np.mod if xp is np else xp.remainder
+    return mod(a + np.pi, 2 * np.pi) - np.pi

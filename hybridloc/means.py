@@ -10,12 +10,15 @@ Two estimators:
 * :func:`karcher_mean`: the weighted Frechet mean on SE(3) under gtsam's chart,
   ``mu = argmin sum w_i |Log(mu^-1 x_i)|^2``, and the covariance of ``Log(mu^-1 x_i)``,
   ``[omega, v]`` in mu's body frame: what a ``gtsam.PriorFactorPose3`` at mu expects.
+
+The particle sets may be torch tensors (:mod:`hybridloc.arrays`); results are then tensors too.
 """
 from __future__ import annotations
 
 import numpy as np
 from numpy.typing import ArrayLike
 
+from .arrays import as_array, as_arrays, full, like_of, namespace
 from .errors import InputError
 from .geometry import Array, local_coordinates, retract, so3_exp, so3_log, wrap_angle
 
@@ -37,21 +40,22 @@ def check_covariance(cov: ArrayLike, what: str = "covariance", frame: int | None
     return 0.5 * (cov + cov.T)
 
 
-def _weights(n: int, weights: ArrayLike | None) -> Array:
+def _weights(n: int, weights: ArrayLike | None, like=None) -> Array:
     if weights is None:
-        return np.full(n, 1.0 / n)
-    w = np.asarray(weights, dtype=np.float64)
+        return full(n, 1.0 / n, np.zeros(0) if like is None else like)
+    w = as_array(weights) if like is None else like_of(weights, like)
     return w / w.sum()
 
 
 def circular_mean(angles: ArrayLike, weights: ArrayLike | None = None, axis: int = 0) -> Array:
     """Weighted circular mean ``atan2(sum w sin a, sum w cos a)`` along ``axis`` (eq. 7)."""
-    a = np.asarray(angles, dtype=np.float64)
-    w = _weights(a.shape[axis], weights)
+    a = as_array(angles)
+    xp = namespace(a)
+    w = _weights(a.shape[axis], weights, a)
     shape = [1] * a.ndim
     shape[axis] = -1
     w = w.reshape(shape)
-    return np.arctan2((w * np.sin(a)).sum(axis), (w * np.cos(a)).sum(axis))
+    return xp.arctan2((w * xp.sin(a)).sum(axis), (w * xp.cos(a)).sum(axis))
 
 
 def paper_mean_cov(R: ArrayLike, t: ArrayLike, weights: ArrayLike | None = None,
@@ -62,11 +66,12 @@ def paper_mean_cov(R: ArrayLike, t: ArrayLike, weights: ArrayLike | None = None,
     ``(6, 6)`` covariance in that order. The pose of the mean is
     ``(so3_exp(mean[3:]), mean[:3])``. ``rotvec``: ``so3_log(R)`` when the caller has it.
     """
-    t = np.asarray(t, dtype=np.float64)
-    rv = so3_log(R) if rotvec is None else np.asarray(rotvec, dtype=np.float64)
-    w = _weights(len(t), weights)
-    mean = np.concatenate([w @ t, circular_mean(rv, w, axis=0)])
-    d = np.concatenate([t, rv], -1) - mean
+    R, t = as_arrays(R, t)
+    xp = namespace(t)
+    rv = so3_log(R) if rotvec is None else like_of(rotvec, t)
+    w = _weights(len(t), weights, t)
+    mean = xp.concatenate([w @ t, circular_mean(rv, w, axis=0)])
+    d = xp.concatenate([t, rv], -1) - mean
     d[:, 3:] = wrap_angle(d[:, 3:])
     cov = (d * w[:, None]).T @ d
     return mean, cov
@@ -85,23 +90,25 @@ def karcher_mean(R: ArrayLike, t: ArrayLike, weights: ArrayLike | None = None,
 
     ``R (N,3,3)``, ``t (N,3)``, ``weights (N,)`` (normalized here). Iterates
     ``mu <- mu * Exp(sum_i w_i Log(mu^-1 x_i))`` from ``init`` (default: the highest-weight pose)
-    until the step is below ``tol``. Returns ``(R_mu (3,3), t_mu (3,), P (6,6))`` with
+    until the step is below ``tol`` (at least 1e-6 for float32 tensors). Returns
+    ``(R_mu (3,3), t_mu (3,), P (6,6))`` with
     ``P = sum_i w_i xi_i xi_i^T``, ``xi_i = Log(mu^-1 x_i) = [omega, v]`` (body frame at mu).
     """
-    R = np.asarray(R, dtype=np.float64)
-    t = np.asarray(t, dtype=np.float64)
-    w = _weights(len(t), weights)
+    R, t = as_arrays(R, t)
+    w = _weights(len(t), weights, t)
+    if str(t.dtype).endswith("float32"):
+        tol = max(tol, 1e-6)                      # float32 steps stall near 1e-7
     if init is None:
-        k = int(np.argmax(w))
+        k = int(namespace(w).argmax(w))
         Rm, tm = R[k], t[k]
     else:
-        Rm, tm = np.asarray(init[0], dtype=np.float64), np.asarray(init[1], dtype=np.float64)
+        Rm, tm = like_of(init[0], t), like_of(init[1], t)
     xi = local_coordinates(Rm, tm, R, t)
     for _ in range(iterations):
         step = w @ xi
         Rm, tm = retract(Rm, tm, step)
         xi = local_coordinates(Rm, tm, R, t)
-        if np.linalg.norm(step) < tol:
+        if float((step * step).sum()) < tol * tol:
             break
     P = (xi * w[:, None]).T @ xi
     return Rm, tm, 0.5 * (P + P.T)
@@ -111,6 +118,6 @@ def sample_cov_in_chart(R_mu: ArrayLike, t_mu: ArrayLike, R: ArrayLike, t: Array
                         weights: ArrayLike | None = None) -> Array:
     """Weighted second moment of ``Log(mu^-1 x_i)`` about a given mean mu: (6, 6), [omega, v]."""
     xi = local_coordinates(R_mu, t_mu, R, t)
-    w = _weights(len(xi), weights)
+    w = _weights(len(xi), weights, xi)
     P = (xi * w[:, None]).T @ xi
     return 0.5 * (P + P.T)
