@@ -40,6 +40,18 @@ def datasets(data: Path, scenes, methods):
                 groundtruth=str(s / "groundtruth" / f"{scene}_test.txt"))
 
 
+def parse_override(text: str) -> tuple[str, object]:
+    """``FIELD=VALUE`` with VALUE a TOML value (``0.5``, ``true``, ``"x"``) or a bare word."""
+    import tomllib
+    key, sep, value = text.partition("=")
+    if not sep:
+        raise SystemExit(f"--set {text!r}: expected FIELD=VALUE")
+    try:
+        return key.strip(), tomllib.loads(f"v = {value}")["v"]
+    except tomllib.TOMLDecodeError:
+        return key.strip(), value.strip()
+
+
 def seeds_stat(doc, stream, q, stat):
     return np.array([r["streams"][stream][q][stat] for r in doc["runs"]])
 
@@ -86,13 +98,18 @@ def main() -> None:
     ap.add_argument("--methods", nargs="+", default=["dsac_rgb"],
                     help="as, dsac_rgb, dsac_rgbd, hloc, r2d2_rgb, r2d2_rgbd")
     ap.add_argument("--motions", nargs="+", default=["oracle", "constant-velocity"])
+    ap.add_argument("--preset", default="default", help="particle filter preset")
+    ap.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
+                    help="particle filter field override, e.g. proposal=optimal (repeatable)")
     a = ap.parse_args()
+    overrides = dict(parse_override(x) for x in a.set)
     table, checks, notes = {}, {}, []
     for name, inp in datasets(a.data, a.scenes, a.methods):
         stream = FileMeasurements(inp).load()
         for motion in a.motions:
-            ov = {} if a.particles is None else {"n_particles": a.particles}
-            cfg = RunConfig(inp, MotionConfig(motion), FilterConfig("default", ov),
+            ov = dict(overrides) if a.particles is None else {**overrides,
+                                                              "n_particles": a.particles}
+            cfg = RunConfig(inp, MotionConfig(motion), FilterConfig(a.preset, ov),
                             BackendConfig(["isam2", "batch"], lag_frames=a.lag), a.runs, 0)
             doc = run_experiment(cfg, stream, a.out / name / motion, title=f"{name}, {motion}")
             key = f"{name}/{motion}"

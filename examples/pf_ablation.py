@@ -4,6 +4,7 @@ and a kidnapped-camera stream (generated: the camera is carried 1.5 m away, unkn
 motion input) for the recovery options.
 
     python examples/pf_ablation.py ../shared/data/floor_cnn_estimates [--runs 10]
+        [--only "optimal,torch"]
 """
 from __future__ import annotations
 
@@ -37,7 +38,10 @@ VARIANTS = {
     "augmented MCL": {"augmented_mcl": True},
     "recovery after 3 gated frames": {"recover_after": 3},
     "progressive correction (0.5)": {"progressive_ess": 0.5},
+    "optimal proposal": {"proposal": "optimal"},
     "200 particles": {"n_particles": 200},
+    "torch backend, cpu, float64": {"backend": "torch"},
+    "torch backend, cpu, float32": {"backend": "torch", "dtype": "float32"},
 }
 
 
@@ -55,13 +59,17 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("data", type=Path)
     ap.add_argument("--runs", type=int, default=10)
+    ap.add_argument("--only", help="comma-separated parts of variant names to run (default: all)")
     a = ap.parse_args()
+    keys = [k.strip() for k in a.only.split(",")] if a.only else None
+    variants = {n: v for n, v in VARIANTS.items()
+                if keys is None or n == "default preset" or any(k in n for k in keys)}
     gt = read_npy(a.data / "groundtruth.npy")
     z = read_npy(a.data / "fused.npy")
     kg, kz, ktruth = kidnapped(np.random.default_rng(0))
     print(f"{'variant':<38}{'floor mean dt (m)':>22}{'floor mean dR':>18}"
           f"{'kidnap: last 40 mean dt':>26}")
-    for name, ov in VARIANTS.items():
+    for name, ov in variants.items():
         cfg = replace(PRESETS["default"], **ov).validate()
         ts, rs, ks = [], [], []
         for seed in range(a.runs):

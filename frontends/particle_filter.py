@@ -22,14 +22,16 @@ from typing import Literal, Sequence
 
 import numpy as np
 
+from hybridloc.arrays import amax, amin, copy, full, like_of, namespace, to_numpy
 from hybridloc.errors import ConfigError, InputError
-from hybridloc.geometry import (euler_zyx_to_matrix, local_coordinates, retract, so3_log,
-                                to_pose3)
+from hybridloc.geometry import (compose, euler_zyx_to_matrix, local_coordinates, retract,
+                                so3_log, to_pose3)
 from hybridloc.means import (check_covariance, karcher_mean, paper_mean_cov, paper_mean_pose,
                              sample_cov_in_chart)
 from hybridloc.trajectory import ORTHONORMAL_TOL, Trajectory
 
-from .likelihood import LIKELIHOODS
+from .devices import TorchRandom, torch_device
+from .likelihood import LIKELIHOODS, mahalanobis2
 from .motion import (MotionInput, MotionSource, NoiseReading, apply_body_motion,
                      apply_paper_motion)
 from .resampling import RESAMPLERS
@@ -70,6 +72,21 @@ class PFConfig:
     ``on_underflow``: what a
     step does when every particle's likelihood is zero in float64: ``skip`` the update (predict
     only) or ``reinit`` around the measurement; either is reported in the step's events.
+    ``proposal``: ``prior`` (the paper's bootstrap filter: move by the motion model, weight by
+    the likelihood) or ``optimal`` (body motion and a relative likelihood only): each particle is
+    drawn from the Gaussian that fuses its motion prediction ``x U`` (covariance Q, the input's)
+    with the measurement (covariance S) in its chart, ``x U Exp(d)``, ``d ~ N(K e, (I - K) Q)``,
+    ``K = Q (Q + S)^-1``, ``e = Log((x U)^-1 z)``, and weighted by the predictive likelihood of
+    ``e`` under ``Q + S`` (the configured Gaussian or Student-t). A measurement much sharper than
+    the motion's spread then moves the particles instead of leaving a handful with all the
+    weight. A frame whose measurement lies outside ``recover_gate`` for every particle (an
+    outlier against the prediction) takes the prior proposal (event ``proposal:prior``), so that
+    an outlier cannot pull the particles to itself.
+    ``backend``: where the particles live: ``numpy`` (float64, CPU) or ``torch`` on ``device``
+    (``cpu``, ``cuda``, ``cuda:N``) in ``dtype`` (``float64`` or ``float32``); every option runs
+    on both, estimates come back as numpy float64 either way. The backends draw different random
+    numbers, so their runs agree in distribution, not sample for sample; in float32 the paper's
+    linear weights underflow below a log-likelihood of about -87 rather than -745.
     """
 
     n_particles: int = 200
@@ -100,6 +117,10 @@ class PFConfig:
     recover_gate: float = 22.46
     progressive_ess: float = 0.0
     progressive_stages: int = 4
+    proposal: Literal["prior", "optimal"] = "prior"
+    backend: Literal["numpy", "torch"] = "numpy"
+    device: str = "cpu"
+    dtype: Literal["float64", "float32"] = "float64"
 
     def validate(self) -> "PFConfig":
         if not isinstance(self.n_particles, (int, np.integer)) or self.n_particles < 1:
@@ -115,6 +136,7 @@ class PFConfig:
         for name, allowed in (("motion_model", ("paper", "body")),
                               ("estimator", ("paper", "karcher")), ("init", ("uniform", "gaussian")),
                               ("on_underflow", ("skip", "reinit")),
+                              ("proposal", ("prior", "optimal")),
                               ("motion_noise_reading", ("std", "variance"))):
             if getattr(self, name) not in allowed:
                 raise ConfigError(f"{name} must be one of {allowed}, got {getattr(self, name)!r}")
@@ -122,6 +144,18 @@ class PFConfig:
             raise ConfigError("resample_threshold must be in (0, 1]")
         if self.measurement_cov is not None:
             check_covariance(np.reshape(self.measurement_cov, (6, 6)), "measurement_cov")
+        if self.proposal == "optimal" and (self.motion_model != "body" or
+                                           self.likelihood == "paper-twist"):
+            raise ConfigError("proposal 'optimal' needs motion_model 'body' and a relative "
+                              f"likelihood (got {self.motion_model!r}, {self.likelihood!r})")
+        if self.backend not in ("numpy", "torch"):
+            raise ConfigError(f"backend must be 'numpy' or 'torch', got {self.backend!r}")
+        if self.backend == "numpy" and (self.device != "cpu" or self.dtype != "float64"):
+            raise ConfigError(f"the numpy backend runs float64 on the cpu (device "
+                              f"{self.device!r}, dtype {self.dtype!r} asked for); set "
+                              f"backend = \"torch\" for another device or float32")
+        if self.backend == "torch":
+            torch_device(self.device, self.dtype)
         return self
 
     def cov_matrix(self) -> np.ndarray:
@@ -146,10 +180,11 @@ PRESETS: dict[str, PFConfig] = {
 }
 
 
-#: For CNN streams with per-frame covariances: a floor on them, progressive correction and
-#: recovery from drift.
+#: For CNN streams with per-frame covariances: a floor on them, the optimal proposal (sharp
+#: measurements, vague motion), progressive correction where it falls back to the prior
+#: proposal, and recovery from drift.
 PRESETS["cnn"] = replace(PRESETS["default"], n_particles=5000, measurement_cov_floor=0.01,
-                          recover_after=3, progressive_ess=0.5)
+                          recover_after=3, progressive_ess=0.5, proposal="optimal")
 
 
 def preset(name: str, **overrides) -> PFConfig:
@@ -178,6 +213,9 @@ class FilterEstimate:
     ``paper_cov``: eq. (8) in that order; ``n_eff`` after the update; ``resampled``;
     ``events``: what happened out of the ordinary (``underflow``, ``reinit``, ``inject:<n>``,
     ``no-measurement``, ``no-motion``).
+    ``update``: ``(R, t, cov)``, what this frame's measurement update added to the prediction,
+    as an equivalent pose measurement (see :func:`update_information`); None on frames without
+    a prediction (the first of a segment, re-initialized, no motion) or a measurement.
     """
 
     R: np.ndarray
@@ -188,6 +226,7 @@ class FilterEstimate:
     n_eff: float
     resampled: bool
     events: list[str] = field(default_factory=list)
+    update: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
 
     def pose3(self):
         """The mean as a ``gtsam.Pose3``."""
@@ -225,30 +264,84 @@ class FilterResult:
     def resampled(self) -> np.ndarray:
         return np.array([e.resampled for e in self.estimates])
 
+    def update_priors(self) -> tuple[Trajectory, np.ndarray]:
+        """Per frame the measurement update's equivalent pose and covariance (the estimate
+        itself on frames without one): priors for a smoother whose between factors carry the
+        motion, so that the prediction is not counted twice."""
+        R, t, covs = [], [], []
+        for e in self.estimates:
+            u = e.update if e.update is not None else (e.R, e.t, e.cov)
+            R.append(u[0])
+            t.append(u[1])
+            covs.append(u[2])
+        tr = self.trajectory
+        return Trajectory(tr.timestamps, np.array(R), np.array(t), tr.names, tr.segments), \
+            np.array(covs)
+
     def events(self) -> dict[int, list[str]]:
         return {k: e.events for k, e in enumerate(self.estimates) if e.events}
 
 
 def _normalized(logw: np.ndarray) -> np.ndarray:
     """Log-weights normalized with log-sum-exp."""
+    xp = namespace(logw)
     m = logw.max()
-    return logw - (m + np.log(np.exp(logw - m).sum()))
+    return logw - (m + xp.log(xp.exp(logw - m).sum()))
+
+
+#: Information (1 / variance, rad^-2 or m^-2) below which a direction of an update counts as
+#: not measured: the equivalent measurement then says nothing there (std 100 rad or m).
+MIN_UPDATE_INFORMATION = 1e-4
+
+
+def update_information(P: np.ndarray, C: np.ndarray, m: np.ndarray
+                       ) -> tuple[np.ndarray, np.ndarray] | None:
+    """The equivalent measurement of a filter update, in the chart at the posterior mean.
+
+    ``P``: posterior covariance, ``C``: covariance of the prediction and ``m`` its mean, all in
+    the chart at the posterior mean (which is 0 there). Information form:
+    ``Lambda = P^-1 - C^-1`` (eigenvalues below :data:`MIN_UPDATE_INFORMATION` clipped to it)
+    and ``d = -Lambda^-1 C^-1 m`` (zero in the clipped directions), so that fusing the
+    prediction ``N(m, C)`` with ``N(d, Lambda^-1)`` gives back ``N(0, P)``. Returns ``(d,
+    Lambda^-1)`` or None when the covariances are not positive definite."""
+    try:
+        Ci = np.linalg.inv(C)
+        Lam = np.linalg.inv(P) - Ci
+    except np.linalg.LinAlgError:
+        return None
+    ev, V = np.linalg.eigh(0.5 * (Lam + Lam.T))
+    if not np.isfinite(ev).all():
+        return None
+    seen = ev > MIN_UPDATE_INFORMATION
+    ev = np.where(seen, ev, MIN_UPDATE_INFORMATION)
+    g = V.T @ (Ci @ m)
+    d = -V @ np.where(seen, g / ev, 0.0)
+    return d, (V / ev) @ V.T
 
 
 def _ess(logw: np.ndarray) -> float:
     """n_eff = 1 / sum w^2 of unnormalized log-weights."""
-    w = np.exp(logw - logw.max())
-    w /= w.sum()
-    return float(1.0 / np.sum(w * w))
+    w = namespace(logw).exp(logw - logw.max())
+    w = w / w.sum()
+    return float(1.0 / (w * w).sum())
 
 
 class ParticleFilter:
-    """SE(3) SIR particle filter. ``seed`` (or ``rng``) makes every run reproducible."""
+    """SE(3) SIR particle filter. ``seed`` (or ``rng``, a ``numpy.random.Generator`` for the
+    numpy backend) makes every run reproducible."""
 
     def __init__(self, config: PFConfig | None = None, seed: int | None = 0,
                  rng: np.random.Generator | None = None) -> None:
-        self.config = (config or PFConfig()).validate()
-        self.rng = rng if rng is not None else np.random.default_rng(seed)
+        self.config = c = (config or PFConfig()).validate()
+        if c.backend == "torch":
+            if rng is not None:
+                raise ConfigError("rng is a numpy Generator: the torch backend draws from its "
+                                  "own, seeded by seed")
+            self.rng = TorchRandom(seed, c.device, c.dtype)
+            self._like = self.rng.torch.zeros((), dtype=self.rng.dtype, device=self.rng.device)
+        else:
+            self.rng = rng if rng is not None else np.random.default_rng(seed)
+            self._like = np.zeros(())
         self.likelihood = LIKELIHOODS[self.config.likelihood]
         self.resampler = RESAMPLERS[self.config.resampler]
         self.R: np.ndarray | None = None
@@ -261,6 +354,7 @@ class ParticleFilter:
         self._gated_out = 0
         self._last: tuple | None = None
         self._rv: np.ndarray | None = None
+        self._predicted: tuple | None = None
 
     # ---------------------------------------------------------------- particle set
     @property
@@ -269,7 +363,8 @@ class ParticleFilter:
 
     @property
     def weights(self) -> np.ndarray:
-        w = np.exp(self.logw - self.logw.max())
+        """Normalized weights, an array of the backend's kind."""
+        w = namespace(self.logw).exp(self.logw - self.logw.max())
         return w / w.sum()
 
     def initialize(self, R0: np.ndarray, t0: np.ndarray, cov: np.ndarray | None = None) -> None:
@@ -278,28 +373,30 @@ class ParticleFilter:
         rotation right-multiplied (``R = R0 eq2(rpy)``), translation added. ``gaussian``:
         ``x0 Exp(xi)``, ``xi ~ N(0, init_cov_scale * cov)`` (gtsam chart)."""
         c = self.config
+        like = self._like
         if c.init == "gaussian" and c.likelihood != "paper-twist":
             cov = self._measurement_cov(cov)
-            xi = self.rng.normal(size=(self.n, 6)) @ np.linalg.cholesky(c.init_cov_scale * cov).T
-            self.R, self.t = retract(np.asarray(R0), np.asarray(t0), xi)
-            self.logw = np.full(self.n, -np.log(self.n))
+            L = like_of(np.linalg.cholesky(c.init_cov_scale * cov).T, like)
+            xi = self.rng.normal(size=(self.n, 6)) @ L
+            self.R, self.t = retract(like_of(R0, like), like_of(t0, like), xi)
+            self.logw = full(self.n, -np.log(self.n), like)
             return
         a = np.radians(c.init_rotation_deg)
         rpy = self.rng.uniform(-a, a, size=(self.n, 3))
         dt = self.rng.uniform(-c.init_translation, c.init_translation, size=(self.n, 3))
-        self.R = np.asarray(R0) @ euler_zyx_to_matrix(rpy)
-        self.t = np.asarray(t0) + dt
-        self.logw = np.full(self.n, -np.log(self.n))
+        self.R = like_of(R0, like) @ euler_zyx_to_matrix(rpy)
+        self.t = like_of(t0, like) + dt
+        self.logw = full(self.n, -np.log(self.n), like)
 
     def _inject_around(self, R_z, t_z, cov, count: int) -> None:
         """Replace ``count`` random particles by draws ``z Exp(xi)``, ``xi ~ N(0, cov)``
         (augmented MCL); the weights become uniform."""
         idx = self.rng.choice(self.n, size=count, replace=False)
-        xi = self.rng.normal(size=(count, 6)) @ np.linalg.cholesky(cov).T
-        R, t = self.R.copy(), self.t.copy()          # new arrays: the cached so3_log is stale
+        xi = self.rng.normal(size=(count, 6)) @ like_of(np.linalg.cholesky(cov).T, self._like)
+        R, t = copy(self.R), copy(self.t)            # new arrays: the cached so3_log is stale
         R[idx], t[idx] = retract(R_z, t_z, xi)
         self.R, self.t = R, t
-        self.logw = np.full(self.n, -np.log(self.n))
+        self.logw = full(self.n, -np.log(self.n), self._like)
 
     # ---------------------------------------------------------------------- steps
     def predict(self, motion: MotionInput) -> None:
@@ -326,14 +423,15 @@ class ParticleFilter:
         cov = self._measurement_cov(cov)
         ll = self.likelihood(self.R, self.t, R_z, t_z, cov, dof=c.student_dof,
                              omega=self._rotvec())
+        xp = namespace(ll)
         if c.augmented_mcl:
-            w_avg = float(np.mean(np.exp(ll)))
+            w_avg = float(xp.exp(ll).mean())
             if self.w_slow is None:
                 self.w_slow = self.w_fast = w_avg
             self.w_slow += c.alpha_slow * (w_avg - self.w_slow)
             self.w_fast += c.alpha_fast * (w_avg - self.w_fast)
         if c.log_weights:
-            underflow = ll.max() < -745.0       # exp() of every value is 0 in float64
+            underflow = float(ll.max()) < -745.0       # exp() of every value is 0 in float64
             if not underflow and c.progressive_ess > 0:
                 stages = self._progressive(ll, R_z, t_z, cov)
                 if stages > 1:
@@ -341,12 +439,12 @@ class ParticleFilter:
             elif not underflow:
                 self.logw = _normalized(self.logw + ll)
         else:
-            w = np.exp(self.logw) * np.exp(ll)
-            s = w.sum()
+            w = xp.exp(self.logw) * xp.exp(ll)
+            s = float(w.sum())
             underflow = not (s > 0 and np.isfinite(s))
             if not underflow:
                 with np.errstate(divide="ignore"):
-                    self.logw = np.log(w / s)
+                    self.logw = xp.log(w / s)
         if underflow:
             events.append("underflow")
             if c.on_underflow == "reinit":
@@ -361,7 +459,33 @@ class ParticleFilter:
                 self._pending = (R_z, t_z, c.injection_cov_scale * cov, count)
                 events.append(f"inject:{count}")
         w = self.weights
-        return float(1.0 / np.sum(w * w)), events
+        return float(1.0 / (w * w).sum()), events
+
+    def update_optimal(self, motion: MotionInput, R_z: np.ndarray, t_z: np.ndarray,
+                       cov: np.ndarray | None = None) -> tuple[float, list[str]]:
+        """Predict and update in one: draw every particle from its optimal (motion-and-
+        measurement) Gaussian proposal and weight it by the predictive likelihood (see
+        ``proposal``); falls back to :meth:`predict` + :meth:`update` for an outlier."""
+        c = self.config
+        S = self._measurement_cov(cov)
+        Q = np.asarray(motion.cov, dtype=np.float64)
+        Rb, tb = compose(self.R, self.t, motion.R, motion.t)
+        e = local_coordinates(Rb, tb, R_z, t_z)
+        QS = Q + S
+        ll = self.likelihood(Rb, tb, R_z, t_z, QS, dof=c.student_dof, residual=e)
+        if float(mahalanobis2(e, QS).min()) > c.recover_gate:
+            self.predict(motion)
+            n_eff, events = self.update(R_z, t_z, cov)
+            return n_eff, ["proposal:prior"] + events
+        K = np.linalg.solve(QS.T, Q.T).T                 # Q (Q + S)^-1
+        P = Q - K @ Q
+        L = np.linalg.cholesky(0.5 * (P + P.T) + 1e-15 * np.eye(6))
+        d = e @ like_of(K.T, e) + self.rng.normal(size=(self.n, 6)) @ like_of(L.T, e)
+        self._predicted = (Rb, tb, self.logw, Q)
+        self.R, self.t = retract(Rb, tb, d)
+        self.logw = _normalized(self.logw + ll)
+        w = self.weights
+        return float(1.0 / (w * w).sum()), []
 
     def _rotvec(self) -> np.ndarray:
         """``so3_log`` of the particle rotations, computed once per particle set."""
@@ -396,25 +520,27 @@ class ParticleFilter:
         w = self.weights
         pm, pc = paper_mean_cov(self.R, self.t, w if self.config.weighted_mean else None,
                                 rotvec=self._rotvec())
+        pm, pc = to_numpy(pm), to_numpy(pc)
         Rp, tp = paper_mean_pose(pm)
         if self.config.estimator == "karcher":
             R, t, cov = karcher_mean(self.R, self.t, w, init=(Rp, tp), iterations=10, tol=1e-10)
+            R, t, cov = to_numpy(R), to_numpy(t), to_numpy(cov)
         else:
             R, t = Rp, tp
-            cov = sample_cov_in_chart(R, t, self.R, self.t, w)
+            cov = to_numpy(sample_cov_in_chart(R, t, self.R, self.t, w))
         return R, t, cov, pm, pc
 
     def resample(self) -> None:
         """Draw N particles by the configured scheme; roughen when asked; weights reset."""
         idx = self.resampler(self.weights, self.n, self.rng)
         self.R, self.t = self.R[idx], self.t[idx]
-        self.logw = np.full(self.n, -np.log(self.n))
+        self.logw = full(self.n, -np.log(self.n), self._like)
         k = self.config.roughening
         if k > 0:
             # Gordon et al.: jitter of std K * (spread per tangent axis) * N^(-1/6), in the chart
             Rm, tm = self.R[0], self.t[0]
             xi = local_coordinates(Rm, tm, self.R, self.t)
-            spread = xi.max(0) - xi.min(0)
+            spread = amax(xi, 0) - amin(xi, 0)
             jitter = self.rng.normal(size=xi.shape) * (k * spread * self.n ** (-1 / 6))
             self.R, self.t = retract(self.R, self.t, jitter)
 
@@ -447,22 +573,36 @@ class ParticleFilter:
             if measurement is None:
                 raise InputError("the first frame needs a measurement to initialize", frame=k)
             self.initialize(*measurement, cov)
-        elif motion is not None:
-            self.predict(motion)
+            started = True
         else:
-            events.append("no-motion")
+            started = False
+            if motion is None:
+                events.append("no-motion")
+        optimal = (self.config.proposal == "optimal" and not started and motion is not None
+                   and measurement is not None)
+        self._predicted = None
+        if not started and motion is not None and not optimal:
+            self.predict(motion)
+            self._predicted = (self.R, self.t, self.logw, None)
         if measurement is not None and self._check_recovery(measurement, cov):
             self.initialize(*measurement, cov)
             events.append("recover")
+            optimal = False
+            self._predicted = None
         if measurement is not None:
-            n_eff, ev = self.update(*measurement, cov)
+            n_eff, ev = (self.update_optimal(motion, *measurement, cov) if optimal else
+                         self.update(*measurement, cov))
             events += ev
         else:
             events.append("no-measurement")
             w = self.weights
-            n_eff = float(1.0 / np.sum(w * w))
+            n_eff = float(1.0 / (w * w).sum())
         R, t, cov_c, pm, pc = self.estimate()
         self._last = (R, t, cov_c)
+        update = None
+        if (self._predicted is not None and measurement is not None and
+                not {"underflow", "reinit"} & set(events)):
+            update = self._update_prior(R, t, cov_c)
         resampled = n_eff < self.config.resample_threshold * self.n
         if resampled:
             self.resample()
@@ -470,7 +610,25 @@ class ParticleFilter:
             self._inject_around(*self._pending)
             self._pending = None
         self._frame += 1
-        return FilterEstimate(R, t, cov_c, pm, pc, n_eff, resampled, events)
+        return FilterEstimate(R, t, cov_c, pm, pc, n_eff, resampled, events, update)
+
+    def _update_prior(self, R, t, P) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+        """This frame's update as an equivalent measurement (:func:`update_information`) from
+        the predicted particles kept in ``_predicted``."""
+        Rp, tp, logw, Q = self._predicted
+        w = namespace(logw).exp(logw - logw.max())
+        w = w / w.sum()
+        xi = local_coordinates(R, t, Rp, tp)
+        m = w @ xi
+        d = xi - m
+        C = to_numpy((d * w[:, None]).T @ d)
+        if Q is not None:
+            C = C + Q
+        u = update_information(P, 0.5 * (C + C.T), to_numpy(m))
+        if u is None:
+            return None
+        Rz, tz = retract(R, t, u[0])
+        return Rz, tz, u[1]
 
     def run(self, measurements: Trajectory, motion: MotionSource,
             covs: Sequence[np.ndarray | None] | np.ndarray | None = None,

@@ -60,7 +60,9 @@ class MotionConfig:
     ``noise_reading``: the paper's 5% motion noise; ``rot_std`` (rad) and ``trans_std`` (m): the
     standard deviations of the constant-velocity and odometry inputs over one second, scaled to
     a frame by ``sqrt(dt)`` (dt: the stream's median frame interval); ``cv_window``:
-    frames whose relative motions the constant-velocity source averages; ``floor_rad`` and
+    frames whose relative motions the constant-velocity source averages; ``cv_adaptive``: add
+    the spread of those motions to its covariance (see ``ConstantVelocityMotion``);
+    ``floor_rad`` and
     ``floor_m``: the smallest standard deviations of an oracle input (for the between factors)."""
 
     source: str = "oracle"
@@ -69,6 +71,7 @@ class MotionConfig:
     rot_std: float = 0.1
     trans_std: float = 0.06
     cv_window: int = 5
+    cv_adaptive: bool = False
     floor_rad: float = 1e-3
     floor_m: float = 1e-3
 
@@ -83,9 +86,14 @@ class FilterConfig:
 
 @dataclass
 class BackendConfig:
-    """``names``: backends to run on the filter's output (empty or ``["none"]``: none)."""
+    """``names``: backends to run on the filter's output (empty or ``["none"]``: none).
+    ``priors``: what each frame's prior factor holds: ``posterior`` (the filter's mean and
+    covariance) or ``update`` (what the frame's measurement update added to the filter's
+    prediction, as an equivalent pose measurement: the between factors carry the motion, so the
+    prediction is not counted twice; see ``hybridloc.frontends.particle_filter``)."""
 
     names: list[str] = field(default_factory=lambda: ["isam2"])
+    priors: str = "posterior"
     lag_frames: int | None = 30
     lag_seconds: float | None = None
     robust: str = "none"

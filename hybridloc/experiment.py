@@ -186,7 +186,8 @@ def run_experiment(cfg: RunConfig, stream: MeasurementStream, out: str | Path,
         for k in it:
             seed = cfg.seed + k
             motion = make_motion(cfg.motion, stream)
-            r = run_pipeline(stream, motion, frontend, backends, seed, progress=progress)
+            r = run_pipeline(stream, motion, frontend, backends, seed, progress=progress,
+                             priors=cfg.backend.priors)
             results.append(r)
             per_run.append(evaluate(r))
             write_run(out, k, r)

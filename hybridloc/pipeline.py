@@ -144,9 +144,16 @@ class PipelineResult:
     events: dict[str, dict[int, list[str]]]
 
 
+PRIORS = ("posterior", "update")
+
+
 def run_pipeline(stream: MeasurementStream, motion, frontend, backends: Sequence = (),
-                 seed: int = 0, progress: bool = False) -> PipelineResult:
+                 seed: int = 0, progress: bool = False, priors: str = "posterior"
+                 ) -> PipelineResult:
     """Filter ``stream`` with ``frontend`` and ``motion``, then smooth with each backend.
+
+    ``priors``: ``posterior`` (the frontend's estimates and covariances) or ``update`` (its
+    measurement updates as equivalent measurements, a frontend with ``update_priors()``).
 
     Streams: the measurement streams (``measurements`` or ``unfused``/``fused``, only on frames
     that have one), the frontend's (named by its ``frontend_name``), and each backend's.
@@ -164,7 +171,15 @@ def run_pipeline(stream: MeasurementStream, motion, frontend, backends: Sequence
     streams[frontend.frontend_name] = Stream(fr.trajectory, fr.covs)
     if hasattr(fr, "events") and fr.events():
         events[frontend.frontend_name] = fr.events()
-    g = GraphInput(fr.trajectory, fr.covs, fr.motions)
+    if priors == "update":
+        if not hasattr(fr, "update_priors"):
+            raise ConfigError(f"priors 'update' need a frontend that reports its updates; "
+                              f"{frontend.frontend_name!r} does not")
+        g = GraphInput(*fr.update_priors(), fr.motions)
+    elif priors == "posterior":
+        g = GraphInput(fr.trajectory, fr.covs, fr.motions)
+    else:
+        raise ConfigError(f"priors must be one of {PRIORS}, got {priors!r}")
     for b in backends:
         t0 = time.perf_counter()
         br = b.run(g, progress=progress)

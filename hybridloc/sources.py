@@ -98,7 +98,7 @@ def make_motion(cfg: MotionConfig, stream: MeasurementStream):
         return OracleMotion(stream.groundtruth, cfg.noise_fraction, cfg.noise_reading,
                             (cfg.floor_rad, cfg.floor_m))
     if cfg.source == "constant-velocity":
-        return ConstantVelocityMotion(cov, window=cfg.cv_window)
+        return ConstantVelocityMotion(cov, window=cfg.cv_window, adaptive=cfg.cv_adaptive)
     p = Path(cfg.source)
     if not p.exists():
         raise ConfigError(f"motion source {cfg.source!r} is neither oracle, constant-velocity "

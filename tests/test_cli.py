@@ -154,6 +154,8 @@ def test_demo_fast(tmp_path):
     (["run", "--measurements", "{gt}", "--groundtruth", "{gt}", "--particles", "0"],
      "n_particles must be a positive integer"),
     (["evaluate", "--estimate", "{bad}", "--groundtruth", "{gt}"], "too few columns"),
+    (["run", "--measurements", "{gt}", "--groundtruth", "{gt}", "--pf-device", "tpu"],
+     "device 'tpu'"),
 ])
 def test_error_paths_exit_2_with_message(tmp_path, argv, message):
     gt = tmp_path / "gt.txt"
@@ -209,3 +211,21 @@ def test_motion_noise_scales_with_frame_interval():
         m = make_motion(MotionConfig("constant-velocity", rot_std=0.1, trans_std=0.06),
                         MeasurementStream(tr, np.ones(10, bool)))
         assert np.allclose(np.diag(m.cov), dt * np.r_[[0.01] * 3, [0.0036] * 3])
+
+
+def test_torch_filter_and_update_priors_through_the_cli(floor_dir, tmp_path):
+    """--pf-device/--pf-dtype run the filter in torch, --priors update feeds the smoother the
+    filter's updates; both are recorded in config.toml and run again from it."""
+    out = tmp_path / "out"
+    args = ["run", "--fused", str(floor_dir / "fused.npy"), "--groundtruth",
+            str(floor_dir / "groundtruth.npy"), "--motion", "constant-velocity", "--particles",
+            "300", "--pf-device", "cpu", "--pf-dtype", "float32", "--priors", "update",
+            "--backend", "isam2", "--out", str(out), "--quiet"]
+    assert main(args) == 0
+    cfg = (out / "config.toml").read_text()
+    assert 'backend = "torch"' in cfg and 'dtype = "float32"' in cfg and 'priors = "update"' in cfg
+    doc = json.loads((out / "metrics.json").read_text())
+    assert {"pf", "isam2_causal", "isam2_lagged"} <= set(doc["runs"][0]["streams"])
+    out2 = tmp_path / "again"
+    assert main(["run", "--config", str(out / "config.toml"), "--out", str(out2), "--quiet"]) == 0
+    assert json.loads((out2 / "metrics.json").read_text())["runs"] == doc["runs"]

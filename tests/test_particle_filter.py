@@ -10,9 +10,10 @@ from scipy import stats as sst
 from hybridloc import geometry as G
 from hybridloc.errors import ConfigError, InputError
 from hybridloc.frontends.likelihood import paper_twist, relative_gaussian, relative_student_t
-from hybridloc.frontends.motion import (ConstantVelocityMotion, OracleMotion, apply_paper_motion,
-                                        motion_from_poses, paper_noise_std)
-from hybridloc.frontends.particle_filter import ParticleFilter, PFConfig, preset
+from hybridloc.frontends.motion import (ConstantVelocityMotion, MotionInput, OracleMotion,
+                                        apply_paper_motion, motion_from_poses, paper_noise_std)
+from hybridloc.frontends.particle_filter import (MIN_UPDATE_INFORMATION, ParticleFilter, PFConfig,
+                                               preset, update_information)
 from hybridloc.frontends.resampling import RESAMPLERS, residual, systematic
 from hybridloc.metrics import paper_statistics
 from hybridloc.trajectory import Trajectory, read_npy
@@ -273,6 +274,25 @@ def test_constant_velocity_is_exact_on_a_constant_twist_path():
     for window in (1, 3, 5):
         m = ConstantVelocityMotion(np.eye(6) * 1e-4, window=window).motion(8, list(zip(R, t)))
         assert np.allclose(G.se3_log(m.R, m.t), xi, atol=1e-12)
+        a = ConstantVelocityMotion(np.eye(6) * 1e-4, window, adaptive=True).motion(8,
+                                                                                 list(zip(R, t)))
+        np.testing.assert_allclose(a.cov, np.eye(6) * 1e-4, atol=1e-15)   # no spread: base
+
+
+def test_adaptive_constant_velocity_covariance_is_the_window_spread(rng):
+    """Covariance matching: base covariance + (1 + 1/n) x the sample covariance of the n
+    relative motions of the window, computed here independently with numpy's np.cov."""
+    steps = rng.normal(scale=0.02, size=(5, 6)) + [0.01, 0, 0, 0.1, 0, 0]
+    R, t = [np.eye(3)], [np.zeros(3)]
+    for xi in steps:
+        R1, t1 = G.compose(R[-1], t[-1], *G.se3_exp(xi))
+        R.append(R1)
+        t.append(t1)
+    base = np.eye(6) * 1e-4
+    m = ConstantVelocityMotion(base, window=5, adaptive=True).motion(5, list(zip(R, t)))
+    np.testing.assert_allclose(m.cov, base + 1.2 * np.cov(steps.T), rtol=1e-9, atol=1e-15)
+    short = ConstantVelocityMotion(base, window=5, adaptive=True).motion(2, list(zip(R, t))[:3])
+    np.testing.assert_allclose(short.cov, base)        # two motions: too few for a spread
 
 
 def test_recovery_after_consecutive_gated_measurements(rng):
@@ -328,3 +348,102 @@ def test_progressive_correction_beats_plain_update_on_a_sharp_measurement(rng):
         err[pe], neff[pe] = np.mean(e_all), np.mean(n_all)
     assert err[0.5] < 0.5 * err[0.0]
     assert neff[0.5] > 5 * neff[0.0]
+
+
+def gtsam_posterior(x0, P0, U, Q, z, S):
+    """Marginal of x1 in the graph prior(x0; P0), between(x0, x1; U, Q), prior(x1; z, S)."""
+    g, v = gtsam.NonlinearFactorGraph(), gtsam.Values()
+    p = lambda x: G.to_pose3(*x)  # noqa: E731
+    g.add(gtsam.PriorFactorPose3(0, p(x0), gtsam.noiseModel.Gaussian.Covariance(P0)))
+    g.add(gtsam.BetweenFactorPose3(0, 1, p(U), gtsam.noiseModel.Gaussian.Covariance(Q)))
+    g.add(gtsam.PriorFactorPose3(1, p(z), gtsam.noiseModel.Gaussian.Covariance(S)))
+    v.insert(0, p(x0))
+    v.insert(1, p(x0).compose(p(U)))
+    est = gtsam.LevenbergMarquardtOptimizer(g, v).optimize()
+    return G.from_pose3(est.atPose3(1)), gtsam.Marginals(g, est).marginalCovariance(1)
+
+
+@pytest.mark.parametrize("likelihood", ["relative", "student-t"])
+def test_optimal_proposal_reaches_the_gtsam_posterior(likelihood, rng):
+    """One step from a Gaussian cloud: the optimal proposal's weighted mean and covariance equal
+    the Gaussian posterior that gtsam computes for prior + between + measurement (Student-t
+    with 30 dof is nearly Gaussian), with far more effective particles than the bootstrap update
+    on the same sharp measurement (measured: about 16000 against 6 of 40000)."""
+    n = 40000
+    P0 = np.diag([0.02, 0.03, 0.02, 0.04, 0.03, 0.05]) ** 2
+    Q = np.diag([0.04, 0.03, 0.05, 0.06, 0.05, 0.04]) ** 2
+    S = np.diag([0.01, 0.012, 0.008, 0.015, 0.01, 0.012]) ** 2
+    x0 = G.se3_exp(np.array([0.1, -0.2, 0.3, 1.0, 2.0, 0.5]))
+    U = G.se3_exp(np.array([0.05, 0.02, -0.03, 0.2, 0.1, 0.0]))
+    z = G.retract(*G.compose(*x0, *U), np.array([0.03, -0.02, 0.02, 0.05, -0.04, 0.03]))
+    (Rg, tg), Pg = gtsam_posterior(x0, P0, U, Q, z, S)
+    motion = MotionInput(U[0], U[1], np.zeros(6), Q)
+    res = {}
+    for proposal in ("optimal", "prior"):
+        cfg = preset("default", n_particles=n, likelihood=likelihood, proposal=proposal,
+                     student_dof=30.0, roughening=0.0)
+        pf = ParticleFilter(cfg, seed=1)
+        pf.R, pf.t = G.retract(*x0, rng.normal(size=(n, 6)) @ np.linalg.cholesky(P0).T)
+        pf.logw = np.full(n, -np.log(n))
+        pf._last = (x0[0], x0[1], P0)
+        est = pf.step(z, motion, S)
+        res[proposal] = est
+        assert "proposal:prior" not in est.events
+    e = res["optimal"]
+    d = G.local_coordinates(Rg, tg, e.R, e.t)
+    assert d @ np.linalg.solve(Pg, d) < 0.01                     # a tenth of a sigma
+    assert np.linalg.norm(e.cov - Pg) / np.linalg.norm(Pg) < 0.06
+    assert res["optimal"].n_eff > 20 * res["prior"].n_eff
+
+
+def test_optimal_proposal_falls_back_for_an_outlier(rng):
+    cfg = preset("default", n_particles=2000, proposal="optimal")
+    pf = ParticleFilter(cfg, seed=0)
+    Q = np.diag([0.01] * 6) ** 2
+    first = pf.step((np.eye(3), np.zeros(3)), None, np.diag([0.01] * 6) ** 2)
+    motion = MotionInput(np.eye(3), np.array([0.05, 0, 0]), np.zeros(6), Q)
+    far = pf.step((np.eye(3), np.array([1.5, 0, 0])), motion, np.diag([0.01] * 6) ** 2)
+    assert "proposal:prior" in far.events
+    assert np.linalg.norm(far.t - first.t) < 0.3                 # the outlier did not pull it
+    with pytest.raises(ConfigError, match="optimal"):
+        preset("paper", proposal="optimal")
+
+
+def test_update_information_inverts_the_fusion(rng):
+    """Fusing the prediction N(m, C) with the equivalent measurement N(d, L^-1) in information
+    form gives back the posterior N(0, P) (closed form); a direction the update did not inform
+    gets no information and no offset."""
+    A = rng.normal(size=(6, 6))
+    C = A @ A.T + 0.1 * np.eye(6)
+    S = np.diag(rng.uniform(0.01, 0.1, 6))
+    P = np.linalg.inv(np.linalg.inv(C) + np.linalg.inv(S))
+    m = rng.normal(size=6) * 0.1
+    d, Sd = update_information(P, C, m)
+    np.testing.assert_allclose(Sd, S, rtol=1e-8, atol=1e-12)
+    info = np.linalg.inv(C) + np.linalg.inv(Sd)
+    mean = np.linalg.solve(info, np.linalg.solve(C, m) + np.linalg.solve(Sd, d))
+    np.testing.assert_allclose(mean, 0, atol=1e-10)
+    d0, S0 = update_information(C, C, m)            # the update added nothing
+    np.testing.assert_allclose(d0, 0, atol=1e-12)
+    assert np.linalg.eigvalsh(S0).min() >= 1 / MIN_UPDATE_INFORMATION * (1 - 1e-9)
+
+
+def test_update_priors_give_the_measurement_back_for_a_sharp_update(rng):
+    """Optimal proposal, Gaussian likelihood, a vague prediction: the update's equivalent
+    measurement is the measurement itself with its covariance (to sampling error)."""
+    n = 40000
+    cfg = preset("default", n_particles=n, likelihood="relative", proposal="optimal",
+                 roughening=0.0)
+    pf = ParticleFilter(cfg, seed=2)
+    P0 = np.diag([0.05] * 3 + [0.08] * 3) ** 2
+    pf.R, pf.t = G.retract(np.eye(3), np.zeros(3), rng.normal(size=(n, 6)) @ np.sqrt(P0))
+    pf.logw = np.full(n, -np.log(n))
+    pf._last = (np.eye(3), np.zeros(3), P0)
+    Q = np.diag([0.03] * 3 + [0.05] * 3) ** 2
+    S = np.diag([0.01] * 3 + [0.02] * 3) ** 2
+    z = G.se3_exp(np.array([0.02, -0.01, 0.03, 0.11, 0.04, -0.02]))
+    est = pf.step(z, MotionInput(np.eye(3), np.array([0.1, 0.0, 0.0]), np.zeros(6), Q), S)
+    Rz, tz, Sz = est.update
+    e = G.local_coordinates(*z, Rz, tz)
+    assert e @ np.linalg.solve(S, e) < 0.05
+    assert np.linalg.norm(Sz - S) / np.linalg.norm(S) < 0.1

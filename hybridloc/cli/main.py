@@ -49,8 +49,15 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--preset", help="particle filter preset: paper | default | cnn (default: "
                    "'default', 'cnn' with --images)")
     r.add_argument("--particles", type=int, help="number of particles")
+    r.add_argument("--pf-device", help="run the particle filter in torch on this device (cpu, "
+                   "cuda, cuda:N); default: numpy on the cpu")
+    r.add_argument("--pf-dtype", choices=["float64", "float32"],
+                   help="torch particle filter precision (default float64); implies torch")
     r.add_argument("--backend", help="none | isam2 | batch, or several comma-separated")
     r.add_argument("--lag", type=int, help="iSAM2 window in frames")
+    r.add_argument("--priors", choices=["posterior", "update"],
+                   help="backend priors: the filter's estimates (posterior) or its measurement "
+                        "updates (update: no double counting of the motion)")
     r.add_argument("--robust", help="robust kernel on the priors: none, huber, cauchy, ...")
     r.add_argument("--runs", type=int, help="repetitions, seeds S..S+K-1")
     r.add_argument("--seed", type=int, help="first seed S")

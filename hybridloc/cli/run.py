@@ -28,6 +28,10 @@ def config_from_args(args) -> C.RunConfig:
     preset = args.preset or (cfg.filter.preset if args.config or not args.images else "cnn")
     if args.particles is not None:
         filt["n_particles"] = args.particles
+    if args.pf_device is not None or args.pf_dtype is not None:
+        filt["backend"] = "torch"
+        filt["device"] = args.pf_device or filt.get("device", "cpu")
+        filt["dtype"] = args.pf_dtype or filt.get("dtype", "float64")
     backend = {}
     if args.backend is not None:
         backend["names"] = [b.strip() for b in args.backend.split(",") if b.strip()]
@@ -35,6 +39,8 @@ def config_from_args(args) -> C.RunConfig:
         backend["lag_frames"] = args.lag
     if args.robust is not None:
         backend["robust"] = args.robust
+    if args.priors is not None:
+        backend["priors"] = args.priors
     from dataclasses import replace
     cfg = replace(cfg, input=replace(cfg.input, **inp), motion=replace(cfg.motion, **motion),
                   filter=C.FilterConfig(preset, filt), backend=replace(cfg.backend, **backend),
