@@ -215,7 +215,8 @@ class FilterEstimate:
     ``no-measurement``, ``no-motion``).
     ``update``: ``(R, t, cov)``, what this frame's measurement update added to the prediction,
     as an equivalent pose measurement (see :func:`update_information`); None on frames without
-    a prediction (the first of a segment, re-initialized, no motion) or a measurement.
+    a prediction (the first of a segment, re-initialized, no motion) or a measurement, and
+    whenever the filter was not asked to report updates (``report_updates``).
     """
 
     R: np.ndarray
@@ -243,6 +244,7 @@ class FilterResult:
     trajectory: Trajectory
     motions: list[MotionInput | None]
     step_seconds: np.ndarray
+    reported_updates: bool = False
 
     @property
     def covs(self) -> np.ndarray:
@@ -267,7 +269,11 @@ class FilterResult:
     def update_priors(self) -> tuple[Trajectory, np.ndarray]:
         """Per frame the measurement update's equivalent pose and covariance (the estimate
         itself on frames without one): priors for a smoother whose between factors carry the
-        motion, so that the prediction is not counted twice."""
+        motion, so that the prediction is not counted twice. Needs a filter run with
+        ``report_updates=True``."""
+        if not self.reported_updates:
+            raise ConfigError("this filter run did not report its updates "
+                              "(ParticleFilter(..., report_updates=True))")
         R, t, covs = [], [], []
         for e in self.estimates:
             u = e.update if e.update is not None else (e.R, e.t, e.cov)
@@ -289,9 +295,14 @@ def _normalized(logw: np.ndarray) -> np.ndarray:
     return logw - (m + xp.log(xp.exp(logw - m).sum()))
 
 
-#: Information (1 / variance, rad^-2 or m^-2) below which a direction of an update counts as
-#: not measured: the equivalent measurement then says nothing there (std 100 rad or m).
-MIN_UPDATE_INFORMATION = 1e-4
+#: Information gain, relative to the prediction's information in the same direction, below
+#: which a direction of an update counts as not measured (particle covariances carry a
+#: sampling error of about sqrt(2 / n_eff), a few percent): the equivalent measurement then
+#: holds 1e-6 of the prediction's information there and no offset.
+MIN_UPDATE_GAIN = 0.05
+#: An equivalent measurement further than this (squared Mahalanobis distance, 6 dof: the 0.999
+#: quantile) from the posterior is the sampling noise of a weak update, not a measurement.
+UPDATE_GATE = 22.46
 
 
 def update_information(P: np.ndarray, C: np.ndarray, m: np.ndarray
@@ -299,24 +310,29 @@ def update_information(P: np.ndarray, C: np.ndarray, m: np.ndarray
     """The equivalent measurement of a filter update, in the chart at the posterior mean.
 
     ``P``: posterior covariance, ``C``: covariance of the prediction and ``m`` its mean, all in
-    the chart at the posterior mean (which is 0 there). Information form:
-    ``Lambda = P^-1 - C^-1`` (eigenvalues below :data:`MIN_UPDATE_INFORMATION` clipped to it)
-    and ``d = -Lambda^-1 C^-1 m`` (zero in the clipped directions), so that fusing the
+    the chart at the posterior mean (which is 0 there). In the prediction's whitened
+    coordinates (``C = L L^T``) the update's information is ``G = L^T P^-1 L - I``; directions
+    with a gain below :data:`MIN_UPDATE_GAIN` are dropped. Back in the chart: information
+    ``Lambda = P^-1 - C^-1`` and offset ``d = -Lambda^-1 C^-1 m``, so that fusing the
     prediction ``N(m, C)`` with ``N(d, Lambda^-1)`` gives back ``N(0, P)``. Returns ``(d,
-    Lambda^-1)`` or None when the covariances are not positive definite."""
+    Lambda^-1)``, or None when the covariances are not positive definite or the offset lies
+    outside :data:`UPDATE_GATE` (the caller then takes the posterior itself)."""
     try:
-        Ci = np.linalg.inv(C)
-        Lam = np.linalg.inv(P) - Ci
+        L = np.linalg.cholesky(0.5 * (C + C.T))
+        Li = np.linalg.inv(L)
+        G = np.linalg.inv(Li @ P @ Li.T) - np.eye(6)
     except np.linalg.LinAlgError:
         return None
-    ev, V = np.linalg.eigh(0.5 * (Lam + Lam.T))
+    ev, V = np.linalg.eigh(0.5 * (G + G.T))
     if not np.isfinite(ev).all():
         return None
-    seen = ev > MIN_UPDATE_INFORMATION
-    ev = np.where(seen, ev, MIN_UPDATE_INFORMATION)
-    g = V.T @ (Ci @ m)
-    d = -V @ np.where(seen, g / ev, 0.0)
-    return d, (V / ev) @ V.T
+    seen = ev > MIN_UPDATE_GAIN
+    ev = np.where(seen, ev, 1e-6)
+    dw = -V @ np.where(seen, (V.T @ (Li @ m)) / ev, 0.0)
+    if float(dw @ (V @ ((V.T @ dw) * ev))) > UPDATE_GATE:
+        return None
+    S = L @ ((V / ev) @ V.T) @ L.T
+    return L @ dw, 0.5 * (S + S.T)
 
 
 def _ess(logw: np.ndarray) -> float:
@@ -328,11 +344,13 @@ def _ess(logw: np.ndarray) -> float:
 
 class ParticleFilter:
     """SE(3) SIR particle filter. ``seed`` (or ``rng``, a ``numpy.random.Generator`` for the
-    numpy backend) makes every run reproducible."""
+    numpy backend) makes every run reproducible. ``report_updates``: fill
+    ``FilterEstimate.update`` every frame (one more pass over the particles per step)."""
 
     def __init__(self, config: PFConfig | None = None, seed: int | None = 0,
-                 rng: np.random.Generator | None = None) -> None:
+                 rng: np.random.Generator | None = None, report_updates: bool = False) -> None:
         self.config = c = (config or PFConfig()).validate()
+        self.report_updates = report_updates
         if c.backend == "torch":
             if rng is not None:
                 raise ConfigError("rng is a numpy Generator: the torch backend draws from its "
@@ -600,7 +618,7 @@ class ParticleFilter:
         R, t, cov_c, pm, pc = self.estimate()
         self._last = (R, t, cov_c)
         update = None
-        if (self._predicted is not None and measurement is not None and
+        if (self.report_updates and self._predicted is not None and measurement is not None and
                 not {"underflow", "reinit"} & set(events)):
             update = self._update_prior(R, t, cov_c)
         resampled = n_eff < self.config.resample_threshold * self.n
@@ -683,20 +701,21 @@ class ParticleFilter:
         traj = Trajectory(measurements.timestamps, np.array([e.R for e in ests]),
                           np.array([e.t for e in ests]), measurements.names,
                           measurements.segments)
-        return FilterResult(ests, traj, motions, secs)
+        return FilterResult(ests, traj, motions, secs, self.report_updates)
 
 
 class ParticleFilterFrontend:
     """The particle filter as a pipeline frontend (``frontend_name = "pf"``): a fresh filter,
-    seeded, per run."""
+    seeded, per run; ``report_updates`` for a smoother fed with the filter's updates."""
 
     frontend_name = "pf"
     config_class = PFConfig
 
-    def __init__(self, config: PFConfig | None = None) -> None:
+    def __init__(self, config: PFConfig | None = None, report_updates: bool = False) -> None:
         self.config = (config or PRESETS["default"]).validate()
+        self.report_updates = report_updates
 
     def run(self, stream, motion: MotionSource, seed: int = 0, progress: bool = False
             ) -> FilterResult:
-        return ParticleFilter(self.config, seed=seed).run(stream.frames, motion, stream.covs,
-                                                          stream.valid, progress=progress)
+        pf = ParticleFilter(self.config, seed=seed, report_updates=self.report_updates)
+        return pf.run(stream.frames, motion, stream.covs, stream.valid, progress=progress)

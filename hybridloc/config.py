@@ -93,11 +93,11 @@ class BackendConfig:
     prediction is not counted twice; see ``hybridloc.frontends.particle_filter``)."""
 
     names: list[str] = field(default_factory=lambda: ["isam2"])
-    priors: str = "posterior"
     lag_frames: int | None = 30
     lag_seconds: float | None = None
     robust: str = "none"
     robust_threshold: float = 1.345
+    priors: str = "posterior"
 
 
 @dataclass

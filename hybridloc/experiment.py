@@ -41,7 +41,8 @@ def make_frontend(cfg: RunConfig):
     ov = dict(cfg.filter.overrides)
     if "measurement_cov" in ov and ov["measurement_cov"] is not None:
         ov["measurement_cov"] = tuple(float(x) for x in np.ravel(ov["measurement_cov"]))
-    return ParticleFilterFrontend(preset(cfg.filter.preset, **ov))
+    return ParticleFilterFrontend(preset(cfg.filter.preset, **ov),
+                                  report_updates=cfg.backend.priors == "update")
 
 
 def make_backends(cfg: RunConfig) -> list:

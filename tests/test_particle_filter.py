@@ -12,8 +12,8 @@ from hybridloc.errors import ConfigError, InputError
 from hybridloc.frontends.likelihood import paper_twist, relative_gaussian, relative_student_t
 from hybridloc.frontends.motion import (ConstantVelocityMotion, MotionInput, OracleMotion,
                                         apply_paper_motion, motion_from_poses, paper_noise_std)
-from hybridloc.frontends.particle_filter import (MIN_UPDATE_INFORMATION, ParticleFilter, PFConfig,
-                                               preset, update_information)
+from hybridloc.frontends.particle_filter import (ParticleFilter, PFConfig, preset,
+                                               update_information)
 from hybridloc.frontends.resampling import RESAMPLERS, residual, systematic
 from hybridloc.metrics import paper_statistics
 from hybridloc.trajectory import Trajectory, read_npy
@@ -423,9 +423,17 @@ def test_update_information_inverts_the_fusion(rng):
     info = np.linalg.inv(C) + np.linalg.inv(Sd)
     mean = np.linalg.solve(info, np.linalg.solve(C, m) + np.linalg.solve(Sd, d))
     np.testing.assert_allclose(mean, 0, atol=1e-10)
-    d0, S0 = update_information(C, C, m)            # the update added nothing
+    d0, S0 = update_information(C, C, np.zeros(6))   # the update added nothing
     np.testing.assert_allclose(d0, 0, atol=1e-12)
-    assert np.linalg.eigvalsh(S0).min() >= 1 / MIN_UPDATE_INFORMATION * (1 - 1e-9)
+    np.testing.assert_allclose(S0, C * 1e6, rtol=1e-6)
+    # a weak update (gain 0.1 everywhere) that moved the mean by one prediction sigma per
+    # direction: an equivalent measurement sqrt(60) sigmas away, i.e. sampling noise
+    L = np.linalg.cholesky(C)
+    weak10 = np.linalg.inv(1.1 * np.linalg.inv(C))
+    assert update_information(weak10, C, L @ np.ones(6)) is None
+    assert update_information(weak10, C, L @ np.full(6, 0.1)) is not None
+    weak = np.linalg.inv(1.01 * np.linalg.inv(C))   # a gain of 0.01 < MIN_UPDATE_GAIN
+    np.testing.assert_allclose(update_information(weak, C, np.zeros(6))[1], C * 1e6, rtol=1e-6)
 
 
 def test_update_priors_give_the_measurement_back_for_a_sharp_update(rng):
@@ -434,7 +442,7 @@ def test_update_priors_give_the_measurement_back_for_a_sharp_update(rng):
     n = 40000
     cfg = preset("default", n_particles=n, likelihood="relative", proposal="optimal",
                  roughening=0.0)
-    pf = ParticleFilter(cfg, seed=2)
+    pf = ParticleFilter(cfg, seed=2, report_updates=True)
     P0 = np.diag([0.05] * 3 + [0.08] * 3) ** 2
     pf.R, pf.t = G.retract(np.eye(3), np.zeros(3), rng.normal(size=(n, 6)) @ np.sqrt(P0))
     pf.logw = np.full(n, -np.log(n))

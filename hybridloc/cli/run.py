@@ -52,6 +52,9 @@ def config_from_args(args) -> C.RunConfig:
     from hybridloc.experiment import make_backends, make_frontend
     make_frontend(cfg)
     make_backends(cfg)
+    from hybridloc.pipeline import PRIORS
+    if cfg.backend.priors not in PRIORS:
+        raise ConfigError(f"backend priors must be one of {PRIORS}, got {cfg.backend.priors!r}")
     return cfg
 
 
