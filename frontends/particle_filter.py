@@ -81,7 +81,8 @@ class PFConfig:
     the motion's spread then moves the particles instead of leaving a handful with all the
     weight. A frame whose measurement lies outside ``recover_gate`` for every particle (an
     outlier against the prediction) takes the prior proposal (event ``proposal:prior``), so that
-    an outlier cannot pull the particles to itself.
+    an outlier cannot pull the particles to itself; only such frames feed augmented MCL's
+    likelihood averages.
     ``backend``: where the particles live: ``numpy`` (float64, CPU) or ``torch`` on ``device``
     (``cpu``, ``cuda``, ``cuda:N``) in ``dtype`` (``float64`` or ``float32``); every option runs
     on both, estimates come back as numpy float64 either way. The backends draw different random
@@ -493,6 +494,7 @@ class ParticleFilter:
         ll = self.likelihood(Rb, tb, R_z, t_z, QS, dof=c.student_dof, residual=e)
         if float(mahalanobis2(e, QS).min()) > c.recover_gate:
             self.predict(motion)
+            self._predicted = (self.R, self.t, self.logw, None)
             n_eff, events = self.update(R_z, t_z, cov)
             return n_eff, ["proposal:prior"] + events
         K = np.linalg.solve(QS.T, Q.T).T                 # Q (Q + S)^-1
