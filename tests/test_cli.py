@@ -229,3 +229,21 @@ def test_torch_filter_and_update_priors_through_the_cli(floor_dir, tmp_path):
     out2 = tmp_path / "again"
     assert main(["run", "--config", str(out / "config.toml"), "--out", str(out2), "--quiet"]) == 0
     assert json.loads((out2 / "metrics.json").read_text())["runs"] == doc["runs"]
+
+
+def test_update_priors_need_a_reporting_frontend(floor_dir):
+    from hybridloc.errors import ConfigError
+    from hybridloc.frontends.particle_filter import ParticleFilterFrontend, preset
+    cfg = RunConfig(InputConfig(fused=str(floor_dir / "fused.npy"),
+                                groundtruth=str(floor_dir / "groundtruth.npy")),
+                    MotionConfig("oracle"), FilterConfig("default", {"n_particles": 100}),
+                    BackendConfig(["isam2"], priors="update"))
+    stream = FileMeasurements(cfg.input).load()
+    motion = make_motion(cfg.motion, stream)
+    silent = ParticleFilterFrontend(preset("default", n_particles=100))
+    with pytest.raises(ConfigError, match="did not report its updates"):
+        run_pipeline(stream, motion, silent, make_backends(cfg), priors="update")
+    with pytest.raises(ConfigError, match="priors must be one of"):
+        run_pipeline(stream, motion, silent, make_backends(cfg), priors="prior")
+    r = run_pipeline(stream, motion, make_frontend(cfg), make_backends(cfg), priors="update")
+    assert np.isfinite(r.streams["isam2_causal"].trajectory.t).all()
