@@ -54,19 +54,20 @@ def paper_twist(R, t, R_z, t_z, cov, omega=None, **_) -> np.ndarray:
     return -0.5 * mahalanobis2(e, cov)
 
 
-def relative_gaussian(R, t, R_z, t_z, cov, residual=None, **_) -> np.ndarray:
+def _relative_m2(R, t, R_z, t_z, cov, m2):
+    return mahalanobis2(local_coordinates(R, t, R_z, t_z), cov) if m2 is None else m2
+
+
+def relative_gaussian(R, t, R_z, t_z, cov, m2=None, **_) -> np.ndarray:
     """``-0.5 e^T cov^-1 e``, ``e = Log(x^-1 z)`` (gtsam chart, body frame of the particle).
 
-    ``residual``: ``e`` when the caller has it already."""
-    e = local_coordinates(R, t, R_z, t_z) if residual is None else residual
-    return -0.5 * mahalanobis2(e, cov)
+    ``m2``: ``e^T cov^-1 e`` when the caller has it already."""
+    return -0.5 * _relative_m2(R, t, R_z, t_z, cov, m2)
 
 
-def relative_student_t(R, t, R_z, t_z, cov, dof: float = 4.0, residual=None, **_
-                       ) -> np.ndarray:
+def relative_student_t(R, t, R_z, t_z, cov, dof: float = 4.0, m2=None, **_) -> np.ndarray:
     """``-(dof + 6) / 2 log(1 + m^2 / dof)`` with ``m^2`` the Mahalanobis distance of ``e``."""
-    e = local_coordinates(R, t, R_z, t_z) if residual is None else residual
-    m2 = mahalanobis2(e, cov)
+    m2 = _relative_m2(R, t, R_z, t_z, cov, m2)
     return -0.5 * (dof + 6) * namespace(m2).log1p(m2 / dof)
 
 

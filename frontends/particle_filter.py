@@ -491,12 +491,13 @@ class ParticleFilter:
         Rb, tb = compose(self.R, self.t, motion.R, motion.t)
         e = local_coordinates(Rb, tb, R_z, t_z)
         QS = Q + S
-        ll = self.likelihood(Rb, tb, R_z, t_z, QS, dof=c.student_dof, residual=e)
-        if float(mahalanobis2(e, QS).min()) > c.recover_gate:
+        m2 = mahalanobis2(e, QS)
+        if float(m2.min()) > c.recover_gate:
             self.predict(motion)
             self._predicted = (self.R, self.t, self.logw, None)
             n_eff, events = self.update(R_z, t_z, cov)
             return n_eff, ["proposal:prior"] + events
+        ll = self.likelihood(Rb, tb, R_z, t_z, QS, dof=c.student_dof, m2=m2)
         K = np.linalg.solve(QS.T, Q.T).T                 # Q (Q + S)^-1
         P = Q - K @ Q
         L = np.linalg.cholesky(0.5 * (P + P.T) + 1e-15 * np.eye(6))
