@@ -1,10 +1,11 @@
 """ms per particle-filter step (predict + update + estimate + resampling when due) for 200 to
-10^6 particles on each array backend (numpy float64; torch on the cpu in float64 and float32;
-torch on cuda when there is a GPU), and, in the same run, a straightforward per-particle loop
-of the paper preset at 200 particles (the reference, kept here only), with the ratio.
+10^6 particles on each array backend (numpy float64; numba's fused kernels when numba is
+installed; torch on the cpu in float64 and float32; torch on cuda when there is a GPU), and, in
+the same run, a straightforward per-particle loop of the paper preset at 200 particles (the
+reference, kept here only), with the ratio.
 
     python benchmarks/pf_throughput.py [--steps 20] [--max-particles 1000000]
-        [--backends numpy,torch:cpu:float64,torch:cpu:float32]
+        [--backends numpy,numba,torch:cpu:float64,torch:cpu:float32]
 """
 from __future__ import annotations
 
@@ -48,23 +49,30 @@ def time_filter(cfg, z, motions) -> float:
 
 
 def backend_settings(spec: str) -> dict:
-    """``numpy`` or ``torch:DEVICE:DTYPE`` as PFConfig fields."""
+    """``numpy``, ``numba`` or ``torch:DEVICE:DTYPE`` as PFConfig fields."""
     if spec == "numpy":
         return {}
+    if spec == "numba":
+        return {"backend": "numba"}
     kind, device, dtype = (spec.split(":") + ["cpu", "float64"])[:3]
     if kind != "torch":
-        raise SystemExit(f"backend {spec!r}: numpy or torch:DEVICE:DTYPE")
+        raise SystemExit(f"backend {spec!r}: numpy, numba or torch:DEVICE:DTYPE")
     return {"backend": "torch", "device": device, "dtype": dtype}
 
 
 def default_backends() -> str:
     specs = ["numpy", "torch:cpu:float64", "torch:cpu:float32"]
     try:
+        import numba  # noqa: F401
+        specs.insert(1, "numba")
+    except ImportError:
+        pass
+    try:
         import torch
         if torch.cuda.is_available():
             specs += ["torch:cuda:float64", "torch:cuda:float32"]
     except ImportError:
-        specs = specs[:1]
+        specs = [s for s in specs if not s.startswith("torch")]
     return ",".join(specs)
 
 
@@ -137,8 +145,8 @@ def main() -> None:
     ap.add_argument("--loop-steps", type=int, default=5)
     ap.add_argument("--max-particles", type=int, default=10 ** 6)
     ap.add_argument("--backends", default=None, help="comma-separated: numpy, "
-                    "torch:DEVICE:DTYPE (default: numpy and torch cpu float64/float32, plus "
-                    "cuda when torch sees a GPU)")
+                    "numba, torch:DEVICE:DTYPE (default: numpy, numba when installed, torch cpu "
+                    "float64/float32, plus cuda when torch sees a GPU)")
     a = ap.parse_args()
     rng = np.random.default_rng(0)
     z, motions = scene(max(a.steps, 2) + 1, rng)

@@ -25,15 +25,14 @@ import numpy as np
 from hybridloc.arrays import amax, amin, copy, full, like_of, namespace, to_numpy
 from hybridloc.errors import ConfigError, InputError
 from hybridloc.geometry import (compose, euler_zyx_to_matrix, local_coordinates, retract,
-                                so3_log, to_pose3)
-from hybridloc.means import (check_covariance, karcher_mean, paper_mean_cov, paper_mean_pose,
-                             sample_cov_in_chart)
+                                to_pose3)
+from hybridloc.means import check_covariance
 from hybridloc.trajectory import ORTHONORMAL_TOL, Trajectory
 
 from .devices import TorchRandom, torch_device
-from .likelihood import LIKELIHOODS, mahalanobis2
-from .motion import (MotionInput, MotionSource, NoiseReading, apply_body_motion,
-                     apply_paper_motion)
+from .likelihood import LIKELIHOODS
+from .motion import MotionInput, MotionSource, NoiseReading
+from .ops import ops_for
 from .resampling import RESAMPLERS
 
 MAX_PARTICLES = 10 ** 7
@@ -83,11 +82,14 @@ class PFConfig:
     outlier against the prediction) takes the prior proposal (event ``proposal:prior``), so that
     an outlier cannot pull the particles to itself; only such frames feed augmented MCL's
     likelihood averages.
-    ``backend``: where the particles live: ``numpy`` (float64, CPU) or ``torch`` on ``device``
-    (``cpu``, ``cuda``, ``cuda:N``) in ``dtype`` (``float64`` or ``float32``); every option runs
-    on both, estimates come back as numpy float64 either way. The backends draw different random
-    numbers, so their runs agree in distribution, not sample for sample; in float32 the paper's
-    linear weights underflow below a log-likelihood of about -87 rather than -745.
+    ``backend``: where the particles live: ``numpy`` (float64, CPU), ``numba`` (numpy float64
+    arrays, the hot stages as fused parallel kernels, :mod:`.kernels`; needs the ``fast``
+    extra) or ``torch`` on ``device`` (``cpu``, ``cuda``, ``cuda:N``) in ``dtype`` (``float64``
+    or ``float32``); every option runs on all, estimates come back as numpy float64 either way.
+    numba draws numpy's random numbers in numpy's order, so a seeded numba run equals the numpy
+    run to rounding; torch draws its own, so torch runs agree with them in distribution, not
+    sample for sample; in float32 the paper's linear weights underflow below a log-likelihood
+    of about -87 rather than -745.
     """
 
     n_particles: int = 200
@@ -119,7 +121,7 @@ class PFConfig:
     progressive_ess: float = 0.0
     progressive_stages: int = 4
     proposal: Literal["prior", "optimal"] = "prior"
-    backend: Literal["numpy", "torch"] = "numpy"
+    backend: Literal["numpy", "numba", "torch"] = "numpy"
     device: str = "cpu"
     dtype: Literal["float64", "float32"] = "float64"
 
@@ -149,14 +151,17 @@ class PFConfig:
                                            self.likelihood == "paper-twist"):
             raise ConfigError("proposal 'optimal' needs motion_model 'body' and a relative "
                               f"likelihood (got {self.motion_model!r}, {self.likelihood!r})")
-        if self.backend not in ("numpy", "torch"):
-            raise ConfigError(f"backend must be 'numpy' or 'torch', got {self.backend!r}")
-        if self.backend == "numpy" and (self.device != "cpu" or self.dtype != "float64"):
-            raise ConfigError(f"the numpy backend runs float64 on the cpu (device "
+        if self.backend not in ("numpy", "numba", "torch"):
+            raise ConfigError(f"backend must be 'numpy', 'numba' or 'torch', got "
+                              f"{self.backend!r}")
+        if self.backend != "torch" and (self.device != "cpu" or self.dtype != "float64"):
+            raise ConfigError(f"the {self.backend} backend runs float64 on the cpu (device "
                               f"{self.device!r}, dtype {self.dtype!r} asked for); set "
                               f"backend = \"torch\" for another device or float32")
         if self.backend == "torch":
             torch_device(self.device, self.dtype)
+        if self.backend == "numba":
+            ops_for("numba")                      # ConfigError when numba is not installed
         return self
 
     def cov_matrix(self) -> np.ndarray:
@@ -361,8 +366,8 @@ class ParticleFilter:
         else:
             self.rng = rng if rng is not None else np.random.default_rng(seed)
             self._like = np.zeros(())
-        self.likelihood = LIKELIHOODS[self.config.likelihood]
-        self.resampler = RESAMPLERS[self.config.resampler]
+        self.ops = ops_for(c.backend)
+        self.resampler = self.ops.resampler(self.config.resampler)
         self.R: np.ndarray | None = None
         self.t: np.ndarray | None = None
         self.logw: np.ndarray | None = None
@@ -422,11 +427,12 @@ class ParticleFilter:
         """Move every particle by the input (the configured motion model, noise per particle)."""
         c = self.config
         if c.motion_model == "paper":
-            self.R, self.t = apply_paper_motion(self.R, self.t, motion.paper, self.rng,
-                                                c.motion_noise_fraction, c.motion_noise_reading)
+            self.R, self.t = self.ops.apply_paper_motion(self.R, self.t, motion.paper, self.rng,
+                                                         c.motion_noise_fraction,
+                                                         c.motion_noise_reading)
         else:
-            self.R, self.t = apply_body_motion(self.R, self.t, motion.R, motion.t, motion.cov,
-                                               self.rng)
+            self.R, self.t = self.ops.apply_body_motion(self.R, self.t, motion.R, motion.t,
+                                                        motion.cov, self.rng)
 
     def _measurement_cov(self, cov: np.ndarray | None) -> np.ndarray:
         if cov is not None and self.config.likelihood != "paper-twist":
@@ -440,8 +446,7 @@ class ParticleFilter:
         c = self.config
         events: list[str] = []
         cov = self._measurement_cov(cov)
-        ll = self.likelihood(self.R, self.t, R_z, t_z, cov, dof=c.student_dof,
-                             omega=self._rotvec())
+        ll = self._score(R_z, t_z, cov)
         xp = namespace(ll)
         if c.augmented_mcl:
             w_avg = float(xp.exp(ll).mean())
@@ -489,21 +494,20 @@ class ParticleFilter:
         S = self._measurement_cov(cov)
         Q = np.asarray(motion.cov, dtype=np.float64)
         Rb, tb = compose(self.R, self.t, motion.R, motion.t)
-        e = local_coordinates(Rb, tb, R_z, t_z)
         QS = Q + S
-        m2 = mahalanobis2(e, QS)
+        e, m2 = self.ops.residual_m2(Rb, tb, R_z, t_z, QS)
         if float(m2.min()) > c.recover_gate:
             self.predict(motion)
             self._predicted = (self.R, self.t, self.logw, None)
             n_eff, events = self.update(R_z, t_z, cov)
             return n_eff, ["proposal:prior"] + events
-        ll = self.likelihood(Rb, tb, R_z, t_z, QS, dof=c.student_dof, m2=m2)
+        ll, _ = self.ops.likelihood(c.likelihood, Rb, tb, R_z, t_z, QS, c.student_dof, m2=m2)
         K = np.linalg.solve(QS.T, Q.T).T                 # Q (Q + S)^-1
         P = Q - K @ Q
         L = np.linalg.cholesky(0.5 * (P + P.T) + 1e-15 * np.eye(6))
-        d = e @ like_of(K.T, e) + self.rng.normal(size=(self.n, 6)) @ like_of(L.T, e)
+        d = e @ like_of(K.T, e) + self.ops.normal(self.rng, (self.n, 6)) @ like_of(L.T, e)
         self._predicted = (Rb, tb, self.logw, Q)
-        self.R, self.t = retract(Rb, tb, d)
+        self.R, self.t = self.ops.retract(Rb, tb, d)
         self.logw = _normalized(self.logw + ll)
         w = self.weights
         return float(1.0 / (w * w).sum()), []
@@ -511,8 +515,21 @@ class ParticleFilter:
     def _rotvec(self) -> np.ndarray:
         """``so3_log`` of the particle rotations, computed once per particle set."""
         if self._rv_of is not self.R:
-            self._rv, self._rv_of = so3_log(self.R), self.R
+            self._rv, self._rv_of = self.ops.so3_log(self.R), self.R
         return self._rv
+
+    def _score(self, R_z, t_z, cov) -> np.ndarray:
+        """The configured log-likelihood of every particle; keeps the particles' rotation
+        vectors when it computes them (the estimate's eq. 7 needs them too)."""
+        c = self.config
+        omega = self._rotvec() if (c.likelihood == "paper-twist" and
+                                   not self.ops.fuses_rotvec) else \
+            (self._rv if self._rv_of is self.R else None)
+        ll, rv = self.ops.likelihood(c.likelihood, self.R, self.t, R_z, t_z, cov,
+                                     c.student_dof, omega=omega)
+        if rv is not None:
+            self._rv, self._rv_of = rv, self.R
+        return ll
 
     def _progressive(self, ll: np.ndarray, R_z, t_z, cov) -> int:
         """Apply the log-likelihood in tempered stages (see ``progressive_ess``)."""
@@ -532,23 +549,24 @@ class ParticleFilter:
             if remaining <= 1e-9:
                 return stage
             self.resample()
-            ll = self.likelihood(self.R, self.t, R_z, t_z, cov, dof=c.student_dof,
-                                 omega=self._rotvec())
+            ll = self._score(R_z, t_z, cov)
         return c.progressive_stages
 
     def estimate(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """``(R, t, cov_chart, paper_mean, paper_cov)`` of the weighted particle set."""
         w = self.weights
-        pm, pc = paper_mean_cov(self.R, self.t, w if self.config.weighted_mean else None,
-                                rotvec=self._rotvec())
+        ops = self.ops
+        pm, pc = ops.paper_mean_cov(self.R, self.t, w if self.config.weighted_mean else None,
+                                    rotvec=self._rotvec())
         pm, pc = to_numpy(pm), to_numpy(pc)
-        Rp, tp = paper_mean_pose(pm)
+        Rp, tp = ops.paper_mean_pose(pm)
         if self.config.estimator == "karcher":
-            R, t, cov = karcher_mean(self.R, self.t, w, init=(Rp, tp), iterations=10, tol=1e-10)
+            R, t, cov = ops.karcher_mean(self.R, self.t, w, init=(Rp, tp), iterations=10,
+                                         tol=1e-10)
             R, t, cov = to_numpy(R), to_numpy(t), to_numpy(cov)
         else:
             R, t = Rp, tp
-            cov = to_numpy(sample_cov_in_chart(R, t, self.R, self.t, w))
+            cov = to_numpy(ops.sample_cov_in_chart(R, t, self.R, self.t, w))
         return R, t, cov, pm, pc
 
     def resample(self) -> None:
@@ -560,10 +578,10 @@ class ParticleFilter:
         if k > 0:
             # Gordon et al.: jitter of std K * (spread per tangent axis) * N^(-1/6), in the chart
             Rm, tm = self.R[0], self.t[0]
-            xi = local_coordinates(Rm, tm, self.R, self.t)
+            xi = self.ops.local_coordinates(Rm, tm, self.R, self.t)
             spread = amax(xi, 0) - amin(xi, 0)
-            jitter = self.rng.normal(size=xi.shape) * (k * spread * self.n ** (-1 / 6))
-            self.R, self.t = retract(self.R, self.t, jitter)
+            jitter = self.ops.normal(self.rng, xi.shape) * (k * spread * self.n ** (-1 / 6))
+            self.R, self.t = self.ops.retract(self.R, self.t, jitter)
 
     def _check_recovery(self, measurement, cov) -> bool:
         """Count consecutive measurements outside the gate around the last estimate."""

@@ -28,8 +28,10 @@ def config_from_args(args) -> C.RunConfig:
     preset = args.preset or (cfg.filter.preset if args.config or not args.images else "cnn")
     if args.particles is not None:
         filt["n_particles"] = args.particles
+    if args.pf_backend is not None:
+        filt["backend"] = args.pf_backend
     if args.pf_device is not None or args.pf_dtype is not None:
-        filt["backend"] = "torch"
+        filt["backend"] = args.pf_backend or "torch"
         filt["device"] = args.pf_device or filt.get("device", "cpu")
         filt["dtype"] = args.pf_dtype or filt.get("dtype", "float64")
     backend = {}

@@ -1,0 +1,217 @@
+"""The particle filter's hot operations, one set per array backend.
+
+:class:`ArrayOps` (numpy and torch) is the array code of :mod:`hybridloc.geometry`,
+:mod:`hybridloc.means`, :mod:`.motion` and :mod:`.likelihood`. :class:`NumbaOps` (backend
+``numba``) does the same on numpy float64 arrays with the fused kernels of :mod:`.kernels`: each
+is one parallel pass over the particles instead of tens of array passes. Both draw their random
+numbers from the filter's generator in the same order and the same amounts (numba's
+``Generator.standard_normal`` is numpy's ziggurat on the same bit generator), so a seeded numba
+run equals the numpy run to rounding (tested).
+
+Every method keeps the signature of the function it replaces; conventions are those of
+:mod:`hybridloc.geometry` (camera-to-world poses, ``[omega, v]`` body chart).
+"""
+from __future__ import annotations
+
+import importlib
+
+import numpy as np
+
+from hybridloc.errors import ConfigError
+from hybridloc.geometry import local_coordinates, retract, so3_log
+from hybridloc.means import karcher_mean, paper_mean_cov, paper_mean_pose, sample_cov_in_chart
+
+from .likelihood import LIKELIHOODS, mahalanobis2, whitening
+from .motion import apply_body_motion, apply_paper_motion, paper_noise_std
+from .resampling import RESAMPLERS, systematic
+
+
+class ArrayOps:
+    """numpy or torch arrays: the library's vectorized functions as they are."""
+
+    name = "array"
+    fuses_rotvec = False         # the filter hands the paper-twist likelihood its rotvecs
+    apply_paper_motion = staticmethod(apply_paper_motion)
+    apply_body_motion = staticmethod(apply_body_motion)
+    local_coordinates = staticmethod(local_coordinates)
+    retract = staticmethod(retract)
+    so3_log = staticmethod(so3_log)
+    paper_mean_cov = staticmethod(paper_mean_cov)
+    paper_mean_pose = staticmethod(paper_mean_pose)
+    karcher_mean = staticmethod(karcher_mean)
+    sample_cov_in_chart = staticmethod(sample_cov_in_chart)
+
+    @staticmethod
+    def normal(rng, shape: tuple[int, ...]):
+        return rng.normal(size=shape)
+
+    @staticmethod
+    def likelihood(name: str, R, t, R_z, t_z, cov, dof: float, omega=None, m2=None):
+        """``(log-likelihood (N,), rotvec or None)``: the rotation vectors of the particles when
+        the likelihood computed them on the way (``paper-twist`` on the fused backend)."""
+        return LIKELIHOODS[name](R, t, R_z, t_z, cov, dof=dof, omega=omega, m2=m2), None
+
+    @staticmethod
+    def residual_m2(R, t, R_z, t_z, cov):
+        """``e_i = Log(x_i^-1 z)`` (N, 6) and ``e_i^T cov^-1 e_i`` (N,)."""
+        e = local_coordinates(R, t, R_z, t_z)
+        return e, mahalanobis2(e, cov)
+
+    @staticmethod
+    def resampler(name: str):
+        return RESAMPLERS[name]
+
+
+def _kernels():
+    try:
+        kernels = importlib.import_module(".kernels", __package__)
+    except ImportError as e:
+        raise ConfigError("backend 'numba' needs numba: pip install 'hybridloc[fast]' "
+                          f"(or pip install numba) ({e})") from None
+    return kernels
+
+
+def _c(x: np.ndarray) -> np.ndarray:
+    return np.ascontiguousarray(x, dtype=np.float64)
+
+
+class NumbaOps:
+    """numpy float64 arrays, fused numba kernels (see :mod:`.kernels`)."""
+
+    name = "numba"
+    fuses_rotvec = True          # the paper-twist kernel computes the rotvecs on the way
+
+    def __init__(self) -> None:
+        self.k = _kernels()
+
+    # random numbers: numpy's stream, filled by numba (faster than numpy's own loop)
+    def normal(self, rng: np.random.Generator, shape: tuple[int, ...]) -> np.ndarray:
+        out = np.empty(shape)
+        self.k.standard_normal_fill(rng, out.reshape(-1))
+        return out
+
+    def apply_paper_motion(self, R, t, paper, rng, fraction=0.05, reading="std"):
+        n = len(t)
+        s = paper_noise_std(paper, fraction, reading)
+        noise = self.normal(rng, (n, 6))
+        Ro, to = np.empty((n, 3, 3)), np.empty((n, 3))
+        self.k.paper_motion_k(n, R, t, _c(paper), s, noise, Ro, to)
+        return Ro, to
+
+    def apply_body_motion(self, R, t, U_R, U_t, cov, rng):
+        n = len(t)
+        noise = self.normal(rng, (n, 6))
+        LT = _c(np.linalg.cholesky(cov).T)
+        Ro, to = np.empty((n, 3, 3)), np.empty((n, 3))
+        self.k.body_motion_k(n, R, t, _c(U_R), _c(U_t), LT, noise, Ro, to)
+        return Ro, to
+
+    def local_coordinates(self, Ra, ta, Rb, tb):
+        """``Log(a^-1 b_i)`` for one pose a and N poses b (the filter's only use)."""
+        Ra, ta = np.asarray(Ra), np.asarray(ta)
+        if Ra.ndim != 2 or np.ndim(Rb) != 3:
+            return local_coordinates(Ra, ta, Rb, tb)
+        out = np.empty((len(tb), 6))
+        self.k.local_rows_k(len(tb), _c(Ra), _c(ta), Rb, tb, out)
+        return out
+
+    def retract(self, R, t, xi):
+        if np.ndim(R) != 3 or np.ndim(xi) != 2:
+            return retract(R, t, xi)
+        n = len(t)
+        Ro, to = np.empty((n, 3, 3)), np.empty((n, 3))
+        self.k.retract_rows_k(n, R, t, _c(xi), Ro, to)
+        return Ro, to
+
+    def so3_log(self, R):
+        if np.ndim(R) != 3:
+            return so3_log(R)
+        out = np.empty((len(R), 3))
+        self.k.so3_log_rows_k(len(R), R, out)
+        return out
+
+    def likelihood(self, name, R, t, R_z, t_z, cov, dof, omega=None, m2=None):
+        n = len(t)
+        if name == "paper-twist" and omega is None:
+            xz = np.empty((1, 6))
+            self.k.se3_log_rows_k(1, _c(R_z)[None], _c(t_z)[None], xz)
+            twz = np.concatenate([xz[0, 3:], xz[0, :3]])          # the paper's [v, omega]
+            rv, m2 = np.empty((n, 3)), np.empty(n)
+            self.k.paper_twist_m2_k(n, R, t, twz, _c(whitening(cov)), rv, m2)
+            return -0.5 * m2, rv
+        if name != "paper-twist" and m2 is None:
+            m2 = np.empty(n)
+            self.k.relative_m2_k(n, R, t, _c(R_z), _c(t_z), _c(whitening(cov)), m2)
+        return LIKELIHOODS[name](R, t, R_z, t_z, cov, dof=dof, omega=omega, m2=m2), None
+
+    def residual_m2(self, R, t, R_z, t_z, cov):
+        n = len(t)
+        e, m2 = np.empty((n, 6)), np.empty(n)
+        self.k.relative_residual_k(n, R, t, _c(R_z), _c(t_z), _c(whitening(cov)), e, m2)
+        return e, m2
+
+    def paper_mean_cov(self, R, t, weights=None, rotvec=None):
+        n = len(t)
+        rv = self.so3_log(R) if rotvec is None else rotvec
+        w = np.full(n, 1.0 / n) if weights is None else _c(weights / weights.sum())
+        mean, cov = np.empty(6), np.empty((6, 6))
+        self.k.paper_moments_k(n, t, rv, w, mean, cov)
+        return mean, cov
+
+    def paper_mean_pose(self, mean):
+        R = np.empty((1, 3, 3))
+        self.k.so3_exp_rows_k(1, _c(mean[3:])[None], R)
+        return R[0], np.array(mean[:3], dtype=np.float64)
+
+    def _moments(self, Rm, tm, R, t, w, second: bool):
+        m1, m2 = np.empty(6), np.zeros((6, 6))
+        self.k.chart_moments_k(len(t), _c(Rm), _c(tm), R, t, w, second, m1, m2)
+        return m1, m2
+
+    def karcher_mean(self, R, t, weights=None, init=None, iterations=20, tol=1e-12):
+        """:func:`hybridloc.means.karcher_mean`, one fused pass per iteration."""
+        n = len(t)
+        w = np.full(n, 1.0 / n) if weights is None else _c(weights / weights.sum())
+        if init is None:
+            k = int(np.argmax(w))
+            Rm, tm = R[k], t[k]
+        else:
+            Rm, tm = init
+        step, P = self._moments(Rm, tm, R, t, w, True)
+        for _ in range(iterations):
+            Rm, tm = retract(Rm, tm, step)
+            last = step
+            step, P = self._moments(Rm, tm, R, t, w, True)
+            if float(last @ last) < tol * tol:
+                break
+        return Rm, tm, P
+
+    def sample_cov_in_chart(self, R_mu, t_mu, R, t, weights=None):
+        n = len(t)
+        w = np.full(n, 1.0 / n) if weights is None else _c(weights / weights.sum())
+        return self._moments(R_mu, t_mu, R, t, w, True)[1]
+
+    def resampler(self, name: str):
+        return self.systematic if RESAMPLERS[name] is systematic else RESAMPLERS[name]
+
+    def systematic(self, weights, n: int, rng):
+        """:func:`.resampling.systematic` (the same draw, the same indices) by one merge pass."""
+        c = np.cumsum(weights)
+        c[-1] = 1.0
+        u = (rng.random() + np.arange(n)) / n
+        out = np.empty(n, dtype=np.int64)
+        self.k.inverse_cdf_sorted(c, u, out)
+        return out
+
+
+_NUMBA: NumbaOps | None = None
+
+
+def ops_for(backend: str):
+    """The operations of a backend name (``numpy``, ``torch`` or ``numba``)."""
+    global _NUMBA
+    if backend != "numba":
+        return ArrayOps
+    if _NUMBA is None:
+        _NUMBA = NumbaOps()
+    return _NUMBA

@@ -1,0 +1,184 @@
+"""The particle filter's numba backend: each fused kernel against the numpy function it replaces
+(those are tested against gtsam), serial and parallel compilations, whole seeded runs against
+the numpy backend's (the same random stream, so the same run to rounding), bad settings."""
+from __future__ import annotations
+
+import sys
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+pytest.importorskip("numba")
+
+from hybridloc import geometry as G  # noqa: E402
+from hybridloc import means  # noqa: E402
+from hybridloc.errors import ConfigError  # noqa: E402
+from hybridloc.frontends import kernels as K  # noqa: E402
+from hybridloc.frontends import ops as O  # noqa: E402
+from hybridloc.frontends.likelihood import LIKELIHOODS, whitening  # noqa: E402
+from hybridloc.frontends.motion import (ConstantVelocityMotion, OracleMotion,  # noqa: E402
+                                        apply_body_motion, apply_paper_motion)
+from hybridloc.frontends.particle_filter import ParticleFilter, preset  # noqa: E402
+from hybridloc.frontends.resampling import systematic  # noqa: E402
+from hybridloc.trajectory import read_npy  # noqa: E402
+
+# below and above the parallel threshold: both compilations of every kernel run
+COUNTS = [600, K.PARALLEL_MIN + 600]
+
+
+def hard_poses(rng, n):
+    """Rotation angles near 0, generic and within 1e-5 of pi; random translations."""
+    k = n // 3
+    ang = np.concatenate([rng.uniform(0, 1e-6, k), rng.uniform(0, np.pi, n - 2 * k),
+                          np.pi - rng.uniform(1e-7, 1e-5, k)])
+    axis = rng.normal(size=(n, 3))
+    axis /= np.linalg.norm(axis, axis=1, keepdims=True)
+    xi = np.concatenate([axis * ang[:, None], rng.normal(size=(n, 3))], 1)
+    R, t = G.se3_exp(xi)
+    return np.ascontiguousarray(R), t, xi
+
+
+@pytest.mark.parametrize("n", COUNTS)
+def test_geometry_kernels_equal_numpy(n, rng):
+    R, t, xi = hard_poses(rng, n)
+    ops = O.ops_for("numba")
+    np.testing.assert_allclose(ops.so3_log(R), G.so3_log(R), atol=1e-12)
+    out = np.empty((n, 6))
+    K.se3_log_rows_k(n, R, t, out)
+    # V^-1 grows like 1/(pi - theta) near pi: compare through Exp there
+    Rb, tb = G.se3_exp(out)
+    np.testing.assert_allclose(Rb, R, atol=1e-12)
+    np.testing.assert_allclose(tb, t, atol=1e-9)
+    np.testing.assert_allclose(out[: 2 * n // 3], G.se3_log(R, t)[: 2 * n // 3], atol=1e-11)
+    Rr, tr = ops.retract(R, t, xi[::-1].copy())
+    Rn, tn = G.retract(R, t, xi[::-1])
+    np.testing.assert_allclose(Rr, Rn, atol=1e-12)
+    np.testing.assert_allclose(tr, tn, atol=1e-11)
+    generic = slice(n // 3, 2 * n // 3)
+    np.testing.assert_allclose(ops.local_coordinates(R[5], t[5], R, t)[generic],
+                               G.local_coordinates(R[5], t[5], R, t)[generic], atol=1e-11)
+    Rz, tz = G.se3_exp(rng.normal(scale=0.3, size=6))
+    cov = np.diag(rng.uniform(0.01, 0.1, 6) ** 2)
+    e, m2 = ops.residual_m2(R, t, Rz, tz, cov)
+    e_ref = G.local_coordinates(R, t, Rz, tz)
+    np.testing.assert_allclose(e[generic], e_ref[generic], atol=1e-11)
+    Rz_back, tz_back = G.retract(R, t, e)               # near pi: the residual still lands on z
+    np.testing.assert_allclose(Rz_back, np.broadcast_to(Rz, Rz_back.shape), atol=1e-10)
+    np.testing.assert_allclose(tz_back, np.broadcast_to(tz, tz_back.shape), atol=1e-8)
+    np.testing.assert_allclose(m2[generic], ((e_ref @ whitening(cov).T) ** 2).sum(1)[generic],
+                               rtol=1e-10)
+
+
+@pytest.mark.parametrize("name", ["paper-twist", "relative", "student-t"])
+@pytest.mark.parametrize("n", COUNTS)
+def test_likelihood_kernels_equal_numpy(name, n, rng):
+    R, t, _ = hard_poses(rng, n)
+    R, t = R[n // 3: 2 * n // 3].copy(), t[n // 3: 2 * n // 3].copy()   # generic angles
+    Rz, tz = G.se3_exp(rng.normal(scale=0.3, size=6))
+    A = rng.normal(size=(6, 6))
+    cov = A @ A.T / 6 + 0.1 * np.eye(6)                    # a full covariance
+    ll, rv = O.ops_for("numba").likelihood(name, R, t, Rz, tz, cov, 3.0)
+    ref = LIKELIHOODS[name](R, t, Rz, tz, cov, dof=3.0)
+    np.testing.assert_allclose(ll, ref, rtol=1e-10, atol=1e-12)
+    if name == "paper-twist":
+        np.testing.assert_allclose(rv, G.so3_log(R), atol=1e-12)
+    else:
+        assert rv is None
+
+
+@pytest.mark.parametrize("n", COUNTS)
+def test_moment_kernels_equal_numpy(n, rng):
+    R, t, _ = hard_poses(rng, n)
+    w = rng.random(n) ** 3
+    w /= w.sum()
+    ops = O.ops_for("numba")
+    for weights in (None, w):
+        pm, pc = ops.paper_mean_cov(R, t, weights)
+        pm_ref, pc_ref = means.paper_mean_cov(R, t, weights)
+        np.testing.assert_allclose(pm, pm_ref, atol=1e-12)
+        np.testing.assert_allclose(pc, pc_ref, atol=1e-11)
+    # a cloud around a pose, as the filter's: Karcher mean and chart covariance
+    Rc, tc = G.retract(R[7], t[7], rng.normal(scale=0.2, size=(n, 6)))
+    Rc = np.ascontiguousarray(Rc)
+    for a, b in zip(ops.karcher_mean(Rc, tc, w, iterations=10, tol=1e-10),
+                    means.karcher_mean(Rc, tc, w, iterations=10, tol=1e-10)):
+        np.testing.assert_allclose(a, b, atol=1e-12)
+    np.testing.assert_allclose(ops.sample_cov_in_chart(R[3], t[3], Rc, tc, w),
+                               means.sample_cov_in_chart(R[3], t[3], Rc, tc, w), atol=1e-12)
+    Rp, tp = ops.paper_mean_pose(pm)
+    Rp_ref, tp_ref = means.paper_mean_pose(pm)
+    np.testing.assert_allclose(Rp, Rp_ref, atol=1e-14)
+    np.testing.assert_array_equal(tp, tp_ref)
+
+
+@pytest.mark.parametrize("n", COUNTS)
+def test_motion_and_resampling_kernels_draw_numpys_numbers(n, rng):
+    """The same generator state gives the same particles and indices as the numpy code."""
+    R, t, _ = hard_poses(rng, n)
+    ops = O.ops_for("numba")
+    C = np.array([0.02, -0.01, 0.03, 0.05, -0.02, 0.1])
+    for reading in ("std", "variance"):
+        a = ops.apply_paper_motion(R, t, C, np.random.default_rng(5), 0.05, reading)
+        b = apply_paper_motion(R, t, C, np.random.default_rng(5), 0.05, reading)
+        np.testing.assert_allclose(a[0], b[0], atol=1e-14)
+        np.testing.assert_allclose(a[1], b[1], atol=1e-14)
+    UR, Ut = G.se3_exp(rng.normal(scale=0.1, size=6))
+    A = rng.normal(size=(6, 6))
+    cov = A @ A.T * 1e-3 + 1e-4 * np.eye(6)
+    a = ops.apply_body_motion(R, t, UR, Ut, cov, np.random.default_rng(6))
+    b = apply_body_motion(R, t, UR, Ut, cov, np.random.default_rng(6))
+    np.testing.assert_allclose(a[0], b[0], atol=1e-13)
+    np.testing.assert_allclose(a[1], b[1], atol=1e-12)
+    g1, g2 = np.random.default_rng(7), np.random.default_rng(7)
+    np.testing.assert_array_equal(ops.normal(g1, (n, 6)), g2.normal(size=(n, 6)))
+    assert g1.random() == g2.random()                     # the state advanced alike
+    w = rng.random(n) ** 8
+    w /= w.sum()
+    resample = ops.resampler("systematic")
+    np.testing.assert_array_equal(resample(w, n, np.random.default_rng(8)),
+                                  systematic(w, n, np.random.default_rng(8)))
+
+
+def floor_run(floor_dir, cfg, seed, motion="oracle"):
+    gt = read_npy(floor_dir / "groundtruth.npy")
+    z = read_npy(floor_dir / "fused.npy")
+    src = OracleMotion(gt, cfg.motion_noise_fraction) if motion == "oracle" else \
+        ConstantVelocityMotion(np.diag([0.05 ** 2] * 3 + [0.03 ** 2] * 3), window=5)
+    return ParticleFilter(cfg, seed=seed, report_updates=True).run(z, src)
+
+
+@pytest.mark.parametrize("name,extra,motion", [
+    ("paper", {}, "oracle"),
+    ("paper", {"n_particles": K.PARALLEL_MIN + 100, "weighted_mean": True}, "oracle"),
+    ("default", {}, "oracle"),
+    ("default", {"resampler": "stratified", "augmented_mcl": True, "recover_after": 3},
+     "constant-velocity"),
+    ("cnn", {"n_particles": 2000}, "constant-velocity"),
+])
+def test_seeded_runs_equal_the_numpy_backend(floor_dir, name, extra, motion):
+    a = floor_run(floor_dir, preset(name, **extra), 11, motion)
+    b = floor_run(floor_dir, preset(name, backend="numba", **extra), 11, motion)
+    np.testing.assert_allclose(b.trajectory.t, a.trajectory.t, atol=1e-9)
+    np.testing.assert_allclose(b.trajectory.R, a.trajectory.R, atol=1e-9)
+    np.testing.assert_allclose(b.covs, a.covs, atol=1e-9)
+    np.testing.assert_allclose(b.paper_covs, a.paper_covs, atol=1e-9)
+    np.testing.assert_allclose(b.n_eff, a.n_eff, rtol=1e-9)
+    np.testing.assert_array_equal(b.resampled, a.resampled)
+    assert b.events() == a.events()
+    Ra, ca = a.update_priors()
+    Rb, cb = b.update_priors()
+    np.testing.assert_allclose(Rb.t, Ra.t, atol=1e-8)
+    np.testing.assert_allclose(cb, ca, rtol=1e-6, atol=1e-12)
+
+
+def test_bad_numba_settings(monkeypatch):
+    with pytest.raises(ConfigError, match="numba backend runs float64"):
+        preset("paper", backend="numba", dtype="float32")
+    with pytest.raises(ConfigError, match="numba backend"):
+        preset("paper", backend="numba", device="cuda")
+    monkeypatch.setattr(O, "_NUMBA", None)
+    monkeypatch.setitem(sys.modules, "hybridloc.frontends.kernels", None)   # numba missing
+    with pytest.raises(ConfigError, match=r"needs numba: pip install 'hybridloc\[fast\]'"):
+        preset("paper", backend="numba")
+    assert replace(preset("paper"), backend="numba").backend == "numba"     # validated lazily
