@@ -14,6 +14,7 @@ Every method keeps the signature of the function it replaces; conventions are th
 from __future__ import annotations
 
 import importlib
+import sys
 
 import numpy as np
 
@@ -61,6 +62,11 @@ class ArrayOps:
     def resampler(name: str):
         return RESAMPLERS[name]
 
+    @staticmethod
+    def take(R, t, idx):
+        """The particles at ``idx``."""
+        return R[idx], t[idx]
+
 
 def _kernels():
     try:
@@ -75,6 +81,33 @@ def _c(x: np.ndarray) -> np.ndarray:
     return np.ascontiguousarray(x, dtype=np.float64)
 
 
+class BufferPool:
+    """Large float64 arrays handed out again once nothing else refers to them.
+
+    A fresh array of more than the allocator's mmap threshold (32 MB in glibc: 10^6 particles'
+    rotations are 72 MB) is new memory every time, and touching it first costs more than the
+    kernel that fills it. An array is reused only when its reference count shows that only the
+    pool holds it, so a buffer the filter (or a caller) still keeps is never overwritten."""
+
+    MIN_BYTES = 1 << 20
+
+    def __init__(self, per_shape: int = 8) -> None:
+        self.per_shape = per_shape
+        self.free: dict[tuple[int, ...], list[np.ndarray]] = {}
+
+    def empty(self, shape: tuple[int, ...]) -> np.ndarray:
+        if 8 * int(np.prod(shape)) < self.MIN_BYTES:
+            return np.empty(shape)
+        held = self.free.setdefault(shape, [])
+        for a in held:
+            if sys.getrefcount(a) == 3:           # the list, this loop's name, the call
+                return a
+        a = np.empty(shape)
+        if len(held) < self.per_shape:
+            held.append(a)
+        return a
+
+
 class NumbaOps:
     """numpy float64 arrays, fused numba kernels (see :mod:`.kernels`)."""
 
@@ -83,10 +116,12 @@ class NumbaOps:
 
     def __init__(self) -> None:
         self.k = _kernels()
+        self.pool = BufferPool()
+        self.empty = self.pool.empty
 
     # random numbers: numpy's stream, filled by numba (faster than numpy's own loop)
     def normal(self, rng: np.random.Generator, shape: tuple[int, ...]) -> np.ndarray:
-        out = np.empty(shape)
+        out = self.empty(shape)
         self.k.standard_normal_fill(rng, out.reshape(-1))
         return out
 
@@ -94,7 +129,7 @@ class NumbaOps:
         n = len(t)
         s = paper_noise_std(paper, fraction, reading)
         noise = self.normal(rng, (n, 6))
-        Ro, to = np.empty((n, 3, 3)), np.empty((n, 3))
+        Ro, to = self.empty((n, 3, 3)), self.empty((n, 3))
         self.k.paper_motion_k(n, R, t, _c(paper), s, noise, Ro, to)
         return Ro, to
 
@@ -102,7 +137,7 @@ class NumbaOps:
         n = len(t)
         noise = self.normal(rng, (n, 6))
         LT = _c(np.linalg.cholesky(cov).T)
-        Ro, to = np.empty((n, 3, 3)), np.empty((n, 3))
+        Ro, to = self.empty((n, 3, 3)), self.empty((n, 3))
         self.k.body_motion_k(n, R, t, _c(U_R), _c(U_t), LT, noise, Ro, to)
         return Ro, to
 
@@ -111,7 +146,7 @@ class NumbaOps:
         Ra, ta = np.asarray(Ra), np.asarray(ta)
         if Ra.ndim != 2 or np.ndim(Rb) != 3:
             return local_coordinates(Ra, ta, Rb, tb)
-        out = np.empty((len(tb), 6))
+        out = self.empty((len(tb), 6))
         self.k.local_rows_k(len(tb), _c(Ra), _c(ta), Rb, tb, out)
         return out
 
@@ -119,14 +154,14 @@ class NumbaOps:
         if np.ndim(R) != 3 or np.ndim(xi) != 2:
             return retract(R, t, xi)
         n = len(t)
-        Ro, to = np.empty((n, 3, 3)), np.empty((n, 3))
+        Ro, to = self.empty((n, 3, 3)), self.empty((n, 3))
         self.k.retract_rows_k(n, R, t, _c(xi), Ro, to)
         return Ro, to
 
     def so3_log(self, R):
         if np.ndim(R) != 3:
             return so3_log(R)
-        out = np.empty((len(R), 3))
+        out = self.empty((len(R), 3))
         self.k.so3_log_rows_k(len(R), R, out)
         return out
 
@@ -136,7 +171,7 @@ class NumbaOps:
             xz = np.empty((1, 6))
             self.k.se3_log_rows_k(1, _c(R_z)[None], _c(t_z)[None], xz)
             twz = np.concatenate([xz[0, 3:], xz[0, :3]])          # the paper's [v, omega]
-            rv, m2 = np.empty((n, 3)), np.empty(n)
+            rv, m2 = self.empty((n, 3)), np.empty(n)
             self.k.paper_twist_m2_k(n, R, t, twz, _c(whitening(cov)), rv, m2)
             return -0.5 * m2, rv
         if name != "paper-twist" and m2 is None:
@@ -146,7 +181,7 @@ class NumbaOps:
 
     def residual_m2(self, R, t, R_z, t_z, cov):
         n = len(t)
-        e, m2 = np.empty((n, 6)), np.empty(n)
+        e, m2 = self.empty((n, 6)), np.empty(n)
         self.k.relative_residual_k(n, R, t, _c(R_z), _c(t_z), _c(whitening(cov)), e, m2)
         return e, m2
 
@@ -190,6 +225,13 @@ class NumbaOps:
         n = len(t)
         w = np.full(n, 1.0 / n) if weights is None else _c(weights / weights.sum())
         return self._moments(R_mu, t_mu, R, t, w, True)[1]
+
+    def take(self, R, t, idx):
+        n = len(idx)
+        Ro, to = self.empty((n, 3, 3)), self.empty((n, 3))
+        np.take(R, idx, axis=0, out=Ro)
+        np.take(t, idx, axis=0, out=to)
+        return Ro, to
 
     def resampler(self, name: str):
         return self.systematic if RESAMPLERS[name] is systematic else RESAMPLERS[name]

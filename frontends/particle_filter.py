@@ -378,6 +378,7 @@ class ParticleFilter:
         self._gated_out = 0
         self._last: tuple | None = None
         self._rv: np.ndarray | None = None
+        self._w = self._w_of = None
         self._predicted: tuple | None = None
 
     # ---------------------------------------------------------------- particle set
@@ -387,9 +388,12 @@ class ParticleFilter:
 
     @property
     def weights(self) -> np.ndarray:
-        """Normalized weights, an array of the backend's kind."""
-        w = namespace(self.logw).exp(self.logw - self.logw.max())
-        return w / w.sum()
+        """Normalized weights, an array of the backend's kind (computed once per log-weight
+        array: the filter replaces ``logw``, it never changes it in place)."""
+        if self._w_of is not self.logw:
+            w = namespace(self.logw).exp(self.logw - self.logw.max())
+            self._w, self._w_of = w / w.sum(), self.logw
+        return self._w
 
     def initialize(self, R0: np.ndarray, t0: np.ndarray, cov: np.ndarray | None = None) -> None:
         """Particles around ``(R0, t0)``. ``uniform``: each translation component within
@@ -572,7 +576,7 @@ class ParticleFilter:
     def resample(self) -> None:
         """Draw N particles by the configured scheme; roughen when asked; weights reset."""
         idx = self.resampler(self.weights, self.n, self.rng)
-        self.R, self.t = self.R[idx], self.t[idx]
+        self.R, self.t = self.ops.take(self.R, self.t, idx)
         self.logw = full(self.n, -np.log(self.n), self._like)
         k = self.config.roughening
         if k > 0:
