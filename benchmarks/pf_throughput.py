@@ -171,7 +171,9 @@ def main() -> None:
                         f"{base[n][1] / rows[spec][n][1]:.2f}" for n in counts))
     loop = time_loop(z, motions, a.loop_steps)
     print(f"\nper-particle loop reference, paper preset, 200 particles: {loop:.1f} ms/step")
-    print(f"ratio loop / vectorized ({specs[0]}) at 200 particles: {loop / base[200][0]:.0f}x")
+    for spec in specs:
+        print(f"ratio loop / vectorized ({spec}) at 200 particles: "
+              f"{loop / rows[spec][200][0]:.0f}x")
     if 10 ** 4 in base and counts[-1] > 10 ** 4:
         big = counts[-1]
         for spec in specs:

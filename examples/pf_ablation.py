@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from hybridloc import geometry as G
+from hybridloc.errors import ConfigError
 from hybridloc.frontends.motion import OracleMotion
 from hybridloc.frontends.particle_filter import PRESETS, ParticleFilter
 from hybridloc.metrics import paper_statistics
@@ -42,6 +43,7 @@ VARIANTS = {
     "200 particles": {"n_particles": 200},
     "torch backend, cpu, float64": {"backend": "torch"},
     "torch backend, cpu, float32": {"backend": "torch", "dtype": "float32"},
+    "numba backend": {"backend": "numba"},
 }
 
 
@@ -70,7 +72,11 @@ def main() -> None:
     print(f"{'variant':<38}{'floor mean dt (m)':>22}{'floor mean dR':>18}"
           f"{'kidnap: last 40 mean dt':>26}")
     for name, ov in variants.items():
-        cfg = replace(PRESETS["default"], **ov).validate()
+        try:
+            cfg = replace(PRESETS["default"], **ov).validate()
+        except ConfigError as e:                  # numba not installed, say
+            print(f"{name:<38}skipped: {e}")
+            continue
         ts, rs, ks = [], [], []
         for seed in range(a.runs):
             s = paper_statistics(ParticleFilter(cfg, seed=seed).run(z, OracleMotion(gt))

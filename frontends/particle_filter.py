@@ -54,7 +54,8 @@ class PFConfig:
     init_cov_scale * cov)`` with the measurement covariance in gtsam chart).
     ``estimator``: ``paper`` (eqs. 7, 8) or ``karcher``; ``weighted_mean``: whether the paper's
     eqs. (7, 8) use the particle weights (the paper and its authors' code average the particles
-    with equal weight; the Karcher mean is always weighted). ``augmented_mcl``: inject particles drawn around the measurement (covariance
+    with equal weight; the Karcher mean is always weighted). ``augmented_mcl``: inject particles
+    drawn around the measurement (covariance
     ``injection_cov_scale * cov``) when the short-term average likelihood (``alpha_fast``) falls
     below the long-term one (``alpha_slow``), at most ``max_injection`` of the set per frame; they
     join after the frame's estimate, so they must explain the next measurement to survive.
@@ -137,7 +138,8 @@ class PFConfig:
             raise ConfigError(f"unknown resampler {self.resampler!r}; one of "
                               f"{', '.join(RESAMPLERS)}")
         for name, allowed in (("motion_model", ("paper", "body")),
-                              ("estimator", ("paper", "karcher")), ("init", ("uniform", "gaussian")),
+                              ("estimator", ("paper", "karcher")),
+                              ("init", ("uniform", "gaussian")),
                               ("on_underflow", ("skip", "reinit")),
                               ("proposal", ("prior", "optimal")),
                               ("motion_noise_reading", ("std", "variance"))):

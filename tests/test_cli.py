@@ -231,6 +231,27 @@ def test_torch_filter_and_update_priors_through_the_cli(floor_dir, tmp_path):
     assert json.loads((out2 / "metrics.json").read_text())["runs"] == doc["runs"]
 
 
+def test_numba_filter_through_the_cli_gives_the_numpy_run(floor_dir, tmp_path):
+    """--pf-backend numba is recorded in config.toml, and its metrics equal the numpy run's
+    (the same random stream, fused kernels)."""
+    pytest.importorskip("numba")
+    docs = {}
+    for backend in ("numpy", "numba"):
+        out = tmp_path / backend
+        assert main(["run", "--fused", str(floor_dir / "fused.npy"), "--groundtruth",
+                     str(floor_dir / "groundtruth.npy"), "--motion", "oracle", "--particles",
+                     "500", "--pf-backend", backend, "--backend", "isam2", "--out", str(out),
+                     "--quiet"]) == 0
+        assert f'backend = "{backend}"' in (out / "config.toml").read_text()
+        docs[backend] = json.loads((out / "metrics.json").read_text())["runs"][0]["streams"]
+    for name, stats in docs["numpy"].items():
+        for what in ("translation", "rotation"):
+            assert docs["numba"][name][what]["mean"] == pytest.approx(stats[what]["mean"],
+                                                                      rel=1e-9)
+    with pytest.raises(SystemExit):
+        main(["run", "--fused", "x.npy", "--pf-backend", "jax", "--out", str(tmp_path / "x")])
+
+
 def test_update_priors_need_a_reporting_frontend(floor_dir):
     from hybridloc.errors import ConfigError
     from hybridloc.frontends.particle_filter import ParticleFilterFrontend, preset
