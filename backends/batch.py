@@ -10,8 +10,8 @@ import numpy as np
 
 from hybridloc.errors import BackendError
 
-from .factors import (BackendResult, GraphInput, SmoothedStream, X, frame_factors,
-                      initial_guess, poses_to_trajectory)
+from .factors import (BackendResult, GraphInput, SmoothedStream, X, check_motion_factors,
+                      frame_factors, initial_guess, poses_to_trajectory)
 from .isam2 import REANCHOR_SIGMAS
 
 
@@ -24,16 +24,21 @@ class BatchConfig:
     absolute_error_tol: float = 1e-12
     reanchor: bool = True
     covariances: bool = True
+    motion_factors: str = "between"
+    cv_acc_rot: float = 0.3
+    cv_acc_trans: float = 0.15
 
 
 def build_graph(g: GraphInput, robust: str = "none", threshold: float = 1.345,
-                reanchor: bool = True) -> tuple["gtsam.NonlinearFactorGraph", "gtsam.Values",
-                                                dict[int, list[str]]]:
+                reanchor: bool = True, motion_factors: str = "between",
+                cv_acc: tuple[float, float] = (0.3, 0.15)
+                ) -> tuple["gtsam.NonlinearFactorGraph", "gtsam.Values", dict[int, list[str]]]:
     """All frames' factors and initial values in one graph."""
+    check_motion_factors(motion_factors, cv_acc)
     graph, values, events = gtsam.NonlinearFactorGraph(), gtsam.Values(), {}
     previous = None
     for k in range(len(g)):
-        factors, linked = frame_factors(g, k, robust, threshold)
+        factors, linked = frame_factors(g, k, robust, threshold, motion_factors, cv_acc)
         for f in factors:
             graph.add(f)
         guess = initial_guess(g, k, previous if linked else None)
@@ -61,7 +66,8 @@ class BatchSmoother:
     def run(self, g: GraphInput, progress: bool = False) -> BackendResult:
         c = self.config
         t0 = time.perf_counter()
-        graph, values, events = build_graph(g, c.robust, c.robust_threshold, c.reanchor)
+        graph, values, events = build_graph(g, c.robust, c.robust_threshold, c.reanchor,
+                                            c.motion_factors, (c.cv_acc_rot, c.cv_acc_trans))
         p = gtsam.LevenbergMarquardtParams()
         p.setMaxIterations(c.max_iterations)
         p.setRelativeErrorTol(c.relative_error_tol)

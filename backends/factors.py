@@ -1,5 +1,7 @@
 """Factors shared by the backends: a ``PriorFactorPose3`` per frame from the frontend's mean and
-covariance, a ``BetweenFactorPose3`` per motion input, optional robust kernels on the priors.
+covariance, a ``BetweenFactorPose3`` per motion input or a zero-acceleration factor over three
+consecutive frames (the constant-velocity model in the graph), optional robust kernels on the
+priors.
 
 Covariances are 6x6 in gtsam's ``[rotation, translation]`` body-frame chart, which is what
 ``gtsam.noiseModel.Gaussian.Covariance`` means for a ``Pose3`` factor (tested by sampling).
@@ -62,9 +64,23 @@ class GraphInput:
         return len(self.priors)
 
 
-def frame_factors(g: GraphInput, k: int, robust: str = "none", threshold: float = 1.345
+def check_motion_factors(name: str, acc: tuple[float, float]) -> None:
+    if name not in MOTION_FACTORS + ("both",):
+        raise ConfigError(f"motion_factors must be one of {MOTION_FACTORS + ('both',)}, "
+                          f"got {name!r}")
+    if not (acc[0] > 0 and acc[1] > 0):
+        raise ConfigError(f"cv_acc_rot and cv_acc_trans must be > 0, got {acc}")
+
+
+def frame_factors(g: GraphInput, k: int, robust: str = "none", threshold: float = 1.345,
+                  motion_factors: str = "between", cv_acc: tuple[float, float] = (0.3, 0.15)
                   ) -> tuple[list, bool]:
-    """The factors that frame k adds, and whether it has a between factor to frame k-1."""
+    """The factors that frame k adds, and whether a motion factor links it to frame k-1.
+
+    ``motion_factors``: ``between`` (a ``BetweenFactorPose3`` from the motion input),
+    ``constant-velocity`` (a :func:`constant_velocity_factor` on frames k-2, k-1, k instead, with
+    ``cv_acc = (rad, m)`` per s^1.5: the standard deviation of the velocity change is
+    ``cv_acc * sqrt(dt)``) or ``both``."""
     factors = []
     if g.valid[k]:
         R, t = g.priors.R[k], g.priors.t[k]
@@ -76,13 +92,57 @@ def frame_factors(g: GraphInput, k: int, robust: str = "none", threshold: float 
             noise = gtsam.noiseModel.Robust.Create(robust_kernel(robust, threshold), noise)
         factors.append(gtsam.PriorFactorPose3(X(k), to_pose3(R, t), noise))
     m = g.motions[k]
-    new_segment = k == 0 or g.priors.segments[k] != g.priors.segments[k - 1]
-    linked = m is not None and not new_segment
-    if linked:
+    seg = g.priors.segments
+    new_segment = k == 0 or seg[k] != seg[k - 1]
+    linked = False
+    if motion_factors != "constant-velocity" and m is not None and not new_segment:
         cov = check_covariance(m.cov, "motion covariance", k)
         noise = gtsam.noiseModel.Gaussian.Covariance(cov)
         factors.append(gtsam.BetweenFactorPose3(X(k - 1), X(k), to_pose3(m.R, m.t), noise))
+        linked = True
+    if motion_factors != "between" and k >= 2 and seg[k] == seg[k - 1] == seg[k - 2]:
+        ts = g.priors.timestamps
+        dt01, dt12 = float(ts[k - 1] - ts[k - 2]), float(ts[k] - ts[k - 1])
+        if not (dt01 > 0 and dt12 > 0):
+            raise InputError(f"timestamps must increase for constant-velocity factors "
+                             f"(steps {dt01:g}, {dt12:g} s)", frame=k)
+        sd = np.sqrt(0.5 * (dt01 + dt12))
+        sig = np.r_[[cv_acc[0] * sd] * 3, [cv_acc[1] * sd] * 3]
+        factors.append(constant_velocity_factor(k, dt01, dt12, sig))
+        linked = True
     return factors, linked
+
+
+MOTION_FACTORS = ("between", "constant-velocity")
+
+
+def _velocity_terms(xa: "gtsam.Pose3", xb: "gtsam.Pose3", dt: float):
+    """``Log(xa^-1 xb) / dt`` and its Jacobians with respect to right perturbations of xa, xb."""
+    D = xa.between(xb)
+    xi = gtsam.Pose3.Logmap(D)
+    Jinv = gtsam.Pose3.LogmapDerivative(D)
+    return xi / dt, -Jinv @ D.inverse().AdjointMap() / dt, Jinv / dt
+
+
+def constant_velocity_factor(k: int, dt01: float, dt12: float, sigmas: np.ndarray):
+    """A zero-acceleration factor on ``X(k-2), X(k-1), X(k)``: the body velocities of the two
+    steps, ``Log(x_{k-2}^-1 x_{k-1}) / dt01`` and ``Log(x_{k-1}^-1 x_k) / dt12`` (gtsam chart,
+    rad/s and m/s), differ by ``N(0, diag(sigmas^2))``. This is the constant-velocity model in
+    the graph itself, with no input taken from the filter's own estimates."""
+    keys = [X(k - 2), X(k - 1), X(k)]
+
+    def error(this, values, H):
+        x0, x1, x2 = (values.atPose3(key) for key in keys)
+        va, Ja0, Ja1 = _velocity_terms(x0, x1, dt01)
+        vb, Jb1, Jb2 = _velocity_terms(x1, x2, dt12)
+        if H is not None:
+            H[0] = -Ja0
+            H[1] = Jb1 - Ja1
+            H[2] = Jb2
+        return vb - va
+
+    return gtsam.CustomFactor(gtsam.noiseModel.Diagonal.Sigmas(np.asarray(sigmas, float)),
+                              gtsam.KeyVector(keys), error)
 
 
 def initial_guess(g: GraphInput, k: int, previous) -> "gtsam.Pose3":

@@ -29,8 +29,8 @@ import numpy as np
 
 from hybridloc.errors import BackendError, ConfigError
 
-from .factors import (BackendResult, GraphInput, SmoothedStream, X, frame_factors,
-                      initial_guess, poses_to_trajectory)
+from .factors import (BackendResult, GraphInput, SmoothedStream, X, check_motion_factors,
+                      frame_factors, initial_guess, poses_to_trajectory)
 
 #: Standard deviations (rad, m) of the weak prior that re-anchors an unconstrained frame.
 REANCHOR_SIGMAS = (np.pi, 100.0)
@@ -39,7 +39,10 @@ REANCHOR_SIGMAS = (np.pi, 100.0)
 @dataclass(frozen=True)
 class ISAM2Config:
     """``lag_frames`` or ``lag_seconds`` (one of them); robust kernel on priors with its threshold
-    (whitened units); iSAM2 relinearization; ``final_iterations``: extra updates at the end."""
+    (whitened units); iSAM2 relinearization; ``final_iterations``: extra updates at the end;
+    ``motion_factors``: ``between`` (from the motion inputs), ``constant-velocity`` (zero
+    acceleration over three frames, ``cv_acc_rot`` rad/s and ``cv_acc_trans`` m/s of velocity
+    change per sqrt(s); see :func:`~hybridloc.backends.factors.frame_factors`) or ``both``."""
 
     lag_frames: int | None = 30
     lag_seconds: float | None = None
@@ -50,8 +53,12 @@ class ISAM2Config:
     reanchor: bool = True
     final_iterations: int = 3
     covariances: bool = True
+    motion_factors: str = "between"
+    cv_acc_rot: float = 0.3
+    cv_acc_trans: float = 0.15
 
     def validate(self) -> "ISAM2Config":
+        check_motion_factors(self.motion_factors, (self.cv_acc_rot, self.cv_acc_trans))
         if (self.lag_frames is None) == (self.lag_seconds is None):
             raise ConfigError("give exactly one of lag_frames and lag_seconds")
         if self.lag_frames is not None and self.lag_frames < 1:
@@ -103,7 +110,8 @@ class SlidingWindowISAM2:
             it = tqdm(it, desc="iSAM2", unit="frame", leave=False, delay=1.0)
         for k in it:
             t0 = time.perf_counter()
-            factors, linked = frame_factors(g, k, c.robust, c.robust_threshold)
+            factors, linked = frame_factors(g, k, c.robust, c.robust_threshold,
+                                            c.motion_factors, (c.cv_acc_rot, c.cv_acc_trans))
             guess = initial_guess(g, k, previous if linked else None)
             graph = gtsam.NonlinearFactorGraph()
             for f in factors:

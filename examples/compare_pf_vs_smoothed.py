@@ -99,8 +99,15 @@ def main() -> None:
                     help="as, dsac_rgb, dsac_rgbd, hloc, r2d2_rgb, r2d2_rgbd")
     ap.add_argument("--motions", nargs="+", default=["oracle", "constant-velocity"])
     ap.add_argument("--preset", default="default", help="particle filter preset")
-    ap.add_argument("--priors", default="posterior", choices=["posterior", "update"],
-                    help="backend priors: the filter's estimates or its measurement updates")
+    ap.add_argument("--priors", default="auto", choices=["auto", "posterior", "update"],
+                    help="backend priors: the filter's estimates or its measurement updates "
+                         "(auto: update with constant-velocity motion, else posterior)")
+    ap.add_argument("--motion-factors", default="auto",
+                    choices=["auto", "between", "constant-velocity", "both"],
+                    help="backend motion factors (auto: zero-acceleration factors with "
+                         "constant-velocity motion, else between factors)")
+    ap.add_argument("--robust", default="auto", help="robust kernel on the priors (auto: "
+                    "huber with constant-velocity motion, else none)")
     ap.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
                     help="particle filter field override, e.g. proposal=optimal (repeatable)")
     a = ap.parse_args()
@@ -112,7 +119,8 @@ def main() -> None:
             ov = dict(overrides) if a.particles is None else {**overrides,
                                                               "n_particles": a.particles}
             cfg = RunConfig(inp, MotionConfig(motion), FilterConfig(a.preset, ov),
-                            BackendConfig(["isam2", "batch"], lag_frames=a.lag, priors=a.priors),
+                            BackendConfig(["isam2", "batch"], lag_frames=a.lag, priors=a.priors,
+                                          motion_factors=a.motion_factors, robust=a.robust),
                             a.runs, 0)
             doc = run_experiment(cfg, stream, a.out / name / motion, title=f"{name}, {motion}")
             key = f"{name}/{motion}"

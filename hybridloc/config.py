@@ -89,15 +89,44 @@ class BackendConfig:
     """``names``: backends to run on the filter's output (empty or ``["none"]``: none).
     ``priors``: what each frame's prior factor holds: ``posterior`` (the filter's mean and
     covariance) or ``update`` (what the frame's measurement update added to the filter's
-    prediction, as an equivalent pose measurement: the between factors carry the motion, so the
-    prediction is not counted twice; see ``hybridloc.frontends.particle_filter``)."""
+    prediction, as an equivalent pose measurement: the motion factors carry the motion, so the
+    prediction is not counted twice; see ``hybridloc.frontends.particle_filter``).
+    ``motion_factors``: ``between`` (a ``BetweenFactorPose3`` per motion input),
+    ``constant-velocity`` (zero-acceleration factors over three frames, velocity change
+    ``cv_acc_rot`` rad/s and ``cv_acc_trans`` m/s per sqrt(s)) or ``both``.
+
+    ``auto`` (the default of ``priors``, ``robust`` and ``motion_factors``; see
+    :func:`resolve_backend`): with a constant-velocity motion source the constant-velocity
+    graph (zero-acceleration factors, update priors, Huber on the priors); with oracle or
+    odometry motion the graph of issue 4 (between factors, posterior priors, no robust
+    kernel). A value given explicitly is kept."""
 
     names: list[str] = field(default_factory=lambda: ["isam2"])
     lag_frames: int | None = 30
     lag_seconds: float | None = None
-    robust: str = "none"
+    robust: str = "auto"
     robust_threshold: float = 1.345
-    priors: str = "posterior"
+    priors: str = "auto"
+    motion_factors: str = "auto"
+    cv_acc_rot: float = 0.3
+    cv_acc_trans: float = 0.15
+
+
+def resolve_backend(backend: BackendConfig, motion_source: str) -> BackendConfig:
+    """``backend`` with its ``auto`` fields decided for ``motion_source``.
+
+    A constant-velocity source takes its input from the filter's own last estimates: a between
+    factor made of it ties the graph to the filter's past, and the filter's posterior already
+    holds that prediction. Its graph therefore states the model itself (zero-acceleration
+    factors), takes the filter's measurement updates as priors, and down-weights the update of
+    a frame the filter got wrong (Huber). Oracle and odometry inputs are measurements of the
+    motion: between factors and the filter's posterior, as issue 4 specifies."""
+    from dataclasses import replace
+    cv = motion_source == "constant-velocity"
+    auto = {"motion_factors": "constant-velocity" if cv else "between",
+            "priors": "update" if cv else "posterior",
+            "robust": "huber" if cv else "none"}
+    return replace(backend, **{k: v for k, v in auto.items() if getattr(backend, k) == "auto"})
 
 
 @dataclass

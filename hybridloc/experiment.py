@@ -17,6 +17,7 @@ experiment keeps the runs it finished (``"complete": false`` says so).
 from __future__ import annotations
 
 import logging
+from dataclasses import replace
 from pathlib import Path
 from typing import Any, Callable, Sequence
 
@@ -35,18 +36,26 @@ log = logging.getLogger("hybridloc")
 SCHEMA_VERSION = 1
 
 
+def resolve_config(cfg: RunConfig) -> RunConfig:
+    """``cfg`` with the backend's ``auto`` fields decided for its motion source
+    (:func:`hybridloc.config.resolve_backend`): what a run records and runs."""
+    return replace(cfg, backend=cfgmod.resolve_backend(cfg.backend, cfg.motion.source))
+
+
 def make_frontend(cfg: RunConfig):
     """The particle filter frontend of a configuration (preset plus overrides)."""
     from hybridloc.frontends.particle_filter import ParticleFilterFrontend, preset
     ov = dict(cfg.filter.overrides)
     if "measurement_cov" in ov and ov["measurement_cov"] is not None:
         ov["measurement_cov"] = tuple(float(x) for x in np.ravel(ov["measurement_cov"]))
+    backend = cfgmod.resolve_backend(cfg.backend, cfg.motion.source)
     return ParticleFilterFrontend(preset(cfg.filter.preset, **ov),
-                                  report_updates=cfg.backend.priors == "update")
+                                  report_updates=backend.priors == "update")
 
 
 def make_backends(cfg: RunConfig) -> list:
-    opts = {k: v for k, v in vars(cfg.backend).items() if k != "names"}
+    backend = cfgmod.resolve_backend(cfg.backend, cfg.motion.source)
+    opts = {k: v for k, v in vars(backend).items() if k not in ("names", "priors")}
     return [make_backend(n, opts) for n in cfg.backends()]
 
 
@@ -167,6 +176,7 @@ def run_experiment(cfg: RunConfig, stream: MeasurementStream, out: str | Path,
     output folder as runs finish. Returns the metrics document. A KeyboardInterrupt leaves the
     finished runs' results (``complete: false``) and is raised again."""
     from .sources import make_motion
+    cfg = resolve_config(cfg)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     write_text(out / "config.toml", cfgmod.dumps(cfg))

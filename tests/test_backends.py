@@ -184,3 +184,94 @@ def test_bad_input(rng):
         ISAM2Config(lag_frames=5, lag_seconds=1.0).validate()
     with pytest.raises(InputError, match="motion inputs"):
         GraphInput(g.priors, g.prior_covs, g.motions[:5])
+
+
+# ------------------------------------------------------- the constant-velocity (zero-acceleration) graph
+
+def cv_chain(rng, n=60, dt=0.1):
+    """A camera at constant body velocity (the zero-acceleration model holds exactly), priors
+    with noise SIG_PRIOR, no motion inputs."""
+    v = np.array([0.2, -0.1, 0.3, 0.8, 0.1, -0.4])            # rad/s, m/s
+    x0 = G.se3_exp(np.array([0.1, 0.2, -0.3, 1.0, 2.0, 0.5]))
+    R, t = G.compose(x0[0], x0[1], *G.se3_exp(np.arange(n)[:, None] * dt * v))
+    gt = Trajectory(np.arange(n) * dt, R, t)
+    zR, zt = G.retract(R, t, rng.multivariate_normal(np.zeros(6), SIG_PRIOR, n))
+    return gt, GraphInput(Trajectory(gt.timestamps, zR, zt), np.tile(SIG_PRIOR, (n, 1, 1)),
+                          [None] * n)
+
+
+def test_constant_velocity_factor_jacobians_are_the_finite_differences(rng):
+    from hybridloc.backends.factors import constant_velocity_factor
+    poses = [gtsam.Pose3.Expmap(rng.normal(scale=0.5, size=6)) for _ in range(3)]
+    f = constant_velocity_factor(2, 0.1, 0.13, np.ones(6))
+    v = gtsam.Values()
+    for i, p in enumerate(poses):
+        v.insert(X(i), p)
+    e0 = f.unwhitenedError(v)
+    # the error is the difference of the two body velocities
+    va = gtsam.Pose3.Logmap(poses[0].between(poses[1])) / 0.1
+    vb = gtsam.Pose3.Logmap(poses[1].between(poses[2])) / 0.13
+    np.testing.assert_allclose(e0, vb - va, atol=1e-12)
+    A = f.linearize(v).jacobian()[0]
+    num = np.zeros((6, 18))
+    h = 1e-7
+    for i in range(3):
+        for j in range(6):
+            d = np.zeros(6)
+            d[j] = h
+            vp, vm = gtsam.Values(v), gtsam.Values(v)
+            vp.update(X(i), poses[i].retract(d))
+            vm.update(X(i), poses[i].retract(-d))
+            num[:, 6 * i + j] = (f.unwhitenedError(vp) - f.unwhitenedError(vm)) / (2 * h)
+    assert np.abs(A - num).max() < 1e-6 * max(1.0, np.abs(num).max())
+
+
+def test_constant_velocity_graph_smooths_and_the_window_equals_batch(rng):
+    gt, g = cv_chain(rng, 50)
+    opts = dict(motion_factors="constant-velocity", cv_acc_rot=0.05, cv_acc_trans=0.05)
+    r = SlidingWindowISAM2(ISAM2Config(lag_frames=100, relinearize_threshold=0.0,
+                                       final_iterations=5, **opts)).run(g)
+    from hybridloc.backends.batch import BatchConfig
+    b = BatchSmoother(BatchConfig(**opts)).run(g).streams["batch"]
+    s = r.streams["isam2_smoothed"]
+    assert np.abs(s.trajectory.t - b.trajectory.t).max() < 1e-6
+    assert np.abs(s.trajectory.R - b.trajectory.R).max() < 1e-6
+    assert np.abs(s.covs - b.covs).max() < 1e-6
+    err = lambda tr: np.linalg.norm(tr.t - gt.t, axis=1).mean()  # noqa: E731
+    # no motion input at all: the model alone lets the smoother average the priors
+    assert err(b.trajectory) < 0.5 * err(g.priors)
+    causal = r.streams["isam2_causal"].trajectory
+    late = lambda tr: np.linalg.norm(tr.t[10:] - gt.t[10:], axis=1).mean()  # noqa: E731
+    assert late(causal) < 0.8 * late(g.priors)       # a filter with a velocity state: causal
+    # the between graph without motion inputs has nothing to link the frames: no smoothing
+    plain = BatchSmoother().run(g).streams["batch"]
+    assert abs(err(plain.trajectory) - err(g.priors)) < 1e-9
+
+
+def test_constant_velocity_factors_respect_segments_and_time(rng):
+    from hybridloc.backends.factors import frame_factors
+    _, g = cv_chain(rng, 8)
+    g.priors.segments = np.array([0, 0, 0, 0, 1, 1, 1, 1])
+    counts = [len(frame_factors(g, k, motion_factors="constant-velocity")[0]) for k in range(8)]
+    assert counts == [1, 1, 2, 2, 1, 1, 2, 2]          # prior, plus a factor from frame 2 on
+    assert len(frame_factors(g, 3, motion_factors="between")[0]) == 1
+    g.priors.timestamps[5] = g.priors.timestamps[4]
+    g.priors.segments[:] = 0
+    with pytest.raises(InputError, match="timestamps must increase"):
+        frame_factors(g, 5, motion_factors="constant-velocity")
+    with pytest.raises(ConfigError, match="motion_factors must be one of"):
+        ISAM2Config(motion_factors="imu").validate()
+    with pytest.raises(ConfigError, match="must be > 0"):
+        ISAM2Config(motion_factors="constant-velocity", cv_acc_rot=0.0).validate()
+
+
+def test_auto_backend_follows_the_motion_source():
+    from hybridloc.config import BackendConfig, resolve_backend
+    cv = resolve_backend(BackendConfig(), "constant-velocity")
+    assert (cv.motion_factors, cv.priors, cv.robust) == ("constant-velocity", "update", "huber")
+    for source in ("oracle", "odometry.txt"):
+        b = resolve_backend(BackendConfig(), source)
+        assert (b.motion_factors, b.priors, b.robust) == ("between", "posterior", "none")
+    kept = resolve_backend(BackendConfig(priors="posterior", robust="cauchy"), "constant-velocity")
+    assert (kept.motion_factors, kept.priors, kept.robust) == \
+        ("constant-velocity", "posterior", "cauchy")

@@ -11,8 +11,9 @@ import numpy as np
 import pytest
 
 from hybridloc.cli.main import main
+from hybridloc import config as config_mod
 from hybridloc.config import BackendConfig, FilterConfig, InputConfig, MotionConfig, RunConfig
-from hybridloc.experiment import make_backends, make_frontend
+from hybridloc.experiment import make_backends, make_frontend, resolve_config
 from hybridloc.pipeline import evaluate, run_pipeline
 from hybridloc.sources import FileMeasurements, make_motion
 from hybridloc.trajectory import read_tum
@@ -107,9 +108,12 @@ def test_run_on_7scenes_stream(sevenscenes_dir, tmp_path):
                                                 "heads_test.txt")),
                     MotionConfig("constant-velocity"), FilterConfig("default", {"n_particles": 200}),
                     BackendConfig(["isam2"]))
+    cfg = resolve_config(cfg)          # constant velocity: zero-acceleration graph, update priors
+    assert (cfg.backend.motion_factors, cfg.backend.priors, cfg.backend.robust) == \
+        ("constant-velocity", "update", "huber")
     stream = FileMeasurements(cfg.input).load()
     r = run_pipeline(stream, make_motion(cfg.motion, stream), make_frontend(cfg),
-                     make_backends(cfg), seed=0)
+                     make_backends(cfg), seed=0, priors=cfg.backend.priors)
     ev = evaluate(r)
     for name in ("measurements", "pf", "isam2_lagged"):
         assert doc["runs"][0]["streams"][name]["translation"]["mean"] == \
@@ -250,6 +254,24 @@ def test_numba_filter_through_the_cli_gives_the_numpy_run(floor_dir, tmp_path):
                                                                       rel=1e-9)
     with pytest.raises(SystemExit):
         main(["run", "--fused", "x.npy", "--pf-backend", "jax", "--out", str(tmp_path / "x")])
+
+
+@pytest.mark.parametrize("motion,flags,expect", [
+    ("constant-velocity", [], ("constant-velocity", "update", "huber")),
+    ("oracle", [], ("between", "posterior", "none")),
+    ("constant-velocity", ["--motion-factors", "between", "--priors", "posterior"],
+     ("between", "posterior", "huber")),
+])
+def test_backend_graph_follows_the_motion_source(floor_dir, tmp_path, motion, flags, expect):
+    """The backend's auto fields are decided for the motion source and recorded as run."""
+    out = tmp_path / "out"
+    assert main(["run", "--fused", str(floor_dir / "fused.npy"), "--groundtruth",
+                 str(floor_dir / "groundtruth.npy"), "--motion", motion, "--particles", "200",
+                 "--backend", "isam2", "--out", str(out), "--quiet", *flags]) == 0
+    backend = config_mod.load(out / "config.toml").backend
+    assert (backend.motion_factors, backend.priors, backend.robust) == expect
+    doc = json.loads((out / "metrics.json").read_text())
+    assert np.isfinite(doc["runs"][0]["streams"]["isam2_causal"]["translation"]["mean"])
 
 
 def test_update_priors_need_a_reporting_frontend(floor_dir):

@@ -59,7 +59,11 @@ def build_parser() -> argparse.ArgumentParser:
                    help="torch particle filter precision (default float64); implies torch")
     r.add_argument("--backend", help="none | isam2 | batch, or several comma-separated")
     r.add_argument("--lag", type=int, help="iSAM2 window in frames")
-    r.add_argument("--priors", choices=["posterior", "update"],
+    r.add_argument("--motion-factors", choices=["auto", "between", "constant-velocity", "both"],
+                   help="backend motion factors: between factors from the motion input, or "
+                        "zero-acceleration factors over three frames (auto, the default: "
+                        "zero-acceleration with --motion constant-velocity, else between)")
+    r.add_argument("--priors", choices=["auto", "posterior", "update"],
                    help="backend priors: the filter's estimates (posterior) or its measurement "
                         "updates (update: no double counting of the motion)")
     r.add_argument("--robust", help="robust kernel on the priors: none, huber, cauchy, ...")

@@ -43,6 +43,8 @@ def config_from_args(args) -> C.RunConfig:
         backend["robust"] = args.robust
     if args.priors is not None:
         backend["priors"] = args.priors
+    if args.motion_factors is not None:
+        backend["motion_factors"] = args.motion_factors
     from dataclasses import replace
     cfg = replace(cfg, input=replace(cfg.input, **inp), motion=replace(cfg.motion, **motion),
                   filter=C.FilterConfig(preset, filt), backend=replace(cfg.backend, **backend),
@@ -50,6 +52,7 @@ def config_from_args(args) -> C.RunConfig:
                   seed=args.seed if args.seed is not None else cfg.seed)
     if cfg.runs < 1:
         raise ConfigError(f"--runs must be >= 1, got {cfg.runs}")
+    cfg = replace(cfg, backend=C.resolve_backend(cfg.backend, cfg.motion.source))
     # fail early, before any work, on names that do not exist
     from hybridloc.experiment import make_backends, make_frontend
     make_frontend(cfg)
