@@ -1,8 +1,10 @@
 """ms per frame of the sliding-window iSAM2 backend for windows of 10, 30, 100 frames over
 sequences of 1,000 and 5,000 frames, and the ratio of the last 10% of frames to the first 10%
-(flat cost: ratio near 1). Each configuration runs ``--repeats`` times and each frame keeps its
-fastest time (the machine is shared and noisy; the minimum filters interference). Priors come from a real 7-Scenes stream (office, DSAC* RGB, 4,000
-frames, repeated with an offset to reach 5,000), motion from consecutive reference poses.
+(flat cost: ratio near 1), with between factors and with the constant-velocity graph's
+zero-acceleration factors. Each configuration runs ``--repeats`` times and each frame keeps its
+fastest time (the machine is shared and noisy; the minimum filters interference). Priors come
+from a real 7-Scenes stream (office, DSAC* RGB, 4,000 frames, repeated with an offset to reach
+5,000), motion from consecutive reference poses.
 
     python benchmarks/backend_cost.py [--data ../shared/data/7scenes_relocalizer_estimates]
 """
@@ -44,18 +46,23 @@ def main() -> None:
     ap.add_argument("--lengths", type=int, nargs="+", default=[1000, 5000])
     ap.add_argument("--windows", type=int, nargs="+", default=[10, 30, 100])
     ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--motion-factors", nargs="+", default=["between", "constant-velocity"],
+                    help="between factors from the motion inputs and/or zero-acceleration "
+                         "factors over three frames (the constant-velocity graph)")
     a = ap.parse_args()
-    print(f"{'frames':>7} {'window':>7} {'ms/frame':>9} {'first10% ms':>12} {'last10% ms':>11} "
-          f"{'ratio':>6}")
-    for n in a.lengths:
-        g = stream(a.data, n)
-        for w in a.windows:
-            s = np.min([SlidingWindowISAM2(ISAM2Config(lag_frames=w)).run(g).step_seconds
-                        for _ in range(a.repeats)], axis=0) * 1e3
-            k = max(1, n // 10)
-            first, last = s[:k].mean(), s[-k:].mean()
-            print(f"{n:>7} {w:>7} {s.mean():>9.3f} {first:>12.3f} {last:>11.3f} "
-                  f"{last / first:>6.2f}", flush=True)
+    print(f"{'motion factors':>18} {'frames':>7} {'window':>7} {'ms/frame':>9} "
+          f"{'first10% ms':>12} {'last10% ms':>11} {'ratio':>6}")
+    for mf in a.motion_factors:
+        for n in a.lengths:
+            g = stream(a.data, n)
+            for w in a.windows:
+                cfg = ISAM2Config(lag_frames=w, motion_factors=mf)
+                s = np.min([SlidingWindowISAM2(cfg).run(g).step_seconds
+                            for _ in range(a.repeats)], axis=0) * 1e3
+                k = max(1, n // 10)
+                first, last = s[:k].mean(), s[-k:].mean()
+                print(f"{mf:>18} {n:>7} {w:>7} {s.mean():>9.3f} {first:>12.3f} {last:>11.3f} "
+                      f"{last / first:>6.2f}", flush=True)
 
 
 if __name__ == "__main__":

@@ -151,6 +151,15 @@ def _local(Ra, ta, Rb, tb):
 
 
 @njit(inline="always", **_jit)
+def _se3_log(R, t):
+    """``Log(x)`` of one pose ``(R (3,3), t (3,))`` as a 6-tuple ``[omega, v]``."""
+    w0, w1, w2, st, ct = _log_sc(R[0, 0], R[0, 1], R[0, 2], R[1, 0], R[1, 1], R[1, 2],
+                                 R[2, 0], R[2, 1], R[2, 2])
+    v0, v1, v2 = _jinv_apply(w0, w1, w2, st, ct, t[0], t[1], t[2])
+    return w0, w1, w2, v0, v1, v2
+
+
+@njit(inline="always", **_jit)
 def _retract_into(R, t, x0, x1, x2, x3, x4, x5, Ro, to):
     """``(Ro, to) = (R, t) Exp(x)``, ``R`` given as a 9-tuple row major."""
     e = _exp(x0, x1, x2)
@@ -296,11 +305,8 @@ def _paper_twist_m2(R, t, twz, W, rv, m2):
     n = len(t)
     for ch in prange(CHUNKS):
         for i in range(ch * n // CHUNKS, (ch + 1) * n // CHUNKS):
-            w0, w1, w2, st, ct = _log_sc(R[i, 0, 0], R[i, 0, 1], R[i, 0, 2], R[i, 1, 0],
-                                         R[i, 1, 1], R[i, 1, 2], R[i, 2, 0], R[i, 2, 1],
-                                         R[i, 2, 2])
+            w0, w1, w2, v0, v1, v2 = _se3_log(R[i], t[i])
             rv[i, 0], rv[i, 1], rv[i, 2] = w0, w1, w2
-            v0, v1, v2 = _jinv_apply(w0, w1, w2, st, ct, t[i, 0], t[i, 1], t[i, 2])
             m2[i] = _mahalanobis2(W, (v0 - twz[0], v1 - twz[1], v2 - twz[2],
                                       w0 - twz[3], w1 - twz[4], w2 - twz[5]))
 
@@ -310,12 +316,8 @@ def _se3_log_rows(R, t, out):
     n = len(t)
     for ch in prange(CHUNKS):
         for i in range(ch * n // CHUNKS, (ch + 1) * n // CHUNKS):
-            w0, w1, w2, st, ct = _log_sc(R[i, 0, 0], R[i, 0, 1], R[i, 0, 2], R[i, 1, 0],
-                                         R[i, 1, 1], R[i, 1, 2], R[i, 2, 0], R[i, 2, 1],
-                                         R[i, 2, 2])
-            v0, v1, v2 = _jinv_apply(w0, w1, w2, st, ct, t[i, 0], t[i, 1], t[i, 2])
             out[i, 0], out[i, 1], out[i, 2], out[i, 3], out[i, 4], out[i, 5] = \
-                w0, w1, w2, v0, v1, v2
+                _se3_log(R[i], t[i])
 
 
 def _so3_exp_rows(w, out):

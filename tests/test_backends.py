@@ -66,15 +66,18 @@ def test_filter_covariance_is_the_chart_of_gtsam_prior(rng):
     assert np.abs(np.cov(np.array(wb).T) - np.eye(6)).max() > 0.5
 
 
+def assert_same_as_batch(s, b, tol=1e-6):
+    assert np.abs(s.trajectory.t - b.trajectory.t).max() < tol
+    assert np.abs(s.trajectory.R - b.trajectory.R).max() < tol
+    assert np.abs(s.covs - b.covs).max() < tol
+
+
 def test_fixed_lag_with_long_window_equals_batch(rng):
     gt, g = chain(rng, 40)
     r = SlidingWindowISAM2(ISAM2Config(lag_frames=100, relinearize_threshold=0.0,
                                        final_iterations=5)).run(g)
     b = BatchSmoother().run(g).streams["batch"]
-    s = r.streams["isam2_smoothed"]
-    assert np.abs(s.trajectory.t - b.trajectory.t).max() < 1e-6
-    assert np.abs(s.trajectory.R - b.trajectory.R).max() < 1e-6
-    assert np.abs(s.covs - b.covs).max() < 1e-6
+    assert_same_as_batch(r.streams["isam2_smoothed"], b)
     # smoothing helps: below the priors' error
     err = lambda tr: np.linalg.norm(tr.t - gt.t, axis=1).mean()  # noqa: E731
     assert err(b.trajectory) < 0.8 * err(g.priors)
@@ -233,10 +236,7 @@ def test_constant_velocity_graph_smooths_and_the_window_equals_batch(rng):
                                        final_iterations=5, **opts)).run(g)
     from hybridloc.backends.batch import BatchConfig
     b = BatchSmoother(BatchConfig(**opts)).run(g).streams["batch"]
-    s = r.streams["isam2_smoothed"]
-    assert np.abs(s.trajectory.t - b.trajectory.t).max() < 1e-6
-    assert np.abs(s.trajectory.R - b.trajectory.R).max() < 1e-6
-    assert np.abs(s.covs - b.covs).max() < 1e-6
+    assert_same_as_batch(r.streams["isam2_smoothed"], b)
     err = lambda tr: np.linalg.norm(tr.t - gt.t, axis=1).mean()  # noqa: E731
     # no motion input at all: the model alone lets the smoother average the priors
     assert err(b.trajectory) < 0.5 * err(g.priors)
