@@ -27,13 +27,16 @@ from .training import load_model
 log = logging.getLogger("hybridloc")
 
 CNN_STAGES = ("descriptor", "retrieval", "matching", "triangulation", "refinement", "fusion")
+#: Fusion flags of frames whose fused pose is the constant-velocity prediction alone.
+PREDICTED = ("outlier", "failed")
 
 
 @dataclass
 class CNNConfig:
     """``candidates``: diverse retrieval candidates tried in order until the locator succeeds;
-    ``feed``: ``fused`` or ``unfused``; ``rot_std``/``trans_std``: the fusion's constant-velocity
-    process noise per frame (rad, m)."""
+    ``feed``: ``fused`` or ``unfused`` (the stream the filter gets; with ``fused``, frames where
+    the fusion fell back to its prediction carry no measurement); ``rot_std``/``trans_std``: the
+    fusion's constant-velocity process noise per frame (rad, m)."""
 
     candidates: int = 3
     feed: str = "fused"
@@ -166,13 +169,19 @@ class CNNMeasurements:
         un_cov = np.array([r.cov if r.ok else big for r in res.unfused])
         fu_cov = np.array([f.cov if f.cov is not None else big for f in res.fused])
         feed = self.config.feed
-        frames, valid, covs = (fu, fu_ok, fu_cov) if feed == "fused" else (un, un_ok, un_cov)
+        # where the fusion fell back to its prediction (the locator failed or was an outlier
+        # against it) the fused pose is a prediction, not a measurement: the filter, which
+        # predicts on its own, gets no measurement there
+        measured = fu_ok & np.array([f.flag not in PREDICTED for f in res.fused])
+        frames, valid, covs = (fu, measured, fu_cov) if feed == "fused" else \
+            (un, un_ok, un_cov)
         gt = ds.poses()
         flags = [f.flag for f in res.fused]
         info = {"feed": f"cnn_{feed}", "images": str(self.images), "model": str(self.model),
                 "frames": len(ds), "locator_failures": int((~un_ok).sum()),
                 "locator_failure_rate": float((~un_ok).mean()),
                 "fusion_flags": {k: flags.count(k) for k in sorted(set(flags))},
+                "filter_measurements": int(valid.sum()),
                 "failure_reasons": sorted({r.reason for r in res.unfused if not r.ok}),
                 "cnn_ms_per_frame": res.seconds,
                 "retrieval_recall_at_1": _recall(loc, res, gt)}

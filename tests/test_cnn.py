@@ -184,6 +184,10 @@ def test_train_and_run_images_cli(rendered, tmp_path):
     assert {"cnn_unfused", "cnn_fused", "pf", "isam2_causal", "isam2_lagged"} <= names
     assert {"cnn_descriptor", "cnn_matching", "cnn_refinement"} <= set(doc["timings_ms_per_frame"])
     assert 0 <= doc["info"]["locator_failure_rate"] < 1
+    # the filter's measurements are the fused frames that are not predictions alone
+    flags = doc["info"]["fusion_flags"]
+    assert doc["info"]["filter_measurements"] == doc["info"]["frames"] - \
+        sum(flags.get(k, 0) for k in ("outlier", "failed", "none"))
     # without --preset an --images run takes the cnn preset
     out2 = tmp_path / "run2"
     assert main(["run", "--images", str(syn / "query"), "--model", str(model), "--backend",
