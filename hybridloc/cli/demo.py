@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import logging
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -22,20 +23,27 @@ from hybridloc.trajectory import write_tum
 log = logging.getLogger("hybridloc")
 
 
-def demo_config(runs: int, seed: int, images: bool) -> C.RunConfig:
+def demo_config(runs: int, seed: int, images: bool, frames: int = 100) -> C.RunConfig:
+    backend = C.BackendConfig(names=["isam2", "batch"], lag_frames=30)
     if images:
+        from hybridloc.synth import SynthConfig
         inp = C.InputConfig(images="data/query", model="model")
         motion = C.MotionConfig(source="constant-velocity", rot_std=0.3, trans_std=0.2)
         filt = C.FilterConfig("cnn", {})
+        # the default accelerations suit synth's default query loop; the demo renders the same
+        # loop in `frames` (100) frames: speed scales with 1/frames, acceleration with its square
+        k = (SynthConfig().frames / frames) ** 2
+        backend = replace(backend, cv_acc_rot=k * backend.cv_acc_rot,
+                          cv_acc_trans=k * backend.cv_acc_trans)
     else:
         inp = C.InputConfig(measurements="inputs/measurements.txt",
                             groundtruth="inputs/groundtruth.txt")
         motion = C.MotionConfig(source="constant-velocity")
         filt = C.FilterConfig("default", {})
-    return C.RunConfig(input=inp, motion=motion, filter=filt,
-                       backend=C.BackendConfig(names=["isam2", "batch"], lag_frames=30,
-                                               robust="cauchy", robust_threshold=2.0),
-                       runs=runs, seed=seed)
+        # generated poses with a 50 m gross outlier and bursts: a redescending kernel
+        backend = replace(backend, robust="cauchy", robust_threshold=2.0)
+    return C.RunConfig(input=inp, motion=motion, filter=filt, backend=backend, runs=runs,
+                       seed=seed)
 
 
 def poses_only_stream(out: Path, frames: int, seed: int) -> MeasurementStream:
@@ -75,7 +83,7 @@ def command(args) -> int:
     t0 = time.perf_counter()
     out = Path(args.out)
     images = not args.poses_only
-    cfg = demo_config(args.runs, args.seed, images)
+    cfg = demo_config(args.runs, args.seed, images, args.frames)
     if images:
         stream = image_stream(out, args.frames, args.seed, not args.quiet, cfg)
         extra = {f"cnn_{k}": v for k, v in stream.info["cnn_ms_per_frame"].items()}
