@@ -65,9 +65,8 @@ class GraphInput:
 
 
 def check_motion_factors(name: str, acc: tuple[float, float]) -> None:
-    if name not in MOTION_FACTORS + ("both",):
-        raise ConfigError(f"motion_factors must be one of {MOTION_FACTORS + ('both',)}, "
-                          f"got {name!r}")
+    if name not in MOTION_FACTORS:
+        raise ConfigError(f"motion_factors must be one of {MOTION_FACTORS}, got {name!r}")
     if not (acc[0] > 0 and acc[1] > 0):
         raise ConfigError(f"cv_acc_rot and cv_acc_trans must be > 0, got {acc}")
 
@@ -113,7 +112,7 @@ def frame_factors(g: GraphInput, k: int, robust: str = "none", threshold: float 
     return factors, linked
 
 
-MOTION_FACTORS = ("between", "constant-velocity")
+MOTION_FACTORS = ("between", "constant-velocity", "both")
 
 
 def _velocity_terms(xa: "gtsam.Pose3", xb: "gtsam.Pose3", dt: float):

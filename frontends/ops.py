@@ -30,7 +30,6 @@ from .resampling import RESAMPLERS, systematic
 class ArrayOps:
     """numpy or torch arrays: the library's vectorized functions as they are."""
 
-    name = "array"
     fuses_rotvec = False         # the filter hands the paper-twist likelihood its rotvecs
     apply_paper_motion = staticmethod(apply_paper_motion)
     apply_body_motion = staticmethod(apply_body_motion)
@@ -111,7 +110,6 @@ class BufferPool:
 class NumbaOps:
     """numpy float64 arrays, fused numba kernels (see :mod:`.kernels`)."""
 
-    name = "numba"
     fuses_rotvec = True          # the paper-twist kernel computes the rotvecs on the way
 
     def __init__(self) -> None:

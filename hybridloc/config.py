@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import dataclasses
 import sys
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any
 
@@ -121,7 +121,6 @@ def resolve_backend(backend: BackendConfig, motion_source: str) -> BackendConfig
     factors), takes the filter's measurement updates as priors, and down-weights the update of
     a frame the filter got wrong (Huber). Oracle and odometry inputs are measurements of the
     motion: between factors and the filter's posterior, as issue 4 specifies."""
-    from dataclasses import replace
     cv = motion_source == "constant-velocity"
     auto = {"motion_factors": "constant-velocity" if cv else "between",
             "priors": "update" if cv else "posterior",

@@ -52,9 +52,9 @@ def config_from_args(args) -> C.RunConfig:
                   seed=args.seed if args.seed is not None else cfg.seed)
     if cfg.runs < 1:
         raise ConfigError(f"--runs must be >= 1, got {cfg.runs}")
-    cfg = replace(cfg, backend=C.resolve_backend(cfg.backend, cfg.motion.source))
     # fail early, before any work, on names that do not exist
-    from hybridloc.experiment import make_backends, make_frontend
+    from hybridloc.experiment import make_backends, make_frontend, resolve_config
+    cfg = resolve_config(cfg)
     make_frontend(cfg)
     make_backends(cfg)
     from hybridloc.pipeline import PRIORS
