@@ -340,9 +340,9 @@ def _so3_log_rows(R, out):
 
 # -------------------------------------------------------------------------------- reductions
 
-def _chart_moments(Rm, tm, R, t, w, second, m1, m2):
-    """Weighted first (``m1``, (6,)) and, when ``second``, second (``m2``, (6, 6)) moments of
-    ``Log(m^-1 x_i)``; ``w`` normalized."""
+def _chart_moments(Rm, tm, R, t, w, m1, m2):
+    """Weighted first (``m1``, (6,)) and second (``m2``, (6, 6)) moments of ``Log(m^-1 x_i)``;
+    ``w`` normalized."""
     n = len(t)
     p = np.zeros((CHUNKS, 27))
     for ch in prange(CHUNKS):
@@ -352,8 +352,7 @@ def _chart_moments(Rm, tm, R, t, w, second, m1, m2):
             wi = w[i]
             for j in range(6):
                 acc[21 + j] += wi * e[j]
-            if second:
-                _accumulate2(acc, wi, e)
+            _accumulate2(acc, wi, e)
         p[ch] = acc
     s = p.sum(0)
     m1[:] = s[21:]

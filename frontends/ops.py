@@ -80,6 +80,11 @@ def _c(x: np.ndarray) -> np.ndarray:
     return np.ascontiguousarray(x, dtype=np.float64)
 
 
+def _normalized(n: int, weights) -> np.ndarray:
+    """Weights summing to one (equal when None), contiguous float64."""
+    return np.full(n, 1.0 / n) if weights is None else _c(weights / weights.sum())
+
+
 class BufferPool:
     """Large float64 arrays handed out again once nothing else refers to them.
 
@@ -186,7 +191,7 @@ class NumbaOps:
     def paper_mean_cov(self, R, t, weights=None, rotvec=None):
         n = len(t)
         rv = self.so3_log(R) if rotvec is None else rotvec
-        w = np.full(n, 1.0 / n) if weights is None else _c(weights / weights.sum())
+        w = _normalized(n, weights)
         mean, cov = np.empty(6), np.empty((6, 6))
         self.k.paper_moments_k(n, t, rv, w, mean, cov)
         return mean, cov
@@ -196,33 +201,34 @@ class NumbaOps:
         self.k.so3_exp_rows_k(1, _c(mean[3:])[None], R)
         return R[0], np.array(mean[:3], dtype=np.float64)
 
-    def _moments(self, Rm, tm, R, t, w, second: bool):
+    def _moments(self, Rm, tm, R, t, w):
+        """First and second moments of ``Log(m^-1 x_i)`` under normalized weights ``w``."""
         m1, m2 = np.empty(6), np.zeros((6, 6))
-        self.k.chart_moments_k(len(t), _c(Rm), _c(tm), R, t, w, second, m1, m2)
+        self.k.chart_moments_k(len(t), _c(Rm), _c(tm), R, t, w, m1, m2)
         return m1, m2
 
     def karcher_mean(self, R, t, weights=None, init=None, iterations=20, tol=1e-12):
         """:func:`hybridloc.means.karcher_mean`, one fused pass per iteration."""
         n = len(t)
-        w = np.full(n, 1.0 / n) if weights is None else _c(weights / weights.sum())
+        w = _normalized(n, weights)
         if init is None:
             k = int(np.argmax(w))
             Rm, tm = R[k], t[k]
         else:
             Rm, tm = init
-        step, P = self._moments(Rm, tm, R, t, w, True)
+        step, P = self._moments(Rm, tm, R, t, w)
         for _ in range(iterations):
             Rm, tm = retract(Rm, tm, step)
             last = step
-            step, P = self._moments(Rm, tm, R, t, w, True)
+            step, P = self._moments(Rm, tm, R, t, w)
             if float(last @ last) < tol * tol:
                 break
         return Rm, tm, P
 
     def sample_cov_in_chart(self, R_mu, t_mu, R, t, weights=None):
         n = len(t)
-        w = np.full(n, 1.0 / n) if weights is None else _c(weights / weights.sum())
-        return self._moments(R_mu, t_mu, R, t, w, True)[1]
+        w = _normalized(n, weights)
+        return self._moments(R_mu, t_mu, R, t, w)[1]
 
     def take(self, R, t, idx):
         n = len(idx)
