@@ -1,6 +1,8 @@
-"""ms per query frame of each CNN-frontend stage (descriptor, retrieval, matching,
-triangulation, refinement, fusion) at 320x240 on a rendered sequence, for both refinements
-(gtsam and OpenCV), with their accuracy; and training throughput (pairs per second) on the CPU.
+"""ms per query frame of each CNN-frontend stage (descriptor, retrieval, matching (SIFT of the
+query and of each new keyframe, ratio test, fundamental matrix), triangulation, refinement,
+fusion) at 320x240 on a rendered sequence, for both refinements (gtsam and OpenCV) and the
+candidate rules (``select``: fuse, inliers, first), with their accuracy; and training
+throughput (pairs per second) on the CPU.
 
     python benchmarks/cnn_stages.py [--frames 100] [--out /tmp/cnn_bench]
 """
@@ -38,24 +40,26 @@ def main() -> None:
           f"(3 epochs in {time.perf_counter() - t0:.1f} s incl. loading and validation)")
     q = read_tum_rgbd(a.out / "data" / "query")
     gt = q.poses()
-    print(f"\n{'refine':<8}" + "".join(f"{s:>14}" for s in
+    print(f"\n{'refine':<8}{'select':<9}" + "".join(f"{s:>14}" for s in
                                          ("descriptor", "retrieval", "matching", "triangul.",
                                           "refinement", "fusion", "total ms")) +
           f"{'median dt':>11}{'median dR':>11}{'mean dt':>9}{'fail':>6}")
-    for refine in ("gtsam", "opencv"):
-        loc = CNNLocalizer(a.out / "model", CNNConfig(locator=LocatorConfig(refine=refine)))
-        loc.localize(q.subset(range(3)))                      # warm the feature cache
+    for refine, select in (("gtsam", "fuse"), ("gtsam", "inliers"), ("gtsam", "first"),
+                           ("opencv", "fuse")):
+        loc = CNNLocalizer(a.out / "model", CNNConfig(select=select,
+                                                      locator=LocatorConfig(refine=refine)))
         res = loc.localize(q)
         ok = np.array([r.ok for r in res.unfused])
         et = np.array([np.linalg.norm(r.t - gt.t[k]) for k, r in enumerate(res.unfused) if r.ok])
         er = np.array([np.degrees(rotation_angle(r.R.T @ gt.R[k]))
                        for k, r in enumerate(res.unfused) if r.ok])
         s = res.seconds
-        print(f"{refine:<8}" + "".join(f"{s[k]:>14.2f}" for k in
+        print(f"{refine:<8}{select:<9}" + "".join(f"{s[k]:>14.2f}" for k in
                                        ("descriptor", "retrieval", "matching", "triangulation",
                                         "refinement", "fusion")) +
               f"{sum(s.values()):>14.1f}{np.median(et):>11.4f}{np.median(er):>11.3f}"
-              f"{et.mean():>9.4f}{(~ok).mean():>6.2f}")
+              f"{et.mean():>9.4f}{(~ok).mean():>6.2f}   (+ {res.setup_seconds:.1f} s once: SIFT "
+              f"of {len(loc.train)} database frames)")
 
 
 if __name__ == "__main__":

@@ -10,18 +10,19 @@ from __future__ import annotations
 
 import logging
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
 
 from hybridloc.datasets import ImageDataset, read_tum_rgbd
 from hybridloc.errors import ConfigError, InputError
+from hybridloc.geometry import local_coordinates
 from hybridloc.pipeline import MeasurementStream
 from hybridloc.trajectory import Trajectory, fill_missing
 
-from .fusion import MotionFusion
-from .locator import GeometricLocator, LocatorConfig, extract
+from .fusion import MotionFusion, fuse_information
+from .locator import GeometricLocator, LocatorConfig, LocatorResult, extract
 from .training import load_model
 
 log = logging.getLogger("hybridloc")
@@ -29,16 +30,26 @@ log = logging.getLogger("hybridloc")
 CNN_STAGES = ("descriptor", "retrieval", "matching", "triangulation", "refinement", "fusion")
 #: Fusion flags of frames whose fused pose is the constant-velocity prediction alone.
 PREDICTED = ("outlier", "failed")
+#: Rules for choosing among the retrieval candidates (:class:`CNNConfig`).
+SELECT = ("fuse", "inliers", "first")
 
 
 @dataclass
 class CNNConfig:
-    """``candidates``: diverse retrieval candidates tried in order until the locator succeeds;
+    """``candidates``: diverse retrieval candidates (in order of descriptor distance);
+    ``select``: how the unfused pose comes from them: ``fuse`` locates every candidate, takes
+    the pose with the most PnP inliers and fuses into it (information form) every other
+    candidate pose within ``agree_gate`` (Mahalanobis^2 under the sum of both covariances),
+    keeping the covariance of the pose with the most inliers (the candidates share the
+    query's keypoints, so their errors are not independent); ``inliers`` keeps the pose with the
+    most inliers; ``first`` the first candidate that succeeds (the fastest);
     ``feed``: ``fused`` or ``unfused`` (the stream the filter gets; with ``fused``, frames where
     the fusion fell back to its prediction carry no measurement); ``rot_std``/``trans_std``: the
     fusion's constant-velocity process noise per frame (rad, m)."""
 
-    candidates: int = 3
+    candidates: int = 5
+    select: str = "fuse"
+    agree_gate: float = 12.59
     feed: str = "fused"
     rot_std: float = 0.05
     trans_std: float = 0.05
@@ -48,13 +59,16 @@ class CNNConfig:
 @dataclass
 class CNNResult:
     """Per query frame: unfused and fused poses with covariances, flags, the nearest database
-    frame (``nearest``) and the candidate the locator succeeded with (``retrieved``)."""
+    frame (``nearest``) and the candidate the unfused pose came from (``retrieved``);
+    ``seconds``: ms per frame of each stage; ``setup_seconds``: the one-time SIFT extraction of
+    the database frames (the map), which the per-frame figures leave out."""
 
     unfused: list
     fused: list
     nearest: np.ndarray
     retrieved: np.ndarray
     seconds: dict[str, float]
+    setup_seconds: float = 0.0
 
 
 def check_images(ds: ImageDataset, model_camera, where: str) -> None:
@@ -75,6 +89,10 @@ class CNNLocalizer:
         self.config = config
         if config.feed not in ("fused", "unfused"):
             raise ConfigError(f"feed must be fused or unfused, got {config.feed!r}")
+        if config.select not in SELECT:
+            raise ConfigError(f"select must be one of {', '.join(SELECT)}, got {config.select!r}")
+        if config.candidates < 1:
+            raise ConfigError(f"candidates must be at least 1, got {config.candidates}")
         train = read_tum_rgbd(self.model.data)
         by_name = {f.name: i for i, f in enumerate(train.frames)}
         missing = [n for n in self.model.names if n not in by_name]
@@ -89,6 +107,7 @@ class CNNLocalizer:
         c = self.config
         check_images(ds, self.train.camera, "query")
         n = len(ds)
+        setup = self.locator.precompute(len(self.train), progress)
         secs = {s: 0.0 for s in CNN_STAGES}
         t0 = time.perf_counter()
         desc = np.concatenate([self.model.describe_images([ds.image(i) for i in
@@ -107,23 +126,59 @@ class CNNLocalizer:
             t1 = time.perf_counter()
             cands = self.model.database.candidates(desc[k], k=c.candidates)
             secs["retrieval"] += time.perf_counter() - t1
-            nearest[k] = retrieved[k] = cands[0]
+            nearest[k] = cands[0]
             gray = ds.gray(k)
+            t1 = time.perf_counter()
             q = extract(gray, ds.camera, self.locator.sift)
-            res = None
-            for r in cands:
-                res = self.locator.locate(gray, r, q)
-                for s in ("matching", "triangulation", "refinement"):
-                    secs[s] += res.seconds.get(s, 0.0)
-                if res.ok:
-                    retrieved[k] = r
-                    break
+            secs["matching"] += time.perf_counter() - t1
+            res, retrieved[k] = self._locate(gray, q, cands, secs)
             unfused.append(res)
             t2 = time.perf_counter()
             fused.append(fusion.step((res.R, res.t, res.cov) if res and res.ok else None))
             secs["fusion"] += time.perf_counter() - t2
         return CNNResult(unfused, fused, nearest, retrieved, {k: v / max(1, n) * 1e3
-                                                     for k, v in secs.items()})
+                                                     for k, v in secs.items()}, setup)
+
+    def _locate(self, gray: np.ndarray, q, cands: list[int], secs: dict[str, float]):
+        """The locator's result for one query from its retrieval candidates (``select``) and
+        the candidate it came from. A wrong place can still give a pose (weak matches on
+        similar texture, few triangulated points); the candidate with the most PnP inliers is
+        the one that the query image supports best."""
+        c = self.config
+        results = []
+        for r in cands:
+            res = self.locator.locate(gray, r, q)
+            for s in ("matching", "triangulation", "refinement"):
+                secs[s] += res.seconds.get(s, 0.0)
+            results.append((r, res))
+            if res.ok and c.select == "first":
+                break
+        ok = [(r, res) for r, res in results if res.ok]
+        if not ok:
+            return results[0][1], results[0][0]
+        r, best = max(ok, key=lambda x: x[1].n_inliers)
+        if c.select == "fuse":
+            t0 = time.perf_counter()
+            best = _fuse_agreeing(best, [res for _, res in ok if res is not best], c.agree_gate)
+            secs["refinement"] += time.perf_counter() - t0
+        return best, r
+
+
+def _fuse_agreeing(anchor: LocatorResult, others: list[LocatorResult], gate: float
+                   ) -> LocatorResult:
+    """``anchor`` with the poses of ``others`` that agree with it (Mahalanobis^2 of
+    ``Log(anchor^-1 other)`` under the sum of covariances at most ``gate``) fused in, one at a
+    time in information form; the covariance stays the anchor's."""
+    R, t, cov = anchor.R, anchor.t, anchor.cov
+    n = 1
+    for o in others:
+        e = local_coordinates(anchor.R, anchor.t, o.R, o.t)
+        if float(e @ np.linalg.solve(anchor.cov + o.cov, e)) <= gate:
+            R, t, cov = fuse_information(R, t, cov, o.R, o.t, o.cov)
+            n += 1
+    if n == 1:
+        return anchor
+    return replace(anchor, R=R, t=t, agreeing=n)
 
 
 def _trajectory(ts, poses, names) -> tuple[Trajectory, np.ndarray]:
@@ -184,6 +239,7 @@ class CNNMeasurements:
                 "filter_measurements": int(valid.sum()),
                 "failure_reasons": sorted({r.reason for r in res.unfused if not r.ok}),
                 "cnn_ms_per_frame": res.seconds,
+                "cnn_database_features_s": res.setup_seconds,
                 "retrieval_recall_at_1": _recall(loc, res, gt)}
         return MeasurementStream(frames, valid, covs, gt, {"cnn_unfused": un, "cnn_fused": fu},
                                  info, {"cnn_unfused": un_ok, "cnn_fused": fu_ok})

@@ -5,6 +5,8 @@
    baseline of about 0.1 m and a small viewing-angle difference.
 2. SIFT (OpenCV) matches query-keyframe with a ratio test, outliers removed by a fundamental
    matrix (RANSAC); a keyframe with too few matches is dropped; fewer than 3 keyframes: failure.
+   A candidate whose retrieved frame itself has too few ratio-test matches is dropped before
+   its other keyframes are matched (``require_retrieved``).
 3. Feature tracks seen by the query and at least two keyframes are triangulated from the
    keyframes' known poses (linear multi-view DLT, so the points are metric); points with a mean
    reprojection error of 5 px or more, or behind a keyframe, are dropped.
@@ -43,6 +45,7 @@ class LocatorConfig:
     n_features: int = 1500
     ratio: float = 0.8
     ransac_px: float = 1.0
+    ransac_iters: int = 300
     min_matches: int = 20
     min_keyframes: int = 3
     max_reprojection: float = 5.0
@@ -50,6 +53,7 @@ class LocatorConfig:
     min_points: int = 12
     huber_px: float = 1.0
     refine: str = "gtsam"
+    require_retrieved: bool = True
 
 
 @dataclass
@@ -63,7 +67,8 @@ class Features:
 @dataclass
 class LocatorResult:
     """``ok``; the pose ``(R, t)`` (camera-to-world) and ``cov`` (6x6, gtsam chart) when ok;
-    ``reason`` when not; counts and per-stage seconds."""
+    ``reason`` when not; counts and per-stage seconds; ``agreeing``: how many retrieval
+    candidates' poses were fused into this one (the CNN frontend's ``select="fuse"``)."""
 
     ok: bool
     R: np.ndarray | None = None
@@ -74,6 +79,7 @@ class LocatorResult:
     n_points: int = 0
     n_inliers: int = 0
     seconds: dict[str, float] = field(default_factory=dict)
+    agreeing: int = 1
 
 
 def extract(gray: np.ndarray, camera: Camera, sift) -> Features:
@@ -86,6 +92,38 @@ def extract(gray: np.ndarray, camera: Camera, sift) -> Features:
         pts = cv2.undistortPoints(pts[:, None], camera.K, np.array(camera.dist),
                                   P=camera.K)[:, 0].astype(np.float64)
     return Features(pts, desc)
+
+
+def ratio_test_matches(q: np.ndarray, ks: list[np.ndarray], ratio: float
+                       ) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Lowe's ratio test of query descriptors ``q`` (N, D) against each descriptor set in
+    ``ks``: for each set, the indices ``(query, set)`` of the query descriptors whose nearest L2
+    neighbour in the set is closer than ``ratio`` times the second nearest. One matrix product
+    for all sets; a set with fewer than two descriptors gives no matches."""
+    empty = (np.zeros(0, int), np.zeros(0, int))
+    if len(q) < 2 or not ks:
+        return [empty for _ in ks]
+    q = np.asarray(q, np.float32)
+    K = np.concatenate([np.asarray(k, np.float32).reshape(-1, q.shape[1]) for k in ks])
+    d2 = (q * q).sum(1)[:, None] + (K * K).sum(1)[None] - 2.0 * (q @ K.T)
+    out, s0 = [], 0
+    rows = np.arange(len(q))
+    for k in ks:
+        s1 = s0 + len(k)
+        if len(k) < 2:
+            out.append(empty)
+            s0 = s1
+            continue
+        block = d2[:, s0:s1]
+        two = np.argpartition(block, 1, axis=1)[:, :2]
+        d = np.sqrt(np.maximum(np.take_along_axis(block, two, 1), 0.0))
+        first = d[:, 0] <= d[:, 1]
+        best = np.where(first, two[:, 0], two[:, 1])
+        lo, hi = np.minimum(d[:, 0], d[:, 1]), np.maximum(d[:, 0], d[:, 1])
+        keep = lo < ratio * hi
+        out.append((rows[keep], best[keep]))
+        s0 = s1
+    return out
 
 
 def select_keyframes(poses: Trajectory, r: int, cfg: LocatorConfig) -> list[int]:
@@ -130,10 +168,9 @@ class GeometricLocator:
     """Localizes query images against posed training images (the database's frames)."""
 
     def __init__(self, poses: Trajectory, image: Callable[[int], np.ndarray], camera: Camera,
-                 config: LocatorConfig = LocatorConfig(), cache: int = 64) -> None:
+                 config: LocatorConfig = LocatorConfig(), cache: int = 2048) -> None:
         self.poses, self.image, self.camera, self.cfg = poses, image, camera, config
         self.sift = cv2.SIFT_create(nfeatures=config.n_features)
-        self.matcher = cv2.BFMatcher(cv2.NORM_L2)
         self._cache: OrderedDict[int, Features] = OrderedDict()
         self._cache_size = cache
 
@@ -148,18 +185,31 @@ class GeometricLocator:
             self._cache.popitem(last=False)
         return f
 
-    def _match(self, q: Features, k: Features) -> tuple[np.ndarray, np.ndarray]:
-        """Query and keyframe keypoint indices of the ratio-test matches that fit one F."""
-        if len(q.desc) < 2 or len(k.desc) < 2:
-            return np.zeros(0, int), np.zeros(0, int)
-        pairs = self.matcher.knnMatch(q.desc, k.desc, k=2)
-        good = [m[0] for m in pairs if len(m) == 2 and m[0].distance < self.cfg.ratio * m[1].distance]
-        if len(good) < 8:
-            return np.zeros(0, int), np.zeros(0, int)
-        qi = np.array([m.queryIdx for m in good])
-        ki = np.array([m.trainIdx for m in good])
+    def precompute(self, n: int, progress: bool = False) -> float:
+        """Extract the features of training frames ``0..n-1`` now (the map's one-time cost,
+        kept out of the per-frame timings); returns the seconds it took."""
+        t0 = time.perf_counter()
+        self._cache_size = max(self._cache_size, n)
+        it = range(n)
+        if progress:
+            from tqdm import tqdm
+            it = tqdm(it, desc="database features", unit="frame", leave=False, delay=1.0)
+        for i in it:
+            self.features(i)
+        return time.perf_counter() - t0
+
+    def _ratio_matches(self, q: Features, ks: list[Features]
+                       ) -> list[tuple[np.ndarray, np.ndarray]]:
+        """Per keyframe, query and keyframe keypoint indices of the matches that pass the ratio
+        test (nearest over second-nearest L2 descriptor distance), all keyframes in one matrix
+        product: the same matches as OpenCV's brute-force ``knnMatch(k=2)``."""
+        return ratio_test_matches(q.desc, [k.desc for k in ks], self.cfg.ratio)
+
+    def _fit_f(self, q: Features, k: Features, qi: np.ndarray, ki: np.ndarray
+               ) -> tuple[np.ndarray, np.ndarray]:
+        """The matches among ``qi, ki`` that fit one fundamental matrix (RANSAC)."""
         _, mask = cv2.findFundamentalMat(q.pts[qi], k.pts[ki], cv2.FM_RANSAC,
-                                         self.cfg.ransac_px, 0.999)
+                                         self.cfg.ransac_px, 0.999, self.cfg.ransac_iters)
         if mask is None:
             return np.zeros(0, int), np.zeros(0, int)
         ok = mask.ravel().astype(bool)
@@ -173,11 +223,27 @@ class GeometricLocator:
         t0 = time.perf_counter()
         q = query if query is not None else extract(gray, cam, self.sift)
         kfs = select_keyframes(self.poses, retrieved, cfg)
+        # the fundamental matrix cannot leave more inliers than there are ratio-test matches:
+        # keyframes below min_matches are out before RANSAC, and so is the whole candidate
+        # when fewer than min_keyframes remain (a wrong place costs the ratio tests only)
+        need = max(8, cfg.min_matches)
+        ratio = []
+        if cfg.require_retrieved and kfs:
+            # kfs[0] is the retrieved frame: a candidate whose own image does not match the
+            # query is a wrong place, and its other keyframes are not worth matching
+            ratio = self._ratio_matches(q, [self.features(kfs[0])])
+            if len(ratio[0][0]) < need:
+                secs["matching"] = time.perf_counter() - t0
+                return LocatorResult(False, reason=f"the retrieved frame has "
+                                     f"{len(ratio[0][0])} ratio-test matches (< {need})",
+                                     seconds=secs)
+        ratio += self._ratio_matches(q, [self.features(j) for j in kfs[len(ratio):]])
+        ratio = [(j, qi, ki) for j, (qi, ki) in zip(kfs, ratio) if len(qi) >= need]
         obs: dict[int, dict[int, np.ndarray]] = {}
         used = []
-        for j in kfs:
+        for j, qi, ki in (ratio if len(ratio) >= cfg.min_keyframes else []):
             f = self.features(j)
-            qi, ki = self._match(q, f)
+            qi, ki = self._fit_f(q, f, qi, ki)
             if len(qi) < cfg.min_matches:
                 continue
             used.append(j)
@@ -271,5 +337,5 @@ class GeometricLocator:
         return Rr, tr, 0.5 * (cov + cov.T)
 
 
-__all__ = ["GeometricLocator", "LocatorConfig", "LocatorResult", "extract", "select_keyframes",
-           "triangulate", "projection_matrices", "reprojection"]
+__all__ = ["GeometricLocator", "LocatorConfig", "LocatorResult", "extract", "ratio_test_matches",
+           "select_keyframes", "triangulate", "projection_matrices", "reprojection"]

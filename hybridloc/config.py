@@ -38,8 +38,10 @@ else:  # pragma: no cover
 class InputConfig:
     """Files of a run. ``measurements`` feeds the filter; alternatively ``fused`` and ``unfused``
     (both evaluated, ``feed`` says which feeds the filter), or ``images`` (a TUM RGB-D query
-    folder with ground truth) through the CNN of ``model`` (``cnn_fused`` or ``cnn_unfused``). Formats: auto, tum, npy, 7scenes,
-    colmap. ``max_time_diff``: seconds for timestamp association."""
+    folder with ground truth) through the CNN of ``model`` (``cnn_fused`` or ``cnn_unfused``);
+    ``cnn_candidates`` and ``cnn_select``: the retrieval candidates per query image and how the
+    unfused pose comes from them (:class:`hybridloc.frontends.cnn.CNNConfig`). Formats: auto,
+    tum, npy, 7scenes, colmap. ``max_time_diff``: seconds for timestamp association."""
 
     measurements: str | None = None
     images: str | None = None
@@ -47,6 +49,8 @@ class InputConfig:
     unfused: str | None = None
     fused: str | None = None
     feed: str = "fused"
+    cnn_candidates: int = 5
+    cnn_select: str = "fuse"
     groundtruth: str | None = None
     format: str = "auto"
     groundtruth_format: str = "auto"

@@ -129,9 +129,92 @@ def test_locator_recovers_rendered_pose_with_exact_keyframes(rendered):
 
 def test_failing_locator_says_so(rendered):
     train, _, _ = rendered
+    blank = np.full((240, 320), 128, np.uint8)
     loc = GeometricLocator(train.poses(), train.gray, train.camera)
-    res = loc.locate(np.full((240, 320), 128, np.uint8), 0)
+    res = loc.locate(blank, 0)
+    assert not res.ok and "retrieved frame has 0 ratio-test matches" in res.reason
+    loc = GeometricLocator(train.poses(), train.gray, train.camera,
+                           LocatorConfig(require_retrieved=False))
+    res = loc.locate(blank, 0)
     assert not res.ok and "keyframe" in res.reason
+
+
+def test_ratio_test_equals_opencv_brute_force(rendered):
+    """One matrix product for all keyframes gives OpenCV's BFMatcher knnMatch(k=2) matches."""
+    import cv2
+    from hybridloc.frontends.locator import extract, ratio_test_matches
+    train, query, _ = rendered
+    sift = cv2.SIFT_create(nfeatures=1500)
+    q = extract(query.gray(3), query.camera, sift)
+    ks = [extract(train.gray(i), train.camera, sift).desc for i in (0, 2, 4, 9, 17)]
+    ks.append(ks[0][:1])                                    # one descriptor: no second nearest
+    bf = cv2.BFMatcher(cv2.NORM_L2)
+    got = ratio_test_matches(q.desc, ks, 0.8)
+    total = 0
+    for k, (qi, ki) in zip(ks, got):
+        pairs = bf.knnMatch(q.desc, k, k=2)
+        good = [m[0] for m in pairs if len(m) == 2 and m[0].distance < 0.8 * m[1].distance]
+        assert np.array_equal(qi, [m.queryIdx for m in good])
+        assert np.array_equal(ki, [m.trainIdx for m in good])
+        total += len(good)
+    assert total > 50 and len(got[-1][0]) == 0
+
+
+def test_precomputed_database_features_equal_lazy_ones(rendered):
+    train, _, _ = rendered
+    a = GeometricLocator(train.poses(), train.gray, train.camera, cache=4)
+    b = GeometricLocator(train.poses(), train.gray, train.camera, cache=4)
+    assert a.precompute(len(train)) >= 0 and len(a._cache) == len(train)
+    for i in (0, 7, len(train) - 1):
+        assert np.array_equal(a.features(i).desc, b.features(i).desc)
+        assert np.array_equal(a.features(i).pts, b.features(i).pts)
+
+
+class _Scripted:
+    """A locator that returns fixed results per candidate and records the calls."""
+
+    def __init__(self, results):
+        self.results, self.calls = results, []
+
+    def locate(self, gray, r, q):
+        self.calls.append(r)
+        return self.results[r]
+
+
+def _localizer(select, results):
+    from hybridloc.frontends.cnn import CNNConfig, CNNLocalizer
+    loc = object.__new__(CNNLocalizer)
+    loc.config, loc.locator = CNNConfig(select=select), _Scripted(results)
+    return loc
+
+
+def test_candidate_rules_first_inliers_fuse():
+    """``first`` stops at the first pose; ``inliers`` keeps the best supported one; ``fuse``
+    averages the candidates that agree with it (inverse-variance weights, closed form with equal
+    rotations) and leaves out the one that does not, keeping the anchor's covariance."""
+    from hybridloc.frontends.locator import LocatorResult
+    I = np.eye(3)
+    P1 = np.diag([1e-12] * 3 + [1e-4] * 3)
+    P2 = np.diag([1e-12] * 3 + [4e-4] * 3)
+    results = {10: LocatorResult(False, reason="nothing"),
+               11: LocatorResult(True, I, np.array([0.0, 0, 0]), P2, n_inliers=30),
+               12: LocatorResult(True, I, np.array([0.01, 0, 0]), P1, n_inliers=90),
+               13: LocatorResult(True, I, np.array([2.0, 0, 0]), P1, n_inliers=40)}
+    cands = [10, 11, 12, 13]
+    secs = {s: 0.0 for s in ("matching", "triangulation", "refinement")}
+    loc = _localizer("first", results)
+    res, r = loc._locate(None, None, cands, secs)
+    assert r == 11 and res is results[11] and loc.locator.calls == [10, 11]
+    res, r = _localizer("inliers", results)._locate(None, None, cands, secs)
+    assert r == 12 and res is results[12]
+    res, r = _localizer("fuse", results)._locate(None, None, cands, secs)
+    w1, w2 = 1 / 1e-4, 1 / 4e-4
+    assert r == 12 and res.agreeing == 2
+    assert res.t[0] == pytest.approx(0.01 * w1 / (w1 + w2), abs=1e-9)
+    assert np.allclose(res.cov, P1) and np.allclose(res.R, I)
+    failed = {10: LocatorResult(False, reason="first"), 11: LocatorResult(False, reason="second")}
+    res, r = _localizer("fuse", failed)._locate(None, None, [10, 11], secs)
+    assert not res.ok and res.reason == "first" and r == 10
 
 
 def test_information_fusion_by_hand():

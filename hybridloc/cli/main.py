@@ -37,6 +37,13 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--model", help="model folder of 'hybridloc train' (with --images)")
     r.add_argument("--train-data", help="with --images: train the model on this TUM RGB-D "
                    "folder first when --model holds none")
+    r.add_argument("--cnn-candidates", type=int, help="with --images: diverse retrieval "
+                   "candidates per query image (default 5)")
+    r.add_argument("--cnn-select", choices=["fuse", "inliers", "first"],
+                   help="with --images: the unfused pose is the candidate pose with the most "
+                        "PnP inliers with the agreeing candidates fused in (fuse, the default), "
+                        "that pose alone (inliers), or the first candidate that localizes "
+                        "(first, the fastest)")
     r.add_argument("--device", default="cpu", help="torch device for the CNN (cpu, cuda)")
     r.add_argument("--format", choices=["auto", "tum", "npy", "7scenes", "colmap"],
                    help="format of the measurement files (default: detected)")

@@ -11,7 +11,7 @@ def config_from_args(args) -> C.RunConfig:
     cfg = C.load(args.config) if args.config else C.RunConfig()
     inp = {k: getattr(args, k) for k in ("measurements", "fused", "unfused", "feed",
                                           "groundtruth", "format", "groundtruth_format",
-                                          "images", "model")
+                                          "images", "model", "cnn_candidates", "cnn_select")
            if getattr(args, k, None) is not None}
     if inp.get("measurements"):
         inp.setdefault("fused", None)
@@ -75,8 +75,8 @@ def cnn_stream(cfg: C.RunConfig, device: str = "cpu", train_data: str | None = N
         from hybridloc.frontends.training import TrainConfig, train
         train(train_data, cfg.input.model, cfg=TrainConfig(device=device), progress=progress)
     feed = cfg.input.feed if cfg.input.feed in ("fused", "unfused") else "fused"
-    return CNNMeasurements(cfg.input.images, cfg.input.model, CNNConfig(feed=feed), device,
-                           progress).load()
+    cnn = CNNConfig(feed=feed, candidates=cfg.input.cnn_candidates, select=cfg.input.cnn_select)
+    return CNNMeasurements(cfg.input.images, cfg.input.model, cnn, device, progress).load()
 
 
 def command(args) -> int:
