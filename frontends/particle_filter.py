@@ -24,8 +24,8 @@ import numpy as np
 
 from hybridloc.arrays import amax, amin, copy, full, like_of, namespace, to_numpy
 from hybridloc.errors import ConfigError, InputError
-from hybridloc.geometry import (compose, euler_zyx_to_matrix, local_coordinates, retract,
-                                to_pose3)
+from hybridloc.geometry import (adjoint, compose, euler_zyx_to_matrix, inverse, local_coordinates,
+                                retract, to_pose3)
 from hybridloc.means import check_covariance
 from hybridloc.trajectory import ORTHONORMAL_TOL, Trajectory
 
@@ -60,8 +60,9 @@ class PFConfig:
     below the long-term one (``alpha_slow``), at most ``max_injection`` of the set per frame; they
     join after the frame's estimate, so they must explain the next measurement to survive.
     ``recover_after``: when that many consecutive measurements fail the gate
-    ``e^T (P + cov)^-1 e <= recover_gate`` (``e = Log(estimate^-1 z)``, P the filter's chart
-    covariance; 22.46 is the 0.999 quantile of chi^2 with 6 dof), re-initialize around the
+    ``e^T (P + cov)^-1 e <= recover_gate`` (``e = Log(x^-1 z)``, x the last estimate moved by
+    the frame's motion input, P its chart covariance carried along with the input's;
+    22.46 is the 0.999 quantile of chi^2 with 6 dof), re-initialize around the
     measurement (event ``recover``); 0 turns it off. Isolated outliers and short bursts never
     trigger it; a filter that drifted away from consistent measurements does.
     ``progressive_ess``: progressive correction (Oudjane and Musso) when > 0: the likelihood is
@@ -589,12 +590,18 @@ class ParticleFilter:
             jitter = self.ops.normal(self.rng, xi.shape) * (k * spread * self.n ** (-1 / 6))
             self.R, self.t = self.ops.retract(self.R, self.t, jitter)
 
-    def _check_recovery(self, measurement, cov) -> bool:
-        """Count consecutive measurements outside the gate around the last estimate."""
+    def _check_recovery(self, measurement, cov, motion: MotionInput | None) -> bool:
+        """Count consecutive measurements outside the gate around the last estimate, predicted
+        to this frame by the motion input (without it, a camera that moves more per frame than
+        the estimate's and the measurement's uncertainty would trip the gate on every frame)."""
         c = self.config
         if c.recover_after <= 0 or self._last is None:
             return False
         R, t, P = self._last
+        if motion is not None:
+            A = adjoint(*inverse(motion.R, motion.t))
+            R, t = compose(R, t, motion.R, motion.t)
+            P = A @ P @ A.T + motion.cov
         S = P + self._measurement_cov(cov)
         e = local_coordinates(R, t, *measurement)
         m2 = float(e @ np.linalg.solve(S, e))
@@ -629,7 +636,7 @@ class ParticleFilter:
         if not started and motion is not None and not optimal:
             self.predict(motion)
             self._predicted = (self.R, self.t, self.logw, None)
-        if measurement is not None and self._check_recovery(measurement, cov):
+        if measurement is not None and self._check_recovery(measurement, cov, motion):
             self.initialize(*measurement, cov)
             events.append("recover")
             optimal = False

@@ -314,6 +314,20 @@ def test_recovery_after_consecutive_gated_measurements(rng):
     assert np.linalg.norm(res2.trajectory.t[15:17] - gt.t[15:17], axis=1).max() < 0.1
 
 
+def test_recovery_gate_follows_the_motion(rng):
+    """A camera that moves 20 cm per frame, measured to 5 mm: the measurements agree with the
+    filter's estimate moved by the motion, so the recovery gate never trips, with either
+    proposal. (Against the last estimate alone every frame would be a 40-sigma miss.)"""
+    gt = straight_line(40, step=0.2)
+    z = noisy(gt, rng, 0.005)
+    covs = np.repeat(np.eye(6)[None] * 0.005 ** 2, len(gt), 0)
+    for proposal in ("optimal", "prior"):
+        cfg = preset("cnn", proposal=proposal, n_particles=2000)
+        res = ParticleFilter(cfg, seed=0).run(z, OracleMotion(gt), covs)
+        assert not any("recover" in ev for ev in res.events().values()), proposal
+        assert np.median(np.linalg.norm(res.trajectory.t - gt.t, axis=1)) < 0.01
+
+
 def test_frames_before_the_first_measurement_take_the_first_estimate(rng):
     gt = straight_line(10)
     z = noisy(gt, rng, 0.01)
