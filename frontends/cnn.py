@@ -43,8 +43,8 @@ class CNNConfig:
     keeping the covariance of the pose with the most inliers (the candidates share the
     query's keypoints, so their errors are not independent); ``inliers`` keeps the pose with the
     most inliers; ``first`` the first candidate that succeeds (the fastest);
-    ``feed``: ``fused`` or ``unfused`` (the stream the filter gets; with ``fused``, frames where
-    the fusion fell back to its prediction carry no measurement); ``rot_std``/``trans_std``: the
+    ``feed``: ``fused`` or ``unfused`` (the stream the filter gets; with ``fused``, see
+    :func:`filter_measurements`); ``rot_std``/``trans_std``: the
     fusion's constant-velocity process noise per frame (rad, m)."""
 
     candidates: int = 5
@@ -181,6 +181,26 @@ def _fuse_agreeing(anchor: LocatorResult, others: list[LocatorResult], gate: flo
     return replace(anchor, R=R, t=t, agreeing=n)
 
 
+def filter_measurements(unfused: list[LocatorResult], fused: list) -> list:
+    """What the filter gets per frame from the fused stream, ``(R, t, cov)`` or None.
+
+    A fused pose (flags ``fused``, ``unfused-only``, ``restart``) is a measurement. Where the
+    locator failed (``failed``, ``none``) the fused pose is the constant-velocity prediction
+    alone: the filter predicts on its own and gets nothing. Where the locator's pose was an
+    ``outlier`` against the fusion's prediction, the filter gets that pose with the locator's
+    covariance: the prediction it failed may be the wrong one (a burst of drifting poses that
+    the fusion followed), and the filter has its own gate and recovery to decide."""
+    out = []
+    for u, f in zip(unfused, fused):
+        if f.flag == "outlier" and u is not None and u.ok:
+            out.append((u.R, u.t, u.cov))
+        elif f.R is not None and f.flag not in PREDICTED:
+            out.append((f.R, f.t, f.cov))
+        else:
+            out.append(None)
+    return out
+
+
 def _trajectory(ts, poses, names) -> tuple[Trajectory, np.ndarray]:
     """A stream of optional poses as a trajectory (placeholders where None) and its mask."""
     ok = np.array([p is not None for p in poses])
@@ -224,12 +244,12 @@ class CNNMeasurements:
         un_cov = np.array([r.cov if r.ok else big for r in res.unfused])
         fu_cov = np.array([f.cov if f.cov is not None else big for f in res.fused])
         feed = self.config.feed
-        # where the fusion fell back to its prediction (the locator failed or was an outlier
-        # against it) the fused pose is a prediction, not a measurement: the filter, which
-        # predicts on its own, gets no measurement there
-        measured = fu_ok & np.array([f.flag not in PREDICTED for f in res.fused])
-        frames, valid, covs = (fu, measured, fu_cov) if feed == "fused" else \
-            (un, un_ok, un_cov)
+        if feed == "fused":
+            z = filter_measurements(res.unfused, res.fused)
+            frames, valid = _trajectory(ts, [(m[0], m[1]) if m else None for m in z], names)
+            covs = np.array([m[2] if m else big for m in z])
+        else:
+            frames, valid, covs = un, un_ok, un_cov
         gt = ds.poses()
         flags = [f.flag for f in res.fused]
         info = {"feed": f"cnn_{feed}", "images": str(self.images), "model": str(self.model),

@@ -189,10 +189,11 @@ PRESETS: dict[str, PFConfig] = {
 }
 
 
-#: For CNN streams with per-frame covariances: a floor on them, the optimal proposal (sharp
+#: For CNN streams with per-frame covariances: a small floor on them (2 mm / 2 mrad; the
+#: locator's covariances are calibrated in the median), the optimal proposal (sharp
 #: measurements, vague motion), progressive correction where it falls back to the prior
 #: proposal, and recovery from drift.
-PRESETS["cnn"] = replace(PRESETS["default"], n_particles=5000, measurement_cov_floor=0.01,
+PRESETS["cnn"] = replace(PRESETS["default"], n_particles=5000, measurement_cov_floor=0.002,
                           recover_after=3, progressive_ess=0.5, proposal="optimal")
 
 

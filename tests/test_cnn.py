@@ -247,6 +247,22 @@ def test_fusion_falls_back_and_flags():
     assert f.step(far).flag == "restart"                   # two misses: start over from it
 
 
+def test_filter_gets_measurements_not_predictions():
+    """Fused poses feed the filter; a prediction alone (the locator failed) does not; where
+    the locator's pose was an outlier against the fusion's prediction, that pose does."""
+    from hybridloc.frontends.cnn import filter_measurements
+    from hybridloc.frontends.fusion import FusedPose
+    from hybridloc.frontends.locator import LocatorResult
+    I, c = np.eye(3), np.eye(6) * 1e-4
+    loc = [LocatorResult(True, I, np.full(3, k), c * (k + 1)) for k in range(4)]
+    loc[2] = LocatorResult(False, reason="no keyframes")
+    fused = [FusedPose(I, np.zeros(3), c, "unfused-only"), FusedPose(I, np.ones(3), c, "fused"),
+             FusedPose(I, np.full(3, 9.0), c, "failed"), FusedPose(I, np.full(3, 8.0), c, "outlier")]
+    z = filter_measurements(loc, fused)
+    assert np.allclose(z[0][1], 0) and np.allclose(z[1][1], 1) and z[2] is None
+    assert np.allclose(z[3][1], 3) and np.allclose(z[3][2], c * 4)     # the locator's own pose
+
+
 def test_train_and_run_images_cli(rendered, tmp_path):
     _, _, syn = rendered
     model = tmp_path / "model"
@@ -267,10 +283,10 @@ def test_train_and_run_images_cli(rendered, tmp_path):
     assert {"cnn_unfused", "cnn_fused", "pf", "isam2_causal", "isam2_lagged"} <= names
     assert {"cnn_descriptor", "cnn_matching", "cnn_refinement"} <= set(doc["timings_ms_per_frame"])
     assert 0 <= doc["info"]["locator_failure_rate"] < 1
-    # the filter's measurements are the fused frames that are not predictions alone
+    # the filter's measurements: every frame but those where the locator failed
     flags = doc["info"]["fusion_flags"]
     assert doc["info"]["filter_measurements"] == doc["info"]["frames"] - \
-        sum(flags.get(k, 0) for k in ("outlier", "failed", "none"))
+        sum(flags.get(k, 0) for k in ("failed", "none"))
     # without --preset an --images run takes the cnn preset
     out2 = tmp_path / "run2"
     assert main(["run", "--images", str(syn / "query"), "--model", str(model), "--backend",
