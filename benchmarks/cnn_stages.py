@@ -5,6 +5,7 @@ candidate rules (``select``: fuse, inliers, first), with their accuracy; and tra
 throughput (pairs per second) on the CPU.
 
     python benchmarks/cnn_stages.py [--frames 100] [--out /tmp/cnn_bench]
+    python benchmarks/cnn_stages.py --data out/s0/data --model out/s0/model   # existing ones
 """
 from __future__ import annotations
 
@@ -28,17 +29,24 @@ def main() -> None:
     ap.add_argument("--frames", type=int, default=100)
     ap.add_argument("--out", type=Path, default=Path("/tmp/hybridloc_cnn_bench"))
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--data", type=Path, help="an existing synth folder (train/, query/) "
+                    "instead of rendering one")
+    ap.add_argument("--model", type=Path, help="an existing model folder instead of training")
     a = ap.parse_args()
-    synthesize(a.out / "data", SynthConfig(seed=a.seed, frames=a.frames), progress=False)
-    net = NetConfig()
-    t0 = time.perf_counter()
-    hist = train(a.out / "data" / "train", a.out / "model", net,
-                 TrainConfig(epochs=3, pairs_per_epoch=512, seed=a.seed), resume=False,
-                 progress=False)["history"]
-    print(f"training, input {net.input_size[0]}x{net.input_size[1]}, width {net.width}: "
-          f"{np.mean([h['pairs_per_second'] for h in hist]):.0f} pairs/s "
-          f"(3 epochs in {time.perf_counter() - t0:.1f} s incl. loading and validation)")
-    q = read_tum_rgbd(a.out / "data" / "query")
+    data = a.data or a.out / "data"
+    model = a.model or a.out / "model"
+    if a.data is None:
+        synthesize(data, SynthConfig(seed=a.seed, frames=a.frames), progress=False)
+    if a.model is None:
+        net = NetConfig()
+        t0 = time.perf_counter()
+        hist = train(data / "train", model, net,
+                     TrainConfig(epochs=3, pairs_per_epoch=512, seed=a.seed), resume=False,
+                     progress=False)["history"]
+        print(f"training, input {net.input_size[0]}x{net.input_size[1]}, width {net.width}: "
+              f"{np.mean([h['pairs_per_second'] for h in hist]):.0f} pairs/s "
+              f"(3 epochs in {time.perf_counter() - t0:.1f} s incl. loading and validation)")
+    q = read_tum_rgbd(data / "query")
     gt = q.poses()
     print(f"\n{'refine':<8}{'select':<9}" + "".join(f"{s:>14}" for s in
                                          ("descriptor", "retrieval", "matching", "triangul.",
@@ -46,7 +54,7 @@ def main() -> None:
           f"{'median dt':>11}{'median dR':>11}{'mean dt':>9}{'fail':>6}")
     for refine, select in (("gtsam", "fuse"), ("gtsam", "inliers"), ("gtsam", "first"),
                            ("opencv", "fuse")):
-        loc = CNNLocalizer(a.out / "model", CNNConfig(select=select,
+        loc = CNNLocalizer(model, CNNConfig(select=select,
                                                       locator=LocatorConfig(refine=refine)))
         res = loc.localize(q)
         ok = np.array([r.ok for r in res.unfused])
