@@ -8,11 +8,11 @@ median/mean errors of every stream, and writes one report folder per motion.
 from __future__ import annotations
 
 import argparse
-import json
 from pathlib import Path
 
 from hybridloc.config import BackendConfig, FilterConfig, InputConfig, MotionConfig, RunConfig
 from hybridloc.experiment import run_experiment
+from hybridloc.files import write_json
 from hybridloc.frontends.cnn import CNNConfig, CNNMeasurements
 from hybridloc.frontends.descriptor import NetConfig
 from hybridloc.frontends.training import TrainConfig, train
@@ -47,7 +47,7 @@ def main() -> None:
         summary["motions"][motion] = {
             n: {q: s[q] for q in ("translation", "rotation_deg")}
             for n, s in doc["runs"][0]["streams"].items()}
-    (a.out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    write_json(a.out / "summary.json", summary)
     print(f"\nTUM fr1/rpy: {info['frames']} query frames; recall@1 "
           f"{info['retrieval_recall_at_1']:.3f}; locator failure rate "
           f"{info['locator_failure_rate']:.3f}; reasons {info['failure_reasons'][:3]}")

@@ -99,29 +99,31 @@ def ratio_test_matches(q: np.ndarray, ks: list[np.ndarray], ratio: float
     """Lowe's ratio test of query descriptors ``q`` (N, D) against each descriptor set in
     ``ks``: for each set, the indices ``(query, set)`` of the query descriptors whose nearest L2
     neighbour in the set is closer than ``ratio`` times the second nearest. One matrix product
-    for all sets; a set with fewer than two descriptors gives no matches."""
+    for all sets, laid out set-major so that each set's rows are contiguous; a set with fewer
+    than two descriptors gives no matches."""
     empty = (np.zeros(0, int), np.zeros(0, int))
     if len(q) < 2 or not ks:
         return [empty for _ in ks]
     q = np.asarray(q, np.float32)
     K = np.concatenate([np.asarray(k, np.float32).reshape(-1, q.shape[1]) for k in ks])
-    d2 = (q * q).sum(1)[:, None] + (K * K).sum(1)[None] - 2.0 * (q @ K.T)
+    # squared distances up to the query's own |q|^2, which no minimum over a set depends on
+    d2 = (K * K).sum(1)[:, None] - 2.0 * (K @ q.T)
+    qq = (q * q).sum(1)
+    cols = np.arange(len(q))
     out, s0 = [], 0
-    rows = np.arange(len(q))
     for k in ks:
         s1 = s0 + len(k)
-        if len(k) < 2:
+        if s1 - s0 < 2:
             out.append(empty)
             s0 = s1
             continue
-        block = d2[:, s0:s1]
-        two = np.argpartition(block, 1, axis=1)[:, :2]
-        d = np.sqrt(np.maximum(np.take_along_axis(block, two, 1), 0.0))
-        first = d[:, 0] <= d[:, 1]
-        best = np.where(first, two[:, 0], two[:, 1])
-        lo, hi = np.minimum(d[:, 0], d[:, 1]), np.maximum(d[:, 0], d[:, 1])
-        keep = lo < ratio * hi
-        out.append((rows[keep], best[keep]))
+        block = d2[s0:s1]
+        nearest = block.argmin(0)
+        d_first = block[nearest, cols] + qq
+        block[nearest, cols] = np.inf
+        d_second = block.min(0) + qq
+        keep = np.sqrt(np.maximum(d_first, 0.0)) < ratio * np.sqrt(np.maximum(d_second, 0.0))
+        out.append((cols[keep], nearest[keep]))
         s0 = s1
     return out
 
