@@ -290,8 +290,13 @@ def test_train_and_run_images_cli(rendered, tmp_path):
     # without --preset an --images run takes the cnn preset
     out2 = tmp_path / "run2"
     assert main(["run", "--images", str(syn / "query"), "--model", str(model), "--backend",
-                 "none", "--out", str(out2), "--quiet"]) == 0
-    assert 'preset = "cnn"' in (out2 / "config.toml").read_text()
+                 "none", "--cnn-select", "first", "--cnn-candidates", "2", "--out", str(out2),
+                 "--quiet"]) == 0
+    toml = (out2 / "config.toml").read_text()
+    assert 'preset = "cnn"' in toml and 'cnn_select = "first"' in toml
+    assert "cnn_candidates = 2" in toml and 'cnn_select = "fuse"' in (out / "config.toml").read_text()
+    assert main(["run", "--images", str(syn / "query"), "--model", str(model), "--backend",
+                 "none", "--cnn-candidates", "0", "--out", str(tmp_path / "bad"), "--quiet"]) == 2
     # another network configuration in the same model folder is refused
     res = main(["train", "--data", str(syn / "train"), "--out", str(model), "--epochs", "3",
                 "--pairs", "64", "--width", "0.25", "--quiet"])
