@@ -242,7 +242,6 @@ class CNNMeasurements:
         fu, fu_ok = _trajectory(ts, fu_p, names)
         big = np.diag([1.0] * 3 + [1.0] * 3)
         un_cov = np.array([r.cov if r.ok else big for r in res.unfused])
-        fu_cov = np.array([f.cov if f.cov is not None else big for f in res.fused])
         feed = self.config.feed
         if feed == "fused":
             z = filter_measurements(res.unfused, res.fused)

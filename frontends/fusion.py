@@ -17,7 +17,8 @@ from dataclasses import dataclass
 import gtsam
 import numpy as np
 
-from hybridloc.geometry import adjoint, between, compose, from_pose3, inverse, local_coordinates, to_pose3
+from hybridloc.geometry import (between, compose_with_covariance, from_pose3, local_coordinates,
+                                to_pose3)
 
 
 @dataclass
@@ -67,10 +68,7 @@ class MotionFusion:
         if len(self.history) < 2:
             return Rb, tb, Pb + self.Q
         Ra, ta, _ = self.history[-2]
-        UR, Ut = between(Ra, ta, Rb, tb)
-        R, t = compose(Rb, tb, UR, Ut)
-        A = adjoint(*inverse(UR, Ut))
-        return R, t, A @ Pb @ A.T + self.Q
+        return compose_with_covariance(Rb, tb, Pb, *between(Ra, ta, Rb, tb), self.Q)
 
     def step(self, z: tuple[np.ndarray, np.ndarray, np.ndarray] | None) -> FusedPose:
         """Fuse the locator's ``(R, t, cov)`` (None when it failed) with the prediction."""

@@ -24,8 +24,8 @@ import numpy as np
 
 from hybridloc.arrays import amax, amin, copy, full, like_of, namespace, to_numpy
 from hybridloc.errors import ConfigError, InputError
-from hybridloc.geometry import (adjoint, compose, euler_zyx_to_matrix, inverse, local_coordinates,
-                                retract, to_pose3)
+from hybridloc.geometry import (compose, compose_with_covariance, euler_zyx_to_matrix,
+                                local_coordinates, retract, to_pose3)
 from hybridloc.means import check_covariance
 from hybridloc.trajectory import ORTHONORMAL_TOL, Trajectory
 
@@ -600,9 +600,7 @@ class ParticleFilter:
             return False
         R, t, P = self._last
         if motion is not None:
-            A = adjoint(*inverse(motion.R, motion.t))
-            R, t = compose(R, t, motion.R, motion.t)
-            P = A @ P @ A.T + motion.cov
+            R, t, P = compose_with_covariance(R, t, P, motion.R, motion.t, motion.cov)
         S = P + self._measurement_cov(cov)
         e = local_coordinates(R, t, *measurement)
         m2 = float(e @ np.linalg.solve(S, e))

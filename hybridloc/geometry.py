@@ -376,6 +376,15 @@ def adjoint(R: ArrayLike, t: ArrayLike) -> Array:
     return out
 
 
+def compose_with_covariance(R: ArrayLike, t: ArrayLike, P: ArrayLike, UR: ArrayLike,
+                            Ut: ArrayLike, Q: ArrayLike) -> tuple[Array, Array, Array]:
+    """``x * U`` with x's body covariance P carried along and U's Q added (gtsam chart):
+    ``Ad(U^-1) P Ad(U^-1)^T + Q``, to first order."""
+    A = adjoint(*inverse(UR, Ut))
+    R2, t2 = compose(R, t, UR, Ut)
+    return R2, t2, A @ _f64(P) @ np.swapaxes(A, -1, -2) + _f64(Q)
+
+
 def as_matrix(R: ArrayLike, t: ArrayLike) -> Array:
     """Homogeneous (..., 4, 4) matrices from ``(R, t)``."""
     R, t = _f64(R), _f64(t)

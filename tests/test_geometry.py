@@ -154,3 +154,23 @@ def test_batched_shapes():
     assert G.so3_exp(w).shape == (4, 5, 3, 3)
     assert G.se3_log(G.so3_exp(w), np.zeros((4, 5, 3))).shape == (4, 5, 6)
     assert G.adjoint(np.broadcast_to(np.eye(3), (2, 3, 3)), np.zeros((2, 3))).shape == (2, 6, 6)
+
+
+def test_compose_with_covariance_against_finite_differences(rng):
+    """The covariance of x*U: the Jacobian of d -> Log((xU)^-1 x Exp(d) U), by central
+    differences, carries P; Q is added."""
+    R, t = G.so3_exp(rng.normal(size=3)), rng.normal(size=3)
+    UR, Ut = G.so3_exp(rng.normal(size=3) * 0.5), rng.normal(size=3)
+    L = rng.normal(size=(6, 6))
+    P, Q = L @ L.T, np.diag(rng.uniform(0.1, 1.0, 6))
+    R2, t2, P2 = G.compose_with_covariance(R, t, P, UR, Ut, Q)
+    Rc, tc = G.compose(R, t, UR, Ut)
+    assert np.allclose(R2, Rc) and np.allclose(t2, tc)
+    J, h = np.zeros((6, 6)), 1e-6
+    for i in range(6):
+        d = np.zeros(6)
+        d[i] = h
+        f = [G.local_coordinates(R2, t2, *G.compose(*G.retract(R, t, s * d), UR, Ut))
+             for s in (1, -1)]
+        J[:, i] = (f[0] - f[1]) / (2 * h)
+    np.testing.assert_allclose(P2, J @ P @ J.T + Q, rtol=1e-6, atol=1e-6)
