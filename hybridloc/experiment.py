@@ -177,14 +177,16 @@ def run_experiment(cfg: RunConfig, stream: MeasurementStream, out: str | Path,
     finished runs' results (``complete: false``) and is raised again."""
     from .sources import make_motion
     cfg = resolve_config(cfg)
+    if stream.groundtruth is None:
+        raise cfgmod.ConfigError("an experiment needs ground truth to evaluate against")
+    # every part is built before the folder is written: a bad configuration leaves nothing
+    frontend = make_frontend(cfg)
+    backends = make_backends(cfg)
+    make_motion(cfg.motion, stream)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     write_text(out / "config.toml", cfgmod.dumps(cfg))
-    if stream.groundtruth is None:
-        raise cfgmod.ConfigError("an experiment needs ground truth to evaluate against")
     write_tum(out / "groundtruth.txt", stream.groundtruth)
-    frontend = make_frontend(cfg)
-    backends = make_backends(cfg)
     results: list[PipelineResult] = []
     per_run: list[dict] = []
     figures: list[str] = []
