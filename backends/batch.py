@@ -11,7 +11,7 @@ import numpy as np
 from hybridloc.errors import BackendError
 
 from .factors import (BackendResult, GraphInput, SmoothedStream, X, check_motion_factors,
-                      frame_factors, initial_guess, poses_to_trajectory)
+                      frame_factors, indeterminate_hint, initial_guess, poses_to_trajectory)
 from .isam2 import REANCHOR_SIGMAS
 
 
@@ -80,7 +80,8 @@ class BatchSmoother:
                 m = gtsam.Marginals(graph, est)
                 covs = np.array([m.marginalCovariance(X(k)) for k in range(len(g))])
         except RuntimeError as e:
-            raise BackendError(f"batch optimization could not solve: {e}") from None
+            raise BackendError(f"batch optimization could not solve: {e}{indeterminate_hint(e)}"
+                               ) from None
         secs = np.full(len(g), (time.perf_counter() - t0) / max(1, len(g)))
         return BackendResult({"batch": SmoothedStream(poses_to_trajectory(poses, g.priors), covs)},
                              secs, events)

@@ -76,7 +76,8 @@ def frame_factors(g: GraphInput, k: int, robust: str = "none", threshold: float 
                   ) -> tuple[list, bool]:
     """The factors that frame k adds, and whether a motion factor links it to frame k-1.
 
-    ``motion_factors``: ``between`` (a ``BetweenFactorPose3`` from the motion input),
+    ``motion_factors``: ``between`` (a ``BetweenFactorPose3`` from the motion input and its
+    ``between_cov``),
     ``constant-velocity`` (a :func:`constant_velocity_factor` on frames k-2, k-1, k instead, with
     ``cv_acc = (rad, m)`` per s^1.5: the standard deviation of the velocity change is
     ``cv_acc * sqrt(dt)``) or ``both``."""
@@ -95,8 +96,8 @@ def frame_factors(g: GraphInput, k: int, robust: str = "none", threshold: float 
     new_segment = k == 0 or seg[k] != seg[k - 1]
     linked = False
     if motion_factors != "constant-velocity" and m is not None and not new_segment:
-        cov = check_covariance(m.cov, "motion covariance", k)
-        noise = gtsam.noiseModel.Gaussian.Covariance(cov)
+        cov = check_covariance(getattr(m, "between_cov", m.cov), "motion covariance", k)
+        noise = gtsam.noiseModel.Gaussian.Covariance(stiffness_limited(cov, g, k))
         factors.append(gtsam.BetweenFactorPose3(X(k - 1), X(k), to_pose3(m.R, m.t), noise))
         linked = True
     if motion_factors != "between" and k >= 2 and seg[k] == seg[k - 1] == seg[k - 2]:
@@ -110,6 +111,36 @@ def frame_factors(g: GraphInput, k: int, robust: str = "none", threshold: float 
         factors.append(constant_velocity_factor(k, dt01, dt12, sig))
         linked = True
     return factors, linked
+
+
+#: A between factor's standard deviation is kept at least 1/MAX_STIFFNESS of the tightest
+#: standard deviation of the priors it links: gtsam's elimination reports an indeterminate
+#: system from a ratio of about 1000 (measured on the 7-Scenes and floor streams).
+MAX_STIFFNESS = 300.0
+
+
+def stiffness_limited(cov: np.ndarray, g: GraphInput, k: int) -> np.ndarray:
+    """``cov`` of the between factor into frame k, its eigenvalues raised to at least the
+    smallest prior variance of frames k-1 and k over ``MAX_STIFFNESS**2`` (unchanged when
+    neither has a prior or none is that much looser)."""
+    var = [np.linalg.eigvalsh(g.prior_covs[j])[0] for j in (k - 1, k) if g.valid[j]]
+    if not var:
+        return cov
+    floor = min(var) / MAX_STIFFNESS ** 2
+    w, V = np.linalg.eigh(cov)
+    if w[0] >= floor:
+        return cov
+    return (V * np.maximum(w, floor)) @ V.T
+
+
+def indeterminate_hint(e: Exception) -> str:
+    """What to try when gtsam calls the system indeterminate (appended to the error)."""
+    if "Indeterminate" not in str(e):
+        return ""
+    return ("\nhybridloc: besides an unconstrained variable, gtsam reports this when factors "
+            "differ by about 1e6 in information (the between factors are kept at most "
+            f"{MAX_STIFFNESS:g} times tighter in standard deviation than the priors they link; "
+            "for oracle motion, a larger oracle_factor_std (--oracle-factor-std) helps).")
 
 
 MOTION_FACTORS = ("between", "constant-velocity", "both")

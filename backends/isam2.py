@@ -30,7 +30,7 @@ import numpy as np
 from hybridloc.errors import BackendError, ConfigError
 
 from .factors import (BackendResult, GraphInput, SmoothedStream, X, check_motion_factors,
-                      frame_factors, initial_guess, poses_to_trajectory)
+                      frame_factors, indeterminate_hint, initial_guess, poses_to_trajectory)
 
 #: Standard deviations (rad, m) of the weak prior that re-anchors an unconstrained frame.
 REANCHOR_SIGMAS = (np.pi, 100.0)
@@ -145,7 +145,7 @@ class SlidingWindowISAM2:
                 if c.covariances:
                     causal_cov[k] = self.smoother.marginalCovariance(X(k))
             except RuntimeError as e:
-                raise BackendError(f"iSAM2 could not solve: {e}", frame=k) from None
+                raise BackendError(f"iSAM2 could not solve: {e}{indeterminate_hint(e)}", frame=k) from None
             in_window.append(k)
             previous = causal[k]
             secs[k] = time.perf_counter() - t0
@@ -154,7 +154,8 @@ class SlidingWindowISAM2:
                 self.smoother.update()
             est = self.smoother.calculateEstimate()
         except RuntimeError as e:
-            raise BackendError(f"iSAM2 could not solve at the end: {e}", frame=n - 1) from None
+            raise BackendError(f"iSAM2 could not solve at the end: {e}{indeterminate_hint(e)}",
+                               frame=n - 1) from None
         smoothed = list(lagged)
         smoothed_cov = lagged_cov.copy()
         for j in in_window:

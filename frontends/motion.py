@@ -28,12 +28,22 @@ NoiseReading = Literal["std", "variance"]
 @dataclass(frozen=True)
 class MotionInput:
     """Motion from frame k-1 to k: body ``(R, t)`` = ``x_{k-1}^-1 x_k`` with ``cov`` (6x6, gtsam
-    chart), and the paper's ``paper = [dx, dy, dz, droll, dpitch, dyaw]`` (world translation)."""
+    chart), and the paper's ``paper = [dx, dy, dz, droll, dpitch, dyaw]`` (world translation).
+
+    ``cov`` is what the particle filter's motion model samples. ``factor_cov`` (gtsam chart), when
+    given, is what a graph's between factor states instead: the input's own accuracy, where the
+    filter's diffusion is a modelling choice (the oracle, see :class:`OracleMotion`)."""
 
     R: np.ndarray
     t: np.ndarray
     paper: np.ndarray
     cov: np.ndarray
+    factor_cov: np.ndarray | None = None
+
+    @property
+    def between_cov(self) -> np.ndarray:
+        """The covariance of a ``BetweenFactorPose3`` made of this input."""
+        return self.cov if self.factor_cov is None else self.factor_cov
 
 
 def paper_noise_std(c: np.ndarray, fraction: float = 0.05, reading: NoiseReading = "std"
@@ -112,12 +122,20 @@ class MotionSource(Protocol):
 @dataclass
 class OracleMotion:
     """Differences of consecutive ground-truth poses (the paper's experiment). It reads ground
-    truth: results with it are not a deployable localizer's. No input across a segment start."""
+    truth: results with it are not a deployable localizer's. No input across a segment start.
+
+    The input is exact. ``cov`` is the paper's motion noise (``fraction`` of the input, at least
+    ``floor = (rad, m)``): the particles' diffusion. ``factor_std`` (rad and m per frame, > 0)
+    is what the between factors state: the input's accuracy, so that a graph holds each chain
+    of frames (nearly) rigid and averages the measurements along all of it; 0 or None: the
+    between factors take ``cov``. gtsam's elimination reports an indeterminate system once the
+    between factors are about 1000 times tighter (in standard deviation) than the priors."""
 
     groundtruth: Trajectory
     fraction: float = 0.05
     reading: NoiseReading = "std"
     floor: tuple[float, float] = (1e-3, 1e-3)
+    factor_std: float | None = None
     name: str = "oracle"
 
     def motion(self, k, history=()):
@@ -126,7 +144,8 @@ class OracleMotion:
             return None
         m = motion_from_poses(g.R[k - 1], g.t[k - 1], g.R[k], g.t[k], np.eye(6))
         cov = paper_cov_in_chart(m.paper, g.R[k], self.fraction, self.reading, self.floor)
-        return MotionInput(m.R, m.t, m.paper, cov)
+        factor = np.eye(6) * self.factor_std ** 2 if self.factor_std else None
+        return MotionInput(m.R, m.t, m.paper, cov, factor)
 
 
 @dataclass

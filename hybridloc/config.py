@@ -66,8 +66,10 @@ class MotionConfig:
     a frame by ``sqrt(dt)`` (dt: the stream's median frame interval); ``cv_window``:
     frames whose relative motions the constant-velocity source averages; ``cv_adaptive``: add
     the spread of those motions to its covariance (see ``ConstantVelocityMotion``);
-    ``floor_rad`` and
-    ``floor_m``: the smallest standard deviations of an oracle input (for the between factors)."""
+    ``floor_rad`` and ``floor_m``: the smallest standard deviations of the paper's noise on an
+    oracle input (what the particle filter samples); ``oracle_factor_std`` (rad and m per
+    frame): what the graph's between factors state for an oracle input, which is exact (0: the
+    paper's noise, as the filter; see ``OracleMotion``)."""
 
     source: str = "oracle"
     noise_fraction: float = 0.05
@@ -78,6 +80,7 @@ class MotionConfig:
     cv_adaptive: bool = False
     floor_rad: float = 1e-3
     floor_m: float = 1e-3
+    oracle_factor_std: float = 3e-5
 
 
 @dataclass
@@ -124,11 +127,13 @@ def resolve_backend(backend: BackendConfig, motion_source: str) -> BackendConfig
     holds that prediction. Its graph therefore states the model itself (zero-acceleration
     factors), takes the filter's measurement updates as priors, and down-weights the update of
     a frame the filter got wrong (Huber). Oracle and odometry inputs are measurements of the
-    motion: between factors and the filter's posterior, as issue 4 specifies."""
+    motion: between factors and the filter's posterior, as issue 4 specifies. The oracle's
+    between factors hold a chain (nearly) rigid (``MotionConfig.oracle_factor_std``), so one
+    frame the filter got wrong would pull all of it: Huber on the priors there too."""
     cv = motion_source == "constant-velocity"
     auto = {"motion_factors": "constant-velocity" if cv else "between",
             "priors": "update" if cv else "posterior",
-            "robust": "huber" if cv else "none"}
+            "robust": "huber" if cv or motion_source == "oracle" else "none"}
     return replace(backend, **{k: v for k, v in auto.items() if getattr(backend, k) == "auto"})
 
 

@@ -95,8 +95,11 @@ def make_motion(cfg: MotionConfig, stream: MeasurementStream):
     if cfg.source == "oracle":
         if stream.groundtruth is None:
             raise ConfigError("oracle motion needs ground truth (--groundtruth)")
+        if not (np.isfinite(cfg.oracle_factor_std) and cfg.oracle_factor_std >= 0):
+            raise ConfigError(f"oracle_factor_std must be >= 0 (rad and m per frame), got "
+                              f"{cfg.oracle_factor_std!r}")
         return OracleMotion(stream.groundtruth, cfg.noise_fraction, cfg.noise_reading,
-                            (cfg.floor_rad, cfg.floor_m))
+                            (cfg.floor_rad, cfg.floor_m), cfg.oracle_factor_std or None)
     if cfg.source == "constant-velocity":
         return ConstantVelocityMotion(cov, window=cfg.cv_window, adaptive=cfg.cv_adaptive)
     p = Path(cfg.source)

@@ -269,9 +269,81 @@ def test_auto_backend_follows_the_motion_source():
     from hybridloc.config import BackendConfig, resolve_backend
     cv = resolve_backend(BackendConfig(), "constant-velocity")
     assert (cv.motion_factors, cv.priors, cv.robust) == ("constant-velocity", "update", "huber")
-    for source in ("oracle", "odometry.txt"):
+    for source, robust in (("oracle", "huber"), ("odometry.txt", "none")):
         b = resolve_backend(BackendConfig(), source)
-        assert (b.motion_factors, b.priors, b.robust) == ("between", "posterior", "none")
+        assert (b.motion_factors, b.priors, b.robust) == ("between", "posterior", robust)
     kept = resolve_backend(BackendConfig(priors="posterior", robust="cauchy"), "constant-velocity")
     assert (kept.motion_factors, kept.priors, kept.robust) == \
         ("constant-velocity", "posterior", "cauchy")
+
+
+def test_oracle_between_factors_state_the_oracle_accuracy(rng):
+    """The filter samples the paper's noise; the between factor states ``factor_std``."""
+    from hybridloc.backends.factors import frame_factors
+    from hybridloc.frontends.motion import OracleMotion, paper_cov_in_chart
+    gt, g = chain(rng, 5)
+    tight, paper = OracleMotion(gt, factor_std=3e-4), OracleMotion(gt)
+    m, p = tight.motion(2), paper.motion(2)
+    np.testing.assert_array_equal(m.cov, p.cov)
+    np.testing.assert_allclose(m.cov, paper_cov_in_chart(m.paper, gt.R[2], 0.05, "std",
+                                                         (1e-3, 1e-3)))
+    assert p.factor_cov is None and p.between_cov is p.cov
+    g.motions = [tight.motion(k) for k in range(5)]
+    between = frame_factors(g, 2)[0][1]
+    np.testing.assert_allclose(between.noiseModel().covariance(), np.eye(6) * 9e-8, rtol=1e-9)
+
+
+@pytest.mark.parametrize("backend", ["batch", "isam2"])
+def test_exact_oracle_chain_is_the_rigid_average_of_the_priors(rng, backend):
+    """Closed form: with exact relative motion, exact rotations and isotropic translation noise,
+    the optimum over frames 0..k is the ground truth shifted by the mean translation error of
+    0..k. The fixed-lag smoother's causal estimate (window 5 of 60 frames) must reach it: what
+    leaves the window is marginalized, not forgotten."""
+    from hybridloc.backends.batch import BatchConfig
+    from hybridloc.frontends.motion import OracleMotion
+    n = 60
+    R = np.tile(np.eye(3), (n, 1, 1))
+    t = np.c_[np.linspace(0, 3, n), np.sin(np.linspace(0, 2, n)), np.zeros(n)]
+    gt = Trajectory(np.arange(n) / 30, R, t)
+    e = rng.normal(scale=0.01, size=(n, 3))
+    cov = np.diag([1e-4 ** 2] * 3 + [0.01 ** 2] * 3)
+    oracle = OracleMotion(gt, factor_std=3e-5)
+    g = GraphInput(Trajectory(gt.timestamps, R, t + e), np.tile(cov, (n, 1, 1)),
+                   [oracle.motion(k) for k in range(n)])
+    if backend == "batch":
+        est = BatchSmoother(BatchConfig(covariances=False)).run(g).streams["batch"].trajectory
+        np.testing.assert_allclose(est.t, t + e.mean(0), atol=2e-5)
+    else:
+        res = SlidingWindowISAM2(ISAM2Config(lag_frames=5, covariances=False)).run(g)
+        causal = res.streams["isam2_causal"].trajectory
+        running = np.cumsum(e, 0) / np.arange(1, n + 1)[:, None]
+        np.testing.assert_allclose(causal.t, t + running, atol=2e-5)
+    # the paper's noise as between factors lets the chain bend: far from the rigid average
+    loose = GraphInput(g.priors, g.prior_covs, [OracleMotion(gt).motion(k) for k in range(n)])
+    est = BatchSmoother(BatchConfig(covariances=False)).run(loose).streams["batch"].trajectory
+    assert np.abs(est.t - (t + e.mean(0))).max() > 1e-3
+
+
+def test_stiffness_limit_keeps_a_too_tight_chain_solvable(rng, monkeypatch):
+    """Between factors 1e7 times tighter than the priors: gtsam calls the system indeterminate
+    (the error names the frame and what to raise); the stiffness limit keeps it solvable, at
+    the limit's own result."""
+    from hybridloc.backends import factors
+    from hybridloc.frontends.motion import OracleMotion
+    gt, g = chain(rng, 6)
+    g.motions = [OracleMotion(gt, factor_std=1e-9).motion(k) for k in range(6)]
+    cov = factors.stiffness_limited(g.motions[2].between_cov, g, 2)
+    floor = np.linalg.eigvalsh(SIG_PRIOR)[0] / factors.MAX_STIFFNESS ** 2
+    np.testing.assert_allclose(np.linalg.eigvalsh(cov), floor, rtol=1e-9)
+    assert factors.stiffness_limited(SIG_MOTION, g, 2) is SIG_MOTION
+    limited = SlidingWindowISAM2(ISAM2Config(lag_frames=3)).run(g).streams["isam2_causal"]
+    at_floor = GraphInput(g.priors, g.prior_covs, [
+        OracleMotion(gt, factor_std=float(np.sqrt(floor))).motion(k) for k in range(6)])
+    same = SlidingWindowISAM2(ISAM2Config(lag_frames=3)).run(at_floor).streams["isam2_causal"]
+    np.testing.assert_allclose(limited.trajectory.t, same.trajectory.t, atol=1e-9)
+    monkeypatch.setattr(factors, "MAX_STIFFNESS", 1e9)
+    with pytest.raises(BackendError, match=r"frame \d+: iSAM2 could not solve(?s:.*)"
+                                           r"oracle_factor_std"):
+        SlidingWindowISAM2(ISAM2Config(lag_frames=3)).run(g)
+    with pytest.raises(BackendError, match="oracle_factor_std"):
+        BatchSmoother().run(g)

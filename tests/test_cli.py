@@ -258,7 +258,7 @@ def test_numba_filter_through_the_cli_gives_the_numpy_run(floor_dir, tmp_path):
 
 @pytest.mark.parametrize("motion,flags,expect", [
     ("constant-velocity", [], ("constant-velocity", "update", "huber")),
-    ("oracle", [], ("between", "posterior", "none")),
+    ("oracle", [], ("between", "posterior", "huber")),
     ("constant-velocity", ["--motion-factors", "between", "--priors", "posterior"],
      ("between", "posterior", "huber")),
 ])
@@ -290,3 +290,23 @@ def test_update_priors_need_a_reporting_frontend(floor_dir):
         run_pipeline(stream, motion, silent, make_backends(cfg), priors="prior")
     r = run_pipeline(stream, motion, make_frontend(cfg), make_backends(cfg), priors="update")
     assert np.isfinite(r.streams["isam2_causal"].trajectory.t).all()
+
+
+def test_oracle_factor_std_is_recorded_and_checked(floor_dir, tmp_path, capsys):
+    """--oracle-factor-std reaches the between factors (0: the paper's noise, a looser chain,
+    other estimates) and config.toml; a negative value is refused before anything is written."""
+    base = ["run", "--fused", str(floor_dir / "fused.npy"), "--groundtruth",
+            str(floor_dir / "groundtruth.npy"), "--particles", "200", "--backend", "batch",
+            "--quiet"]
+    means = {}
+    for std in ("3e-5", "0"):
+        out = tmp_path / std
+        assert main([*base, "--oracle-factor-std", std, "--out", str(out)]) == 0
+        assert config_mod.load(out / "config.toml").motion.oracle_factor_std == float(std)
+        doc = json.loads((out / "metrics.json").read_text())
+        means[std] = doc["runs"][0]["streams"]["batch"]["translation"]["mean"]
+    assert means["3e-5"] != pytest.approx(means["0"], rel=1e-3)
+    bad = tmp_path / "bad"
+    assert main([*base, "--oracle-factor-std", "-1", "--out", str(bad)]) == 2
+    assert "oracle_factor_std must be >= 0" in capsys.readouterr().err
+    assert not bad.exists()

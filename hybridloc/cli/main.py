@@ -53,6 +53,10 @@ def build_parser() -> argparse.ArgumentParser:
                    "noise, rad per sqrt(s)")
     r.add_argument("--motion-trans-std", type=float, help="constant-velocity/odometry "
                    "translation noise, m per sqrt(s)")
+    r.add_argument("--oracle-factor-std", type=float,
+                   help="standard deviation (rad and m per frame) that the backend's between "
+                        "factors state for oracle motion, which is exact (default 3e-5; 0: the "
+                        "paper's 5%% noise, as the filter samples)")
     r.add_argument("--preset", help="particle filter preset: paper | default | cnn (default: "
                    "'default', 'cnn' with --images)")
     r.add_argument("--particles", type=int, help="number of particles")

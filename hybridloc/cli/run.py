@@ -21,6 +21,8 @@ def config_from_args(args) -> C.RunConfig:
         motion["rot_std"] = args.motion_rot_std
     if args.motion_trans_std is not None:
         motion["trans_std"] = args.motion_trans_std
+    if args.oracle_factor_std is not None:
+        motion["oracle_factor_std"] = args.oracle_factor_std
     filt = dict(cfg.filter.overrides)
     # CNN streams come with sharp per-frame covariances: without a preset named on the command
     # line or in a config file, --images runs take the 'cnn' preset (the 'default' preset's
