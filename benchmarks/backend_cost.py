@@ -21,10 +21,8 @@ from hybridloc.frontends.motion import motion_from_poses
 from hybridloc.trajectory import Trajectory, align_pair, read_colmap_list
 
 PRIOR = np.diag([0.02 ** 2] * 3 + [0.05 ** 2] * 3)
-MOTION = np.diag([0.01 ** 2] * 3 + [0.01 ** 2] * 3)
 
-
-def stream(data: Path, n: int) -> GraphInput:
+def stream(data: Path, n: int, between_std: float = 0.01) -> GraphInput:
     ref = read_colmap_list(data / "groundtruth" / "office_test.txt")
     est = read_colmap_list(data / "estimates" / "office_dsac_rgb.txt")
     est, ref = align_pair(est, ref)
@@ -33,7 +31,8 @@ def stream(data: Path, n: int) -> GraphInput:
     ts = np.arange(n) / 30.0
     pri = Trajectory(ts, est.R[idx], est.t[idx])          # one segment: a single long chain
     gt = Trajectory(ts, ref.R[idx], ref.t[idx])
-    motions = [None] + [motion_from_poses(gt.R[k - 1], gt.t[k - 1], gt.R[k], gt.t[k], MOTION)
+    cov = np.eye(6) * between_std ** 2
+    motions = [None] + [motion_from_poses(gt.R[k - 1], gt.t[k - 1], gt.R[k], gt.t[k], cov)
                         for k in range(1, n)]
     return GraphInput(pri, np.tile(PRIOR, (n, 1, 1)), motions)
 
@@ -49,12 +48,15 @@ def main() -> None:
     ap.add_argument("--motion-factors", nargs="+", default=["between", "constant-velocity"],
                     help="between factors from the motion inputs and/or zero-acceleration "
                          "factors over three frames (the constant-velocity graph)")
+    ap.add_argument("--between-std", type=float, default=0.01,
+                    help="between factor std, rad and m per frame (1e-5: an exact oracle's "
+                         "stiff chain; the backend keeps it >= the priors' std / MAX_STIFFNESS)")
     a = ap.parse_args()
     print(f"{'motion factors':>18} {'frames':>7} {'window':>7} {'ms/frame':>9} "
           f"{'first10% ms':>12} {'last10% ms':>11} {'ratio':>6}")
     for mf in a.motion_factors:
         for n in a.lengths:
-            g = stream(a.data, n)
+            g = stream(a.data, n, a.between_std)
             for w in a.windows:
                 cfg = ISAM2Config(lag_frames=w, motion_factors=mf)
                 s = np.min([SlidingWindowISAM2(cfg).run(g).step_seconds

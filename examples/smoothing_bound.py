@@ -1,11 +1,13 @@
-"""How far can smoothing go on a relocalizer stream? A reference bound: the batch optimum over
-the raw measurements (robust Cauchy priors) tied by near-exact oracle motion (ground-truth
-differences) between factors. When even this stays above half the raw mean error, the errors
-are temporally correlated (a bias shared by neighbouring frames) and no filter can halve them
-with motion constraints alone.
+"""How far can smoothing go on a relocalizer stream? A reference: the batch optimum over the
+raw measurements (robust Cauchy priors) tied by oracle motion (ground-truth differences) between
+factors, once with the paper's motion noise as their covariance (5% of the input, at least
+1 mm / 1 mrad per frame: a chain that may bend by centimetres over a sequence) and once with
+the oracle's own accuracy (``--factor-std``, default 1e-5 rad and m per frame, but at least
+``--sigma`` / ``MAX_STIFFNESS``, the backend's numerical limit: a chain held rigid, so that every
+measurement of a sequence averages into every frame). The first is what
+the paper's noise model allows; the second is the limit of motion constraints alone.
 
-    python examples/smoothing_bound.py --data ../shared/data/7scenes_relocalizer_estimates \
-        --scenes chess fire heads office --methods dsac_rgb as hloc
+    python examples/smoothing_bound.py --scenes chess fire heads office --methods dsac_rgb
 """
 from __future__ import annotations
 
@@ -15,7 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from hybridloc.backends.batch import BatchConfig, BatchSmoother
-from hybridloc.backends.factors import GraphInput
+from hybridloc.backends.factors import MAX_STIFFNESS, GraphInput
 from hybridloc.config import InputConfig, MotionConfig
 from hybridloc.metrics import frame_errors
 from hybridloc.sources import FileMeasurements, make_motion
@@ -27,25 +29,31 @@ def main() -> None:
     ap.add_argument("--scenes", nargs="+", default=["chess", "fire", "heads", "office"])
     ap.add_argument("--methods", nargs="+", default=["dsac_rgb"])
     ap.add_argument("--sigma", type=float, default=0.03, help="prior std (m and rad)")
+    ap.add_argument("--factor-std", type=float, default=1e-5,
+                    help="between factor std of the exact oracle (rad and m per frame)")
     a = ap.parse_args()
-    print(f"{'stream':<20}{'raw mean':>10}{'bound mean':>12}{'ratio':>7}{'raw max':>9}"
-          f"{'bound max':>11}{'ratio':>7}")
+    print(f"{'stream':<20}{'between factors':<17}{'raw mean':>10}{'bound mean':>12}{'ratio':>7}"
+          f"{'raw max':>9}{'bound max':>11}{'ratio':>7}")
     for scene in a.scenes:
         for m in a.methods:
             s = FileMeasurements(InputConfig(
                 measurements=str(a.data / "estimates" / f"{scene}_{m}.txt"),
                 groundtruth=str(a.data / "groundtruth" / f"{scene}_test.txt"))).load()
-            oracle = make_motion(MotionConfig("oracle"), s)
-            motions = [oracle.motion(k) for k in range(len(s))]
-            prior = np.diag([a.sigma ** 2] * 6)
-            g = GraphInput(s.frames, np.tile(prior, (len(s), 1, 1)), motions, s.valid)
-            cfg = BatchConfig(robust="cauchy", robust_threshold=2.0, covariances=False)
-            b = BatchSmoother(cfg).run(g).streams["batch"].trajectory
-            raw = frame_errors(s.frames.subset(s.valid), s.groundtruth.subset(s.valid))
-            e = frame_errors(b, s.groundtruth)["translation"]
-            r = raw["translation"]
-            print(f"{scene + '_' + m:<20}{r.mean():>10.4f}{e.mean():>12.4f}{e.mean() / r.mean():>7.2f}"
-                  f"{r.max():>9.3f}{e.max():>11.3f}{e.max() / r.max():>7.2f}")
+            # the backend keeps between factors at most MAX_STIFFNESS times tighter than the priors
+            eff = max(a.factor_std, a.sigma / MAX_STIFFNESS)
+            for label, std in (("paper noise", 0.0), (f"exact, {eff:.0e}", a.factor_std)):
+                oracle = make_motion(MotionConfig("oracle", oracle_factor_std=std), s)
+                motions = [oracle.motion(k) for k in range(len(s))]
+                prior = np.diag([a.sigma ** 2] * 6)
+                g = GraphInput(s.frames, np.tile(prior, (len(s), 1, 1)), motions, s.valid)
+                cfg = BatchConfig(robust="cauchy", robust_threshold=2.0, covariances=False)
+                b = BatchSmoother(cfg).run(g).streams["batch"].trajectory
+                raw = frame_errors(s.frames.subset(s.valid), s.groundtruth.subset(s.valid))
+                e = frame_errors(b, s.groundtruth)["translation"]
+                r = raw["translation"]
+                print(f"{scene + '_' + m:<20}{label:<17}{r.mean():>10.4f}{e.mean():>12.4f}"
+                      f"{e.mean() / r.mean():>7.2f}{r.max():>9.3f}{e.max():>11.3f}"
+                      f"{e.max() / r.max():>7.2f}")
 
 
 if __name__ == "__main__":
