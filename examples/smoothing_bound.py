@@ -5,7 +5,9 @@ factors, once with the paper's motion noise as their covariance (5% of the input
 the oracle's own accuracy (``--factor-std``, default 1e-5 rad and m per frame, but at least
 ``--sigma`` / ``MAX_STIFFNESS``, the backend's numerical limit: a chain held rigid, so that every
 measurement of a sequence averages into every frame). The first is what
-the paper's noise model allows; the second is the limit of motion constraints alone.
+the paper's noise model allows; the second is the limit of motion constraints alone. A third
+row per stream, ``causal mean``, is a causal reference: the running mean of the raw translation
+errors from each sequence's start.
 
     python examples/smoothing_bound.py --scenes chess fire heads office --methods dsac_rgb
 """
@@ -21,6 +23,19 @@ from hybridloc.backends.factors import MAX_STIFFNESS, GraphInput
 from hybridloc.config import InputConfig, MotionConfig
 from hybridloc.metrics import frame_errors
 from hybridloc.sources import FileMeasurements, make_motion
+
+
+def running_mean_error(s) -> np.ndarray:
+    """Causal reference: per frame, the norm of the mean world-frame translation error of the
+    valid frames from its sequence's start to it (what a rigid chain estimated causally from
+    the raw translations would make of them)."""
+    e = np.where(s.valid[:, None], s.frames.t - s.groundtruth.t, 0.0)
+    out = np.zeros(len(e))
+    for seg in np.unique(s.groundtruth.segments):
+        i = np.flatnonzero(s.groundtruth.segments == seg)
+        n = np.maximum(np.cumsum(s.valid[i]), 1)[:, None]
+        out[i] = np.linalg.norm(np.cumsum(e[i], 0) / n, axis=1)
+    return out
 
 
 def main() -> None:
@@ -54,6 +69,10 @@ def main() -> None:
                 print(f"{scene + '_' + m:<20}{label:<17}{r.mean():>10.4f}{e.mean():>12.4f}"
                       f"{e.mean() / r.mean():>7.2f}{r.max():>9.3f}{e.max():>11.3f}"
                       f"{e.max() / r.max():>7.2f}")
+            c = running_mean_error(s)
+            print(f"{scene + '_' + m:<20}{'causal mean':<17}{r.mean():>10.4f}{c.mean():>12.4f}"
+                  f"{c.mean() / r.mean():>7.2f}{r.max():>9.3f}{c.max():>11.3f}"
+                  f"{c.max() / r.max():>7.2f}")
 
 
 if __name__ == "__main__":
