@@ -7,7 +7,8 @@ the oracle's own accuracy (``--factor-std``, default 1e-5 rad and m per frame, b
 measurement of a sequence averages into every frame). The first is what
 the paper's noise model allows; the second is the limit of motion constraints alone. A third
 row per stream, ``causal mean``, is a causal reference: the running mean of the raw translation
-errors from each sequence's start.
+errors from each sequence's start. Last, how correlated the raw errors are: their white part
+(frame-to-frame change) and their autocorrelation over 1, 10, 30 and 100 frames.
 
     python examples/smoothing_bound.py --scenes chess fire heads office --methods dsac_rgb
 """
@@ -36,6 +37,25 @@ def running_mean_error(s) -> np.ndarray:
         n = np.maximum(np.cumsum(s.valid[i]), 1)[:, None]
         out[i] = np.linalg.norm(np.cumsum(e[i], 0) / n, axis=1)
     return out
+
+
+def error_autocorrelation(s, lags=(1, 10, 30, 100), gross: float = 0.5) -> tuple[float, list]:
+    """How much of the raw translation error a causal filter could average away: the white
+    part (median frame-to-frame change of the error over sqrt(2), m) and the error's
+    autocorrelation at ``lags`` frames within a sequence (frames with errors over ``gross`` m
+    left out, so that a few gross failures do not dominate)."""
+    e = s.frames.t - s.groundtruth.t
+    seg = s.groundtruth.segments
+    ok = s.valid & (np.linalg.norm(e, axis=1) < gross)
+    e = e - e[ok].mean(0)
+    pair = (seg[1:] == seg[:-1]) & ok[1:] & ok[:-1]
+    white = float(np.median(np.linalg.norm(e[1:][pair] - e[:-1][pair], axis=1)) / np.sqrt(2))
+    var = np.mean(np.sum(e[ok] ** 2, 1))
+    ac = []
+    for lag in lags:
+        p = (seg[lag:] == seg[:-lag]) & ok[lag:] & ok[:-lag]
+        ac.append(float(np.mean(np.sum(e[lag:][p] * e[:-lag][p], 1)) / var))
+    return white, ac
 
 
 def main() -> None:
@@ -73,6 +93,9 @@ def main() -> None:
             print(f"{scene + '_' + m:<20}{'causal mean':<17}{r.mean():>10.4f}{c.mean():>12.4f}"
                   f"{c.mean() / r.mean():>7.2f}{r.max():>9.3f}{c.max():>11.3f}"
                   f"{c.max() / r.max():>7.2f}")
+            white, ac = error_autocorrelation(s)
+            print(f"{'':<20}error: white part {white:.4f} m, autocorrelation at 1/10/30/100 "
+                  f"frames {' '.join(f'{x:.2f}' for x in ac)}")
 
 
 if __name__ == "__main__":
