@@ -83,6 +83,23 @@ def test_fixed_lag_with_long_window_equals_batch(rng):
     assert err(b.trajectory) < 0.8 * err(g.priors)
 
 
+def test_long_window_equals_batch_on_the_oracle_default_graph(rng):
+    """The oracle's default graph: a stiff chain (exact motion) and Huber on the priors, with
+    two priors 0.3 m off so that the kernel is active."""
+    from hybridloc.backends.batch import BatchConfig
+    from hybridloc.frontends.motion import OracleMotion
+    gt, g = chain(rng, 40)
+    g.motions = [OracleMotion(gt, factor_std=3e-5).motion(k) for k in range(40)]
+    g.priors.t[[12, 30]] += 0.3
+    r = SlidingWindowISAM2(ISAM2Config(lag_frames=100, relinearize_threshold=0.0,
+                                       final_iterations=10, robust="huber")).run(g)
+    # the kernel re-weights at every relinearization: 10 final updates (5 leave 1.03e-6)
+    b = BatchSmoother(BatchConfig(robust="huber")).run(g).streams["batch"]
+    assert_same_as_batch(r.streams["isam2_smoothed"], b)
+    err = lambda tr: np.linalg.norm(tr.t - gt.t, axis=1).mean()  # noqa: E731
+    assert err(b.trajectory) < 0.5 * err(g.priors)
+
+
 def test_causal_and_lagged_streams(rng):
     gt, g = chain(rng, 60)
     r = SlidingWindowISAM2(ISAM2Config(lag_frames=5)).run(g)
