@@ -108,6 +108,10 @@ def main() -> None:
                          "constant-velocity motion, else between factors)")
     ap.add_argument("--robust", default="auto", help="robust kernel on the priors (auto: "
                     "huber with constant-velocity motion, else none)")
+    ap.add_argument("--oracle-factor-std", type=float, default=None,
+                    help="between factor std of oracle motion, rad and m per frame (default: "
+                         "MotionConfig's, 3e-5; 0: the paper's 5%% noise, the first sessions' "
+                         "graph)")
     ap.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
                     help="particle filter field override, e.g. proposal=optimal (repeatable)")
     a = ap.parse_args()
@@ -118,7 +122,9 @@ def main() -> None:
         for motion in a.motions:
             ov = dict(overrides) if a.particles is None else {**overrides,
                                                               "n_particles": a.particles}
-            cfg = RunConfig(inp, MotionConfig(motion), FilterConfig(a.preset, ov),
+            mc = MotionConfig(motion) if a.oracle_factor_std is None else \
+                MotionConfig(motion, oracle_factor_std=a.oracle_factor_std)
+            cfg = RunConfig(inp, mc, FilterConfig(a.preset, ov),
                             BackendConfig(["isam2", "batch"], lag_frames=a.lag, priors=a.priors,
                                           motion_factors=a.motion_factors, robust=a.robust),
                             a.runs, 0)
