@@ -15,7 +15,7 @@ import gtsam
 import numpy as np
 
 from hybridloc.errors import ConfigError, InputError
-from hybridloc.geometry import to_pose3
+from hybridloc.geometry import between, se3_log, to_pose3
 from hybridloc.means import check_covariance
 from hybridloc.trajectory import Trajectory
 
@@ -173,6 +173,34 @@ def constant_velocity_factor(k: int, dt01: float, dt12: float, sigmas: np.ndarra
 
     return gtsam.CustomFactor(gtsam.noiseModel.Diagonal.Sigmas(np.asarray(sigmas, float)),
                               gtsam.KeyVector(keys), error)
+
+
+def measured_cv_acc(traj: Trajectory, valid: np.ndarray | None = None, min_triples: int = 10
+                    ) -> tuple[float, float]:
+    """The accelerations ``(rad, m)`` per s^1.5 that make the zero-acceleration factor's noise
+    match a pose stream's own velocity changes: over consecutive valid frames a, b, c of one
+    segment, ``Log(x_b^-1 x_c)/dt_bc - Log(x_a^-1 x_b)/dt_ab`` (body velocities, gtsam's
+    ``[omega, v]``) divided by ``sqrt((dt_ab + dt_bc)/2)``; per component a robust standard
+    deviation (1.4826 MAD), then the root mean square of the three rotation and of the three
+    translation components. Measurement noise counts as motion here (a stream's correlated
+    errors cannot be told from motion), so on a noisy stream this is an upper estimate: the
+    graph follows the measurements rather than lagging behind the camera."""
+    n = len(traj)
+    valid = np.ones(n, bool) if valid is None else np.asarray(valid, bool)
+    seg, ts = traj.segments, traj.timestamps
+    k = np.arange(1, n - 1)
+    ok = (valid[k - 1] & valid[k] & valid[k + 1] & (seg[k - 1] == seg[k]) & (seg[k] == seg[k + 1])
+          & (ts[k] > ts[k - 1]) & (ts[k + 1] > ts[k]))
+    k = k[ok]
+    if len(k) < min_triples:
+        raise InputError(f"{len(k)} runs of three consecutive valid frames; the measured "
+                         f"accelerations need at least {min_triples}")
+    dt0, dt1 = ts[k] - ts[k - 1], ts[k + 1] - ts[k]
+    v0 = se3_log(*between(traj.R[k - 1], traj.t[k - 1], traj.R[k], traj.t[k])) / dt0[:, None]
+    v1 = se3_log(*between(traj.R[k], traj.t[k], traj.R[k + 1], traj.t[k + 1])) / dt1[:, None]
+    a = (v1 - v0) / np.sqrt(0.5 * (dt0 + dt1))[:, None]
+    sd = 1.4826 * np.median(np.abs(a - np.median(a, 0)), 0)
+    return float(np.sqrt(np.mean(sd[:3] ** 2))), float(np.sqrt(np.mean(sd[3:] ** 2)))
 
 
 def initial_guess(g: GraphInput, k: int, previous) -> "gtsam.Pose3":

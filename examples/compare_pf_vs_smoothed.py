@@ -21,6 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from hybridloc import plots
+from hybridloc.cli.run import parse_cv_acc
 from hybridloc.config import BackendConfig, FilterConfig, InputConfig, MotionConfig, RunConfig
 from hybridloc.experiment import run_experiment
 from hybridloc.sources import FileMeasurements
@@ -108,6 +109,9 @@ def main() -> None:
                          "constant-velocity motion, else between factors)")
     ap.add_argument("--robust", default="auto", help="robust kernel on the priors (auto: "
                     "huber with constant-velocity motion, else none)")
+    ap.add_argument("--cv-acc", default=None, metavar="measured|ROT,TRANS",
+                    help="accelerations of the constant-velocity graph (default 0.3,0.15; "
+                         "measured: from each stream's own velocity changes)")
     ap.add_argument("--oracle-factor-std", type=float, default=None,
                     help="between factor std of oracle motion, rad and m per frame (default: "
                          "MotionConfig's, 3e-5; 0: the paper's 5%% noise, the first sessions' "
@@ -116,6 +120,7 @@ def main() -> None:
                     help="particle filter field override, e.g. proposal=optimal (repeatable)")
     a = ap.parse_args()
     overrides = dict(parse_override(x) for x in a.set)
+    cv_acc = {} if a.cv_acc is None else parse_cv_acc(a.cv_acc)
     table, checks, notes = {}, {}, []
     for name, inp in datasets(a.data, a.scenes, a.methods):
         stream = FileMeasurements(inp).load()
@@ -126,7 +131,8 @@ def main() -> None:
                 MotionConfig(motion, oracle_factor_std=a.oracle_factor_std)
             cfg = RunConfig(inp, mc, FilterConfig(a.preset, ov),
                             BackendConfig(["isam2", "batch"], lag_frames=a.lag, priors=a.priors,
-                                          motion_factors=a.motion_factors, robust=a.robust),
+                                          motion_factors=a.motion_factors, robust=a.robust,
+                                          **cv_acc),
                             a.runs, 0)
             doc = run_experiment(cfg, stream, a.out / name / motion, title=f"{name}, {motion}")
             key = f"{name}/{motion}"

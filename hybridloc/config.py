@@ -100,7 +100,10 @@ class BackendConfig:
     prediction is not counted twice; see ``hybridloc.frontends.particle_filter``).
     ``motion_factors``: ``between`` (a ``BetweenFactorPose3`` per motion input),
     ``constant-velocity`` (zero-acceleration factors over three frames, velocity change
-    ``cv_acc_rot`` rad/s and ``cv_acc_trans`` m/s per sqrt(s)) or ``both``.
+    ``cv_acc_rot`` rad/s and ``cv_acc_trans`` m/s per sqrt(s)) or ``both``. ``cv_acc_source``:
+    ``config`` (those two values) or ``measurements`` (estimated from the measurement stream's
+    own velocity changes before the run, :func:`hybridloc.backends.factors.measured_cv_acc`;
+    config.toml records the values used).
 
     ``auto`` (the default of ``priors``, ``robust`` and ``motion_factors``; see
     :func:`resolve_backend`): with a constant-velocity motion source the constant-velocity
@@ -117,6 +120,7 @@ class BackendConfig:
     motion_factors: str = "auto"
     cv_acc_rot: float = 0.3
     cv_acc_trans: float = 0.15
+    cv_acc_source: str = "config"
 
 
 def resolve_backend(backend: BackendConfig, motion_source: str) -> BackendConfig:

@@ -42,6 +42,26 @@ def resolve_config(cfg: RunConfig) -> RunConfig:
     return replace(cfg, backend=cfgmod.resolve_backend(cfg.backend, cfg.motion.source))
 
 
+CV_ACC_SOURCES = ("config", "measurements")
+
+
+def decide_cv_acc(cfg: RunConfig, stream: MeasurementStream) -> RunConfig:
+    """``cfg`` with ``cv_acc_rot``/``cv_acc_trans`` measured from the stream's measurements
+    when ``cv_acc_source = "measurements"`` (:func:`~hybridloc.backends.factors.measured_cv_acc`),
+    else unchanged."""
+    b = cfg.backend
+    if b.cv_acc_source not in CV_ACC_SOURCES:
+        raise cfgmod.ConfigError(f"cv_acc_source must be one of {CV_ACC_SOURCES}, got "
+                                 f"{b.cv_acc_source!r}")
+    if b.cv_acc_source == "config":
+        return cfg
+    from hybridloc.backends.factors import measured_cv_acc
+    rot, trans = measured_cv_acc(stream.frames, stream.valid)
+    log.info("accelerations measured from the stream: %.4g rad/s and %.4g m/s per sqrt(s)",
+             rot, trans)
+    return replace(cfg, backend=replace(b, cv_acc_rot=rot, cv_acc_trans=trans))
+
+
 def make_frontend(cfg: RunConfig):
     """The particle filter frontend of a configuration (preset plus overrides)."""
     from hybridloc.frontends.particle_filter import ParticleFilterFrontend, preset
@@ -179,6 +199,7 @@ def run_experiment(cfg: RunConfig, stream: MeasurementStream, out: str | Path,
     cfg = resolve_config(cfg)
     if stream.groundtruth is None:
         raise cfgmod.ConfigError("an experiment needs ground truth to evaluate against")
+    cfg = decide_cv_acc(cfg, stream)
     # every part is built before the folder is written: a bad configuration leaves nothing
     frontend = make_frontend(cfg)
     backends = make_backends(cfg)

@@ -364,3 +364,33 @@ def test_stiffness_limit_keeps_a_too_tight_chain_solvable(rng, monkeypatch):
         SlidingWindowISAM2(ISAM2Config(lag_frames=3)).run(g)
     with pytest.raises(BackendError, match="oracle_factor_std"):
         BatchSmoother().run(g)
+
+
+def test_measured_cv_acc_recovers_the_generating_accelerations(rng):
+    """A camera whose body velocity changes by N(0, acc^2 (dt_ab + dt_bc)/2) between
+    consecutive steps (the zero-acceleration factor's own model, irregular frame times): the
+    estimate returns the generating accelerations; invalid frames and a segment start with a
+    jump are left out; too short a stream is refused."""
+    from hybridloc.backends.factors import measured_cv_acc
+    n, acc = 4000, np.array([0.5] * 3 + [0.2] * 3)
+    dt = rng.uniform(0.03, 0.05, n - 1)
+    v = np.zeros((n - 1, 6))
+    v[0] = [0.1, 0.0, 0.2, 0.3, 0.0, -0.1]
+    for k in range(1, n - 1):
+        v[k] = v[k - 1] + rng.normal(size=6) * acc * np.sqrt(0.5 * (dt[k - 1] + dt[k]))
+    R, t = [np.eye(3)], [np.zeros(3)]
+    for k in range(n - 1):
+        dR, dtr = G.se3_exp(v[k] * dt[k])
+        Rn, tn = G.compose(R[-1], t[-1], dR, dtr)
+        R.append(Rn)
+        t.append(tn)
+    seg = np.r_[np.zeros(n // 2, int), np.ones(n - n // 2, int)]
+    tr = Trajectory(np.r_[0.0, np.cumsum(dt)], np.array(R), np.array(t), segments=seg)
+    tr.t[n // 2:] += 50.0                       # a jump at the segment start: not a motion
+    valid = np.ones(n, bool)
+    valid[rng.choice(n, 200, replace=False)] = False
+    tr.t[~valid] += rng.normal(scale=5.0, size=(200, 3))   # garbage where there is none
+    rot, trans = measured_cv_acc(tr, valid)
+    assert rot == pytest.approx(0.5, rel=0.06) and trans == pytest.approx(0.2, rel=0.06)
+    with pytest.raises(InputError, match="at least 10"):
+        measured_cv_acc(tr.subset(np.arange(8)))

@@ -310,3 +310,30 @@ def test_oracle_factor_std_is_recorded_and_checked(floor_dir, tmp_path, capsys):
     assert main([*base, "--oracle-factor-std", "-1", "--out", str(bad)]) == 2
     assert "oracle_factor_std must be >= 0" in capsys.readouterr().err
     assert not bad.exists()
+
+
+def test_cv_acc_flag_measured_or_given(floor_dir, tmp_path, capsys):
+    """--cv-acc measured records the accelerations measured on the fed stream (the same as the
+    library function on it); ROT,TRANS is taken as given; anything else is refused."""
+    from hybridloc.backends.factors import measured_cv_acc
+    base = ["run", "--fused", str(floor_dir / "fused.npy"), "--groundtruth",
+            str(floor_dir / "groundtruth.npy"), "--motion", "constant-velocity", "--particles",
+            "200", "--backend", "isam2", "--quiet"]
+    assert main([*base, "--cv-acc", "measured", "--out", str(tmp_path / "m")]) == 0
+    b = config_mod.load(tmp_path / "m" / "config.toml").backend
+    stream = FileMeasurements(InputConfig(fused=str(floor_dir / "fused.npy"),
+                                          groundtruth=str(floor_dir / "groundtruth.npy"))).load()
+    assert b.cv_acc_source == "measurements"
+    assert (b.cv_acc_rot, b.cv_acc_trans) == pytest.approx(measured_cv_acc(stream.frames,
+                                                                           stream.valid))
+    assert main([*base, "--cv-acc", "0.5,0.2", "--out", str(tmp_path / "g")]) == 0
+    b = config_mod.load(tmp_path / "g" / "config.toml").backend
+    assert (b.cv_acc_source, b.cv_acc_rot, b.cv_acc_trans) == ("config", 0.5, 0.2)
+    assert main([*base, "--cv-acc", "fast", "--out", str(tmp_path / "bad")]) == 2
+    assert "--cv-acc 'fast'" in capsys.readouterr().err
+    assert not (tmp_path / "bad").exists()
+    toml = tmp_path / "c.toml"
+    toml.write_text('[backend]\ncv_acc_source = "groundtruth"\n')
+    assert main([*base, "--config", str(toml), "--out", str(tmp_path / "bad2")]) == 2
+    assert "cv_acc_source must be one of" in capsys.readouterr().err
+    assert not (tmp_path / "bad2").exists()

@@ -74,6 +74,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="backend motion factors: between factors from the motion input, or "
                         "zero-acceleration factors over three frames (auto, the default: "
                         "zero-acceleration with --motion constant-velocity, else between)")
+    r.add_argument("--cv-acc", metavar="measured|ROT,TRANS",
+                   help="velocity change of the zero-acceleration factors, rad/s and m/s per "
+                        "sqrt(s) (default 0.3,0.15), or 'measured': from the measurement "
+                        "stream's own velocity changes (recorded in config.toml)")
     r.add_argument("--priors", choices=["auto", "posterior", "update"],
                    help="backend priors: the filter's estimates (posterior) or its measurement "
                         "updates (update: no double counting of the motion)")

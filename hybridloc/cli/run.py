@@ -7,6 +7,21 @@ from hybridloc import config as C
 from hybridloc.errors import ConfigError, InputError
 
 
+def parse_cv_acc(text: str) -> dict:
+    """``--cv-acc``: ``measured`` or ``ROT,TRANS`` (rad/s and m/s per sqrt(s), both > 0)."""
+    if text.strip() == "measured":
+        return {"cv_acc_source": "measurements"}
+    parts = text.split(",")
+    try:
+        rot, trans = (float(x) for x in parts)
+    except ValueError:
+        raise ConfigError(f"--cv-acc {text!r}: expected 'measured' or ROT,TRANS (two numbers)"
+                          ) from None
+    if not (rot > 0 and trans > 0):
+        raise ConfigError(f"--cv-acc {text!r}: both accelerations must be > 0")
+    return {"cv_acc_source": "config", "cv_acc_rot": rot, "cv_acc_trans": trans}
+
+
 def config_from_args(args) -> C.RunConfig:
     cfg = C.load(args.config) if args.config else C.RunConfig()
     inp = {k: getattr(args, k) for k in ("measurements", "fused", "unfused", "feed",
@@ -47,6 +62,8 @@ def config_from_args(args) -> C.RunConfig:
         backend["priors"] = args.priors
     if args.motion_factors is not None:
         backend["motion_factors"] = args.motion_factors
+    if args.cv_acc is not None:
+        backend.update(parse_cv_acc(args.cv_acc))
     from dataclasses import replace
     cfg = replace(cfg, input=replace(cfg.input, **inp), motion=replace(cfg.motion, **motion),
                   filter=C.FilterConfig(preset, filt), backend=replace(cfg.backend, **backend),
