@@ -8,7 +8,9 @@ measurement of a sequence averages into every frame). The first is what
 the paper's noise model allows; the second is the limit of motion constraints alone. A third
 row per stream, ``causal mean``, is a causal reference: the running mean of the raw translation
 errors from each sequence's start. Last, how correlated the raw errors are: their white part
-(frame-to-frame change) and their autocorrelation over 1, 10, 30 and 100 frames.
+(frame-to-frame change) and their autocorrelation over 1, 10, 30 and 100 frames, and the
+camera's accelerations as the constant-velocity graph counts them, from ground truth and from
+the measurements (``--cv-acc measured``).
 
     python examples/smoothing_bound.py --scenes chess fire heads office --methods dsac_rgb
 """
@@ -20,7 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from hybridloc.backends.batch import BatchConfig, BatchSmoother
-from hybridloc.backends.factors import MAX_STIFFNESS, GraphInput
+from hybridloc.backends.factors import MAX_STIFFNESS, GraphInput, measured_cv_acc
 from hybridloc.config import InputConfig, MotionConfig
 from hybridloc.metrics import frame_errors
 from hybridloc.sources import FileMeasurements, make_motion
@@ -96,6 +98,10 @@ def main() -> None:
             white, ac = error_autocorrelation(s)
             print(f"{'':<20}error: white part {white:.4f} m, autocorrelation at 1/10/30/100 "
                   f"frames {' '.join(f'{x:.2f}' for x in ac)}")
+            gr, gtr = measured_cv_acc(s.groundtruth)
+            mr, mtr = measured_cv_acc(s.frames, s.valid)
+            print(f"{'':<20}accelerations (rad/s, m/s per sqrt(s)): ground truth {gr:.2f} "
+                  f"{gtr:.2f}, measurements {mr:.2f} {mtr:.2f}")
 
 
 if __name__ == "__main__":
