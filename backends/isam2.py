@@ -145,7 +145,8 @@ class SlidingWindowISAM2:
                 if c.covariances:
                     causal_cov[k] = self.smoother.marginalCovariance(X(k))
             except RuntimeError as e:
-                raise BackendError(f"iSAM2 could not solve: {e}{indeterminate_hint(e)}", frame=k) from None
+                raise BackendError(f"iSAM2 could not solve: {e}{indeterminate_hint(e)}",
+                                   frame=k) from None
             in_window.append(k)
             previous = causal[k]
             secs[k] = time.perf_counter() - t0
