@@ -96,7 +96,7 @@ def frame_factors(g: GraphInput, k: int, robust: str = "none", threshold: float 
     new_segment = k == 0 or seg[k] != seg[k - 1]
     linked = False
     if motion_factors != "constant-velocity" and m is not None and not new_segment:
-        cov = check_covariance(getattr(m, "between_cov", m.cov), "motion covariance", k)
+        cov = check_covariance(m.between_cov, "motion covariance", k)
         noise = gtsam.noiseModel.Gaussian.Covariance(stiffness_limited(cov, g, k))
         factors.append(gtsam.BetweenFactorPose3(X(k - 1), X(k), to_pose3(m.R, m.t), noise))
         linked = True

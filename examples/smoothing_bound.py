@@ -76,25 +76,24 @@ def main() -> None:
             s = FileMeasurements(InputConfig(
                 measurements=str(a.data / "estimates" / f"{scene}_{m}.txt"),
                 groundtruth=str(a.data / "groundtruth" / f"{scene}_test.txt"))).load()
+            name = f"{scene}_{m}"
+            r = frame_errors(s.frames.subset(s.valid), s.groundtruth.subset(s.valid))["translation"]
+
+            def row(label: str, e: np.ndarray) -> None:
+                print(f"{name:<20}{label:<17}{r.mean():>10.4f}{e.mean():>12.4f}"
+                      f"{e.mean() / r.mean():>7.2f}{r.max():>9.3f}{e.max():>11.3f}"
+                      f"{e.max() / r.max():>7.2f}")
+
+            prior = np.tile(np.diag([a.sigma ** 2] * 6), (len(s), 1, 1))
+            cfg = BatchConfig(robust="cauchy", robust_threshold=2.0, covariances=False)
             # the backend keeps between factors at most MAX_STIFFNESS times tighter than the priors
             eff = max(a.factor_std, a.sigma / MAX_STIFFNESS)
             for label, std in (("paper noise", 0.0), (f"exact, {eff:.0e}", a.factor_std)):
                 oracle = make_motion(MotionConfig("oracle", oracle_factor_std=std), s)
-                motions = [oracle.motion(k) for k in range(len(s))]
-                prior = np.diag([a.sigma ** 2] * 6)
-                g = GraphInput(s.frames, np.tile(prior, (len(s), 1, 1)), motions, s.valid)
-                cfg = BatchConfig(robust="cauchy", robust_threshold=2.0, covariances=False)
+                g = GraphInput(s.frames, prior, [oracle.motion(k) for k in range(len(s))], s.valid)
                 b = BatchSmoother(cfg).run(g).streams["batch"].trajectory
-                raw = frame_errors(s.frames.subset(s.valid), s.groundtruth.subset(s.valid))
-                e = frame_errors(b, s.groundtruth)["translation"]
-                r = raw["translation"]
-                print(f"{scene + '_' + m:<20}{label:<17}{r.mean():>10.4f}{e.mean():>12.4f}"
-                      f"{e.mean() / r.mean():>7.2f}{r.max():>9.3f}{e.max():>11.3f}"
-                      f"{e.max() / r.max():>7.2f}")
-            c = running_mean_error(s)
-            print(f"{scene + '_' + m:<20}{'causal mean':<17}{r.mean():>10.4f}{c.mean():>12.4f}"
-                  f"{c.mean() / r.mean():>7.2f}{r.max():>9.3f}{c.max():>11.3f}"
-                  f"{c.max() / r.max():>7.2f}")
+                row(label, frame_errors(b, s.groundtruth)["translation"])
+            row("causal mean", running_mean_error(s))
             white, ac = error_autocorrelation(s)
             print(f"{'':<20}error: white part {white:.4f} m, autocorrelation at 1/10/30/100 "
                   f"frames {' '.join(f'{x:.2f}' for x in ac)}")
