@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import logging
 import time
+import zipfile
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -100,10 +101,40 @@ def recall_at_1(db_desc: np.ndarray, db_poses: Trajectory, q_desc: np.ndarray,
 
 def _save_checkpoint(path: Path, net, opt, epoch: int, net_cfg: NetConfig, cfg: TrainConfig,
                      data: Path, history: list) -> None:
-    state = {"format": MODEL_FORMAT, "net": net_cfg.to_dict(), "train": asdict(cfg),
-             "data": str(data.resolve()), "epoch": epoch, "history": history,
-             "state_dict": net.state_dict(), "optimizer": opt.state_dict()}
+    """Tensors in ``checkpoint.pt`` (network and optimizer state, nothing else), metadata in
+    ``checkpoint.json``: a model folder is data, and loading it never runs code."""
+    meta = {"format": MODEL_FORMAT, "net": net_cfg.to_dict(), "train": asdict(cfg),
+            "data": str(data.resolve()), "epoch": epoch, "history": history}
+    state = {"state_dict": net.state_dict(), "optimizer": opt.state_dict()}
     atomic_write(path, lambda f: torch.save(state, f), binary=True)
+    write_json(path.with_suffix(".json"), meta)
+
+
+def load_weights(path: Path, device: str = "cpu") -> dict:
+    """``checkpoint.pt`` as tensors only (``torch.load(weights_only=True)``: its restricted
+    unpickler refuses every global that is not a tensor or a plain container, so a planted
+    pickle payload is never run). A file that is not such a checkpoint is an
+    :class:`InputError` naming it."""
+    try:
+        state = torch.load(path, map_location=device, weights_only=True)
+    except Exception as e:  # noqa: BLE001 - pickle, zip and torch errors alike: refuse the file
+        first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+        raise InputError(f"not a weights-only checkpoint (refused to load it: {first})",
+                         path) from None
+    if not isinstance(state, dict) or not isinstance(state.get("state_dict"), dict):
+        raise InputError("checkpoint holds no 'state_dict' of tensors", path)
+    return state
+
+
+def read_json(path: Path) -> dict:
+    """A JSON object from ``path``, or an :class:`InputError` naming the file."""
+    try:
+        doc = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise InputError(f"not a readable JSON file ({e})", path) from None
+    if not isinstance(doc, dict):
+        raise InputError("expected a JSON object", path)
+    return doc
 
 
 def frame_range(n: int, fraction: tuple[float, float] | None) -> range:
@@ -142,13 +173,18 @@ def train(data: str | Path, out: str | Path, net_cfg: NetConfig = NetConfig(),
     ckpt = out / "checkpoint.pt"
     start, history = 0, []
     if resume and ckpt.exists():
-        state = torch.load(ckpt, map_location=cfg.device, weights_only=False)
-        if NetConfig.from_dict(state["net"]) != net_cfg:
+        meta_ckpt = read_json(ckpt.with_suffix(".json")) if ckpt.with_suffix(".json").exists() \
+            else {}
+        if "net" not in meta_ckpt:
+            raise InputError("checkpoint.json (the checkpoint's metadata) is missing or has no "
+                             "'net'; use another --out or --no-resume", ckpt)
+        if NetConfig.from_dict(meta_ckpt["net"]) != net_cfg:
             raise ConfigError(f"{ckpt}: checkpoint of another network configuration "
-                              f"({state['net']}); use another --out or --no-resume")
+                              f"({meta_ckpt['net']}); use another --out or --no-resume")
+        state = load_weights(ckpt, cfg.device)
         net.load_state_dict(state["state_dict"])
         opt.load_state_dict(state["optimizer"])
-        start, history = state["epoch"], state["history"]
+        start, history = int(meta_ckpt["epoch"]), list(meta_ckpt["history"])
         log.info("resuming from %s at epoch %d", ckpt, start)
     steps = cfg.pairs_per_epoch // cfg.batch
     for epoch in range(start, cfg.epochs):
@@ -214,24 +250,28 @@ def load_model(folder: str | Path, device: str = "cpu", data: str | Path | None 
     for p in (meta_p, ckpt_p, db_p):
         if not p.exists():
             raise InputError("not found: is this a model folder written by 'hybridloc train'?", p)
-    meta = json.loads(meta_p.read_text())
+    meta = read_json(meta_p)
     if meta.get("format") != MODEL_FORMAT:
         raise InputError(f"model format {meta.get('format')!r}, expected {MODEL_FORMAT}", meta_p)
-    cfg = NetConfig.from_dict(meta["net"])
-    state = torch.load(ckpt_p, map_location=device, weights_only=False)
-    if NetConfig.from_dict(state["net"]) != cfg:
-        raise InputError("checkpoint and model.json describe different networks", ckpt_p)
+    try:
+        cfg = NetConfig.from_dict(meta["net"])
+    except (KeyError, TypeError, ValueError) as e:
+        raise InputError(f"no valid network configuration 'net' ({e})", meta_p) from None
+    state = load_weights(ckpt_p, device)
     net = Siamese(cfg).to(device)
     try:
         net.load_state_dict(state["state_dict"])
     except RuntimeError as e:
         raise InputError(f"weights do not fit the configured network: {e}", ckpt_p) from None
     net.eval()
-    z = np.load(db_p)
-    names = [str(n) for n in z["names"]]
-    poses = Trajectory(z["timestamps"], z["R"], z["t"], names)
-    if z["descriptors"].shape[1] != cfg.dim:
-        raise InputError(f"database descriptors of size {z['descriptors'].shape[1]}, the network "
-                         f"makes {cfg.dim}", db_p)
-    return Model(net, cfg, Database(z["descriptors"], poses), Path(data or meta["data"]), names,
-                 device)
+    try:
+        with np.load(db_p, allow_pickle=False) as z:
+            names = [str(n) for n in z["names"]]
+            desc = np.asarray(z["descriptors"], dtype=np.float64)
+            poses = Trajectory(z["timestamps"], z["R"], z["t"], names)
+    except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as e:
+        raise InputError(f"not a database written by 'hybridloc train' ({e})", db_p) from None
+    if desc.ndim != 2 or desc.shape[1] != cfg.dim:
+        raise InputError(f"database descriptors of shape {desc.shape}, the network makes "
+                         f"{cfg.dim} per image", db_p)
+    return Model(net, cfg, Database(desc, poses), Path(data or meta["data"]), names, device)
