@@ -10,9 +10,9 @@ import numpy as np
 
 from hybridloc.errors import BackendError
 
-from .factors import (BackendResult, GraphInput, SmoothedStream, X, check_motion_factors,
+from hybridloc.backends.factors import (BackendResult, GraphInput, SmoothedStream, X, check_motion_factors,
                       frame_factors, indeterminate_hint, initial_guess, poses_to_trajectory)
-from .isam2 import REANCHOR_SIGMAS
+from hybridloc.backends.isam2 import REANCHOR_SIGMAS
 
 
 @dataclass(frozen=True)

@@ -15,9 +15,9 @@ import gtsam
 import numpy as np
 
 from hybridloc.errors import ConfigError, InputError
-from hybridloc.geometry import between, se3_log, to_pose3
-from hybridloc.means import check_covariance
-from hybridloc.trajectory import Trajectory
+from hybridloc.lie.geometry import between, se3_log, to_pose3
+from hybridloc.lie.means import check_covariance
+from hybridloc.io.trajectory import Trajectory
 
 ROBUST_KERNELS = ("none", "huber", "cauchy", "tukey", "geman-mcclure", "dcs", "welsch")
 

@@ -29,7 +29,7 @@ import numpy as np
 
 from hybridloc.errors import BackendError, ConfigError
 
-from .factors import (BackendResult, GraphInput, SmoothedStream, X, check_motion_factors,
+from hybridloc.backends.factors import (BackendResult, GraphInput, SmoothedStream, X, check_motion_factors,
                       frame_factors, indeterminate_hint, initial_guess, poses_to_trajectory)
 
 #: Standard deviations (rad, m) of the weak prior that re-anchors an unconstrained frame.

@@ -17,8 +17,8 @@ import numpy as np
 
 from hybridloc.backends.factors import GraphInput
 from hybridloc.backends.isam2 import ISAM2Config, SlidingWindowISAM2
-from hybridloc.frontends.motion import motion_from_poses
-from hybridloc.trajectory import Trajectory, align_pair, read_colmap_list
+from hybridloc.frontends.pf.motion import motion_from_poses
+from hybridloc.io.trajectory import Trajectory, align_pair, read_colmap_list
 
 PRIOR = np.diag([0.02 ** 2] * 3 + [0.05 ** 2] * 3)
 

@@ -15,13 +15,13 @@ from pathlib import Path
 
 import numpy as np
 
-from hybridloc.datasets import read_tum_rgbd
-from hybridloc.frontends.cnn import CNNConfig, CNNLocalizer
-from hybridloc.frontends.descriptor import NetConfig
-from hybridloc.frontends.locator import LocatorConfig
-from hybridloc.frontends.training import TrainConfig, train
-from hybridloc.geometry import rotation_angle
-from hybridloc.synth import SynthConfig, synthesize
+from hybridloc.io.datasets import read_tum_rgbd
+from hybridloc.frontends.cnn.source import CNNConfig, CNNLocalizer
+from hybridloc.frontends.cnn.descriptor import NetConfig
+from hybridloc.frontends.cnn.locator import LocatorConfig
+from hybridloc.frontends.cnn.training import TrainConfig, train
+from hybridloc.lie.geometry import rotation_angle
+from hybridloc.simulation.synth import SynthConfig, synthesize
 
 
 def main() -> None:

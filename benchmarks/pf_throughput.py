@@ -15,9 +15,9 @@ import time
 import numpy as np
 from scipy.stats import multivariate_normal
 
-from hybridloc import geometry as G
-from hybridloc.frontends.motion import motion_from_poses
-from hybridloc.frontends.particle_filter import ParticleFilter, preset
+from hybridloc.lie import geometry as G
+from hybridloc.frontends.pf.motion import motion_from_poses
+from hybridloc.frontends.pf.filter import ParticleFilter, preset
 
 
 def scene(steps: int, rng):

@@ -12,8 +12,8 @@ import time
 import numpy as np
 
 from hybridloc.cli.synth import parse_size
-from hybridloc.render import FREIBURG1, Renderer, make_room
-from hybridloc.synth import SynthConfig, paths, synthesize
+from hybridloc.simulation.render import FREIBURG1, Renderer, make_room
+from hybridloc.simulation.synth import SynthConfig, paths, synthesize
 
 
 def main() -> None:

@@ -10,12 +10,12 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from hybridloc.config import BackendConfig, FilterConfig, InputConfig, MotionConfig, RunConfig
-from hybridloc.experiment import run_experiment
-from hybridloc.files import write_json
-from hybridloc.frontends.cnn import CNNConfig, CNNMeasurements
-from hybridloc.frontends.descriptor import NetConfig
-from hybridloc.frontends.training import TrainConfig, train
+from hybridloc.app.config import BackendConfig, FilterConfig, InputConfig, MotionConfig, RunConfig
+from hybridloc.app.experiment import run_experiment
+from hybridloc.io.files import write_json
+from hybridloc.frontends.cnn.source import CNNConfig, CNNMeasurements
+from hybridloc.frontends.cnn.descriptor import NetConfig
+from hybridloc.frontends.cnn.training import TrainConfig, train
 
 
 def main() -> None:

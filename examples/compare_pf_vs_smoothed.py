@@ -20,11 +20,11 @@ from pathlib import Path
 
 import numpy as np
 
-from hybridloc import plots
+from hybridloc.evaluation import plots
 from hybridloc.cli.run import parse_cv_acc
-from hybridloc.config import BackendConfig, FilterConfig, InputConfig, MotionConfig, RunConfig
-from hybridloc.experiment import run_experiment
-from hybridloc.sources import FileMeasurements
+from hybridloc.app.config import BackendConfig, FilterConfig, InputConfig, MotionConfig, RunConfig
+from hybridloc.app.experiment import run_experiment
+from hybridloc.app.sources import FileMeasurements
 
 STREAMS = ("pf", "isam2_causal", "isam2_lagged", "batch")
 

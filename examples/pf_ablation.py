@@ -14,13 +14,13 @@ from pathlib import Path
 
 import numpy as np
 
-from hybridloc import geometry as G
+from hybridloc.lie import geometry as G
 from hybridloc.errors import ConfigError
-from hybridloc.frontends.motion import OracleMotion
-from hybridloc.frontends.particle_filter import PRESETS, ParticleFilter
-from hybridloc.metrics import paper_statistics
-from hybridloc.synthetic import handheld_path
-from hybridloc.trajectory import Trajectory, read_npy
+from hybridloc.frontends.pf.motion import OracleMotion
+from hybridloc.frontends.pf.filter import PRESETS, ParticleFilter
+from hybridloc.evaluation.metrics import paper_statistics
+from hybridloc.simulation.poses import handheld_path
+from hybridloc.io.trajectory import Trajectory, read_npy
 
 VARIANTS = {
     "default preset": {},

@@ -16,9 +16,9 @@ from pathlib import Path
 
 import numpy as np
 
-from hybridloc.config import BackendConfig, FilterConfig, InputConfig, MotionConfig, RunConfig
-from hybridloc.experiment import run_experiment
-from hybridloc.sources import FileMeasurements
+from hybridloc.app.config import BackendConfig, FilterConfig, InputConfig, MotionConfig, RunConfig
+from hybridloc.app.experiment import run_experiment
+from hybridloc.app.sources import FileMeasurements
 
 #: The paper's PF mean errors over its 10 runs (45-frame stream): translation m, chordal.
 PAPER_PF_MEAN_T = (0.025, 0.113)

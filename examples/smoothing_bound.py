@@ -23,9 +23,9 @@ import numpy as np
 
 from hybridloc.backends.batch import BatchConfig, BatchSmoother
 from hybridloc.backends.factors import MAX_STIFFNESS, GraphInput, measured_cv_acc
-from hybridloc.config import InputConfig, MotionConfig
-from hybridloc.metrics import frame_errors
-from hybridloc.sources import FileMeasurements, make_motion
+from hybridloc.app.config import InputConfig, MotionConfig
+from hybridloc.evaluation.metrics import frame_errors
+from hybridloc.app.sources import FileMeasurements, make_motion
 
 
 def running_mean_error(s) -> np.ndarray:

@@ -2,12 +2,12 @@
 particle filter and smoothed by a sliding-window iSAM2 factor graph.
 
 Poses are camera-to-world ``(R, t)``; tangent vectors and covariances use gtsam's
-``[rotation, translation]`` body-frame chart everywhere (see :mod:`hybridloc.geometry`).
+``[rotation, translation]`` body-frame chart everywhere (see :mod:`hybridloc.lie.geometry`).
 """
 from __future__ import annotations
 
-from .errors import BackendError, ConfigError, HybridlocError, InputError
-from .trajectory import Trajectory, read_trajectory, write_tum
+from hybridloc.errors import BackendError, ConfigError, HybridlocError, InputError
+from hybridloc.io.trajectory import Trajectory, read_trajectory, write_tum
 
 __version__ = "0.1.0"
 

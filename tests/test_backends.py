@@ -6,14 +6,14 @@ import gtsam
 import numpy as np
 import pytest
 
-from hybridloc import geometry as G
+from hybridloc.lie import geometry as G
 from hybridloc.backends.batch import BatchSmoother
 from hybridloc.backends.factors import GraphInput, X
 from hybridloc.backends.isam2 import ISAM2Config, SlidingWindowISAM2, isam2_params
 from hybridloc.errors import BackendError, ConfigError, InputError
-from hybridloc.frontends.motion import motion_from_poses
-from hybridloc.frontends.particle_filter import ParticleFilter, preset
-from hybridloc.trajectory import Trajectory
+from hybridloc.frontends.pf.motion import motion_from_poses
+from hybridloc.frontends.pf.filter import ParticleFilter, preset
+from hybridloc.io.trajectory import Trajectory
 
 SIG_PRIOR = np.diag([0.03 ** 2] * 3 + [0.05 ** 2] * 3)
 SIG_MOTION = np.diag([0.01 ** 2] * 3 + [0.01 ** 2] * 3)
@@ -87,7 +87,7 @@ def test_long_window_equals_batch_on_the_oracle_default_graph(rng):
     """The oracle's default graph: a stiff chain (exact motion) and Huber on the priors, with
     two priors 0.3 m off so that the kernel is active."""
     from hybridloc.backends.batch import BatchConfig
-    from hybridloc.frontends.motion import OracleMotion
+    from hybridloc.frontends.pf.motion import OracleMotion
     gt, g = chain(rng, 40)
     g.motions = [OracleMotion(gt, factor_std=3e-5).motion(k) for k in range(40)]
     g.priors.t[[12, 30]] += 0.3
@@ -283,7 +283,7 @@ def test_constant_velocity_factors_respect_segments_and_time(rng):
 
 
 def test_auto_backend_follows_the_motion_source():
-    from hybridloc.config import BackendConfig, resolve_backend
+    from hybridloc.app.config import BackendConfig, resolve_backend
     cv = resolve_backend(BackendConfig(), "constant-velocity")
     assert (cv.motion_factors, cv.priors, cv.robust) == ("constant-velocity", "update", "huber")
     for source, robust in (("oracle", "huber"), ("odometry.txt", "none")):
@@ -297,7 +297,7 @@ def test_auto_backend_follows_the_motion_source():
 def test_oracle_between_factors_state_the_oracle_accuracy(rng):
     """The filter samples the paper's noise; the between factor states ``factor_std``."""
     from hybridloc.backends.factors import frame_factors
-    from hybridloc.frontends.motion import OracleMotion, paper_cov_in_chart
+    from hybridloc.frontends.pf.motion import OracleMotion, paper_cov_in_chart
     gt, g = chain(rng, 5)
     tight, paper = OracleMotion(gt, factor_std=3e-4), OracleMotion(gt)
     m, p = tight.motion(2), paper.motion(2)
@@ -317,7 +317,7 @@ def test_exact_oracle_chain_is_the_rigid_average_of_the_priors(rng, backend):
     0..k. The fixed-lag smoother's causal estimate (window 5 of 60 frames) must reach it: what
     leaves the window is marginalized, not forgotten."""
     from hybridloc.backends.batch import BatchConfig
-    from hybridloc.frontends.motion import OracleMotion
+    from hybridloc.frontends.pf.motion import OracleMotion
     n = 60
     R = np.tile(np.eye(3), (n, 1, 1))
     t = np.c_[np.linspace(0, 3, n), np.sin(np.linspace(0, 2, n)), np.zeros(n)]
@@ -346,7 +346,7 @@ def test_stiffness_limit_keeps_a_too_tight_chain_solvable(rng, monkeypatch):
     (the error names the frame and what to raise); the stiffness limit keeps it solvable, at
     the limit's own result."""
     from hybridloc.backends import factors
-    from hybridloc.frontends.motion import OracleMotion
+    from hybridloc.frontends.pf.motion import OracleMotion
     gt, g = chain(rng, 6)
     g.motions = [OracleMotion(gt, factor_std=1e-9).motion(k) for k in range(6)]
     cov = factors.stiffness_limited(g.motions[2].between_cov, g, 2)

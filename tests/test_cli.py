@@ -11,12 +11,12 @@ import numpy as np
 import pytest
 
 from hybridloc.cli.main import main
-from hybridloc import config as config_mod
-from hybridloc.config import BackendConfig, FilterConfig, InputConfig, MotionConfig, RunConfig
-from hybridloc.experiment import make_backends, make_frontend, resolve_config
-from hybridloc.pipeline import evaluate, run_pipeline
-from hybridloc.sources import FileMeasurements, make_motion
-from hybridloc.trajectory import read_tum
+from hybridloc.app import config as config_mod
+from hybridloc.app.config import BackendConfig, FilterConfig, InputConfig, MotionConfig, RunConfig
+from hybridloc.app.experiment import make_backends, make_frontend, resolve_config
+from hybridloc.app.pipeline import evaluate, run_pipeline
+from hybridloc.app.sources import FileMeasurements, make_motion
+from hybridloc.io.trajectory import read_tum
 
 STATS = {"min", "max", "mean", "var", "median", "rmse"}
 
@@ -127,8 +127,8 @@ def test_evaluate_command(floor_dir, tmp_path, capsys):
     assert main(["evaluate", "--estimate", str(floor_dir / "unfused.npy"), "--groundtruth",
                  str(floor_dir / "groundtruth.npy"), "--json", str(j)]) == 0
     res = json.loads(j.read_text())
-    from hybridloc.metrics import paper_statistics
-    from hybridloc.trajectory import read_npy
+    from hybridloc.evaluation.metrics import paper_statistics
+    from hybridloc.io.trajectory import read_npy
     ref = paper_statistics(read_npy(floor_dir / "unfused.npy"), read_npy(floor_dir /
                                                                          "groundtruth.npy"))
     assert res["translation"]["mean"] == pytest.approx(ref["translation"]["mean"], rel=1e-12)
@@ -185,7 +185,7 @@ def test_unknown_config_key_exits_2(tmp_path):
 
 
 def test_interrupted_run_keeps_finished_runs(floor_dir, tmp_path, monkeypatch):
-    from hybridloc.frontends import particle_filter as P
+    from hybridloc.frontends.pf import filter as P
     real = P.ParticleFilterFrontend.run
     calls = {"n": 0}
 
@@ -208,8 +208,8 @@ def test_interrupted_run_keeps_finished_runs(floor_dir, tmp_path, monkeypatch):
 
 
 def test_motion_noise_scales_with_frame_interval():
-    from hybridloc.pipeline import MeasurementStream
-    from hybridloc.trajectory import Trajectory
+    from hybridloc.app.pipeline import MeasurementStream
+    from hybridloc.io.trajectory import Trajectory
     for dt in (1.0, 1 / 30):
         tr = Trajectory(np.arange(10) * dt, np.tile(np.eye(3), (10, 1, 1)), np.zeros((10, 3)))
         m = make_motion(MotionConfig("constant-velocity", rot_std=0.1, trans_std=0.06),
@@ -276,7 +276,7 @@ def test_backend_graph_follows_the_motion_source(floor_dir, tmp_path, motion, fl
 
 def test_update_priors_need_a_reporting_frontend(floor_dir):
     from hybridloc.errors import ConfigError
-    from hybridloc.frontends.particle_filter import ParticleFilterFrontend, preset
+    from hybridloc.frontends.pf.filter import ParticleFilterFrontend, preset
     cfg = RunConfig(InputConfig(fused=str(floor_dir / "fused.npy"),
                                 groundtruth=str(floor_dir / "groundtruth.npy")),
                     MotionConfig("oracle"), FilterConfig("default", {"n_particles": 100}),

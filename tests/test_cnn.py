@@ -9,18 +9,18 @@ import numpy as np
 import pytest
 import torch
 
-from hybridloc import geometry as G
+from hybridloc.lie import geometry as G
 from hybridloc.cli.main import main
-from hybridloc.datasets import read_tum_rgbd
+from hybridloc.io.datasets import read_tum_rgbd
 from hybridloc.errors import ConfigError, InputError
-from hybridloc.frontends.descriptor import (INCEPTION, GoogLeNetDescriptor, Inception, NetConfig,
+from hybridloc.frontends.cnn.descriptor import (INCEPTION, GoogLeNetDescriptor, Inception, NetConfig,
                                             Siamese, contrastive_loss)
-from hybridloc.frontends.fusion import MotionFusion, fuse_information
-from hybridloc.frontends.locator import (GeometricLocator, LocatorConfig, projection_matrices,
+from hybridloc.frontends.cnn.fusion import MotionFusion, fuse_information
+from hybridloc.frontends.cnn.locator import (GeometricLocator, LocatorConfig, projection_matrices,
                                          reprojection, triangulate)
-from hybridloc.frontends.retrieval import Database, similar_poses
-from hybridloc.synth import SynthConfig, synthesize
-from hybridloc.trajectory import Trajectory
+from hybridloc.frontends.cnn.retrieval import Database, similar_poses
+from hybridloc.simulation.synth import SynthConfig, synthesize
+from hybridloc.io.trajectory import Trajectory
 
 
 @pytest.fixture(scope="module")
@@ -142,7 +142,7 @@ def test_failing_locator_says_so(rendered):
 def test_ratio_test_equals_opencv_brute_force(rendered):
     """One matrix product for all keyframes gives OpenCV's BFMatcher knnMatch(k=2) matches."""
     import cv2
-    from hybridloc.frontends.locator import extract, ratio_test_matches
+    from hybridloc.frontends.cnn.locator import extract, ratio_test_matches
     train, query, _ = rendered
     sift = cv2.SIFT_create(nfeatures=1500)
     q = extract(query.gray(3), query.camera, sift)
@@ -182,7 +182,7 @@ class _Scripted:
 
 
 def _localizer(select, results):
-    from hybridloc.frontends.cnn import CNNConfig, CNNLocalizer
+    from hybridloc.frontends.cnn.source import CNNConfig, CNNLocalizer
     loc = object.__new__(CNNLocalizer)
     loc.config, loc.locator = CNNConfig(select=select), _Scripted(results)
     return loc
@@ -192,7 +192,7 @@ def test_candidate_rules_first_inliers_fuse():
     """``first`` stops at the first pose; ``inliers`` keeps the best supported one; ``fuse``
     averages the candidates that agree with it (inverse-variance weights, closed form with equal
     rotations) and leaves out the one that does not, keeping the anchor's covariance."""
-    from hybridloc.frontends.locator import LocatorResult
+    from hybridloc.frontends.cnn.locator import LocatorResult
     I = np.eye(3)
     P1 = np.diag([1e-12] * 3 + [1e-4] * 3)
     P2 = np.diag([1e-12] * 3 + [4e-4] * 3)
@@ -250,9 +250,9 @@ def test_fusion_falls_back_and_flags():
 def test_filter_gets_measurements_not_predictions():
     """Fused poses feed the filter; a prediction alone (the locator failed) does not; where
     the locator's pose was an outlier against the fusion's prediction, that pose does."""
-    from hybridloc.frontends.cnn import filter_measurements
-    from hybridloc.frontends.fusion import FusedPose
-    from hybridloc.frontends.locator import LocatorResult
+    from hybridloc.frontends.cnn.source import filter_measurements
+    from hybridloc.frontends.cnn.fusion import FusedPose
+    from hybridloc.frontends.cnn.locator import LocatorResult
     I, c = np.eye(3), np.eye(6) * 1e-4
     loc = [LocatorResult(True, I, np.full(3, k), c * (k + 1)) for k in range(4)]
     loc[2] = LocatorResult(False, reason="no keyframes")
@@ -305,7 +305,7 @@ def test_train_and_run_images_cli(rendered, tmp_path):
 
 def test_bad_images_and_models(rendered, tmp_path):
     _, _, syn = rendered
-    from hybridloc.frontends.training import load_model
+    from hybridloc.frontends.cnn.training import load_model
     with pytest.raises(InputError, match="model folder"):
         load_model(tmp_path)
     small = tmp_path / "small"
@@ -313,9 +313,9 @@ def test_bad_images_and_models(rendered, tmp_path):
     model = tmp_path / "m"
     main(["train", "--data", str(syn / "train"), "--out", str(model), "--epochs", "1",
           "--pairs", "32", "--width", "0.125", "--quiet"])
-    from hybridloc.frontends.cnn import CNNMeasurements
+    from hybridloc.frontends.cnn.source import CNNMeasurements
     with pytest.raises(InputError, match="160x120, the model's training images 320x240"):
         CNNMeasurements(small / "query", model).load()
     with pytest.raises(ConfigError):
-        from hybridloc.frontends.cnn import CNNConfig
+        from hybridloc.frontends.cnn.source import CNNConfig
         CNNMeasurements(syn / "query", model, CNNConfig(feed="both")).load()

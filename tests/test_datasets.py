@@ -7,11 +7,11 @@ import numpy as np
 import pytest
 
 from conftest import shared
-from hybridloc import geometry as G
+from hybridloc.lie import geometry as G
 from hybridloc.cli.main import main
-from hybridloc.datasets import (SEVEN_SCENES_CAMERA, TUM_CAMERAS, read_7scenes, read_tum_rgbd)
+from hybridloc.io.datasets import (SEVEN_SCENES_CAMERA, TUM_CAMERAS, read_7scenes, read_tum_rgbd)
 from hybridloc.errors import InputError
-from hybridloc.trajectory import associate, read_tum
+from hybridloc.io.trajectory import associate, read_tum
 
 
 def test_tum_real_fr1_rpy():
@@ -101,8 +101,8 @@ def test_bad_input_names_the_path(tmp_path):
 
 
 def test_synth_paths_keep_clear_of_furniture_for_many_seeds():
-    from hybridloc.render import make_room
-    from hybridloc.synth import SynthConfig, paths
+    from hybridloc.simulation.render import make_room
+    from hybridloc.simulation.synth import SynthConfig, paths
     for seed in range(12):
         room = make_room(seed)
         for name, tr in paths(room, SynthConfig(seed=seed, frames=200)).items():

@@ -5,7 +5,7 @@ import gtsam
 import numpy as np
 from hypothesis import given, settings, strategies as st
 
-from hybridloc import geometry as G
+from hybridloc.lie import geometry as G
 
 TOL = 1e-9
 

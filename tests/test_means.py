@@ -4,8 +4,8 @@ from __future__ import annotations
 import gtsam
 import numpy as np
 
-from hybridloc import geometry as G
-from hybridloc.means import (circular_mean, karcher_mean, paper_mean_cov, paper_mean_pose,
+from hybridloc.lie import geometry as G
+from hybridloc.lie.means import (circular_mean, karcher_mean, paper_mean_cov, paper_mean_pose,
                              sample_cov_in_chart)
 
 

@@ -9,8 +9,8 @@ import pytest
 import torch
 
 from hybridloc.errors import InputError
-from hybridloc.frontends.descriptor import NetConfig
-from hybridloc.frontends.training import MODEL_FORMAT, load_model
+from hybridloc.frontends.cnn.descriptor import NetConfig
+from hybridloc.frontends.cnn.training import MODEL_FORMAT, load_model
 
 
 class _Payload:
@@ -54,7 +54,7 @@ def test_corrupt_checkpoint_is_refused(tmp_path, content, where):
 
 
 def test_truncated_checkpoint_and_bad_metadata_are_refused(tmp_path):
-    from hybridloc.frontends.descriptor import Siamese
+    from hybridloc.frontends.cnn.descriptor import Siamese
     net = Siamese(NetConfig(width=0.125))
     buf = tmp_path / "full.pt"
     torch.save({"state_dict": net.state_dict()}, buf)

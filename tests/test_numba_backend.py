@@ -11,17 +11,17 @@ import pytest
 
 pytest.importorskip("numba")
 
-from hybridloc import geometry as G  # noqa: E402
-from hybridloc import means  # noqa: E402
+from hybridloc.lie import geometry as G  # noqa: E402
+from hybridloc.lie import means  # noqa: E402
 from hybridloc.errors import ConfigError  # noqa: E402
-from hybridloc.frontends import kernels as K  # noqa: E402
-from hybridloc.frontends import ops as O  # noqa: E402
-from hybridloc.frontends.likelihood import LIKELIHOODS, whitening  # noqa: E402
-from hybridloc.frontends.motion import (ConstantVelocityMotion, OracleMotion,  # noqa: E402
+from hybridloc.frontends.pf.engines import numba_kernels as K  # noqa: E402
+from hybridloc.frontends.pf.engines import ops as O  # noqa: E402
+from hybridloc.frontends.pf.likelihood import LIKELIHOODS, whitening  # noqa: E402
+from hybridloc.frontends.pf.motion import (ConstantVelocityMotion, OracleMotion,  # noqa: E402
                                         apply_body_motion, apply_paper_motion)
-from hybridloc.frontends.particle_filter import ParticleFilter, preset  # noqa: E402
-from hybridloc.frontends.resampling import systematic  # noqa: E402
-from hybridloc.trajectory import read_npy  # noqa: E402
+from hybridloc.frontends.pf.filter import ParticleFilter, preset  # noqa: E402
+from hybridloc.frontends.pf.resampling import systematic  # noqa: E402
+from hybridloc.io.trajectory import read_npy  # noqa: E402
 
 # below and above the parallel threshold: both compilations of every kernel run
 COUNTS = [600, K.PARALLEL_MIN + 600]
@@ -178,7 +178,7 @@ def test_bad_numba_settings(monkeypatch):
     with pytest.raises(ConfigError, match="numba backend"):
         preset("paper", backend="numba", device="cuda")
     monkeypatch.setattr(O, "_NUMBA", None)
-    monkeypatch.setitem(sys.modules, "hybridloc.frontends.kernels", None)   # numba missing
+    monkeypatch.setitem(sys.modules, "hybridloc.frontends.pf.engines.numba_kernels", None)   # numba missing
     with pytest.raises(ConfigError, match=r"needs numba: pip install 'hybridloc\[fast\]'"):
         preset("paper", backend="numba")
     assert replace(preset("paper"), backend="numba").backend == "numba"     # validated lazily

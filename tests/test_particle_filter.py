@@ -7,16 +7,16 @@ import numpy as np
 import pytest
 from scipy import stats as sst
 
-from hybridloc import geometry as G
+from hybridloc.lie import geometry as G
 from hybridloc.errors import ConfigError, InputError
-from hybridloc.frontends.likelihood import paper_twist, relative_gaussian, relative_student_t
-from hybridloc.frontends.motion import (ConstantVelocityMotion, MotionInput, OracleMotion,
+from hybridloc.frontends.pf.likelihood import paper_twist, relative_gaussian, relative_student_t
+from hybridloc.frontends.pf.motion import (ConstantVelocityMotion, MotionInput, OracleMotion,
                                         apply_paper_motion, motion_from_poses, paper_noise_std)
-from hybridloc.frontends.particle_filter import (ParticleFilter, PFConfig, preset,
+from hybridloc.frontends.pf.filter import (ParticleFilter, PFConfig, preset,
                                                update_information)
-from hybridloc.frontends.resampling import RESAMPLERS, residual, systematic
-from hybridloc.metrics import paper_statistics
-from hybridloc.trajectory import Trajectory, read_npy
+from hybridloc.frontends.pf.resampling import RESAMPLERS, residual, systematic
+from hybridloc.evaluation.metrics import paper_statistics
+from hybridloc.io.trajectory import Trajectory, read_npy
 
 
 def cloud(rng, n, scale=0.3):

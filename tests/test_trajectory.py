@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 from hypothesis import given, settings, strategies as st
 
-from hybridloc import geometry as G
+from hybridloc.lie import geometry as G
 from hybridloc.errors import InputError
-from hybridloc.trajectory import (Trajectory, associate, detect_format, format_tum,
+from hybridloc.io.trajectory import (Trajectory, associate, detect_format, format_tum,
                                   read_7scenes_folder, read_colmap_list, read_npy,
                                   read_trajectory, read_tum, write_colmap_list, write_npy,
                                   write_tum)
@@ -174,7 +174,7 @@ def test_tum_parser_fuzz_parses_or_raises_input_error(tmp_path_factory, text):
 
 
 def test_fill_missing_takes_the_last_valid_pose():
-    from hybridloc.trajectory import fill_missing
+    from hybridloc.io.trajectory import fill_missing
     R = np.stack([G.so3_exp(np.array([0.0, 0.0, a])) for a in range(5)])
     t = np.arange(15.0).reshape(5, 3)
     valid = np.array([False, True, False, False, True])

@@ -15,10 +15,10 @@ from pathlib import Path
 
 import numpy as np
 
-from hybridloc import config as C
-from hybridloc.pipeline import MeasurementStream
-from hybridloc.synthetic import cnn_like_measurements, handheld_path
-from hybridloc.trajectory import write_tum
+from hybridloc.app import config as C
+from hybridloc.app.pipeline import MeasurementStream
+from hybridloc.simulation.poses import cnn_like_measurements, handheld_path
+from hybridloc.io.trajectory import write_tum
 
 log = logging.getLogger("hybridloc")
 
@@ -26,7 +26,7 @@ log = logging.getLogger("hybridloc")
 def demo_config(runs: int, seed: int, images: bool, frames: int = 100) -> C.RunConfig:
     backend = C.BackendConfig(names=["isam2", "batch"], lag_frames=30)
     if images:
-        from hybridloc.synth import SynthConfig
+        from hybridloc.simulation.synth import SynthConfig
         inp = C.InputConfig(images="data/query", model="model")
         motion = C.MotionConfig(source="constant-velocity", rot_std=0.3, trans_std=0.2)
         filt = C.FilterConfig("cnn", {})
@@ -57,10 +57,10 @@ def poses_only_stream(out: Path, frames: int, seed: int) -> MeasurementStream:
 
 
 def image_stream(out: Path, frames: int, seed: int, progress: bool, cfg: C.RunConfig):
-    from hybridloc.frontends.cnn import CNNConfig, CNNMeasurements
-    from hybridloc.frontends.descriptor import NetConfig
-    from hybridloc.frontends.training import TrainConfig, train
-    from hybridloc.synth import SynthConfig, synthesize
+    from hybridloc.frontends.cnn.source import CNNConfig, CNNMeasurements
+    from hybridloc.frontends.cnn.descriptor import NetConfig
+    from hybridloc.frontends.cnn.training import TrainConfig, train
+    from hybridloc.simulation.synth import SynthConfig, synthesize
     t0 = time.perf_counter()
     synthesize(out / "data", SynthConfig(seed=seed, frames=frames), progress=progress)
     t1 = time.perf_counter()
@@ -80,7 +80,7 @@ def image_stream(out: Path, frames: int, seed: int, progress: bool, cfg: C.RunCo
 
 def command(args) -> int:
     from hybridloc.cli.run import summary
-    from hybridloc.experiment import run_experiment
+    from hybridloc.app.experiment import run_experiment
     t0 = time.perf_counter()
     out = Path(args.out)
     images = not args.poses_only

@@ -2,10 +2,10 @@
 from __future__ import annotations
 
 from hybridloc.errors import InputError
-from hybridloc.files import write_json
-from hybridloc.metrics import ate_rpe_summary, paper_statistics
-from hybridloc.sources import align_to_reference
-from hybridloc.trajectory import read_trajectory
+from hybridloc.io.files import write_json
+from hybridloc.evaluation.metrics import ate_rpe_summary, paper_statistics
+from hybridloc.app.sources import align_to_reference
+from hybridloc.io.trajectory import read_trajectory
 
 
 def evaluate_files(estimate: str, groundtruth: str, fmt: str | None = None,

@@ -140,15 +140,15 @@ def main(argv: Sequence[str] | None = None) -> int:
     from hybridloc.errors import HybridlocError
     try:
         if args.command == "run":
-            from .run import command
+            from hybridloc.cli.run import command
         elif args.command == "evaluate":
-            from .evaluate import command
+            from hybridloc.cli.evaluate import command
         elif args.command == "synth":
-            from .synth import command
+            from hybridloc.cli.synth import command
         elif args.command == "train":
-            from .train import command
+            from hybridloc.cli.train import command
         else:
-            from .demo import command
+            from hybridloc.cli.demo import command
             if args.frames is None:
                 args.frames = 300 if args.poses_only else 100
         return command(args)

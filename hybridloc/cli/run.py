@@ -3,7 +3,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from hybridloc import config as C
+from hybridloc.app import config as C
 from hybridloc.errors import ConfigError, InputError
 
 
@@ -72,11 +72,11 @@ def config_from_args(args) -> C.RunConfig:
     if cfg.runs < 1:
         raise ConfigError(f"--runs must be >= 1, got {cfg.runs}")
     # fail early, before any work, on names that do not exist
-    from hybridloc.experiment import make_backends, make_frontend, resolve_config
+    from hybridloc.app.experiment import make_backends, make_frontend, resolve_config
     cfg = resolve_config(cfg)
     make_frontend(cfg)
     make_backends(cfg)
-    from hybridloc.pipeline import PRIORS
+    from hybridloc.app.pipeline import PRIORS
     if cfg.backend.priors not in PRIORS:
         raise ConfigError(f"backend priors must be one of {PRIORS}, got {cfg.backend.priors!r}")
     return cfg
@@ -85,13 +85,13 @@ def config_from_args(args) -> C.RunConfig:
 def cnn_stream(cfg: C.RunConfig, device: str = "cpu", train_data: str | None = None,
                progress: bool = True):
     """The CNN measurement stream of ``--images`` (training the model first when asked)."""
-    from hybridloc.frontends.cnn import CNNConfig, CNNMeasurements
+    from hybridloc.frontends.cnn.source import CNNConfig, CNNMeasurements
     if not cfg.input.model:
         raise ConfigError("--images needs --model (a folder of 'hybridloc train')")
     if not Path(cfg.input.images).is_dir():
         raise InputError("folder not found", cfg.input.images)
     if train_data and not (Path(cfg.input.model) / "model.json").exists():
-        from hybridloc.frontends.training import TrainConfig, train
+        from hybridloc.frontends.cnn.training import TrainConfig, train
         train(train_data, cfg.input.model, cfg=TrainConfig(device=device), progress=progress)
     feed = cfg.input.feed if cfg.input.feed in ("fused", "unfused") else "fused"
     cnn = CNNConfig(feed=feed, candidates=cfg.input.cnn_candidates, select=cfg.input.cnn_select)
@@ -99,8 +99,8 @@ def cnn_stream(cfg: C.RunConfig, device: str = "cpu", train_data: str | None = N
 
 
 def command(args) -> int:
-    from hybridloc.experiment import run_experiment
-    from hybridloc.sources import FileMeasurements
+    from hybridloc.app.experiment import run_experiment
+    from hybridloc.app.sources import FileMeasurements
     cfg = config_from_args(args)
     for p in (cfg.input.measurements, cfg.input.fused, cfg.input.unfused, cfg.input.groundtruth):
         if p and not Path(p).exists():

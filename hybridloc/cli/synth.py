@@ -15,7 +15,7 @@ def parse_size(text: str) -> tuple[int, int]:
 
 
 def command(args) -> int:
-    from hybridloc.synth import SynthConfig, synthesize
+    from hybridloc.simulation.synth import SynthConfig, synthesize
     w, h = parse_size(args.size)
     if args.frames < 10:
         raise ConfigError(f"--frames must be >= 10, got {args.frames}")

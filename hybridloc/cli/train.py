@@ -7,8 +7,8 @@ from hybridloc.errors import ConfigError
 
 
 def command(args) -> int:
-    from hybridloc.frontends.descriptor import NetConfig
-    from hybridloc.frontends.training import TrainConfig, train
+    from hybridloc.frontends.cnn.descriptor import NetConfig
+    from hybridloc.frontends.cnn.training import TrainConfig, train
     m = re.fullmatch(r"(\d+)[xX](\d+)", args.input_size.strip())
     if not m:
         raise ConfigError(f"--input-size must be HxW, got {args.input_size!r}")

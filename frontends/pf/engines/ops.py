@@ -1,15 +1,15 @@
 """The particle filter's hot operations, one set per array backend.
 
-:class:`ArrayOps` (numpy and torch) is the array code of :mod:`hybridloc.geometry`,
-:mod:`hybridloc.means`, :mod:`.motion` and :mod:`.likelihood`. :class:`NumbaOps` (backend
-``numba``) does the same on numpy float64 arrays with the fused kernels of :mod:`.kernels`: each
+:class:`ArrayOps` (numpy and torch) is the array code of :mod:`hybridloc.lie.geometry`,
+:mod:`hybridloc.lie.means`, :mod:`.motion` and :mod:`.likelihood`. :class:`NumbaOps` (backend
+``numba``) does the same on numpy float64 arrays with the fused kernels of :mod:`.numba_kernels`: each
 is one parallel pass over the particles instead of tens of array passes. Both draw their random
 numbers from the filter's generator in the same order and the same amounts (numba's
 ``Generator.standard_normal`` is numpy's ziggurat on the same bit generator), so a seeded numba
 run equals the numpy run to rounding (tested).
 
 Every method keeps the signature of the function it replaces; conventions are those of
-:mod:`hybridloc.geometry` (camera-to-world poses, ``[omega, v]`` body chart).
+:mod:`hybridloc.lie.geometry` (camera-to-world poses, ``[omega, v]`` body chart).
 """
 from __future__ import annotations
 
@@ -19,12 +19,12 @@ import sys
 import numpy as np
 
 from hybridloc.errors import ConfigError
-from hybridloc.geometry import local_coordinates, retract, so3_log
-from hybridloc.means import karcher_mean, paper_mean_cov, paper_mean_pose, sample_cov_in_chart
+from hybridloc.lie.geometry import local_coordinates, retract, so3_log
+from hybridloc.lie.means import karcher_mean, paper_mean_cov, paper_mean_pose, sample_cov_in_chart
 
-from .likelihood import LIKELIHOODS, mahalanobis2, whitening
-from .motion import apply_body_motion, apply_paper_motion, paper_noise_std
-from .resampling import RESAMPLERS, systematic
+from hybridloc.frontends.pf.likelihood import LIKELIHOODS, mahalanobis2, whitening
+from hybridloc.frontends.pf.motion import apply_body_motion, apply_paper_motion, paper_noise_std
+from hybridloc.frontends.pf.resampling import RESAMPLERS, systematic
 
 
 class ArrayOps:
@@ -69,7 +69,7 @@ class ArrayOps:
 
 def _kernels():
     try:
-        kernels = importlib.import_module(".kernels", __package__)
+        kernels = importlib.import_module(".numba_kernels", __package__)
     except ImportError as e:
         raise ConfigError("backend 'numba' needs numba: pip install 'hybridloc[fast]' "
                           f"(or pip install numba) ({e})") from None
@@ -113,7 +113,7 @@ class BufferPool:
 
 
 class NumbaOps:
-    """numpy float64 arrays, fused numba kernels (see :mod:`.kernels`)."""
+    """numpy float64 arrays, fused numba kernels (see :mod:`.numba_kernels`)."""
 
     fuses_rotvec = True          # the paper-twist kernel computes the rotvecs on the way
 
@@ -208,7 +208,7 @@ class NumbaOps:
         return m1, m2
 
     def karcher_mean(self, R, t, weights=None, init=None, iterations=20, tol=1e-12):
-        """:func:`hybridloc.means.karcher_mean`, one fused pass per iteration."""
+        """:func:`hybridloc.lie.means.karcher_mean`, one fused pass per iteration."""
         n = len(t)
         w = _normalized(n, weights)
         if init is None:

@@ -2,7 +2,7 @@
 
 ``weights`` are normalized probabilities; the returned indices select the surviving particles.
 ``weights`` may be a numpy array (``rng`` a ``numpy.random.Generator``) or a torch tensor (``rng``
-a :class:`~hybridloc.frontends.devices.TorchRandom` on its device); the indices are of the same
+a :class:`~hybridloc.frontends.pf.engines.torch_device.TorchRandom` on its device); the indices are of the same
 kind.
 """
 from __future__ import annotations
@@ -11,7 +11,7 @@ from typing import Callable
 
 import numpy as np
 
-from hybridloc.arrays import arange, is_tensor, namespace
+from hybridloc.lie.arrays import arange, is_tensor, namespace
 
 Resampler = Callable[[np.ndarray, int, np.random.Generator], np.ndarray]
 

@@ -25,7 +25,7 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from .arrays import as_array as _arr, as_arrays as _arrays, empty as _empty, eye3 as _eye3, \
+from hybridloc.lie.arrays import as_array as _arr, as_arrays as _arrays, empty as _empty, eye3 as _eye3, \
     is_tensor as _is_tensor, namespace as _xp, torch_module as _torch
 
 Array = NDArray[np.float64]

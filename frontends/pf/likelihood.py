@@ -2,7 +2,7 @@
 ``(R (N,3,3), t (N,3), R_z (3,3), t_z (3,), cov (6,6)) -> log-likelihood (N,)``.
 
 Constants that do not depend on the particle are dropped, so every value is <= 0. Particles may
-be numpy arrays or torch tensors (:mod:`hybridloc.arrays`); the result is of the same kind.
+be numpy arrays or torch tensors (:mod:`hybridloc.lie.arrays`); the result is of the same kind.
 
 * :func:`paper_twist`: the paper's. Particle and measurement are mapped to twist coordinates by
   the SE(3) log (``[v, omega]``, translation first); the measurement's twist is scored under a
@@ -18,8 +18,8 @@ from typing import Callable
 
 import numpy as np
 
-from hybridloc.arrays import like_of, namespace
-from hybridloc.geometry import local_coordinates, paper_twist as _paper_twist
+from hybridloc.lie.arrays import like_of, namespace
+from hybridloc.lie.geometry import local_coordinates, paper_twist as _paper_twist
 
 Likelihood = Callable[..., np.ndarray]
 

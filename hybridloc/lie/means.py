@@ -11,16 +11,16 @@ Two estimators:
   ``mu = argmin sum w_i |Log(mu^-1 x_i)|^2``, and the covariance of ``Log(mu^-1 x_i)``,
   ``[omega, v]`` in mu's body frame: what a ``gtsam.PriorFactorPose3`` at mu expects.
 
-The particle sets may be torch tensors (:mod:`hybridloc.arrays`); results are then tensors too.
+The particle sets may be torch tensors (:mod:`hybridloc.lie.arrays`); results are then tensors too.
 """
 from __future__ import annotations
 
 import numpy as np
 from numpy.typing import ArrayLike
 
-from .arrays import as_array, as_arrays, full, like_of, namespace
-from .errors import InputError
-from .geometry import Array, local_coordinates, retract, so3_exp, so3_log, wrap_angle
+from hybridloc.lie.arrays import as_array, as_arrays, full, like_of, namespace
+from hybridloc.errors import InputError
+from hybridloc.lie.geometry import Array, local_coordinates, retract, so3_exp, so3_log, wrap_angle
 
 
 def check_covariance(cov: ArrayLike, what: str = "covariance", frame: int | None = None

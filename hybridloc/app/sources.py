@@ -13,10 +13,10 @@ from pathlib import Path
 
 import numpy as np
 
-from .config import InputConfig, MotionConfig
-from .errors import ConfigError, InputError
-from .pipeline import MeasurementStream
-from .trajectory import Trajectory, associate, fill_missing, read_trajectory, read_tum
+from hybridloc.app.config import InputConfig, MotionConfig
+from hybridloc.errors import ConfigError, InputError
+from hybridloc.app.pipeline import MeasurementStream
+from hybridloc.io.trajectory import Trajectory, associate, fill_missing, read_trajectory, read_tum
 
 
 def _fmt(f: str) -> str | None:
@@ -46,7 +46,7 @@ def align_to_reference(est: Trajectory, ref: Trajectory, max_diff: float
 
 @dataclass
 class FileMeasurements:
-    """Pose files as a measurement source (:class:`~hybridloc.pipeline.MeasurementSource`)."""
+    """Pose files as a measurement source (:class:`~hybridloc.app.pipeline.MeasurementSource`)."""
 
     config: InputConfig
 
@@ -85,7 +85,7 @@ class FileMeasurements:
 
 def make_motion(cfg: MotionConfig, stream: MeasurementStream):
     """The motion source a configuration names, for this stream."""
-    from hybridloc.frontends.motion import (ConstantVelocityMotion, OdometryMotion,
+    from hybridloc.frontends.pf.motion import (ConstantVelocityMotion, OdometryMotion,
                                             OracleMotion)
     ts = stream.frames.timestamps
     dt = float(np.median(np.diff(ts))) if len(ts) > 1 else 1.0

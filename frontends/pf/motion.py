@@ -17,10 +17,10 @@ from typing import Literal, Protocol, Sequence
 
 import numpy as np
 
-from hybridloc.arrays import like_of
-from hybridloc.geometry import (between, compose, euler_zyx_to_matrix, matrix_to_euler_zyx,
+from hybridloc.lie.arrays import like_of
+from hybridloc.lie.geometry import (between, compose, euler_zyx_to_matrix, matrix_to_euler_zyx,
                                 se3_exp, se3_log)
-from hybridloc.trajectory import Trajectory
+from hybridloc.io.trajectory import Trajectory
 
 NoiseReading = Literal["std", "variance"]
 

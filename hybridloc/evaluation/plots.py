@@ -1,7 +1,7 @@
 """Figures in the style of the paper's Figures 2 to 5, and error distributions (PNG).
 
 Every function takes arrays / trajectories and writes one PNG atomically; none computes a
-metric itself (see :mod:`hybridloc.metrics`).
+metric itself (see :mod:`hybridloc.evaluation.metrics`).
 """
 from __future__ import annotations
 
@@ -15,8 +15,8 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from .files import atomic_write  # noqa: E402
-from .trajectory import Trajectory  # noqa: E402
+from hybridloc.io.files import atomic_write  # noqa: E402
+from hybridloc.io.trajectory import Trajectory  # noqa: E402
 
 COLORS = {"groundtruth": "k", "measurements": "tab:gray", "unfused": "tab:olive",
           "fused": "tab:gray", "pf": "tab:blue", "isam2_causal": "tab:orange",

@@ -6,7 +6,7 @@ name: any class in a module of ``hybridloc.frontends`` with a ``frontend_name`` 
 ``hybridloc.backends`` with a ``backend_name`` attribute, is available (``available_frontends``,
 ``available_backends``): adding one means writing that class, nothing else.
 
-Every stream is a camera-to-world :class:`~hybridloc.trajectory.Trajectory` over the same frames,
+Every stream is a camera-to-world :class:`~hybridloc.io.trajectory.Trajectory` over the same frames,
 with per-frame 6x6 covariances in gtsam's ``[rotation, translation]`` body chart when known.
 """
 from __future__ import annotations
@@ -19,9 +19,9 @@ from typing import Any, Protocol, Sequence, runtime_checkable
 
 import numpy as np
 
-from .errors import ConfigError
-from .metrics import ate_rpe_summary, paper_statistics, table1
-from .trajectory import Trajectory
+from hybridloc.errors import ConfigError
+from hybridloc.evaluation.metrics import ate_rpe_summary, paper_statistics, table1
+from hybridloc.io.trajectory import Trajectory
 
 
 # ------------------------------------------------------------------------------ interfaces
@@ -81,9 +81,9 @@ class Backend(Protocol):
 def _discover(package: str, attr: str) -> dict[str, type]:
     pkg = importlib.import_module(package)
     found: dict[str, type] = {}
-    for m in pkgutil.iter_modules(pkg.__path__):
+    for m in pkgutil.walk_packages(pkg.__path__, prefix=f"{package}."):
         try:
-            mod = importlib.import_module(f"{package}.{m.name}")
+            mod = importlib.import_module(m.name)
         except ImportError:  # an optional dependency is missing: that module is unavailable
             continue
         for obj in vars(mod).values():

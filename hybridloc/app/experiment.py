@@ -23,13 +23,13 @@ from typing import Any, Callable, Sequence
 
 import numpy as np
 
-from . import config as cfgmod
-from .config import RunConfig
-from .files import atomic_write, write_json, write_text
-from .metrics import frame_errors
-from .pipeline import (MeasurementStream, PipelineResult, evaluate, make_backend, run_pipeline,
+from hybridloc.app import config as cfgmod
+from hybridloc.app.config import RunConfig
+from hybridloc.io.files import atomic_write, write_json, write_text
+from hybridloc.evaluation.metrics import frame_errors
+from hybridloc.app.pipeline import (MeasurementStream, PipelineResult, evaluate, make_backend, run_pipeline,
                        table1_over_runs)
-from .trajectory import write_tum
+from hybridloc.io.trajectory import write_tum
 
 log = logging.getLogger("hybridloc")
 
@@ -38,7 +38,7 @@ SCHEMA_VERSION = 1
 
 def resolve_config(cfg: RunConfig) -> RunConfig:
     """``cfg`` with the backend's ``auto`` fields decided for its motion source
-    (:func:`hybridloc.config.resolve_backend`): what a run records and runs."""
+    (:func:`hybridloc.app.config.resolve_backend`): what a run records and runs."""
     return replace(cfg, backend=cfgmod.resolve_backend(cfg.backend, cfg.motion.source))
 
 
@@ -64,7 +64,7 @@ def decide_cv_acc(cfg: RunConfig, stream: MeasurementStream) -> RunConfig:
 
 def make_frontend(cfg: RunConfig):
     """The particle filter frontend of a configuration (preset plus overrides)."""
-    from hybridloc.frontends.particle_filter import ParticleFilterFrontend, preset
+    from hybridloc.frontends.pf.filter import ParticleFilterFrontend, preset
     ov = dict(cfg.filter.overrides)
     if "measurement_cov" in ov and ov["measurement_cov"] is not None:
         ov["measurement_cov"] = tuple(float(x) for x in np.ravel(ov["measurement_cov"]))
@@ -153,7 +153,7 @@ def report_markdown(doc: dict[str, Any], title: str, figures: Sequence[str]) -> 
 
 def write_figures(out: Path, all_runs: Sequence[PipelineResult]) -> list[str]:
     """The figures of the first run, and the error distributions over all runs."""
-    from . import plots
+    from hybridloc.evaluation import plots
     r = all_runs[0]
     gt = r.groundtruth
     per_run = [{name: frame_errors(s.evaluated(), s.reference(gt))
@@ -195,7 +195,7 @@ def run_experiment(cfg: RunConfig, stream: MeasurementStream, out: str | Path,
     """Run ``cfg.runs`` seeded repetitions (seeds ``cfg.seed + k``) on ``stream``, writing the
     output folder as runs finish. Returns the metrics document. A KeyboardInterrupt leaves the
     finished runs' results (``complete: false``) and is raised again."""
-    from .sources import make_motion
+    from hybridloc.app.sources import make_motion
     cfg = resolve_config(cfg)
     if stream.groundtruth is None:
         raise cfgmod.ConfigError("an experiment needs ground truth to evaluate against")

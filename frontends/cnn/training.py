@@ -12,13 +12,13 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from hybridloc.datasets import ImageDataset, read_tum_rgbd
+from hybridloc.io.datasets import ImageDataset, read_tum_rgbd
 from hybridloc.errors import ConfigError, InputError
-from hybridloc.files import atomic_write, write_json
-from hybridloc.trajectory import Trajectory
+from hybridloc.io.files import atomic_write, write_json
+from hybridloc.io.trajectory import Trajectory
 
-from .descriptor import NetConfig, Siamese, contrastive_loss, preprocess
-from .retrieval import Database, similar_poses
+from hybridloc.frontends.cnn.descriptor import NetConfig, Siamese, contrastive_loss, preprocess
+from hybridloc.frontends.cnn.retrieval import Database, similar_poses
 
 log = logging.getLogger("hybridloc")
 

@@ -12,8 +12,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .geometry import retract, so3_exp
-from .trajectory import Trajectory
+from hybridloc.lie.geometry import retract, so3_exp
+from hybridloc.io.trajectory import Trajectory
 
 
 def look_at(p: np.ndarray, target: np.ndarray, up=(0.0, 0.0, 1.0)) -> np.ndarray:

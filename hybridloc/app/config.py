@@ -26,7 +26,7 @@ from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any
 
-from .errors import ConfigError
+from hybridloc.errors import ConfigError
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -40,7 +40,7 @@ class InputConfig:
     (both evaluated, ``feed`` says which feeds the filter), or ``images`` (a TUM RGB-D query
     folder with ground truth) through the CNN of ``model`` (``cnn_fused`` or ``cnn_unfused``);
     ``cnn_candidates`` and ``cnn_select``: the retrieval candidates per query image and how the
-    unfused pose comes from them (:class:`hybridloc.frontends.cnn.CNNConfig`). Formats: auto,
+    unfused pose comes from them (:class:`hybridloc.frontends.cnn.source.CNNConfig`). Formats: auto,
     tum, npy, 7scenes, colmap. ``max_time_diff``: seconds for timestamp association."""
 
     measurements: str | None = None
@@ -97,7 +97,7 @@ class BackendConfig:
     ``priors``: what each frame's prior factor holds: ``posterior`` (the filter's mean and
     covariance) or ``update`` (what the frame's measurement update added to the filter's
     prediction, as an equivalent pose measurement: the motion factors carry the motion, so the
-    prediction is not counted twice; see ``hybridloc.frontends.particle_filter``).
+    prediction is not counted twice; see ``hybridloc.frontends.pf.filter``).
     ``motion_factors``: ``between`` (a ``BetweenFactorPose3`` per motion input),
     ``constant-velocity`` (zero-acceleration factors over three frames, velocity change
     ``cv_acc_rot`` rad/s and ``cv_acc_trans`` m/s per sqrt(s)) or ``both``. ``cv_acc_source``:
@@ -178,7 +178,7 @@ def from_dict(d: dict[str, Any]) -> RunConfig:
     if "filter" in d:
         sec = dict(d.pop("filter"))
         preset = sec.pop("preset", "default")
-        from hybridloc.frontends.particle_filter import PFConfig
+        from hybridloc.frontends.pf.filter import PFConfig
         allowed = {f.name for f in fields(PFConfig)}
         bad = sorted(set(sec) - allowed)
         if bad:

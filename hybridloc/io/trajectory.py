@@ -25,9 +25,9 @@ from typing import Iterable, Sequence
 
 import numpy as np
 
-from .errors import InputError
-from .files import atomic_write
-from .geometry import (Array, as_matrix, inverse, matrix_to_quat_xyzw, project_to_so3,
+from hybridloc.errors import InputError
+from hybridloc.io.files import atomic_write
+from hybridloc.lie.geometry import (Array, as_matrix, inverse, matrix_to_quat_xyzw, project_to_so3,
                        quat_wxyz_to_matrix, quat_xyzw_to_matrix)
 
 #: Largest allowed ``max |R^T R - I|`` for a matrix read from a file to count as a rotation.

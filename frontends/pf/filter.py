@@ -22,18 +22,18 @@ from typing import Literal, Sequence
 
 import numpy as np
 
-from hybridloc.arrays import amax, amin, copy, full, like_of, namespace, to_numpy
+from hybridloc.lie.arrays import amax, amin, copy, full, like_of, namespace, to_numpy
 from hybridloc.errors import ConfigError, InputError
-from hybridloc.geometry import (compose, compose_with_covariance, euler_zyx_to_matrix,
+from hybridloc.lie.geometry import (compose, compose_with_covariance, euler_zyx_to_matrix,
                                 local_coordinates, retract, to_pose3)
-from hybridloc.means import check_covariance
-from hybridloc.trajectory import ORTHONORMAL_TOL, Trajectory
+from hybridloc.lie.means import check_covariance
+from hybridloc.io.trajectory import ORTHONORMAL_TOL, Trajectory
 
-from .devices import TorchRandom, torch_device
-from .likelihood import LIKELIHOODS
-from .motion import MotionInput, MotionSource, NoiseReading
-from .ops import ops_for
-from .resampling import RESAMPLERS
+from hybridloc.frontends.pf.engines.torch_device import TorchRandom, torch_device
+from hybridloc.frontends.pf.likelihood import LIKELIHOODS
+from hybridloc.frontends.pf.motion import MotionInput, MotionSource, NoiseReading
+from hybridloc.frontends.pf.engines.ops import ops_for
+from hybridloc.frontends.pf.resampling import RESAMPLERS
 
 MAX_PARTICLES = 10 ** 7
 
@@ -85,7 +85,7 @@ class PFConfig:
     an outlier cannot pull the particles to itself; only such frames feed augmented MCL's
     likelihood averages.
     ``backend``: where the particles live: ``numpy`` (float64, CPU), ``numba`` (numpy float64
-    arrays, the hot stages as fused parallel kernels, :mod:`.kernels`; needs the ``fast``
+    arrays, the hot stages as fused parallel kernels, :mod:`.numba_kernels`; needs the ``fast``
     extra) or ``torch`` on ``device`` (``cpu``, ``cuda``, ``cuda:N``) in ``dtype`` (``float64``
     or ``float32``); every option runs on all, estimates come back as numpy float64 either way.
     numba draws numpy's random numbers in numpy's order, so a seeded numba run equals the numpy

@@ -21,9 +21,9 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from .errors import InputError
-from .render import Camera
-from .trajectory import Trajectory, associate, read_7scenes_pose, read_tum
+from hybridloc.errors import InputError
+from hybridloc.simulation.render import Camera
+from hybridloc.io.trajectory import Trajectory, associate, read_7scenes_pose, read_tum
 
 TUM_CAMERAS = {
     "freiburg1": Camera(640, 480, 517.3, 516.5, 318.6, 255.3,

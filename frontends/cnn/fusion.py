@@ -17,7 +17,7 @@ from dataclasses import dataclass
 import gtsam
 import numpy as np
 
-from hybridloc.geometry import (between, compose_with_covariance, from_pose3, local_coordinates,
+from hybridloc.lie.geometry import (between, compose_with_covariance, from_pose3, local_coordinates,
                                 to_pose3)
 
 

@@ -2,7 +2,7 @@
 geometric locator ("unfused" pose and covariance) -> motion fusion ("fused" pose).
 
 :class:`CNNMeasurements` loads a query TUM RGB-D folder and a model folder (``hybridloc train``)
-and yields a :class:`~hybridloc.pipeline.MeasurementStream` whose evaluated streams are
+and yields a :class:`~hybridloc.app.pipeline.MeasurementStream` whose evaluated streams are
 ``cnn_unfused`` (frames where the locator succeeded) and ``cnn_fused``; the filter is fed one
 of them (``feed``) with the per-frame covariances. Timings per stage are in ``info``.
 """
@@ -15,15 +15,15 @@ from pathlib import Path
 
 import numpy as np
 
-from hybridloc.datasets import ImageDataset, read_tum_rgbd
+from hybridloc.io.datasets import ImageDataset, read_tum_rgbd
 from hybridloc.errors import ConfigError, InputError
-from hybridloc.geometry import local_coordinates
-from hybridloc.pipeline import MeasurementStream
-from hybridloc.trajectory import Trajectory, fill_missing
+from hybridloc.lie.geometry import local_coordinates
+from hybridloc.app.pipeline import MeasurementStream
+from hybridloc.io.trajectory import Trajectory, fill_missing
 
-from .fusion import MotionFusion, fuse_information
-from .locator import GeometricLocator, LocatorConfig, LocatorResult, extract
-from .training import load_model
+from hybridloc.frontends.cnn.fusion import MotionFusion, fuse_information
+from hybridloc.frontends.cnn.locator import GeometricLocator, LocatorConfig, LocatorResult, extract
+from hybridloc.frontends.cnn.training import load_model
 
 log = logging.getLogger("hybridloc")
 
@@ -215,7 +215,7 @@ def _trajectory(ts, poses, names) -> tuple[Trajectory, np.ndarray]:
 
 @dataclass
 class CNNMeasurements:
-    """Query images through the CNN frontend (:class:`~hybridloc.pipeline.MeasurementSource`)."""
+    """Query images through the CNN frontend (:class:`~hybridloc.app.pipeline.MeasurementSource`)."""
 
     images: str | Path
     model: str | Path
@@ -225,7 +225,7 @@ class CNNMeasurements:
     fraction: tuple[float, float] | None = None
 
     def load(self) -> MeasurementStream:
-        from .training import frame_range
+        from hybridloc.frontends.cnn.training import frame_range
         ds = read_tum_rgbd(self.images)
         ds = ds.subset(frame_range(len(ds), self.fraction))
         keep = np.flatnonzero(ds.has_pose())
@@ -266,6 +266,6 @@ class CNNMeasurements:
 
 def _recall(loc: CNNLocalizer, res: CNNResult, gt: Trajectory) -> float:
     """Fraction of queries whose first retrieval candidate is within 0.4 m and 20 degrees."""
-    from .retrieval import similar_poses
+    from hybridloc.frontends.cnn.retrieval import similar_poses
     P = loc.model.database.poses
     return float(np.mean(similar_poses(gt.R, gt.t, P.R[res.nearest], P.t[res.nearest])))

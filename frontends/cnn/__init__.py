@@ -1,0 +1,1 @@
+"""The CNN frontend: Siamese descriptor, training, retrieval, geometric locator, fusion, and the measurement source."""
