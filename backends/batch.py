@@ -10,7 +10,7 @@ import numpy as np
 
 from hybridloc.errors import BackendError
 
-from hybridloc.backends.factors import (BackendResult, GraphInput, SmoothedStream, X, check_motion_factors,
+from hybridloc.backends.factors import (BackendResult, GraphInput, EstimateStream, X, check_motion_factors,
                       frame_factors, indeterminate_hint, initial_guess, poses_to_trajectory)
 from hybridloc.backends.isam2 import REANCHOR_SIGMAS
 
@@ -83,5 +83,5 @@ class BatchSmoother:
             raise BackendError(f"batch optimization could not solve: {e}{indeterminate_hint(e)}"
                                ) from None
         secs = np.full(len(g), (time.perf_counter() - t0) / max(1, len(g)))
-        return BackendResult({"batch": SmoothedStream(poses_to_trajectory(poses, g.priors), covs)},
+        return BackendResult({"batch": EstimateStream(poses_to_trajectory(poses, g.priors), covs)},
                              secs, events)

@@ -17,6 +17,7 @@ import numpy as np
 from hybridloc.errors import ConfigError, InputError
 from hybridloc.lie.geometry import between, se3_log, to_pose3
 from hybridloc.lie.means import check_covariance
+from hybridloc.io.streams import EstimateStream
 from hybridloc.io.trajectory import Trajectory
 
 ROBUST_KERNELS = ("none", "huber", "cauchy", "tukey", "geman-mcclure", "dcs", "welsch")
@@ -62,6 +63,51 @@ class GraphInput:
 
     def __len__(self) -> int:
         return len(self.priors)
+
+
+class _GrowingTrajectory:
+    """The parts of a :class:`Trajectory` that the factor builders read, as growing lists."""
+
+    def __init__(self) -> None:
+        self.R: list[np.ndarray] = []
+        self.t: list[np.ndarray] = []
+        self.timestamps: list[float] = []
+        self.segments: list[int] = []
+
+
+class GraphBuffer:
+    """A :class:`GraphInput` that grows one frame at a time (the streaming smoothers' input):
+    :meth:`append` adds frame k's prior (or none), its covariance, its motion input, its
+    timestamp and segment; the factor builders read it exactly as they read a
+    :class:`GraphInput`. Conventions as :class:`GraphInput`."""
+
+    def __init__(self) -> None:
+        self.priors = _GrowingTrajectory()
+        self.prior_covs: list[np.ndarray] = []
+        self.motions: list[object | None] = []
+        self.valid: list[bool] = []
+
+    def __len__(self) -> int:
+        return len(self.valid)
+
+    def append(self, R: np.ndarray, t: np.ndarray, cov: np.ndarray, valid: bool, motion,
+               timestamp: float, segment: int) -> int:
+        """Add the next frame; returns its index."""
+        p = self.priors
+        p.R.append(np.asarray(R, dtype=np.float64))
+        p.t.append(np.asarray(t, dtype=np.float64))
+        p.timestamps.append(float(timestamp))
+        p.segments.append(int(segment))
+        self.prior_covs.append(np.asarray(cov, dtype=np.float64))
+        self.motions.append(motion)
+        self.valid.append(bool(valid))
+        return len(self.valid) - 1
+
+    @staticmethod
+    def frame_of(g: "GraphInput", k: int) -> tuple:
+        """Frame k of a whole :class:`GraphInput` as :meth:`append`'s arguments."""
+        return (g.priors.R[k], g.priors.t[k], g.prior_covs[k], bool(g.valid[k]), g.motions[k],
+                float(g.priors.timestamps[k]), int(g.priors.segments[k]))
 
 
 def check_motion_factors(name: str, acc: tuple[float, float]) -> None:
@@ -214,19 +260,11 @@ def initial_guess(g: GraphInput, k: int, previous) -> "gtsam.Pose3":
 
 
 @dataclass
-class SmoothedStream:
-    """One output stream of a backend: the trajectory and its marginal covariances (gtsam chart)."""
-
-    trajectory: Trajectory
-    covs: np.ndarray
-
-
-@dataclass
 class BackendResult:
     """Streams by name (``isam2_causal``, ``isam2_lagged``, ``isam2_smoothed`` or ``batch``),
     seconds per frame, and events by frame (``re-anchored``)."""
 
-    streams: dict[str, SmoothedStream]
+    streams: dict[str, EstimateStream]
     step_seconds: np.ndarray
     events: dict[int, list[str]] = field(default_factory=dict)
 

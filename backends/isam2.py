@@ -27,10 +27,13 @@ from dataclasses import dataclass
 import gtsam
 import numpy as np
 
-from hybridloc.errors import BackendError, ConfigError
+from tqdm import tqdm
 
-from hybridloc.backends.factors import (BackendResult, GraphInput, SmoothedStream, X, check_motion_factors,
-                      frame_factors, indeterminate_hint, initial_guess, poses_to_trajectory)
+from hybridloc.backends.factors import (BackendResult, GraphBuffer, GraphInput, X,
+                                        check_motion_factors, frame_factors, indeterminate_hint,
+                                        initial_guess, poses_to_trajectory)
+from hybridloc.errors import BackendError, ConfigError
+from hybridloc.io.streams import EstimateStream
 
 #: Standard deviations (rad, m) of the weak prior that re-anchors an unconstrained frame.
 REANCHOR_SIGMAS = (np.pi, 100.0)
@@ -76,25 +79,118 @@ def isam2_params(cfg: ISAM2Config) -> "gtsam.ISAM2Params":
     return p
 
 
+@dataclass
+class FrameEstimate:
+    """A pose of frame ``frame`` with its marginal covariance (gtsam chart; NaN when
+    covariances are off)."""
+
+    frame: int
+    pose: "gtsam.Pose3"
+    cov: np.ndarray
+
+
+@dataclass
+class ISAM2Step:
+    """What adding one frame gave: its causal estimate, and the lagged estimates of the frames
+    that left the window in this step (final from now on)."""
+
+    causal: FrameEstimate
+    finalized: list[FrameEstimate]
+    events: list[str]
+
+
 class SlidingWindowISAM2:
-    """Fixed-lag iSAM2 smoother; :meth:`run` smooths a whole :class:`GraphInput`."""
+    """Fixed-lag iSAM2 smoother. Streaming: :meth:`start`, then :meth:`add` per frame (its
+    causal estimate comes back at once, with the frames that became final), then
+    :meth:`finish` (the frames still in the window). :meth:`run` does that over a whole
+    :class:`GraphInput`."""
 
     backend_name = "isam2"
     config_class = ISAM2Config
+    stream_names = ("isam2_causal", "isam2_lagged", "isam2_smoothed")
 
     def __init__(self, config: ISAM2Config | None = None) -> None:
         self.config = (config or ISAM2Config()).validate()
         c = self.config
         self.lag = float(c.lag_frames - 1e-9 if c.lag_frames is not None else c.lag_seconds)
         self.smoother: gtsam.IncrementalFixedLagSmoother | None = None
+        self.start()
 
-    def _clock(self, g: GraphInput, k: int) -> float:
-        return float(k) if self.config.lag_frames is not None else float(g.priors.timestamps[k])
+    def start(self) -> None:
+        """A fresh gtsam smoother and an empty graph buffer."""
+        self.smoother = gtsam.IncrementalFixedLagSmoother(self.lag, isam2_params(self.config))
+        self.buffer = GraphBuffer()
+        self._in_window: list[int] = []
+        self._previous: gtsam.Pose3 | None = None
+
+    def _clock(self, k: int) -> float:
+        return float(k) if self.config.lag_frames is not None else \
+            float(self.buffer.priors.timestamps[k])
+
+    def _estimate(self, est: "gtsam.Values", j: int) -> FrameEstimate:
+        cov = self.smoother.marginalCovariance(X(j)) if self.config.covariances else \
+            np.full((6, 6), np.nan)
+        return FrameEstimate(j, est.atPose3(X(j)), np.asarray(cov))
+
+    def add(self, R: np.ndarray, t: np.ndarray, cov: np.ndarray, valid: bool, motion,
+            timestamp: float, segment: int) -> ISAM2Step:
+        """Add the next frame: its prior ``(R, t)`` with ``cov`` (gtsam chart) when ``valid``,
+        the motion input into it (or None), its timestamp (s) and segment id."""
+        c = self.config
+        g = self.buffer
+        k = g.append(R, t, cov, valid, motion, timestamp, segment)
+        factors, linked = frame_factors(g, k, c.robust, c.robust_threshold,
+                                        c.motion_factors, (c.cv_acc_rot, c.cv_acc_trans))
+        guess = initial_guess(g, k, self._previous if linked else None)
+        graph = gtsam.NonlinearFactorGraph()
+        for f in factors:
+            graph.add(f)
+        events: list[str] = []
+        if not g.valid[k] and not linked:
+            if not c.reanchor:
+                raise BackendError("no prior and no motion input: the frame is "
+                                   "unconstrained (reanchor is off)", frame=k)
+            sig = np.r_[[REANCHOR_SIGMAS[0]] * 3, [REANCHOR_SIGMAS[1]] * 3]
+            graph.add(gtsam.PriorFactorPose3(X(k), guess,
+                                             gtsam.noiseModel.Diagonal.Sigmas(sig)))
+            events.append("re-anchored")
+        values = gtsam.Values()
+        values.insert(X(k), guess)
+        stamps = gtsam.FixedLagSmootherKeyTimestampMap()
+        now = self._clock(k)
+        stamps.insert((X(k), now))
+        # the variables about to leave the window: record their last estimate now
+        leaving = [j for j in self._in_window if now - self._clock(j) > self.lag]
+        finalized: list[FrameEstimate] = []
+        if leaving:
+            est = self.smoother.calculateEstimate()
+            finalized = [self._estimate(est, j) for j in leaving]
+            self._in_window = [j for j in self._in_window if j not in leaving]
+        try:
+            self.smoother.update(graph, values, stamps)
+            causal = self._estimate(self.smoother.calculateEstimate(), k)
+        except RuntimeError as e:
+            raise BackendError(f"iSAM2 could not solve: {e}{indeterminate_hint(e)}",
+                               frame=k) from None
+        self._in_window.append(k)
+        self._previous = causal.pose
+        return ISAM2Step(causal, finalized, events)
+
+    def finish(self) -> list[FrameEstimate]:
+        """``final_iterations`` more updates, then the final estimates of the frames still in
+        the window (their lagged and smoothed estimate)."""
+        try:
+            for _ in range(self.config.final_iterations):
+                self.smoother.update()
+            est = self.smoother.calculateEstimate()
+        except RuntimeError as e:
+            raise BackendError(f"iSAM2 could not solve at the end: {e}{indeterminate_hint(e)}",
+                               frame=len(self.buffer) - 1) from None
+        return [self._estimate(est, j) for j in self._in_window]
 
     def run(self, g: GraphInput, progress: bool = False) -> BackendResult:
         """Smooth ``g`` from scratch (a fresh gtsam smoother for every call)."""
-        c = self.config
-        self.smoother = gtsam.IncrementalFixedLagSmoother(self.lag, isam2_params(c))
+        self.start()
         n = len(g)
         causal: list = [None] * n
         causal_cov = np.full((n, 6, 6), np.nan)
@@ -102,70 +198,25 @@ class SlidingWindowISAM2:
         lagged_cov = np.full((n, 6, 6), np.nan)
         secs = np.zeros(n)
         events: dict[int, list[str]] = {}
-        in_window: list[int] = []
-        previous = None
         it = range(n)
         if progress:
-            from tqdm import tqdm
             it = tqdm(it, desc="iSAM2", unit="frame", leave=False, delay=1.0)
         for k in it:
             t0 = time.perf_counter()
-            factors, linked = frame_factors(g, k, c.robust, c.robust_threshold,
-                                            c.motion_factors, (c.cv_acc_rot, c.cv_acc_trans))
-            guess = initial_guess(g, k, previous if linked else None)
-            graph = gtsam.NonlinearFactorGraph()
-            for f in factors:
-                graph.add(f)
-            if not g.valid[k] and not linked:
-                if not c.reanchor:
-                    raise BackendError("no prior and no motion input: the frame is "
-                                       "unconstrained (reanchor is off)", frame=k)
-                sig = np.r_[[REANCHOR_SIGMAS[0]] * 3, [REANCHOR_SIGMAS[1]] * 3]
-                graph.add(gtsam.PriorFactorPose3(X(k), guess,
-                                                 gtsam.noiseModel.Diagonal.Sigmas(sig)))
-                events.setdefault(k, []).append("re-anchored")
-            values = gtsam.Values()
-            values.insert(X(k), guess)
-            stamps = gtsam.FixedLagSmootherKeyTimestampMap()
-            stamps.insert((X(k), self._clock(g, k)))
-            # the variables about to leave the window: record their last estimate now
-            now = self._clock(g, k)
-            leaving = [j for j in in_window if now - self._clock(g, j) > self.lag]
-            if leaving:
-                est = self.smoother.calculateEstimate()
-                for j in leaving:
-                    lagged[j] = est.atPose3(X(j))
-                    if c.covariances:
-                        lagged_cov[j] = self.smoother.marginalCovariance(X(j))
-                in_window = [j for j in in_window if j not in leaving]
-            try:
-                self.smoother.update(graph, values, stamps)
-                est = self.smoother.calculateEstimate()
-                causal[k] = est.atPose3(X(k))
-                if c.covariances:
-                    causal_cov[k] = self.smoother.marginalCovariance(X(k))
-            except RuntimeError as e:
-                raise BackendError(f"iSAM2 could not solve: {e}{indeterminate_hint(e)}",
-                                   frame=k) from None
-            in_window.append(k)
-            previous = causal[k]
+            step = self.add(*GraphBuffer.frame_of(g, k))
+            causal[k], causal_cov[k] = step.causal.pose, step.causal.cov
+            for e in step.finalized:
+                lagged[e.frame], lagged_cov[e.frame] = e.pose, e.cov
+            if step.events:
+                events[k] = step.events
             secs[k] = time.perf_counter() - t0
-        try:
-            for _ in range(c.final_iterations):
-                self.smoother.update()
-            est = self.smoother.calculateEstimate()
-        except RuntimeError as e:
-            raise BackendError(f"iSAM2 could not solve at the end: {e}{indeterminate_hint(e)}",
-                               frame=n - 1) from None
-        smoothed = list(lagged)
-        smoothed_cov = lagged_cov.copy()
-        for j in in_window:
-            smoothed[j] = lagged[j] = est.atPose3(X(j))
-            if c.covariances:
-                smoothed_cov[j] = lagged_cov[j] = self.smoother.marginalCovariance(X(j))
+        smoothed, smoothed_cov = list(lagged), lagged_cov.copy()
+        for e in self.finish():
+            smoothed[e.frame] = lagged[e.frame] = e.pose
+            smoothed_cov[e.frame] = lagged_cov[e.frame] = e.cov
         like = g.priors
         return BackendResult({
-            "isam2_causal": SmoothedStream(poses_to_trajectory(causal, like), causal_cov),
-            "isam2_lagged": SmoothedStream(poses_to_trajectory(lagged, like), lagged_cov),
-            "isam2_smoothed": SmoothedStream(poses_to_trajectory(smoothed, like), smoothed_cov),
+            "isam2_causal": EstimateStream(poses_to_trajectory(causal, like), causal_cov),
+            "isam2_lagged": EstimateStream(poses_to_trajectory(lagged, like), lagged_cov),
+            "isam2_smoothed": EstimateStream(poses_to_trajectory(smoothed, like), smoothed_cov),
         }, secs, events)

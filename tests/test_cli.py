@@ -13,7 +13,8 @@ import pytest
 from hybridloc.cli.main import main
 from hybridloc.app import config as config_mod
 from hybridloc.app.config import BackendConfig, FilterConfig, InputConfig, MotionConfig, RunConfig
-from hybridloc.app.experiment import make_backends, make_frontend, resolve_config
+from hybridloc.app.experiment import resolve_config
+from hybridloc.app.registry import make_backends, make_frontend
 from hybridloc.app.pipeline import evaluate, run_pipeline
 from hybridloc.app.sources import FileMeasurements, make_motion
 from hybridloc.io.trajectory import read_tum
@@ -185,8 +186,8 @@ def test_unknown_config_key_exits_2(tmp_path):
 
 
 def test_interrupted_run_keeps_finished_runs(floor_dir, tmp_path, monkeypatch):
-    from hybridloc.frontends.pf import filter as P
-    real = P.ParticleFilterFrontend.run
+    from hybridloc.app.localizer import Localizer
+    real = Localizer.finish
     calls = {"n": 0}
 
     def flaky(self, *a, **k):
@@ -194,7 +195,7 @@ def test_interrupted_run_keeps_finished_runs(floor_dir, tmp_path, monkeypatch):
         if calls["n"] == 3:
             raise KeyboardInterrupt
         return real(self, *a, **k)
-    monkeypatch.setattr(P.ParticleFilterFrontend, "run", flaky)
+    monkeypatch.setattr(Localizer, "finish", flaky)
     out = tmp_path / "i"
     code = main(["run", "--measurements", str(floor_dir / "fused.npy"), "--groundtruth",
                  str(floor_dir / "groundtruth.npy"), "--backend", "none", "--runs", "5",
@@ -208,7 +209,7 @@ def test_interrupted_run_keeps_finished_runs(floor_dir, tmp_path, monkeypatch):
 
 
 def test_motion_noise_scales_with_frame_interval():
-    from hybridloc.app.pipeline import MeasurementStream
+    from hybridloc.io.streams import MeasurementStream
     from hybridloc.io.trajectory import Trajectory
     for dt in (1.0, 1 / 30):
         tr = Trajectory(np.arange(10) * dt, np.tile(np.eye(3), (10, 1, 1)), np.zeros((10, 3)))
@@ -284,7 +285,7 @@ def test_update_priors_need_a_reporting_frontend(floor_dir):
     stream = FileMeasurements(cfg.input).load()
     motion = make_motion(cfg.motion, stream)
     silent = ParticleFilterFrontend(preset("default", n_particles=100))
-    with pytest.raises(ConfigError, match="did not report its updates"):
+    with pytest.raises(ConfigError, match="does not \\(report_updates=False\\)"):
         run_pipeline(stream, motion, silent, make_backends(cfg), priors="update")
     with pytest.raises(ConfigError, match="priors must be one of"):
         run_pipeline(stream, motion, silent, make_backends(cfg), priors="prior")

@@ -13,17 +13,20 @@ import time
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
+import cv2
 import numpy as np
+from tqdm import tqdm
 
 from hybridloc.io.datasets import ImageDataset, read_tum_rgbd
 from hybridloc.errors import ConfigError, InputError
 from hybridloc.lie.geometry import local_coordinates
-from hybridloc.app.pipeline import MeasurementStream
+from hybridloc.io.streams import MeasurementStream
 from hybridloc.io.trajectory import Trajectory, fill_missing
 
 from hybridloc.frontends.cnn.fusion import MotionFusion, fuse_information
 from hybridloc.frontends.cnn.locator import GeometricLocator, LocatorConfig, LocatorResult, extract
-from hybridloc.frontends.cnn.training import load_model
+from hybridloc.frontends.cnn.retrieval import similar_poses
+from hybridloc.frontends.cnn.training import frame_range, load_model
 
 log = logging.getLogger("hybridloc")
 
@@ -54,6 +57,20 @@ class CNNConfig:
     rot_std: float = 0.05
     trans_std: float = 0.05
     locator: LocatorConfig = field(default_factory=LocatorConfig)
+
+
+@dataclass
+class CNNFrame:
+    """One query image through the CNN frontend: the locator's result (``unfused``), the
+    fusion's (``fused``), the filter's measurement ``(R, t, cov)`` or None, the first retrieval
+    candidate (``nearest``), the one the pose came from (``retrieved``), ms per stage."""
+
+    unfused: LocatorResult
+    fused: object
+    measurement: tuple | None
+    nearest: int
+    retrieved: int
+    ms: dict[str, float]
 
 
 @dataclass
@@ -103,41 +120,60 @@ class CNNLocalizer:
         self.locator = GeometricLocator(self.model.database.poses, self.train.gray,
                                         self.train.camera, config.locator)
 
-    def localize(self, ds: ImageDataset, progress: bool = False) -> CNNResult:
+    def begin(self, progress: bool = False) -> float:
+        """Prepare for a query sequence: the database frames' SIFT features (the map's
+        one-time cost; returns its seconds) and a fresh fusion. Called by :meth:`localize`;
+        a streaming caller calls it once before the first :meth:`measure`."""
         c = self.config
-        check_images(ds, self.train.camera, "query")
-        n = len(ds)
         setup = self.locator.precompute(len(self.train), progress)
+        self.fusion = MotionFusion(np.diag([c.rot_std ** 2] * 3 + [c.trans_std ** 2] * 3))
+        return setup
+
+    def measure(self, rgb: np.ndarray) -> CNNFrame:
+        """One query image (uint8 RGB, the training images' size): descriptor, retrieval,
+        locator (unfused), fusion (fused), and what the filter gets of it
+        (:func:`filter_measurement`). Stage times in ms."""
+        c = self.config
+        cam = self.train.camera
+        if rgb.ndim != 3 or rgb.shape[2] != 3 or rgb.shape[:2] != (cam.height, cam.width):
+            raise InputError(f"query image of shape {rgb.shape}, expected ({cam.height}, "
+                             f"{cam.width}, 3) (the model's training images, RGB)")
+        if not hasattr(self, "fusion"):
+            self.begin()
         secs = {s: 0.0 for s in CNN_STAGES}
         t0 = time.perf_counter()
-        desc = np.concatenate([self.model.describe_images([ds.image(i) for i in
-                                                           range(s, min(n, s + 32))])
-                               for s in range(0, n, 32)])
-        secs["descriptor"] = time.perf_counter() - t0
-        Q = np.diag([c.rot_std ** 2] * 3 + [c.trans_std ** 2] * 3)
-        fusion = MotionFusion(Q)
-        unfused, fused = [], []
-        nearest, retrieved = np.zeros(n, dtype=np.int64), np.zeros(n, dtype=np.int64)
+        desc = self.model.describe_images([rgb])[0]
+        t1 = time.perf_counter()
+        secs["descriptor"] = t1 - t0
+        cands = self.model.database.candidates(desc, k=c.candidates)
+        secs["retrieval"] = time.perf_counter() - t1
+        gray = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)
+        t1 = time.perf_counter()
+        q = extract(gray, self.train.camera, self.locator.sift)
+        secs["matching"] += time.perf_counter() - t1
+        res, retrieved = self._locate(gray, q, cands, secs)
+        t2 = time.perf_counter()
+        fused = self.fusion.step((res.R, res.t, res.cov) if res and res.ok else None)
+        secs["fusion"] = time.perf_counter() - t2
+        return CNNFrame(res, fused, filter_measurement(res, fused), int(cands[0]), int(retrieved),
+                        {k: v * 1e3 for k, v in secs.items()})
+
+    def localize(self, ds: ImageDataset, progress: bool = False) -> CNNResult:
+        """:meth:`measure` over every frame of a query folder."""
+        check_images(ds, self.train.camera, "query")
+        n = len(ds)
+        setup = self.begin(progress)
+        frames = []
         it = range(n)
         if progress:
-            from tqdm import tqdm
             it = tqdm(it, desc="CNN localization", unit="frame", leave=False, delay=1.0)
         for k in it:
-            t1 = time.perf_counter()
-            cands = self.model.database.candidates(desc[k], k=c.candidates)
-            secs["retrieval"] += time.perf_counter() - t1
-            nearest[k] = cands[0]
-            gray = ds.gray(k)
-            t1 = time.perf_counter()
-            q = extract(gray, ds.camera, self.locator.sift)
-            secs["matching"] += time.perf_counter() - t1
-            res, retrieved[k] = self._locate(gray, q, cands, secs)
-            unfused.append(res)
-            t2 = time.perf_counter()
-            fused.append(fusion.step((res.R, res.t, res.cov) if res and res.ok else None))
-            secs["fusion"] += time.perf_counter() - t2
-        return CNNResult(unfused, fused, nearest, retrieved, {k: v / max(1, n) * 1e3
-                                                     for k, v in secs.items()}, setup)
+            frames.append(self.measure(ds.image(k)))
+        ms = {s: float(np.mean([f.ms[s] for f in frames])) if frames else 0.0
+              for s in CNN_STAGES}
+        return CNNResult([f.unfused for f in frames], [f.fused for f in frames],
+                         np.array([f.nearest for f in frames], dtype=np.int64),
+                         np.array([f.retrieved for f in frames], dtype=np.int64), ms, setup)
 
     def _locate(self, gray: np.ndarray, q, cands: list[int], secs: dict[str, float]):
         """The locator's result for one query from its retrieval candidates (``select``) and
@@ -181,8 +217,8 @@ def _fuse_agreeing(anchor: LocatorResult, others: list[LocatorResult], gate: flo
     return replace(anchor, R=R, t=t, agreeing=n)
 
 
-def filter_measurements(unfused: list[LocatorResult], fused: list) -> list:
-    """What the filter gets per frame from the fused stream, ``(R, t, cov)`` or None.
+def filter_measurement(unfused: LocatorResult | None, fused) -> tuple | None:
+    """What the filter gets of one frame, ``(R, t, cov)`` or None.
 
     A fused pose (flags ``fused``, ``unfused-only``, ``restart``) is a measurement. Where the
     locator failed (``failed``, ``none``) the fused pose is the constant-velocity prediction
@@ -190,15 +226,16 @@ def filter_measurements(unfused: list[LocatorResult], fused: list) -> list:
     ``outlier`` against the fusion's prediction, the filter gets that pose with the locator's
     covariance: the prediction it failed may be the wrong one (a burst of drifting poses that
     the fusion followed), and the filter has its own gate and recovery to decide."""
-    out = []
-    for u, f in zip(unfused, fused):
-        if f.flag == "outlier" and u is not None and u.ok:
-            out.append((u.R, u.t, u.cov))
-        elif f.R is not None and f.flag not in PREDICTED:
-            out.append((f.R, f.t, f.cov))
-        else:
-            out.append(None)
-    return out
+    if fused.flag == "outlier" and unfused is not None and unfused.ok:
+        return (unfused.R, unfused.t, unfused.cov)
+    if fused.R is not None and fused.flag not in PREDICTED:
+        return (fused.R, fused.t, fused.cov)
+    return None
+
+
+def filter_measurements(unfused: list[LocatorResult], fused: list) -> list:
+    """:func:`filter_measurement` of every frame."""
+    return [filter_measurement(u, f) for u, f in zip(unfused, fused)]
 
 
 def _trajectory(ts, poses, names) -> tuple[Trajectory, np.ndarray]:
@@ -225,7 +262,6 @@ class CNNMeasurements:
     fraction: tuple[float, float] | None = None
 
     def load(self) -> MeasurementStream:
-        from hybridloc.frontends.cnn.training import frame_range
         ds = read_tum_rgbd(self.images)
         ds = ds.subset(frame_range(len(ds), self.fraction))
         keep = np.flatnonzero(ds.has_pose())
@@ -266,6 +302,5 @@ class CNNMeasurements:
 
 def _recall(loc: CNNLocalizer, res: CNNResult, gt: Trajectory) -> float:
     """Fraction of queries whose first retrieval candidate is within 0.4 m and 20 degrees."""
-    from hybridloc.frontends.cnn.retrieval import similar_poses
     P = loc.model.database.poses
     return float(np.mean(similar_poses(gt.R, gt.t, P.R[res.nearest], P.t[res.nearest])))

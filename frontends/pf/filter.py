@@ -21,6 +21,7 @@ from dataclasses import asdict, dataclass, field, replace
 from typing import Literal, Sequence
 
 import numpy as np
+from tqdm import tqdm
 
 from hybridloc.lie.arrays import amax, amin, copy, full, like_of, namespace, to_numpy
 from hybridloc.errors import ConfigError, InputError
@@ -684,62 +685,99 @@ class ParticleFilter:
     def run(self, measurements: Trajectory, motion: MotionSource,
             covs: Sequence[np.ndarray | None] | np.ndarray | None = None,
             valid: np.ndarray | None = None, progress: bool = False) -> FilterResult:
-        """Filter a whole stream. ``valid[k] = False`` marks a missing measurement (predict
-        only); ``covs[k]`` a per-frame measurement covariance (gtsam chart). A new segment
-        re-initializes the filter around its first measurement; frames of a segment before its
-        first measurement take that first estimate (event ``before-first-measurement``)."""
+        """Filter a whole stream: :class:`FilterTracker` over every frame. ``valid[k] = False``
+        marks a missing measurement (predict only); ``covs[k]`` a per-frame measurement
+        covariance (gtsam chart)."""
         n = len(measurements)
-        ests: list[FilterEstimate] = []
-        motions: list[MotionInput | None] = []
+        ests: list[FilterEstimate | None] = [None] * n
+        motions: list[MotionInput | None] = [None] * n
         secs = np.zeros(n)
-        history: list[tuple[np.ndarray, np.ndarray]] = []
         starts = measurements.segment_starts()
-        waiting: list[int] = []
+        tracker = FilterTracker(self, motion)
         it = range(n)
         if progress:
-            from tqdm import tqdm
             it = tqdm(it, desc="particle filter", unit="frame", leave=False, delay=1.0)
         for k in it:
             t0 = time.perf_counter()
-            if starts[k] and k > 0:
-                if waiting:
-                    raise InputError("a segment has no measurement at all", frame=waiting[0])
-                self.R = None
-                self._frame = k
-                self._last = None
-                history = []
-            mi = None if starts[k] else motion.motion(k, history)
             meas = None if (valid is not None and not valid[k]) else \
                 (measurements.R[k], measurements.t[k])
-            if self.R is None and meas is None:          # nothing to start from yet
-                waiting.append(k)
-                ests.append(None)                         # type: ignore[arg-type]
-                motions.append(None)
-                self._frame += 1
-                continue
-            e = self.step(meas, mi, None if covs is None else covs[k])
-            for j in waiting:
-                ests[j] = FilterEstimate(e.R, e.t, e.cov, e.paper_mean, e.paper_cov, e.n_eff,
-                                         False, ["before-first-measurement"])
-            waiting = []
-            secs[k] = time.perf_counter() - t0
-            ests.append(e)
-            motions.append(mi)
-            if "recover" in e.events or "reinit" in e.events:
-                history = []          # the jump is no motion: restart the velocity estimate
-            history.append((e.R, e.t))
-        if waiting:
-            raise InputError("the stream's last segment has no measurement at all",
-                             frame=waiting[0])
-        traj = Trajectory(measurements.timestamps, np.array([e.R for e in ests]),
-                          np.array([e.t for e in ests]), measurements.names,
+            done = tracker.step(k, meas, None if covs is None else covs[k], bool(starts[k]))
+            for f in done:
+                ests[f.frame], motions[f.frame] = f.estimate, f.motion
+            if done:
+                secs[k] = time.perf_counter() - t0
+        tracker.finish()
+        full = [e for e in ests if e is not None]
+        traj = Trajectory(measurements.timestamps, np.array([e.R for e in full]),
+                          np.array([e.t for e in full]), measurements.names,
                           measurements.segments)
-        return FilterResult(ests, traj, motions, secs, self.report_updates)
+        return FilterResult(full, traj, motions, secs, self.report_updates)
+
+
+@dataclass
+class TrackedFrame:
+    """One frame's filter output: its estimate and the motion input into it (None at a
+    segment start and for frames before the segment's first measurement)."""
+
+    frame: int
+    estimate: FilterEstimate
+    motion: MotionInput | None
+
+
+class FilterTracker:
+    """A :class:`ParticleFilter` over a stream, one frame at a time (the streaming form of
+    :meth:`ParticleFilter.run`): a new segment re-initializes the filter around its first
+    measurement; the motion source sees the filter's estimates of the segment so far (reset by
+    a recovery or re-initialization: a jump is no motion); frames of a segment before its first
+    measurement wait and then take that first estimate (event ``before-first-measurement``)."""
+
+    def __init__(self, pf: ParticleFilter, motion: MotionSource) -> None:
+        self.pf = pf
+        self.motion = motion
+        self.history: list[tuple[np.ndarray, np.ndarray]] = []
+        self.waiting: list[int] = []
+        self._seen = False
+
+    def step(self, k: int, measurement: tuple[np.ndarray, np.ndarray] | None,
+             cov: np.ndarray | None, new_segment: bool) -> list[TrackedFrame]:
+        """Frame k (``measurement`` camera-to-world or None, ``cov`` gtsam chart or None);
+        returns the frames whose estimate is known now, in frame order (none while waiting
+        for a segment's first measurement)."""
+        pf = self.pf
+        if new_segment and self._seen:
+            if self.waiting:
+                raise InputError("a segment has no measurement at all", frame=self.waiting[0])
+            pf.R = None
+            pf._frame = k
+            pf._last = None
+            self.history = []
+        self._seen = True
+        mi = None if new_segment else self.motion.motion(k, self.history)
+        if pf.R is None and measurement is None:          # nothing to start from yet
+            self.waiting.append(k)
+            pf._frame += 1
+            return []
+        e = pf.step(measurement, mi, cov)
+        done = [TrackedFrame(j, FilterEstimate(e.R, e.t, e.cov, e.paper_mean, e.paper_cov,
+                                               e.n_eff, False, ["before-first-measurement"]),
+                             None) for j in self.waiting]
+        self.waiting = []
+        if "recover" in e.events or "reinit" in e.events:
+            self.history = []          # the jump is no motion: restart the velocity estimate
+        self.history.append((e.R, e.t))
+        return done + [TrackedFrame(k, e, mi)]
+
+    def finish(self) -> None:
+        """Raise :class:`InputError` when the last segment never got a measurement."""
+        if self.waiting:
+            raise InputError("the stream's last segment has no measurement at all",
+                             frame=self.waiting[0])
 
 
 class ParticleFilterFrontend:
-    """The particle filter as a pipeline frontend (``frontend_name = "pf"``): a fresh filter,
-    seeded, per run; ``report_updates`` for a smoother fed with the filter's updates."""
+    """The particle filter as a pipeline frontend (``frontend_name = "pf"``): its
+    configuration, and ``report_updates`` for a smoother fed with the filter's updates. The
+    :class:`~hybridloc.app.localizer.Localizer` makes a fresh, seeded filter of it per run."""
 
     frontend_name = "pf"
     config_class = PFConfig
@@ -747,8 +785,3 @@ class ParticleFilterFrontend:
     def __init__(self, config: PFConfig | None = None, report_updates: bool = False) -> None:
         self.config = (config or PRESETS["default"]).validate()
         self.report_updates = report_updates
-
-    def run(self, stream, motion: MotionSource, seed: int = 0, progress: bool = False
-            ) -> FilterResult:
-        pf = ParticleFilter(self.config, seed=seed, report_updates=self.report_updates)
-        return pf.run(stream.frames, motion, stream.covs, stream.valid, progress=progress)

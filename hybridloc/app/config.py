@@ -27,6 +27,7 @@ from pathlib import Path
 from typing import Any
 
 from hybridloc.errors import ConfigError
+from hybridloc.frontends.pf.filter import PFConfig
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -178,7 +179,6 @@ def from_dict(d: dict[str, Any]) -> RunConfig:
     if "filter" in d:
         sec = dict(d.pop("filter"))
         preset = sec.pop("preset", "default")
-        from hybridloc.frontends.pf.filter import PFConfig
         allowed = {f.name for f in fields(PFConfig)}
         bad = sorted(set(sec) - allowed)
         if bad:

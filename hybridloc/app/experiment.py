@@ -27,7 +27,11 @@ from hybridloc.app import config as cfgmod
 from hybridloc.app.config import RunConfig
 from hybridloc.io.files import atomic_write, write_json, write_text
 from hybridloc.evaluation.metrics import frame_errors
-from hybridloc.app.pipeline import (MeasurementStream, PipelineResult, evaluate, make_backend, run_pipeline,
+from hybridloc.app.registry import make_backends, make_frontend
+from hybridloc.app.sources import make_motion
+from hybridloc.backends.factors import measured_cv_acc
+from hybridloc.evaluation import plots
+from hybridloc.app.pipeline import (MeasurementStream, PipelineResult, evaluate, run_pipeline,
                        table1_over_runs)
 from hybridloc.io.trajectory import write_tum
 
@@ -55,28 +59,10 @@ def decide_cv_acc(cfg: RunConfig, stream: MeasurementStream) -> RunConfig:
                                  f"{b.cv_acc_source!r}")
     if b.cv_acc_source == "config":
         return cfg
-    from hybridloc.backends.factors import measured_cv_acc
     rot, trans = measured_cv_acc(stream.frames, stream.valid)
     log.info("accelerations measured from the stream: %.4g rad/s and %.4g m/s per sqrt(s)",
              rot, trans)
     return replace(cfg, backend=replace(b, cv_acc_rot=rot, cv_acc_trans=trans))
-
-
-def make_frontend(cfg: RunConfig):
-    """The particle filter frontend of a configuration (preset plus overrides)."""
-    from hybridloc.frontends.pf.filter import ParticleFilterFrontend, preset
-    ov = dict(cfg.filter.overrides)
-    if "measurement_cov" in ov and ov["measurement_cov"] is not None:
-        ov["measurement_cov"] = tuple(float(x) for x in np.ravel(ov["measurement_cov"]))
-    backend = cfgmod.resolve_backend(cfg.backend, cfg.motion.source)
-    return ParticleFilterFrontend(preset(cfg.filter.preset, **ov),
-                                  report_updates=backend.priors == "update")
-
-
-def make_backends(cfg: RunConfig) -> list:
-    backend = cfgmod.resolve_backend(cfg.backend, cfg.motion.source)
-    opts = {k: v for k, v in vars(backend).items() if k not in ("names", "priors")}
-    return [make_backend(n, opts) for n in cfg.backends()]
 
 
 def write_run(out: Path, k: int, r: PipelineResult) -> Path:
@@ -153,7 +139,6 @@ def report_markdown(doc: dict[str, Any], title: str, figures: Sequence[str]) -> 
 
 def write_figures(out: Path, all_runs: Sequence[PipelineResult]) -> list[str]:
     """The figures of the first run, and the error distributions over all runs."""
-    from hybridloc.evaluation import plots
     r = all_runs[0]
     gt = r.groundtruth
     per_run = [{name: frame_errors(s.evaluated(), s.reference(gt))
@@ -195,7 +180,6 @@ def run_experiment(cfg: RunConfig, stream: MeasurementStream, out: str | Path,
     """Run ``cfg.runs`` seeded repetitions (seeds ``cfg.seed + k``) on ``stream``, writing the
     output folder as runs finish. Returns the metrics document. A KeyboardInterrupt leaves the
     finished runs' results (``complete: false``) and is raised again."""
-    from hybridloc.app.sources import make_motion
     cfg = resolve_config(cfg)
     if stream.groundtruth is None:
         raise cfgmod.ConfigError("an experiment needs ground truth to evaluate against")

@@ -15,7 +15,9 @@ import numpy as np
 
 from hybridloc.app.config import InputConfig, MotionConfig
 from hybridloc.errors import ConfigError, InputError
-from hybridloc.app.pipeline import MeasurementStream
+from hybridloc.frontends.pf.motion import (ConstantVelocityMotion, MotionSource, OdometryMotion,
+                                           OracleMotion)
+from hybridloc.io.streams import MeasurementStream
 from hybridloc.io.trajectory import Trajectory, associate, fill_missing, read_trajectory, read_tum
 
 
@@ -83,25 +85,41 @@ class FileMeasurements:
         return MeasurementStream(frames, valid, None, gt_al, extra, info)
 
 
-def make_motion(cfg: MotionConfig, stream: MeasurementStream):
-    """The motion source a configuration names, for this stream."""
-    from hybridloc.frontends.pf.motion import (ConstantVelocityMotion, OdometryMotion,
-                                            OracleMotion)
-    ts = stream.frames.timestamps
-    dt = float(np.median(np.diff(ts))) if len(ts) > 1 else 1.0
-    if not dt > 0:
-        dt = 1.0
+def motion_source(cfg: MotionConfig, frame_interval: float,
+                  groundtruth: Trajectory | None = None) -> MotionSource:
+    """The oracle or constant-velocity motion source a configuration names, with its noise
+    scaled to ``frame_interval`` seconds per frame (``cov = dt * diag(rot_std^2 I,
+    trans_std^2 I)``, gtsam chart); the oracle needs ``groundtruth`` (frame-aligned)."""
+    dt = frame_interval if frame_interval > 0 else 1.0
     cov = dt * np.diag([cfg.rot_std ** 2] * 3 + [cfg.trans_std ** 2] * 3)
     if cfg.source == "oracle":
-        if stream.groundtruth is None:
+        if groundtruth is None:
             raise ConfigError("oracle motion needs ground truth (--groundtruth)")
         if not (np.isfinite(cfg.oracle_factor_std) and cfg.oracle_factor_std >= 0):
             raise ConfigError(f"oracle_factor_std must be >= 0 (rad and m per frame), got "
                               f"{cfg.oracle_factor_std!r}")
-        return OracleMotion(stream.groundtruth, cfg.noise_fraction, cfg.noise_reading,
+        return OracleMotion(groundtruth, cfg.noise_fraction, cfg.noise_reading,
                             (cfg.floor_rad, cfg.floor_m), cfg.oracle_factor_std or None)
     if cfg.source == "constant-velocity":
         return ConstantVelocityMotion(cov, window=cfg.cv_window, adaptive=cfg.cv_adaptive)
+    raise ConfigError(f"motion source {cfg.source!r} needs the whole stream (an odometry file); "
+                      "a live localizer takes oracle or constant-velocity")
+
+
+def frame_interval(stream: MeasurementStream) -> float:
+    """The stream's median frame interval in seconds (1 when it has no positive one)."""
+    ts = stream.frames.timestamps
+    dt = float(np.median(np.diff(ts))) if len(ts) > 1 else 1.0
+    return dt if dt > 0 else 1.0
+
+
+def make_motion(cfg: MotionConfig, stream: MeasurementStream) -> MotionSource:
+    """The motion source a configuration names, for this stream (its frame interval, its
+    ground truth for the oracle, its timestamps for an odometry file)."""
+    dt = frame_interval(stream)
+    if cfg.source in ("oracle", "constant-velocity"):
+        return motion_source(cfg, dt, stream.groundtruth)
+    cov = dt * np.diag([cfg.rot_std ** 2] * 3 + [cfg.trans_std ** 2] * 3)
     p = Path(cfg.source)
     if not p.exists():
         raise ConfigError(f"motion source {cfg.source!r} is neither oracle, constant-velocity "

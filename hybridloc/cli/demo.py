@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from hybridloc.app import config as C
-from hybridloc.app.pipeline import MeasurementStream
+from hybridloc.io.streams import MeasurementStream
 from hybridloc.simulation.poses import cnn_like_measurements, handheld_path
 from hybridloc.io.trajectory import write_tum
 

@@ -72,7 +72,8 @@ def config_from_args(args) -> C.RunConfig:
     if cfg.runs < 1:
         raise ConfigError(f"--runs must be >= 1, got {cfg.runs}")
     # fail early, before any work, on names that do not exist
-    from hybridloc.app.experiment import make_backends, make_frontend, resolve_config
+    from hybridloc.app.experiment import resolve_config
+    from hybridloc.app.registry import make_backends, make_frontend
     cfg = resolve_config(cfg)
     make_frontend(cfg)
     make_backends(cfg)

@@ -1,0 +1,400 @@
+"""The streaming localizer: one frame in, its causal pose and covariance out at once.
+
+:class:`Localizer` holds the whole state of a run: the CNN frontend (for image frames), the
+motion source, the particle filter and the streaming smoothers. :meth:`Localizer.step` takes a
+:class:`Frame` and returns a :class:`StepResult`; :meth:`Localizer.finish` flushes the smoothing
+window and runs the offline (batch) backends over what was seen. The offline path
+(:func:`hybridloc.app.pipeline.run_pipeline`, ``hybridloc run``) is a loop over ``step``.
+
+One frame through the localizer (stages timed in :attr:`StepResult.latency_ms`):
+
+1. ``cnn``: an image frame goes through retrieval, the geometric locator and the fusion
+   (streams ``cnn_unfused``, ``cnn_fused``); a pose frame carries its measurement itself;
+2. ``filter``: the motion source's input into the frame, then the particle filter (``pf``);
+3. ``isam2`` (each streaming backend): the frame's prior (the filter's posterior, or its
+   update) and motion factor enter the fixed-lag window (``isam2_causal`` at once,
+   ``isam2_lagged`` for the frames that leave the window).
+
+Poses are camera-to-world ``(R (3,3), t (3,))``; covariances 6x6 in gtsam's
+``[rotation, translation]`` body chart at the pose.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Protocol, Sequence, runtime_checkable
+
+import numpy as np
+
+from hybridloc.app.config import RunConfig, resolve_backend
+from hybridloc.app.registry import make_backends, make_filter_config
+from hybridloc.app.sources import motion_source
+from hybridloc.backends.factors import GraphInput
+from hybridloc.errors import ConfigError, InputError
+from hybridloc.frontends.pf.filter import FilterEstimate, FilterTracker, ParticleFilter, PFConfig
+from hybridloc.frontends.pf.motion import MotionInput, MotionSource
+from hybridloc.io.streams import EstimateStream
+from hybridloc.io.trajectory import Trajectory, fill_missing
+from hybridloc.lie.means import check_covariance
+
+#: The priors a smoother can take from the filter (see ``BackendConfig.priors``).
+PRIORS = ("posterior", "update")
+
+
+@dataclass(frozen=True)
+class Frame:
+    """One input frame: an image (``image`` uint8 RGB (H, W, 3), optional ``depth`` in metres)
+    or an absolute pose measurement (``pose = (R, t)`` camera-to-world, optional ``cov`` 6x6 in
+    gtsam's chart: replaces the configured measurement noise), or neither (predict only).
+    ``timestamp`` in seconds; a change of ``segment`` starts a new trajectory."""
+
+    timestamp: float
+    pose: tuple[np.ndarray, np.ndarray] | None = None
+    cov: np.ndarray | None = None
+    image: np.ndarray | None = None
+    depth: np.ndarray | None = None
+    name: str | None = None
+    segment: int = 0
+
+
+@dataclass
+class PoseEstimate:
+    """The estimate of frame ``frame``: ``R (3,3)``, ``t (3,)`` camera-to-world, ``cov`` 6x6
+    (gtsam chart; NaN where the stream has none)."""
+
+    frame: int
+    R: np.ndarray
+    t: np.ndarray
+    cov: np.ndarray
+
+
+@dataclass
+class StepResult:
+    """What one :meth:`Localizer.step` returned.
+
+    ``frame``: the index of the frame just stepped; ``estimates``: per stream the estimates
+    that became known in this step (the stepped frame's causal ones, the lagged ones of frames
+    that left the window, and waiting frames of a segment that got its first measurement);
+    ``latency_ms``: per stage and ``total``."""
+
+    frame: int
+    estimates: dict[str, list[PoseEstimate]]
+    latency_ms: dict[str, float]
+    primary: str = "pf"
+
+    @property
+    def pose(self) -> PoseEstimate | None:
+        """The causal estimate of the stepped frame in the primary stream (``isam2_causal``
+        when that smoother runs, else ``pf``); None before the first measurement."""
+        for e in self.estimates.get(self.primary, []):
+            if e.frame == self.frame:
+                return e
+        return None
+
+    @property
+    def finalized(self) -> list[PoseEstimate]:
+        """The frames whose lagged estimate became final in this step."""
+        return [e for name, es in self.estimates.items() if name.endswith("_lagged") for e in es]
+
+
+@runtime_checkable
+class StreamingBackend(Protocol):
+    """A smoother fed one frame at a time (``isam2``): streams ``<name>_causal``,
+    ``<name>_lagged`` and ``<name>_smoothed``."""
+
+    backend_name: str
+
+    def start(self) -> None: ...
+
+    def add(self, R: np.ndarray, t: np.ndarray, cov: np.ndarray, valid: bool, motion,
+            timestamp: float, segment: int): ...
+
+    def finish(self) -> list: ...
+
+
+@runtime_checkable
+class OfflineBackend(Protocol):
+    """A smoother over the whole stream at the end (``batch``, the reference)."""
+
+    backend_name: str
+
+    def run(self, g: GraphInput, progress: bool = False): ...
+
+
+class _Recorder:
+    """Every stream's estimates by frame, assembled into :class:`EstimateStream` objects."""
+
+    def __init__(self) -> None:
+        self.timestamps: list[float] = []
+        self.names: list[str | None] = []
+        self.segments: list[int] = []
+        self.poses: dict[str, dict[int, PoseEstimate]] = {}
+
+    def frame(self, f: Frame) -> int:
+        self.timestamps.append(float(f.timestamp))
+        self.names.append(f.name)
+        self.segments.append(int(f.segment))
+        return len(self.timestamps) - 1
+
+    def add(self, name: str, e: PoseEstimate) -> None:
+        self.poses.setdefault(name, {})[e.frame] = e
+
+    def stream(self, name: str, placeholder: Trajectory | None = None) -> EstimateStream:
+        """Stream ``name`` over all frames; frames it lacks take ``placeholder``'s pose (or its
+        previous pose) and are left out of ``valid``."""
+        n = len(self.timestamps)
+        got = self.poses.get(name, {})
+        valid = np.array([k in got for k in range(n)])
+        R, t = np.tile(np.eye(3), (n, 1, 1)), np.zeros((n, 3))
+        covs = np.full((n, 6, 6), np.nan)
+        for k, e in got.items():
+            R[k], t[k], covs[k] = e.R, e.t, e.cov
+        if not valid.all():
+            if placeholder is not None:
+                R[~valid], t[~valid] = placeholder.R[~valid], placeholder.t[~valid]
+            else:
+                R, t = fill_missing(R, t, valid) if valid.any() else (R, t)
+        names = None if any(x is None for x in self.names) else [str(x) for x in self.names]
+        tr = Trajectory(np.array(self.timestamps), R, t, names, np.array(self.segments))
+        return EstimateStream(tr, covs, None if valid.all() else valid)
+
+
+class Localizer:
+    """The streaming hybrid localizer. Build it with :meth:`from_config` (a run configuration
+    and, for image frames, a model folder) or from its parts; then :meth:`step` every frame and
+    :meth:`finish` once at the end.
+
+    ``filter_config``: the particle filter's; ``motion``: the motion source (its ``history``
+    is the filter's estimates of the segment); ``backends``: streaming smoothers (``isam2``) and
+    offline ones (``batch``, run by :meth:`finish`); ``priors``: ``posterior`` or ``update``;
+    ``cnn``: a :class:`~hybridloc.frontends.cnn.source.CNNLocalizer` for image frames."""
+
+    def __init__(self, filter_config: PFConfig, motion: MotionSource,
+                 backends: Sequence[object] = (), priors: str = "posterior", seed: int = 0,
+                 cnn=None) -> None:
+        if priors not in PRIORS:
+            raise ConfigError(f"priors must be one of {PRIORS}, got {priors!r}")
+        self.seed = seed
+        self.priors = priors
+        self.pf = ParticleFilter(filter_config, seed=seed, report_updates=priors == "update")
+        self.tracker = FilterTracker(self.pf, motion)
+        self.motion = motion
+        self.cnn = cnn
+        self.streaming: list[StreamingBackend] = []
+        self.offline: list[OfflineBackend] = []
+        for b in backends:
+            if isinstance(b, StreamingBackend):
+                b.start()
+                self.streaming.append(b)
+            elif isinstance(b, OfflineBackend):
+                self.offline.append(b)
+            else:
+                raise ConfigError(f"{type(b).__name__} is neither a streaming nor an offline "
+                                  "backend")
+        self.primary = f"{self.streaming[0].backend_name}_causal" if self.streaming else "pf"
+        self.recorder = _Recorder()
+        self.filter_estimates: dict[int, FilterEstimate] = {}
+        self.motions: dict[int, MotionInput | None] = {}
+        self.events: dict[str, dict[int, list[str]]] = {}
+        self.latency: list[dict[str, float]] = []
+        self._last_segment: int | None = None
+        self._finished = False
+        self.offline_seconds: dict[str, float] = {}
+
+    @classmethod
+    def from_config(cls, cfg: RunConfig, *, seed: int | None = None,
+                    motion: MotionSource | None = None, groundtruth: Trajectory | None = None,
+                    frame_interval: float = 1 / 30, model: str | Path | None = None,
+                    device: str = "cpu") -> "Localizer":
+        """A localizer as ``cfg`` describes it. ``motion``: a motion source (default: the one
+        ``cfg.motion`` names, with ``frame_interval`` s per frame for its noise and
+        ``groundtruth`` for the oracle); ``model``: a model folder for image frames (default:
+        ``cfg.input.model``)."""
+        backend = resolve_backend(cfg.backend, cfg.motion.source)
+        if motion is None:
+            motion = motion_source(cfg.motion, frame_interval, groundtruth)
+        cnn = None
+        model = model or cfg.input.model
+        if model:
+            from hybridloc.frontends.cnn.source import CNNConfig, CNNLocalizer
+            feed = cfg.input.feed if cfg.input.feed in ("fused", "unfused") else "fused"
+            cnn = CNNLocalizer(model, CNNConfig(feed=feed, candidates=cfg.input.cnn_candidates,
+                                                select=cfg.input.cnn_select), device)
+        return cls(make_filter_config(cfg), motion, make_backends(cfg), backend.priors,
+                   cfg.seed if seed is None else seed, cnn)
+
+    # ------------------------------------------------------------------------------ stepping
+
+    def _measure(self, k: int, f: Frame, out: dict[str, list[PoseEstimate]]
+                 ) -> tuple[tuple[np.ndarray, np.ndarray] | None, np.ndarray | None]:
+        """The frame's absolute measurement and covariance (through the CNN for images)."""
+        if f.image is not None:
+            if self.cnn is None:
+                raise ConfigError("an image frame needs a model folder (Localizer.from_config("
+                                  "..., model=...))")
+            r = self.cnn.measure(f.image)
+            big = np.eye(6)
+            if r.unfused.ok:
+                out["cnn_unfused"] = [PoseEstimate(k, r.unfused.R, r.unfused.t, r.unfused.cov)]
+            if r.fused.R is not None:
+                out["cnn_fused"] = [PoseEstimate(k, r.fused.R, r.fused.t, r.fused.cov)]
+            if self.cnn.config.feed == "unfused":
+                z = (r.unfused.R, r.unfused.t, r.unfused.cov) if r.unfused.ok else None
+            else:
+                z = r.measurement
+            self.last_cnn = r
+            return (None, None) if z is None else ((z[0], z[1]), z[2] if z[2] is not None
+                                                    else big)
+        if f.pose is None:
+            return None, None
+        if f.cov is not None:
+            check_covariance(np.asarray(f.cov, dtype=np.float64), "measurement covariance",
+                             frame=k)
+        return (np.asarray(f.pose[0], dtype=np.float64), np.asarray(f.pose[1], dtype=np.float64)
+                ), (None if f.cov is None else np.asarray(f.cov, dtype=np.float64))
+
+    def step(self, frame: Frame) -> StepResult:
+        """Localize one frame; returns at once with its causal estimates (see
+        :class:`StepResult`)."""
+        if self._finished:
+            raise ConfigError("the localizer has finished; make a new one for another stream")
+        t_start = time.perf_counter()
+        k = self.recorder.frame(frame)
+        new_segment = self._last_segment is None or frame.segment != self._last_segment
+        self._last_segment = frame.segment
+        out: dict[str, list[PoseEstimate]] = {}
+        lat: dict[str, float] = {}
+        t0 = time.perf_counter()
+        meas, cov = self._measure(k, frame, out)
+        if frame.image is not None:
+            lat["cnn"] = (time.perf_counter() - t0) * 1e3
+        t0 = time.perf_counter()
+        done = self.tracker.step(k, meas, cov, new_segment)
+        lat["filter"] = (time.perf_counter() - t0) * 1e3
+        for d in done:
+            e = d.estimate
+            self.filter_estimates[d.frame] = e
+            self.motions[d.frame] = d.motion
+            out.setdefault("pf", []).append(PoseEstimate(d.frame, e.R, e.t, e.cov))
+            if e.events:
+                self.events.setdefault("pf", {})[d.frame] = list(e.events)
+        for b in self.streaming:
+            t0 = time.perf_counter()
+            for d in done:
+                self._smooth(b, d.frame, out)
+            lat[b.backend_name] = (time.perf_counter() - t0) * 1e3
+        for name, es in out.items():
+            for e in es:
+                self.recorder.add(name, e)
+        lat["total"] = (time.perf_counter() - t_start) * 1e3
+        self.latency.append(lat)
+        return StepResult(k, out, lat, self.primary)
+
+    def _prior(self, j: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        e = self.filter_estimates[j]
+        if self.priors == "update" and e.update is not None:
+            return e.update
+        return e.R, e.t, e.cov
+
+    def _smooth(self, b: StreamingBackend, j: int, out: dict[str, list[PoseEstimate]]) -> None:
+        R, t, cov = self._prior(j)
+        rec = self.recorder
+        s = b.add(R, t, cov, True, self.motions[j], rec.timestamps[j], rec.segments[j])
+        name = b.backend_name
+        p = s.causal.pose
+        out.setdefault(f"{name}_causal", []).append(
+            PoseEstimate(j, p.rotation().matrix(), np.asarray(p.translation()), s.causal.cov))
+        for f in s.finalized:
+            out.setdefault(f"{name}_lagged", []).append(
+                PoseEstimate(f.frame, f.pose.rotation().matrix(), np.asarray(f.pose.translation()),
+                             f.cov))
+        if s.events:
+            self.events.setdefault(name, {})[j] = list(s.events)
+
+    def finish(self, progress: bool = False) -> dict[str, list[PoseEstimate]]:
+        """End of the stream: the frames still in each smoothing window become final
+        (returned, per lagged stream), then the offline backends run over the whole stream."""
+        self._finished = True
+        self.tracker.finish()
+        out: dict[str, list[PoseEstimate]] = {}
+        for b in self.streaming:
+            name = b.backend_name
+            if len(self.filter_estimates) == 0:
+                continue
+            for f in b.finish():
+                out.setdefault(f"{name}_lagged", []).append(
+                    PoseEstimate(f.frame, f.pose.rotation().matrix(),
+                                 np.asarray(f.pose.translation()), f.cov))
+        for name, es in out.items():
+            for e in es:
+                self.recorder.add(name, e)
+        if self.offline:
+            g = self.graph_input()
+            for b in self.offline:
+                t0 = time.perf_counter()
+                r = b.run(g, progress=progress)
+                self.offline_seconds[b.backend_name] = time.perf_counter() - t0
+                for sname, s in r.streams.items():
+                    for k in range(len(s.trajectory)):
+                        self.recorder.add(sname, PoseEstimate(k, s.trajectory.R[k],
+                                                              s.trajectory.t[k], s.covs[k]))
+                if r.events:
+                    self.events[b.backend_name] = r.events
+        return out
+
+    # ------------------------------------------------------------------------------- results
+
+    def graph_input(self) -> GraphInput:
+        """The smoothers' input over every frame stepped so far (priors, covariances,
+        motions)."""
+        n = len(self.recorder.timestamps)
+        if len(self.filter_estimates) != n:
+            raise InputError("a segment has no measurement yet: no graph input for its frames",
+                             frame=min(set(range(n)) - set(self.filter_estimates)))
+        pri = [self._prior(j) for j in range(n)]
+        tr = self.recorder.stream("pf").trajectory
+        priors = Trajectory(tr.timestamps, np.array([p[0] for p in pri]),
+                            np.array([p[1] for p in pri]), tr.names, tr.segments)
+        return GraphInput(priors, np.array([p[2] for p in pri]),
+                          [self.motions[j] for j in range(n)])
+
+    def streams(self, placeholder: Trajectory | None = None) -> dict[str, EstimateStream]:
+        """Every stream so far as :class:`EstimateStream` over all frames (the CNN streams
+        only on the frames where they have a pose, placeholders from ``placeholder``)."""
+        names = list(self.recorder.poses)
+        if self._finished:
+            for b in self.streaming:
+                lag = f"{b.backend_name}_lagged"
+                if lag in self.recorder.poses:
+                    self.recorder.poses[f"{b.backend_name}_smoothed"] = \
+                        dict(self.recorder.poses[lag])
+                    names.append(f"{b.backend_name}_smoothed")
+        out = {}
+        for n in dict.fromkeys(names):
+            s = self.recorder.stream(n, placeholder)
+            if n.startswith("cnn_"):
+                s = EstimateStream(s.trajectory, None, s.valid if s.valid is not None
+                                   else np.ones(len(s.trajectory), bool))
+            out[n] = s
+        return out
+
+    def filter_events(self) -> dict[str, dict[int, list[str]]]:
+        """Events by stage and frame (the filter's ``recover``, ``reinit``, ...; iSAM2's
+        ``re-anchored``)."""
+        return self.events
+
+
+def latency_summary(rows: Sequence[dict[str, float]]) -> dict[str, dict[str, float]]:
+    """Per stage, the p50, p95 and max of the per-frame latencies (ms) in ``rows``."""
+    keys = list(dict.fromkeys(k for r in rows for k in r))
+    out = {}
+    for k in keys:
+        v = np.array([r[k] for r in rows if k in r])
+        if len(v):
+            out[k] = {"p50": float(np.percentile(v, 50)), "p95": float(np.percentile(v, 95)),
+                      "max": float(v.max()), "mean": float(v.mean())}
+    return out
+
+
+__all__ = ["Frame", "Localizer", "PoseEstimate", "StepResult", "latency_summary", "PRIORS"]

@@ -1,0 +1,71 @@
+"""The two stream types every layer shares: what goes in (:class:`MeasurementStream`) and what
+comes out (:class:`EstimateStream`).
+
+Poses are camera-to-world; covariances are ``(N, 6, 6)`` in gtsam's ``[rotation, translation]``
+body chart at each pose.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from hybridloc.io.trajectory import Trajectory
+
+
+@dataclass
+class EstimateStream:
+    """One estimate stream: poses over the run's frames, their covariances (or None), and the
+    frames it covers (``valid``; None: all of them)."""
+
+    trajectory: Trajectory
+    covs: np.ndarray | None = None
+    valid: np.ndarray | None = None
+
+    def __len__(self) -> int:
+        return len(self.trajectory)
+
+    def evaluated(self) -> Trajectory:
+        """The poses that are evaluated: all, or those of the frames in ``valid``."""
+        return self.trajectory if self.valid is None else self.trajectory.subset(self.valid)
+
+    def evaluated_covs(self) -> np.ndarray | None:
+        """The covariances of the frames :meth:`evaluated` returns (None without covariances)."""
+        if self.covs is None:
+            return None
+        return self.covs if self.valid is None else self.covs[np.asarray(self.valid, bool)]
+
+    def reference(self, gt: Trajectory) -> Trajectory:
+        """The ground truth of the frames :meth:`evaluated` returns."""
+        return gt if self.valid is None else gt.subset(self.valid)
+
+
+@dataclass
+class MeasurementStream:
+    """Absolute pose measurements over N frames.
+
+    ``frames``: the measurement of each frame (camera-to-world; where ``valid[k]`` is False the
+    frame has none and its pose is a placeholder); ``covs``: per-frame 6x6 gtsam-chart
+    covariances or None (the filter then uses its configured measurement noise);
+    ``groundtruth``: aligned to the frames, or None; ``extra``: further streams to evaluate,
+    aligned to the frames (``unfused``/``fused`` or ``measurements``), each evaluated on the
+    frames of ``extra_valid[name]`` (default: ``valid``); ``info``: what loading found (dropped
+    frames and the like).
+    """
+
+    frames: Trajectory
+    valid: np.ndarray
+    covs: np.ndarray | None = None
+    groundtruth: Trajectory | None = None
+    extra: dict[str, Trajectory] = field(default_factory=dict)
+    info: dict[str, Any] = field(default_factory=dict)
+    extra_valid: dict[str, np.ndarray] = field(default_factory=dict)
+
+    def __len__(self) -> int:
+        return len(self.frames)
+
+    def extra_streams(self) -> dict[str, EstimateStream]:
+        """The ``extra`` streams as estimate streams over the frames they cover."""
+        return {name: EstimateStream(tr, None, self.extra_valid.get(name, self.valid))
+                for name, tr in self.extra.items()}
