@@ -53,6 +53,7 @@ class InputConfig:
     cnn_candidates: int = 5
     cnn_select: str = "fuse"
     groundtruth: str | None = None
+    measurement_covs: str | None = None
     format: str = "auto"
     groundtruth_format: str = "auto"
     max_time_diff: float = 0.02

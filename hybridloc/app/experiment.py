@@ -86,12 +86,15 @@ def metrics_document(results: Sequence[PipelineResult], per_run: Sequence[dict],
                      ) -> dict[str, Any]:
     timings = _mean_timings(results)
     timings.update(extra_timings or {})
+    has_gt = stream.groundtruth is not None
     return {"schema_version": SCHEMA_VERSION,
             "complete": len(results) == runs,
             "runs_planned": runs,
+            "groundtruth": has_gt,
             "runs": [{"seed": r.seed, "streams": m} for r, m in zip(results, per_run)],
-            "table1": table1_over_runs(results),
+            "table1": table1_over_runs(results) if has_gt else {},
             "timings_ms_per_frame": timings,
+            "latency_ms": results[0].latency_ms if results else {},
             "events": {str(r.seed): {k: {str(f): e for f, e in v.items()}
                                      for k, v in r.events.items()} for r in results},
             "info": stream.info}
@@ -108,6 +111,13 @@ def report_markdown(doc: dict[str, Any], title: str, figures: Sequence[str]) -> 
                   "the tables hold those runs.**", ""]
     lines += [f"Runs: {len(doc['runs'])} (seeds {', '.join(str(r['seed']) for r in doc['runs'])})."
               f" Frames: {doc['info'].get('frames', '?')}.", ""]
+    if not doc.get("groundtruth", True):
+        lines += ["No ground truth was given: the trajectories and their uncertainty are below; "
+                  "`hybridloc evaluate --estimate run_000/<stream>.txt --groundtruth FILE` gives "
+                  "the metrics later.", ""]
+        lines += _latency_lines(doc) + ["", "## Figures", ""]
+        lines += [f"![{f}]({f})" for f in figures]
+        return "\n".join(lines) + "\n"
     lines += ["## Table 1 (the paper's layout)", "",
               "Translation error in metres (eq. 10), rotation as chordal distance (eq. 9); "
               "`_upper` / `_lower`: the largest / smallest value of each statistic over the runs.",
@@ -132,33 +142,57 @@ def report_markdown(doc: dict[str, Any], title: str, figures: Sequence[str]) -> 
             f"{_fmt(m(lambda s: s['rpe']['translation']['rmse']) if ss[0]['rpe']['translation'] else float('nan'))} |")
     lines += ["", "## Timings (ms per frame)", "", "| stage | ms/frame |", "|---|---|"]
     lines += [f"| {k} | {v:.3f} |" for k, v in doc["timings_ms_per_frame"].items()]
+    lines += [""] + _latency_lines(doc)
     lines += ["", "## Figures", ""]
     lines += [f"![{f}]({f})" for f in figures]
     return "\n".join(lines) + "\n"
 
 
+def _latency_lines(doc: dict[str, Any]) -> list[str]:
+    """The per-frame latency table of the first run (ms: p50, p95, max per stage)."""
+    lat = doc.get("latency_ms") or {}
+    if not lat:
+        return []
+    lines = ["## Latency per frame (first run, ms)", "", "| stage | p50 | p95 | max |",
+             "|---|---|---|---|"]
+    lines += [f"| {k} | {v['p50']:.3f} | {v['p95']:.3f} | {v['max']:.3f} |"
+              for k, v in lat.items()]
+    return lines
+
+
 def write_figures(out: Path, all_runs: Sequence[PipelineResult]) -> list[str]:
-    """The figures of the first run, and the error distributions over all runs."""
+    """The figures of the first run, and the error distributions over all runs (without ground
+    truth: the trajectories and the per-frame uncertainty)."""
     r = all_runs[0]
     gt = r.groundtruth
+    est = {n: s.trajectory for n, s in r.streams.items() if s.valid is None}
+    raw = {n: s.evaluated() if gt is None else s.trajectory
+           for n, s in r.streams.items() if s.valid is not None}
+    primary = next((k for k in ("isam2_lagged", "batch", "pf") if k in est), None)
+    oriented = [primary] if primary else []
+    names = ["trajectory_3d.png", "trajectory_top.png"]
+    plots.trajectories_3d(gt, {**raw, **est}, out / "trajectory_3d.png", oriented=oriented,
+                          points_only=list(raw),
+                          title=f"trajectories; orientation of {'groundtruth and ' if gt else ''}"
+                                f"{primary} every fifth pose")
+    plots.top_view(gt, {**raw, **est}, out / "trajectory_top.png", title="top view",
+                   points_only=list(raw))
+    with_cov = {n: (s.trajectory.timestamps, s.covs) for n, s in r.streams.items()
+                if s.covs is not None and s.valid is None}
+    if with_cov:
+        plots.uncertainty(with_cov, out / "uncertainty.png",
+                          title=f"per-frame uncertainty (seed {r.seed})")
+        names.append("uncertainty.png")
+    if gt is None:
+        return names
     per_run = [{name: frame_errors(s.evaluated(), s.reference(gt))
                 for name, s in rr.streams.items()} for rr in all_runs]
     errs = per_run[0]
     frames = {name: np.arange(len(gt)) if s.valid is None else np.flatnonzero(s.valid)
               for name, s in r.streams.items()}
-    est = {n: s.trajectory for n, s in r.streams.items() if s.valid is None}
-    raw = {n: s.trajectory for n, s in r.streams.items() if s.valid is not None}
     n = len(gt)
-    primary = next((k for k in ("isam2_lagged", "batch", "pf") if k in est), None)
-    oriented = [primary] if primary else []
     plots.errors_per_frame(errs, out / "errors_per_frame.png", frames,
                            title=f"errors per frame (seed {r.seed})")
-    plots.trajectories_3d(gt, {**raw, **est}, out / "trajectory_3d.png", oriented=oriented,
-                          points_only=list(raw),
-                          title=f"trajectories; orientation of groundtruth and {primary} "
-                                "every fifth pose")
-    plots.top_view(gt, {**raw, **est}, out / "trajectory_top.png", title="top view",
-                   points_only=list(raw))
     z0 = n // 3
     z1 = min(n, z0 + max(10, n // 10))
     plots.trajectories_3d(gt, {**raw, **est}, out / "trajectory_zoom.png", every=1,
@@ -168,8 +202,7 @@ def write_figures(out: Path, all_runs: Sequence[PipelineResult]) -> list[str]:
                    for k in ("translation", "rotation")} for name in r.streams}
     plots.error_distributions(dist, out / "error_distributions.png",
                               title=f"error distributions over {len(all_runs)} run(s)")
-    return ["errors_per_frame.png", "trajectory_3d.png", "trajectory_top.png",
-            "trajectory_zoom.png", "error_distributions.png"]
+    return ["errors_per_frame.png"] + names + ["trajectory_zoom.png", "error_distributions.png"]
 
 
 def run_experiment(cfg: RunConfig, stream: MeasurementStream, out: str | Path,
@@ -181,8 +214,6 @@ def run_experiment(cfg: RunConfig, stream: MeasurementStream, out: str | Path,
     output folder as runs finish. Returns the metrics document. A KeyboardInterrupt leaves the
     finished runs' results (``complete: false``) and is raised again."""
     cfg = resolve_config(cfg)
-    if stream.groundtruth is None:
-        raise cfgmod.ConfigError("an experiment needs ground truth to evaluate against")
     cfg = decide_cv_acc(cfg, stream)
     # every part is built before the folder is written: a bad configuration leaves nothing
     frontend = make_frontend(cfg)
@@ -191,7 +222,8 @@ def run_experiment(cfg: RunConfig, stream: MeasurementStream, out: str | Path,
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     write_text(out / "config.toml", cfgmod.dumps(cfg))
-    write_tum(out / "groundtruth.txt", stream.groundtruth)
+    if stream.groundtruth is not None:
+        write_tum(out / "groundtruth.txt", stream.groundtruth)
     results: list[PipelineResult] = []
     per_run: list[dict] = []
     figures: list[str] = []
@@ -207,15 +239,16 @@ def run_experiment(cfg: RunConfig, stream: MeasurementStream, out: str | Path,
             r = run_pipeline(stream, motion, frontend, backends, seed, progress=progress,
                              priors=cfg.backend.priors)
             results.append(r)
-            per_run.append(evaluate(r))
+            per_run.append(evaluate(r) if r.groundtruth is not None else {})
             write_run(out, k, r)
             if k == 0:
                 figures = write_figures(out, results)
             doc = metrics_document(results, per_run, cfg.runs, stream, extra_timings)
             write_json(out / "metrics.json", doc)
             write_text(out / "report.md", report_markdown(doc, title, figures))
-            log.info("run %d (seed %d) done: pf mean translation error %.4f m", k, seed,
-                     per_run[-1]["pf"]["translation"]["mean"])
+            if "pf" in per_run[-1]:
+                log.info("run %d (seed %d) done: pf mean translation error %.4f m", k, seed,
+                         per_run[-1]["pf"]["translation"]["mean"])
             if on_run:
                 on_run(k, r)
         if results:

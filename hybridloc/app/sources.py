@@ -18,6 +18,7 @@ from hybridloc.errors import ConfigError, InputError
 from hybridloc.frontends.pf.motion import (ConstantVelocityMotion, MotionSource, OdometryMotion,
                                            OracleMotion)
 from hybridloc.io.streams import MeasurementStream
+from hybridloc.lie.means import check_covariance
 from hybridloc.io.trajectory import Trajectory, associate, fill_missing, read_trajectory, read_tum
 
 
@@ -31,6 +32,14 @@ def align_to_reference(est: Trajectory, ref: Trajectory, max_diff: float
 
     By name when both have names (a reference frame the estimate lacks is kept, invalid, with a
     placeholder pose), else by timestamp within ``max_diff`` s."""
+    frames, valid, ref_al, dropped, _ = align_with_index(est, ref, max_diff)
+    return frames, valid, ref_al, dropped
+
+
+def align_with_index(est: Trajectory, ref: Trajectory, max_diff: float
+                     ) -> tuple[Trajectory, np.ndarray, Trajectory, int, np.ndarray]:
+    """:func:`align_to_reference` and, per aligned frame, the index of its estimate in ``est``
+    (any index where the frame is not valid)."""
     if est.names is not None and ref.names is not None:
         where = {n: i for i, n in enumerate(est.names)}
         idx = np.array([where.get(n, -1) for n in ref.names])
@@ -39,11 +48,11 @@ def align_to_reference(est: Trajectory, ref: Trajectory, max_diff: float
             raise InputError("no image name of the estimate appears in the ground truth")
         R, t = fill_missing(est.R[np.maximum(idx, 0)], est.t[np.maximum(idx, 0)], valid)
         frames = Trajectory(ref.timestamps, R, t, ref.names, ref.segments)
-        return frames, valid, ref, len(est) - int(valid.sum())
+        return frames, valid, ref, len(est) - int(valid.sum()), np.maximum(idx, 0)
     i, j = associate(est.timestamps, ref.timestamps, max_diff)
     if len(i) == 0:
         raise InputError(f"no estimate timestamp is within {max_diff} s of a ground-truth one")
-    return est.subset(i), np.ones(len(i), bool), ref.subset(j), len(est) - len(i)
+    return est.subset(i), np.ones(len(i), bool), ref.subset(j), len(est) - len(i), np.asarray(i)
 
 
 @dataclass
@@ -65,11 +74,15 @@ class FileMeasurements:
         trajs = {k: read_trajectory(p, _fmt(c.format)) for k, p in named.items()}
         info: dict = {"feed": feed, "files": {k: str(p) for k, p in named.items()}}
         fed = trajs[feed]
+        covs = measurement_covariances(c, named[feed], len(fed), info)
         if not c.groundtruth:
-            return MeasurementStream(fed, np.ones(len(fed), bool), None, None,
+            info["frames"] = len(fed)
+            return MeasurementStream(fed, np.ones(len(fed), bool), covs, None,
                                      {feed: fed}, info)
         gt = read_trajectory(c.groundtruth, _fmt(c.groundtruth_format))
-        frames, valid, gt_al, dropped = align_to_reference(fed, gt, c.max_time_diff)
+        frames, valid, gt_al, dropped, idx = align_with_index(fed, gt, c.max_time_diff)
+        if covs is not None:
+            covs = covs[idx]
         info.update(groundtruth=str(c.groundtruth), frames=len(frames),
                     frames_without_measurement=int((~valid).sum()),
                     measurements_without_groundtruth=dropped)
@@ -82,7 +95,39 @@ class FileMeasurements:
             if len(other) != len(frames) or not ok.all():
                 raise InputError(f"{named[k]}: its frames do not match those of {named[feed]}")
             extra[k] = other
-        return MeasurementStream(frames, valid, None, gt_al, extra, info)
+        return MeasurementStream(frames, valid, covs, gt_al, extra, info)
+
+
+def sidecar_path(pose_file: str | Path) -> Path:
+    """Where a pose file's per-frame covariances lie beside it: ``<stem>_cov.npy`` (as
+    hybridloc writes its own streams: ``pf.txt`` and ``pf_cov.npy``)."""
+    p = Path(pose_file)
+    return p.with_name(p.stem + "_cov.npy")
+
+
+def measurement_covariances(c: InputConfig, pose_file: str | Path, n: int, info: dict
+                            ) -> np.ndarray | None:
+    """The fed file's per-frame covariances ``(n, 6, 6)`` (gtsam chart, rotation first): the
+    file ``measurement_covs`` names, else the sidecar :func:`sidecar_path` when it exists, else
+    None (the filter's configured measurement noise). Each must be symmetric positive
+    definite; the file is named in any error and recorded in ``info``."""
+    path = Path(c.measurement_covs) if c.measurement_covs else sidecar_path(pose_file)
+    if not c.measurement_covs and not path.exists():
+        return None
+    if not path.is_file():
+        raise InputError("measurement covariance file not found (or not a regular file)", path)
+    try:
+        covs = np.load(path, allow_pickle=False)
+    except (OSError, ValueError, EOFError) as e:
+        raise InputError(f"not a .npy array of covariances ({e})", path) from None
+    if covs.dtype.kind not in "fiu" or covs.shape != (n, 6, 6):
+        raise InputError(f"expected an (N, 6, 6) float array with N = {n} (the poses of "
+                         f"{pose_file}), got {covs.dtype} of shape {covs.shape}", path)
+    covs = covs.astype(np.float64)
+    for k in range(n):
+        check_covariance(covs[k], f"{path}: covariance", frame=k)
+    info["measurement_covs"] = str(path)
+    return covs
 
 
 def motion_source(cfg: MotionConfig, frame_interval: float,

@@ -31,7 +31,11 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--unfused", help="unfused CNN stream (evaluated)")
     r.add_argument("--feed", choices=["fused", "unfused"], help="which of fused/unfused (or "
                    "cnn_fused/cnn_unfused) feeds the filter")
-    r.add_argument("--groundtruth", help="ground-truth trajectory")
+    r.add_argument("--groundtruth", help="ground-truth trajectory (optional: without it the run "
+                   "writes trajectories, covariances and uncertainty figures, no metrics)")
+    r.add_argument("--measurement-covs", help="(N, 6, 6) .npy of per-frame covariances (gtsam "
+                   "chart, rotation first) of the fed pose file (default: its sidecar "
+                   "<stem>_cov.npy when present)")
     r.add_argument("--images", help="TUM RGB-D query folder: localize its images with the CNN "
                    "(ground truth from its groundtruth.txt)")
     r.add_argument("--model", help="model folder of 'hybridloc train' (with --images)")

@@ -25,7 +25,8 @@ def parse_cv_acc(text: str) -> dict:
 def config_from_args(args) -> C.RunConfig:
     cfg = C.load(args.config) if args.config else C.RunConfig()
     inp = {k: getattr(args, k) for k in ("measurements", "fused", "unfused", "feed",
-                                          "groundtruth", "format", "groundtruth_format",
+                                          "groundtruth", "measurement_covs", "format",
+                                          "groundtruth_format",
                                           "images", "model", "cnn_candidates", "cnn_select")
            if getattr(args, k, None) is not None}
     if inp.get("measurements"):
@@ -103,7 +104,8 @@ def command(args) -> int:
     from hybridloc.app.experiment import run_experiment
     from hybridloc.app.sources import FileMeasurements
     cfg = config_from_args(args)
-    for p in (cfg.input.measurements, cfg.input.fused, cfg.input.unfused, cfg.input.groundtruth):
+    for p in (cfg.input.measurements, cfg.input.fused, cfg.input.unfused, cfg.input.groundtruth,
+              cfg.input.measurement_covs):
         if p and not Path(p).exists():
             raise InputError("file not found", p)
     extra = None
@@ -111,8 +113,6 @@ def command(args) -> int:
         stream = cnn_stream(cfg, args.device, args.train_data, not args.quiet)
         extra = {f"cnn_{k}": v for k, v in stream.info["cnn_ms_per_frame"].items()}
     else:
-        if not cfg.input.groundtruth:
-            raise ConfigError("--groundtruth is needed to evaluate the run")
         stream = FileMeasurements(cfg.input).load()
     doc = run_experiment(cfg, stream, args.out, title=f"hybridloc run: {Path(args.out).name}",
                          progress=not args.quiet, extra_timings=extra)
@@ -122,6 +122,12 @@ def command(args) -> int:
 
 
 def summary(doc, out) -> str:
+    if not doc.get("groundtruth", True):
+        lat = doc.get("latency_ms", {}).get("total")
+        return (f"wrote {out}/ (trajectories, covariances, config.toml, report.md, figures) for "
+                f"{len(doc['runs'])} run(s); no ground truth, so no metrics (hybridloc evaluate "
+                "gives them later)" + (f"; latency per frame p50 {lat['p50']:.2f} ms, p95 "
+                                       f"{lat['p95']:.2f} ms" if lat else ""))
     lines = [f"wrote {out}/ (metrics.json, report.md, figures); mean over "
              f"{len(doc['runs'])} run(s):",
              f"  {'stream':<16}{'mean dt (m)':>12}{'median dt':>11}{'max dt':>9}{'mean dR':>9}"]

@@ -76,7 +76,7 @@ def _clip(p: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
     return p
 
 
-def trajectories_3d(gt: Trajectory, streams: Mapping[str, Trajectory], path: str | Path,
+def trajectories_3d(gt: Trajectory | None, streams: Mapping[str, Trajectory], path: str | Path,
                     every: int = 5, zoom: slice | None = None, title: str = "",
                     axis_length: float | None = None, oriented: Sequence[str] = (),
                     points_only: Sequence[str] = ()) -> Path:
@@ -84,13 +84,15 @@ def trajectories_3d(gt: Trajectory, streams: Mapping[str, Trajectory], path: str
     orientation (x red, y green, z blue axes) drawn every ``every``-th pose for the ground truth
     and the streams named in ``oriented``. Streams in ``points_only`` (raw measurements) are
     drawn as dots. Axis limits follow the ground truth (``zoom``: only those frames); points
-    outside them are not drawn, so that outliers do not squash the plot."""
+    outside them are not drawn, so that outliers do not squash the plot. Without ground truth
+    (``gt`` None) the limits follow the first stream."""
     fig = plt.figure(figsize=(8, 7))
     ax = fig.add_subplot(111, projection="3d")
-    sel = np.arange(len(gt))[zoom] if zoom is not None else None
-    lo, hi = _bounds(gt, sel)
+    ref = gt if gt is not None else next(iter(streams.values()))
+    sel = np.arange(len(ref))[zoom] if zoom is not None else None
+    lo, hi = _bounds(ref, sel)
     L = axis_length or float((hi - lo).max()) * 0.05
-    items = [("groundtruth", gt)] + list(streams.items())
+    items = ([("groundtruth", gt)] if gt is not None else []) + list(streams.items())
     for i, (name, tr) in enumerate(items):
         idx = np.arange(len(tr)) if sel is None else sel
         p = _clip(tr.t[idx], lo, hi)
@@ -118,12 +120,14 @@ def trajectories_3d(gt: Trajectory, streams: Mapping[str, Trajectory], path: str
     return save(fig, path)
 
 
-def top_view(gt: Trajectory, streams: Mapping[str, Trajectory], path: str | Path,
+def top_view(gt: Trajectory | None, streams: Mapping[str, Trajectory], path: str | Path,
              title: str = "", points_only: Sequence[str] = ()) -> Path:
-    """x-y positions seen from above, axis limits from the ground truth."""
+    """x-y positions seen from above, axis limits from the ground truth (without it, ``gt``
+    None: from the first stream)."""
     fig, ax = plt.subplots(figsize=(7, 7))
-    lo, hi = _bounds(gt)
-    for i, (name, tr) in enumerate([("groundtruth", gt)] + list(streams.items())):
+    lo, hi = _bounds(gt if gt is not None else next(iter(streams.values())))
+    items = ([("groundtruth", gt)] if gt is not None else []) + list(streams.items())
+    for i, (name, tr) in enumerate(items):
         p = _clip(tr.t, lo, hi)
         style = "." if name in points_only else ".-"
         ax.plot(p[:, 0], p[:, 1], style, ms=2 if style == ".-" else 3, lw=1,
@@ -137,6 +141,32 @@ def top_view(gt: Trajectory, streams: Mapping[str, Trajectory], path: str | Path
     ax.legend(fontsize=8)
     if title:
         ax.set_title(title)
+    return save(fig, path)
+
+
+def uncertainty(streams: Mapping[str, tuple[np.ndarray, np.ndarray]], path: str | Path,
+                title: str = "") -> Path:
+    """Per-frame uncertainty: ``streams[name] = (timestamps (N,), covs (N, 6, 6))`` in gtsam's
+    chart; plots the root mean square of the three rotation standard deviations (deg) and of
+    the three translation ones (m) over time, log scale (NaN covariances are gaps)."""
+    fig, axes = plt.subplots(2, 1, figsize=(9, 6), sharex=True)
+    for i, (name, (ts, covs)) in enumerate(streams.items()):
+        d = np.diagonal(np.asarray(covs, dtype=np.float64), axis1=1, axis2=2)
+        with np.errstate(invalid="ignore"):
+            rot = np.degrees(np.sqrt(np.abs(d[:, :3]).mean(1)))
+            trans = np.sqrt(np.abs(d[:, 3:]).mean(1))
+        t = np.asarray(ts) - float(np.asarray(ts)[0]) if len(ts) else np.asarray(ts)
+        axes[0].plot(t, rot, lw=1, color=_color(name, i), label=name)
+        axes[1].plot(t, trans, lw=1, color=_color(name, i), label=name)
+    axes[0].set_ylabel("rotation std (deg, rms of 3)")
+    axes[1].set_ylabel("translation std (m, rms of 3)")
+    axes[1].set_xlabel("time (s)")
+    for ax in axes:
+        ax.set_yscale("log")
+        ax.grid(True, which="both", alpha=0.3)
+    axes[0].legend(fontsize=8)
+    if title:
+        axes[0].set_title(title)
     return save(fig, path)
 
 
