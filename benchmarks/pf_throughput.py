@@ -1,5 +1,5 @@
 """ms per particle-filter step (predict + update + estimate + resampling when due) for 200 to
-10^6 particles on each array backend (numpy float64; numba's fused kernels when numba is
+10^6 particles on each array engine (numpy float64; numba's fused kernels when numba is
 installed; torch on the cpu in float64 and float32; torch on cuda when there is a GPU), and, in
 the same run, a straightforward per-particle loop of the paper preset at 200 particles (the
 reference, kept here only), with the ratio.
@@ -31,7 +31,7 @@ def scene(steps: int, rng):
 
 
 def _sync(cfg) -> None:
-    if cfg.backend == "torch" and cfg.device.startswith("cuda"):
+    if cfg.engine == "torch" and cfg.device.startswith("cuda"):
         import torch
         torch.cuda.synchronize()
 
@@ -53,11 +53,11 @@ def backend_settings(spec: str) -> dict:
     if spec == "numpy":
         return {}
     if spec == "numba":
-        return {"backend": "numba"}
+        return {"engine": "numba"}
     kind, device, dtype = (spec.split(":") + ["cpu", "float64"])[:3]
     if kind != "torch":
         raise SystemExit(f"backend {spec!r}: numpy, numba or torch:DEVICE:DTYPE")
-    return {"backend": "torch", "device": device, "dtype": dtype}
+    return {"engine": "torch", "device": device, "dtype": dtype}
 
 
 def default_backends() -> str:

@@ -41,9 +41,9 @@ VARIANTS = {
     "progressive correction (0.5)": {"progressive_ess": 0.5},
     "optimal proposal": {"proposal": "optimal"},
     "200 particles": {"n_particles": 200},
-    "torch backend, cpu, float64": {"backend": "torch"},
-    "torch backend, cpu, float32": {"backend": "torch", "dtype": "float32"},
-    "numba backend": {"backend": "numba"},
+    "torch engine, cpu, float64": {"engine": "torch"},
+    "torch engine, cpu, float32": {"engine": "torch", "dtype": "float32"},
+    "numba engine": {"engine": "numba"},
 }
 
 

@@ -11,5 +11,14 @@ from hybridloc.io.trajectory import Trajectory, read_trajectory, write_tum
 
 __version__ = "0.1.0"
 
-__all__ = ["BackendError", "ConfigError", "HybridlocError", "InputError", "Trajectory",
-           "read_trajectory", "write_tum", "__version__"]
+__all__ = ["BackendError", "ConfigError", "Frame", "HybridlocError", "InputError", "Localizer",
+           "Trajectory", "read_trajectory", "write_tum", "__version__"]
+
+
+def __getattr__(name: str):
+    """``hybridloc.Localizer`` and ``hybridloc.Frame``, loaded on first use (they bring gtsam,
+    the filter and the smoothers; ``import hybridloc`` alone stays light)."""
+    if name in ("Localizer", "Frame"):
+        from hybridloc.app import localizer
+        return getattr(localizer, name)
+    raise AttributeError(f"module 'hybridloc' has no attribute {name!r}")

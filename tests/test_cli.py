@@ -228,7 +228,7 @@ def test_torch_filter_and_update_priors_through_the_cli(floor_dir, tmp_path):
             "--backend", "isam2", "--out", str(out), "--quiet"]
     assert main(args) == 0
     cfg = (out / "config.toml").read_text()
-    assert 'backend = "torch"' in cfg and 'dtype = "float32"' in cfg and 'priors = "update"' in cfg
+    assert 'engine = "torch"' in cfg and 'dtype = "float32"' in cfg and 'priors = "update"' in cfg
     doc = json.loads((out / "metrics.json").read_text())
     assert {"pf", "isam2_causal", "isam2_lagged"} <= set(doc["runs"][0]["streams"])
     out2 = tmp_path / "again"
@@ -237,7 +237,7 @@ def test_torch_filter_and_update_priors_through_the_cli(floor_dir, tmp_path):
 
 
 def test_numba_filter_through_the_cli_gives_the_numpy_run(floor_dir, tmp_path):
-    """--pf-backend numba is recorded in config.toml, and its metrics equal the numpy run's
+    """--pf-engine numba is recorded in config.toml, and its metrics equal the numpy run's
     (the same random stream, fused kernels)."""
     pytest.importorskip("numba")
     docs = {}
@@ -245,16 +245,16 @@ def test_numba_filter_through_the_cli_gives_the_numpy_run(floor_dir, tmp_path):
         out = tmp_path / backend
         assert main(["run", "--fused", str(floor_dir / "fused.npy"), "--groundtruth",
                      str(floor_dir / "groundtruth.npy"), "--motion", "oracle", "--particles",
-                     "500", "--pf-backend", backend, "--backend", "isam2", "--out", str(out),
+                     "500", "--pf-engine", backend, "--backend", "isam2", "--out", str(out),
                      "--quiet"]) == 0
-        assert f'backend = "{backend}"' in (out / "config.toml").read_text()
+        assert f'engine = "{backend}"' in (out / "config.toml").read_text()
         docs[backend] = json.loads((out / "metrics.json").read_text())["runs"][0]["streams"]
     for name, stats in docs["numpy"].items():
         for what in ("translation", "rotation"):
             assert docs["numba"][name][what]["mean"] == pytest.approx(stats[what]["mean"],
                                                                       rel=1e-9)
     with pytest.raises(SystemExit):
-        main(["run", "--fused", "x.npy", "--pf-backend", "jax", "--out", str(tmp_path / "x")])
+        main(["run", "--fused", "x.npy", "--pf-engine", "jax", "--out", str(tmp_path / "x")])
 
 
 @pytest.mark.parametrize("motion,flags,expect", [
@@ -338,3 +338,31 @@ def test_cv_acc_flag_measured_or_given(floor_dir, tmp_path, capsys):
     assert main([*base, "--config", str(toml), "--out", str(tmp_path / "bad2")]) == 2
     assert "cv_acc_source must be one of" in capsys.readouterr().err
     assert not (tmp_path / "bad2").exists()
+
+
+@pytest.mark.parametrize("toml, message", [
+    ('runs = "three"', "runs = 'three': expected an integer"),
+    ("seed = 1.5", "seed = 1.5: expected an integer"),
+    ("seed = -1", "seed = -1: expected an integer >= 0"),
+    ('[motion]\nrot_std = "big"', "[motion] rot_std = 'big': expected float"),
+    ("[motion]\nsource = 5", "[motion] source = 5: expected str"),
+    ('[motion]\ncv_adaptive = "false"', "[motion] cv_adaptive = 'false': expected bool"),
+    ('[backend]\nlag_frames = "x"', "[backend] lag_frames = 'x'"),
+    ('[backend]\nnames = "isam2"', "[backend] names = 'isam2': expected list[str]"),
+    ("[filter]\nn_particles = 5.5", "[filter] n_particles = 5.5: expected int"),
+    ('[filter]\nbackend = "numba"', "[filter] 'backend' is now 'engine'"),
+])
+def test_config_values_of_the_wrong_type_are_refused_by_key(tmp_path, toml, message):
+    c = tmp_path / "c.toml"
+    c.write_text(toml + "\n")
+    res = subprocess.run([sys.executable, "-m", "hybridloc.cli.main", "run", "--config", str(c),
+                          "--measurements", "x.txt", "--out", str(tmp_path / "o")],
+                         capture_output=True, text=True)
+    assert res.returncode == 2 and message in res.stderr and "Traceback" not in res.stderr
+    assert not (tmp_path / "o").exists()
+
+
+def test_old_pf_backend_flag_names_the_new_one(tmp_path, capsys):
+    assert main(["run", "--fused", "x.npy", "--pf-backend", "numba", "--out",
+                 str(tmp_path / "x")]) == 2
+    assert "--pf-backend is now --pf-engine" in capsys.readouterr().err

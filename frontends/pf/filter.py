@@ -37,6 +37,8 @@ from hybridloc.frontends.pf.engines.ops import ops_for
 from hybridloc.frontends.pf.resampling import RESAMPLERS
 
 MAX_PARTICLES = 10 ** 7
+#: The particle filter's array engines (PFConfig.engine).
+ENGINES = ("numpy", "numba", "torch")
 
 
 @dataclass(frozen=True)
@@ -85,7 +87,8 @@ class PFConfig:
     outlier against the prediction) takes the prior proposal (event ``proposal:prior``), so that
     an outlier cannot pull the particles to itself; only such frames feed augmented MCL's
     likelihood averages.
-    ``backend``: where the particles live: ``numpy`` (float64, CPU), ``numba`` (numpy float64
+    ``engine``: where the particles live (the array engine; "backend" names the graph
+    smoothers): ``numpy`` (float64, CPU), ``numba`` (numpy float64
     arrays, the hot stages as fused parallel kernels, :mod:`.numba_kernels`; needs the ``fast``
     extra) or ``torch`` on ``device`` (``cpu``, ``cuda``, ``cuda:N``) in ``dtype`` (``float64``
     or ``float32``); every option runs on all, estimates come back as numpy float64 either way.
@@ -124,7 +127,7 @@ class PFConfig:
     progressive_ess: float = 0.0
     progressive_stages: int = 4
     proposal: Literal["prior", "optimal"] = "prior"
-    backend: Literal["numpy", "numba", "torch"] = "numpy"
+    engine: Literal["numpy", "numba", "torch"] = "numpy"
     device: str = "cpu"
     dtype: Literal["float64", "float32"] = "float64"
 
@@ -155,16 +158,16 @@ class PFConfig:
                                            self.likelihood == "paper-twist"):
             raise ConfigError("proposal 'optimal' needs motion_model 'body' and a relative "
                               f"likelihood (got {self.motion_model!r}, {self.likelihood!r})")
-        if self.backend not in ("numpy", "numba", "torch"):
-            raise ConfigError(f"backend must be 'numpy', 'numba' or 'torch', got "
-                              f"{self.backend!r}")
-        if self.backend != "torch" and (self.device != "cpu" or self.dtype != "float64"):
-            raise ConfigError(f"the {self.backend} backend runs float64 on the cpu (device "
+        if self.engine not in ENGINES:
+            raise ConfigError(f"engine must be 'numpy', 'numba' or 'torch', got "
+                              f"{self.engine!r}")
+        if self.engine != "torch" and (self.device != "cpu" or self.dtype != "float64"):
+            raise ConfigError(f"the {self.engine} engine runs float64 on the cpu (device "
                               f"{self.device!r}, dtype {self.dtype!r} asked for); set "
-                              f"backend = \"torch\" for another device or float32")
-        if self.backend == "torch":
+                              f"engine = \"torch\" for another device or float32")
+        if self.engine == "torch":
             torch_device(self.device, self.dtype)
-        if self.backend == "numba":
+        if self.engine == "numba":
             ops_for("numba")                      # ConfigError when numba is not installed
         return self
 
@@ -355,23 +358,23 @@ def _ess(logw: np.ndarray) -> float:
 
 class ParticleFilter:
     """SE(3) SIR particle filter. ``seed`` (or ``rng``, a ``numpy.random.Generator`` for the
-    numpy backend) makes every run reproducible. ``report_updates``: fill
+    numpy engine) makes every run reproducible. ``report_updates``: fill
     ``FilterEstimate.update`` every frame (one more pass over the particles per step)."""
 
     def __init__(self, config: PFConfig | None = None, seed: int | None = 0,
                  rng: np.random.Generator | None = None, report_updates: bool = False) -> None:
         self.config = c = (config or PFConfig()).validate()
         self.report_updates = report_updates
-        if c.backend == "torch":
+        if c.engine == "torch":
             if rng is not None:
-                raise ConfigError("rng is a numpy Generator: the torch backend draws from its "
+                raise ConfigError("rng is a numpy Generator: the torch engine draws from its "
                                   "own, seeded by seed")
             self.rng = TorchRandom(seed, c.device, c.dtype)
             self._like = self.rng.torch.zeros((), dtype=self.rng.dtype, device=self.rng.device)
         else:
             self.rng = rng if rng is not None else np.random.default_rng(seed)
             self._like = np.zeros(())
-        self.ops = ops_for(c.backend)
+        self.ops = ops_for(c.engine)
         self.resampler = self.ops.resampler(self.config.resampler)
         self.R: np.ndarray | None = None
         self.t: np.ndarray | None = None
@@ -393,7 +396,7 @@ class ParticleFilter:
 
     @property
     def weights(self) -> np.ndarray:
-        """Normalized weights, an array of the backend's kind (computed once per log-weight
+        """Normalized weights, an array of the engine's kind (computed once per log-weight
         array: the filter replaces ``logw``, it never changes it in place)."""
         if self._w_of is not self.logw:
             w = namespace(self.logw).exp(self.logw - self.logw.max())

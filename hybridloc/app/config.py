@@ -156,8 +156,81 @@ class RunConfig:
         return [b for b in self.backend.names if b not in ("none", "")]
 
 
+#: Keys renamed since earlier versions: (section, old) -> new. A config file with the old key
+#: gets an error naming the new one.
+RENAMED = {("filter", "backend"): "engine"}
+
+
+def _type_ok(value: Any, annotation: str) -> bool:
+    """Whether ``value`` fits a field annotation written as text (``from __future__ import
+    annotations``): bool is no number, an int is a float, None only where ``None`` is allowed."""
+    kinds = [a.strip() for a in annotation.split("|")]
+    for kind in kinds:
+        if kind == "None" and value is None:
+            return True
+        if kind == "bool" and isinstance(value, bool):
+            return True
+        if kind == "int" and isinstance(value, int) and not isinstance(value, bool):
+            return True
+        if kind == "float" and isinstance(value, (int, float)) and not isinstance(value, bool):
+            return True
+        if kind == "str" and isinstance(value, str):
+            return True
+        if kind.startswith("list[") and isinstance(value, (list, tuple)):
+            inner = kind[5:-1]
+            return all(_type_ok(v, inner) for v in value)
+        if kind.startswith("tuple[") and isinstance(value, (list, tuple)):
+            flat = list(value) if not any(isinstance(v, (list, tuple)) for v in value) else \
+                [x for v in value for x in (v if isinstance(v, (list, tuple)) else [v])]
+            return all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in flat)
+        if kind.startswith("Literal[") and isinstance(value, str):
+            return True                              # the value itself is checked by validate()
+        if kind in ("NoiseReading", "Any"):
+            return True
+    return False
+
+
+def check_fields(obj: Any, where: str) -> None:
+    """Raise :class:`ConfigError` naming ``[where] key`` for every field of the dataclass
+    ``obj`` whose value has the wrong type (a string where a boolean is expected, a float seed,
+    a string where a list is expected)."""
+    for f in fields(obj):
+        value = getattr(obj, f.name)
+        if not _type_ok(value, str(f.type)):
+            raise ConfigError(f"[{where}] {f.name} = {value!r}: expected {f.type}, got "
+                              f"{type(value).__name__}")
+
+
+def check(cfg: "RunConfig") -> "RunConfig":
+    """Type-check every value of a run configuration against its field (the filter's overrides
+    against :class:`~hybridloc.frontends.pf.filter.PFConfig`); returns ``cfg``."""
+    for name in ("input", "motion", "backend"):
+        check_fields(getattr(cfg, name), name)
+    pf = {f.name: f for f in fields(PFConfig)}
+    if not isinstance(cfg.filter.preset, str):
+        raise ConfigError(f"[filter] preset = {cfg.filter.preset!r}: expected a preset name")
+    for key, value in cfg.filter.overrides.items():
+        if (("filter", key)) in RENAMED:
+            raise ConfigError(f"[filter] {key!r} is now {RENAMED[('filter', key)]!r}")
+        if key not in pf:
+            raise ConfigError(f"unknown key {key!r} in [filter]")
+        if value is not None and not _type_ok(value, str(pf[key].type)):
+            raise ConfigError(f"[filter] {key} = {value!r}: expected {pf[key].type}, got "
+                              f"{type(value).__name__}")
+    for key in ("runs", "seed"):
+        v = getattr(cfg, key)
+        if not isinstance(v, int) or isinstance(v, bool):
+            raise ConfigError(f"{key} = {v!r}: expected an integer")
+    if cfg.seed < 0:
+        raise ConfigError(f"seed = {cfg.seed}: expected an integer >= 0")
+    return cfg
+
+
 def _fill(cls, data: dict[str, Any], where: str):
     names = {f.name for f in fields(cls)}
+    for key in data:
+        if (where, key) in RENAMED:
+            raise ConfigError(f"[{where}] {key!r} is now {RENAMED[(where, key)]!r}")
     unknown = sorted(set(data) - names)
     if unknown:
         raise ConfigError(f"unknown key{'s' if len(unknown) > 1 else ''} "
@@ -181,6 +254,11 @@ def from_dict(d: dict[str, Any]) -> RunConfig:
         sec = dict(d.pop("filter"))
         preset = sec.pop("preset", "default")
         allowed = {f.name for f in fields(PFConfig)}
+        for key in sec:
+            if ("filter", key) in RENAMED:
+                raise ConfigError(f"[filter] {key!r} is now {RENAMED[('filter', key)]!r} (the "
+                                  "particle filter's array engine; 'backend' names the graph "
+                                  "smoothers)")
         bad = sorted(set(sec) - allowed)
         if bad:
             raise ConfigError(f"unknown key(s) {', '.join(map(repr, bad))} in [filter]")
@@ -188,7 +266,7 @@ def from_dict(d: dict[str, Any]) -> RunConfig:
     unknown = sorted(set(d) - {"runs", "seed"})
     if unknown:
         raise ConfigError(f"unknown top-level key(s) {', '.join(map(repr, unknown))}")
-    cfg = RunConfig(**kw, **{k: d[k] for k in ("runs", "seed") if k in d})
+    cfg = check(RunConfig(**kw, **{k: d[k] for k in ("runs", "seed") if k in d}))
     if cfg.runs < 1:
         raise ConfigError(f"runs must be >= 1, got {cfg.runs}")
     return cfg

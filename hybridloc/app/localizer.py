@@ -181,6 +181,8 @@ class Localizer:
         self.tracker = FilterTracker(self.pf, motion)
         self.motion = motion
         self.cnn = cnn
+        if cnn is not None:
+            cnn.begin()           # the map's features, before the first frame arrives
         self.streaming: list[StreamingBackend] = []
         self.offline: list[OfflineBackend] = []
         for b in backends:

@@ -64,8 +64,9 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--preset", help="particle filter preset: paper | default | cnn (default: "
                    "'default', 'cnn' with --images)")
     r.add_argument("--particles", type=int, help="number of particles")
-    r.add_argument("--pf-backend", choices=["numpy", "numba", "torch"],
-                   help="particle filter arrays: numpy (default), numba (fused parallel "
+    r.add_argument("--pf-backend", help=argparse.SUPPRESS)      # renamed: --pf-engine
+    r.add_argument("--pf-engine", choices=["numpy", "numba", "torch"],
+                   help="particle filter array engine: numpy (default), numba (fused parallel "
                         "kernels, same results as numpy; pip install 'hybridloc[fast]'), torch "
                         "(see --pf-device, --pf-dtype)")
     r.add_argument("--pf-device", help="run the particle filter in torch on this device (cpu, "

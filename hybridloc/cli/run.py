@@ -1,9 +1,14 @@
 """``hybridloc run``: configuration from TOML and flags, then the experiment."""
 from __future__ import annotations
 
+from dataclasses import replace
 from pathlib import Path
 
 from hybridloc.app import config as C
+from hybridloc.app.experiment import resolve_config, run_experiment
+from hybridloc.app.localizer import PRIORS
+from hybridloc.app.registry import make_backends, make_frontend
+from hybridloc.app.sources import FileMeasurements
 from hybridloc.errors import ConfigError, InputError
 
 
@@ -22,63 +27,73 @@ def parse_cv_acc(text: str) -> dict:
     return {"cv_acc_source": "config", "cv_acc_rot": rot, "cv_acc_trans": trans}
 
 
+#: Every ``hybridloc run`` flag that sets one configuration field: flag (argparse dest) ->
+#: (section, field); section None for the top level. A flag left out keeps the config file's
+#: value (or the default).
+FLAG_FIELDS: dict[str, tuple[str | None, str]] = {
+    "measurements": ("input", "measurements"), "fused": ("input", "fused"),
+    "unfused": ("input", "unfused"), "feed": ("input", "feed"),
+    "groundtruth": ("input", "groundtruth"), "measurement_covs": ("input", "measurement_covs"),
+    "format": ("input", "format"), "groundtruth_format": ("input", "groundtruth_format"),
+    "images": ("input", "images"), "model": ("input", "model"),
+    "cnn_candidates": ("input", "cnn_candidates"), "cnn_select": ("input", "cnn_select"),
+    "motion": ("motion", "source"), "motion_rot_std": ("motion", "rot_std"),
+    "motion_trans_std": ("motion", "trans_std"),
+    "oracle_factor_std": ("motion", "oracle_factor_std"),
+    "particles": ("filter", "n_particles"), "pf_engine": ("filter", "engine"),
+    "pf_device": ("filter", "device"), "pf_dtype": ("filter", "dtype"),
+    "lag": ("backend", "lag_frames"), "robust": ("backend", "robust"),
+    "priors": ("backend", "priors"), "motion_factors": ("backend", "motion_factors"),
+    "runs": (None, "runs"), "seed": (None, "seed"),
+}
+#: Flags whose text is parsed into several fields: flag -> parser returning {field: value}.
+PARSED_FLAGS = {
+    "backend": ("backend", lambda text: {"names": [b.strip() for b in text.split(",")
+                                                   if b.strip()]}),
+    "cv_acc": ("backend", parse_cv_acc),
+}
+
+
 def config_from_args(args) -> C.RunConfig:
+    """The run configuration: ``--config`` (or the defaults), then every flag given, through
+    :data:`FLAG_FIELDS` and :data:`PARSED_FLAGS`; resolved and checked once, before any work."""
+    if getattr(args, "pf_backend", None) is not None:
+        raise ConfigError("--pf-backend is now --pf-engine (the particle filter's array engine; "
+                          "'backend' names the graph smoothers)")
     cfg = C.load(args.config) if args.config else C.RunConfig()
-    inp = {k: getattr(args, k) for k in ("measurements", "fused", "unfused", "feed",
-                                          "groundtruth", "measurement_covs", "format",
-                                          "groundtruth_format",
-                                          "images", "model", "cnn_candidates", "cnn_select")
-           if getattr(args, k, None) is not None}
+    sections: dict[str | None, dict] = {"input": {}, "motion": {}, "filter": {}, "backend": {},
+                                        None: {}}
+    for flag, (section, name) in FLAG_FIELDS.items():
+        value = getattr(args, flag, None)
+        if value is not None:
+            sections[section][name] = value
+    for flag, (section, parse) in PARSED_FLAGS.items():
+        value = getattr(args, flag, None)
+        if value is not None:
+            sections[section].update(parse(value))
+    inp, filt = sections["input"], dict(cfg.filter.overrides)
     if inp.get("measurements"):
         inp.setdefault("fused", None)
         inp.setdefault("unfused", None)
-    motion = {"source": args.motion} if args.motion else {}
-    if args.motion_rot_std is not None:
-        motion["rot_std"] = args.motion_rot_std
-    if args.motion_trans_std is not None:
-        motion["trans_std"] = args.motion_trans_std
-    if args.oracle_factor_std is not None:
-        motion["oracle_factor_std"] = args.oracle_factor_std
-    filt = dict(cfg.filter.overrides)
+    filt.update(sections["filter"])
+    given = sections["filter"]
+    if ("device" in given or "dtype" in given) and "engine" not in given:
+        filt["engine"] = "torch"                    # a device or dtype implies torch
     # CNN streams come with sharp per-frame covariances: without a preset named on the command
     # line or in a config file, --images runs take the 'cnn' preset (the 'default' preset's
     # 1000 particles collapse under them)
     preset = args.preset or (cfg.filter.preset if args.config or not args.images else "cnn")
-    if args.particles is not None:
-        filt["n_particles"] = args.particles
-    if args.pf_backend is not None:
-        filt["backend"] = args.pf_backend
-    if args.pf_device is not None or args.pf_dtype is not None:
-        filt["backend"] = args.pf_backend or "torch"
-        filt["device"] = args.pf_device or filt.get("device", "cpu")
-        filt["dtype"] = args.pf_dtype or filt.get("dtype", "float64")
-    backend = {}
-    if args.backend is not None:
-        backend["names"] = [b.strip() for b in args.backend.split(",") if b.strip()]
-    if args.lag is not None:
-        backend["lag_frames"] = args.lag
-    if args.robust is not None:
-        backend["robust"] = args.robust
-    if args.priors is not None:
-        backend["priors"] = args.priors
-    if args.motion_factors is not None:
-        backend["motion_factors"] = args.motion_factors
-    if args.cv_acc is not None:
-        backend.update(parse_cv_acc(args.cv_acc))
-    from dataclasses import replace
-    cfg = replace(cfg, input=replace(cfg.input, **inp), motion=replace(cfg.motion, **motion),
-                  filter=C.FilterConfig(preset, filt), backend=replace(cfg.backend, **backend),
-                  runs=args.runs if args.runs is not None else cfg.runs,
-                  seed=args.seed if args.seed is not None else cfg.seed)
+    cfg = replace(cfg, input=replace(cfg.input, **inp),
+                  motion=replace(cfg.motion, **sections["motion"]),
+                  filter=C.FilterConfig(preset, filt),
+                  backend=replace(cfg.backend, **sections["backend"]), **sections[None])
+    C.check(cfg)
     if cfg.runs < 1:
         raise ConfigError(f"--runs must be >= 1, got {cfg.runs}")
     # fail early, before any work, on names that do not exist
-    from hybridloc.app.experiment import resolve_config
-    from hybridloc.app.registry import make_backends, make_frontend
     cfg = resolve_config(cfg)
     make_frontend(cfg)
     make_backends(cfg)
-    from hybridloc.app.pipeline import PRIORS
     if cfg.backend.priors not in PRIORS:
         raise ConfigError(f"backend priors must be one of {PRIORS}, got {cfg.backend.priors!r}")
     return cfg
@@ -101,8 +116,6 @@ def cnn_stream(cfg: C.RunConfig, device: str = "cpu", train_data: str | None = N
 
 
 def command(args) -> int:
-    from hybridloc.app.experiment import run_experiment
-    from hybridloc.app.sources import FileMeasurements
     cfg = config_from_args(args)
     for p in (cfg.input.measurements, cfg.input.fused, cfg.input.unfused, cfg.input.groundtruth,
               cfg.input.measurement_covs):

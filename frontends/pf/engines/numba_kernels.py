@@ -1,6 +1,6 @@
-"""Fused per-particle kernels (numba) for the particle filter's ``numba`` backend.
+"""Fused per-particle kernels (numba) for the particle filter's ``numba`` engine.
 
-The numpy backend runs a filter step as about two hundred array passes over the particles; each
+The numpy engine runs a filter step as about two hundred array passes over the particles; each
 kernel here is one pass that does a whole stage per particle (the motion model, the measurement
 residual and its Mahalanobis norm, the moments of an estimate), in parallel over particles.
 The formulas are those of :mod:`hybridloc.lie.geometry` and :mod:`hybridloc.lie.means`, written for one
@@ -10,7 +10,7 @@ part above ``cos < -0.9``), so a kernel equals its numpy counterpart to rounding
 Conventions are the project's: poses ``(R (N,3,3), t (N,3))`` camera-to-world, tangent vectors
 ``[omega, v]`` in the body frame (gtsam's chart); the paper's twist ``[v, omega]`` only where
 named. Arrays are numpy float64, C-contiguous. Random numbers are drawn by the caller (the
-filter's numpy Generator), so the numba and numpy backends consume one random stream alike.
+filter's numpy Generator), so the numba and numpy engines consume one random stream alike.
 
 Reductions are summed in a fixed number of chunks (:data:`CHUNKS`), so a result does not depend
 on the number of threads. Below :data:`PARALLEL_MIN` particles the serial compilation runs (a

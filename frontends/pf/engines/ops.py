@@ -1,7 +1,7 @@
-"""The particle filter's hot operations, one set per array backend.
+"""The particle filter's hot operations, one set per array engine.
 
 :class:`ArrayOps` (numpy and torch) is the array code of :mod:`hybridloc.lie.geometry`,
-:mod:`hybridloc.lie.means`, :mod:`.motion` and :mod:`.likelihood`. :class:`NumbaOps` (backend
+:mod:`hybridloc.lie.means`, :mod:`.motion` and :mod:`.likelihood`. :class:`NumbaOps` (engine
 ``numba``) does the same on numpy float64 arrays with the fused kernels of :mod:`.numba_kernels`: each
 is one parallel pass over the particles instead of tens of array passes. Both draw their random
 numbers from the filter's generator in the same order and the same amounts (numba's
@@ -48,7 +48,7 @@ class ArrayOps:
     @staticmethod
     def likelihood(name: str, R, t, R_z, t_z, cov, dof: float, omega=None, m2=None):
         """``(log-likelihood (N,), rotvec or None)``: the rotation vectors of the particles when
-        the likelihood computed them on the way (``paper-twist`` on the fused backend)."""
+        the likelihood computed them on the way (``paper-twist`` on the fused engine)."""
         return LIKELIHOODS[name](R, t, R_z, t_z, cov, dof=dof, omega=omega, m2=m2), None
 
     @staticmethod
@@ -71,7 +71,7 @@ def _kernels():
     try:
         kernels = importlib.import_module(".numba_kernels", __package__)
     except ImportError as e:
-        raise ConfigError("backend 'numba' needs numba: pip install 'hybridloc[fast]' "
+        raise ConfigError("engine 'numba' needs numba: pip install 'hybridloc[fast]' "
                           f"(or pip install numba) ({e})") from None
     return kernels
 
@@ -253,10 +253,10 @@ class NumbaOps:
 _NUMBA: NumbaOps | None = None
 
 
-def ops_for(backend: str):
-    """The operations of a backend name (``numpy``, ``torch`` or ``numba``)."""
+def ops_for(engine: str):
+    """The operations of an engine name (``numpy``, ``torch`` or ``numba``)."""
     global _NUMBA
-    if backend != "numba":
+    if engine != "numba":
         return ArrayOps
     if _NUMBA is None:
         _NUMBA = NumbaOps()

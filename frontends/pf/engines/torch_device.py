@@ -20,7 +20,7 @@ def torch_device(device: str, dtype: str):
     try:
         import torch
     except ImportError as e:                      # pragma: no cover - torch is a dependency
-        raise ConfigError("backend 'torch' needs torch installed") from e
+        raise ConfigError("engine 'torch' needs torch installed") from e
     if dtype not in DTYPES:
         raise ConfigError(f"dtype must be one of {DTYPES}, got {dtype!r}")
     try:

@@ -1,6 +1,6 @@
-"""The particle filter's numba backend: each fused kernel against the numpy function it replaces
+"""The particle filter's numba engine: each fused kernel against the numpy function it replaces
 (those are tested against gtsam), serial and parallel compilations, whole seeded runs against
-the numpy backend's (the same random stream, so the same run to rounding), bad settings."""
+the numpy engine's (the same random stream, so the same run to rounding), bad settings."""
 from __future__ import annotations
 
 import sys
@@ -156,9 +156,9 @@ def floor_run(floor_dir, cfg, seed, motion="oracle"):
      "constant-velocity"),
     ("cnn", {"n_particles": 2000}, "constant-velocity"),
 ])
-def test_seeded_runs_equal_the_numpy_backend(floor_dir, name, extra, motion):
+def test_seeded_runs_equal_the_numpy_engine(floor_dir, name, extra, motion):
     a = floor_run(floor_dir, preset(name, **extra), 11, motion)
-    b = floor_run(floor_dir, preset(name, backend="numba", **extra), 11, motion)
+    b = floor_run(floor_dir, preset(name, engine="numba", **extra), 11, motion)
     np.testing.assert_allclose(b.trajectory.t, a.trajectory.t, atol=1e-9)
     np.testing.assert_allclose(b.trajectory.R, a.trajectory.R, atol=1e-9)
     np.testing.assert_allclose(b.covs, a.covs, atol=1e-9)
@@ -173,12 +173,12 @@ def test_seeded_runs_equal_the_numpy_backend(floor_dir, name, extra, motion):
 
 
 def test_bad_numba_settings(monkeypatch):
-    with pytest.raises(ConfigError, match="numba backend runs float64"):
-        preset("paper", backend="numba", dtype="float32")
-    with pytest.raises(ConfigError, match="numba backend"):
-        preset("paper", backend="numba", device="cuda")
+    with pytest.raises(ConfigError, match="numba engine runs float64"):
+        preset("paper", engine="numba", dtype="float32")
+    with pytest.raises(ConfigError, match="numba engine"):
+        preset("paper", engine="numba", device="cuda")
     monkeypatch.setattr(O, "_NUMBA", None)
     monkeypatch.setitem(sys.modules, "hybridloc.frontends.pf.engines.numba_kernels", None)   # numba missing
     with pytest.raises(ConfigError, match=r"needs numba: pip install 'hybridloc\[fast\]'"):
-        preset("paper", backend="numba")
-    assert replace(preset("paper"), backend="numba").backend == "numba"     # validated lazily
+        preset("paper", engine="numba")
+    assert replace(preset("paper"), engine="numba").engine == "numba"     # validated lazily

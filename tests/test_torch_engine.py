@@ -1,4 +1,4 @@
-"""The particle filter's torch backend: the geometry on tensors against the numpy functions
+"""The particle filter's torch engine: the geometry on tensors against the numpy functions
 (themselves tested against gtsam), one filter update on the same particles against the numpy
 backend, the resamplers with the same uniforms, seeded runs, the paper's band, bad settings."""
 from __future__ import annotations
@@ -61,7 +61,7 @@ def test_geometry_on_tensors_equals_numpy(dtype, rng):
 def twin_filters(cfg: PFConfig, rng, device="cpu"):
     """A numpy and a torch float64 filter holding the very same particles and weights."""
     a = ParticleFilter(cfg, seed=0)
-    b = ParticleFilter(replace(cfg, backend="torch", device=device), seed=0)
+    b = ParticleFilter(replace(cfg, engine="torch", device=device), seed=0)
     R, t = G.se3_exp(rng.normal(scale=0.2, size=(cfg.n_particles, 6)))
     logw = np.log(rng.random(cfg.n_particles))
     a.R, a.t, a.logw = R, t, logw - np.log(np.exp(logw).sum())
@@ -87,7 +87,7 @@ def test_one_update_and_estimate_equal_numpy(name, rng):
 
 
 class FixedUniforms:
-    """The same uniforms for both backends (numpy Generator API)."""
+    """The same uniforms for both engines (numpy Generator API)."""
 
     def __init__(self, u, like=None):
         self.u, self.like = u, like
@@ -117,7 +117,7 @@ def floor_run(floor_dir, cfg, seed):
 
 
 def test_torch_runs_are_seeded(floor_dir):
-    cfg = preset("paper", backend="torch", dtype="float32")
+    cfg = preset("paper", engine="torch", dtype="float32")
     r1, *_ = floor_run(floor_dir, cfg, 3)
     r2, *_ = floor_run(floor_dir, cfg, 3)
     r3, *_ = floor_run(floor_dir, cfg, 4)
@@ -129,29 +129,29 @@ def test_torch_runs_are_seeded(floor_dir):
 @pytest.mark.parametrize("dtype", ["float64", "float32"])
 def test_torch_paper_preset_lands_in_the_papers_band(floor_dir, dtype):
     """The paper's 10 runs: mean translation 0.025-0.113 m, chordal 0.137-0.397 (per run); the
-    mean over 10 seeded torch runs lies in that band, as the numpy backend's does."""
-    cfg = preset("paper", backend="torch", dtype=dtype)
+    mean over 10 seeded torch runs lies in that band, as the numpy engine's does."""
+    cfg = preset("paper", engine="torch", dtype=dtype)
     errs = np.array([floor_run(floor_dir, cfg, s)[1:] for s in range(10)])
     t, r = errs.mean(0)
     assert 0.025 <= t <= 0.113 and 0.137 <= r <= 0.397
 
 
-def test_bad_backend_settings():
-    with pytest.raises(ConfigError, match="numpy backend runs float64"):
+def test_bad_engine_settings():
+    with pytest.raises(ConfigError, match="numpy engine runs float64"):
         preset("paper", dtype="float32")
-    with pytest.raises(ConfigError, match="numpy backend"):
+    with pytest.raises(ConfigError, match="numpy engine"):
         preset("paper", device="cuda")
-    with pytest.raises(ConfigError, match="backend must be"):
-        preset("paper", backend="jax")
+    with pytest.raises(ConfigError, match="engine must be"):
+        preset("paper", engine="jax")
     with pytest.raises(ConfigError, match="unknown torch device|only cpu and cuda"):
-        preset("paper", backend="torch", device="tpu")
+        preset("paper", engine="torch", device="tpu")
     with pytest.raises(ConfigError, match="dtype must be"):
-        preset("paper", backend="torch", dtype="float16")
+        preset("paper", engine="torch", dtype="float16")
     with pytest.raises(ConfigError, match="rng is a numpy Generator"):
-        ParticleFilter(preset("paper", backend="torch"), rng=np.random.default_rng(0))
+        ParticleFilter(preset("paper", engine="torch"), rng=np.random.default_rng(0))
     if not torch.cuda.is_available():
         with pytest.raises(ConfigError, match="no CUDA GPU"):
-            preset("paper", backend="torch", device="cuda")
+            preset("paper", engine="torch", device="cuda")
 
 
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA GPU")
