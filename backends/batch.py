@@ -8,6 +8,9 @@ from dataclasses import dataclass
 import gtsam
 import numpy as np
 
+
+from hybridloc.defaults import CV_ACC_ROT, CV_ACC_TRANS, HUBER_THRESHOLD
+from hybridloc.events import Event, EventKind
 from hybridloc.errors import BackendError
 
 from hybridloc.backends.factors import (BackendResult, GraphInput, EstimateStream, X, check_motion_factors,
@@ -18,20 +21,20 @@ from hybridloc.backends.isam2 import REANCHOR_SIGMAS
 @dataclass(frozen=True)
 class BatchConfig:
     robust: str = "none"
-    robust_threshold: float = 1.345
+    robust_threshold: float = HUBER_THRESHOLD
     max_iterations: int = 100
     relative_error_tol: float = 1e-12
     absolute_error_tol: float = 1e-12
     reanchor: bool = True
     covariances: bool = True
     motion_factors: str = "between"
-    cv_acc_rot: float = 0.3
-    cv_acc_trans: float = 0.15
+    cv_acc_rot: float = CV_ACC_ROT
+    cv_acc_trans: float = CV_ACC_TRANS
 
 
-def build_graph(g: GraphInput, robust: str = "none", threshold: float = 1.345,
+def build_graph(g: GraphInput, robust: str = "none", threshold: float = HUBER_THRESHOLD,
                 reanchor: bool = True, motion_factors: str = "between",
-                cv_acc: tuple[float, float] = (0.3, 0.15)
+                cv_acc: tuple[float, float] = (CV_ACC_ROT, CV_ACC_TRANS)
                 ) -> tuple["gtsam.NonlinearFactorGraph", "gtsam.Values", dict[int, list[str]]]:
     """All frames' factors and initial values in one graph."""
     check_motion_factors(motion_factors, cv_acc)
@@ -48,7 +51,7 @@ def build_graph(g: GraphInput, robust: str = "none", threshold: float = 1.345,
                                    frame=k)
             sig = np.r_[[REANCHOR_SIGMAS[0]] * 3, [REANCHOR_SIGMAS[1]] * 3]
             graph.add(gtsam.PriorFactorPose3(X(k), guess, gtsam.noiseModel.Diagonal.Sigmas(sig)))
-            events.setdefault(k, []).append("re-anchored")
+            events.setdefault(k, []).append(Event(EventKind.REANCHORED))
         values.insert(X(k), guess)
         previous = guess
     return graph, values, events

@@ -14,9 +14,11 @@ from typing import Sequence
 import gtsam
 import numpy as np
 
+from hybridloc.defaults import CV_ACC_ROT, CV_ACC_TRANS, HUBER_THRESHOLD
 from hybridloc.errors import ConfigError, InputError
 from hybridloc.lie.geometry import between, se3_log, to_pose3
 from hybridloc.lie.means import check_covariance
+from hybridloc.events import Event
 from hybridloc.io.streams import EstimateStream
 from hybridloc.io.trajectory import Trajectory
 
@@ -117,8 +119,9 @@ def check_motion_factors(name: str, acc: tuple[float, float]) -> None:
         raise ConfigError(f"cv_acc_rot and cv_acc_trans must be > 0, got {acc}")
 
 
-def frame_factors(g: GraphInput, k: int, robust: str = "none", threshold: float = 1.345,
-                  motion_factors: str = "between", cv_acc: tuple[float, float] = (0.3, 0.15)
+def frame_factors(g: GraphInput, k: int, robust: str = "none",
+                  threshold: float = HUBER_THRESHOLD, motion_factors: str = "between",
+                  cv_acc: tuple[float, float] = (CV_ACC_ROT, CV_ACC_TRANS)
                   ) -> tuple[list, bool]:
     """The factors that frame k adds, and whether a motion factor links it to frame k-1.
 
@@ -266,7 +269,7 @@ class BackendResult:
 
     streams: dict[str, EstimateStream]
     step_seconds: np.ndarray
-    events: dict[int, list[str]] = field(default_factory=dict)
+    events: dict[int, list[Event]] = field(default_factory=dict)
 
 
 def poses_to_trajectory(poses: Sequence["gtsam.Pose3"], like: Trajectory) -> Trajectory:

@@ -29,10 +29,12 @@ import numpy as np
 
 from tqdm import tqdm
 
+from hybridloc.defaults import CV_ACC_ROT, CV_ACC_TRANS, HUBER_THRESHOLD
 from hybridloc.backends.factors import (BackendResult, GraphBuffer, GraphInput, X,
                                         check_motion_factors, frame_factors, indeterminate_hint,
                                         initial_guess, poses_to_trajectory)
 from hybridloc.errors import BackendError, ConfigError
+from hybridloc.events import Event, EventKind
 from hybridloc.io.streams import EstimateStream
 
 #: Standard deviations (rad, m) of the weak prior that re-anchors an unconstrained frame.
@@ -50,15 +52,15 @@ class ISAM2Config:
     lag_frames: int | None = 30
     lag_seconds: float | None = None
     robust: str = "none"
-    robust_threshold: float = 1.345
+    robust_threshold: float = HUBER_THRESHOLD
     relinearize_threshold: float = 0.01
     relinearize_skip: int = 1
     reanchor: bool = True
     final_iterations: int = 3
     covariances: bool = True
     motion_factors: str = "between"
-    cv_acc_rot: float = 0.3
-    cv_acc_trans: float = 0.15
+    cv_acc_rot: float = CV_ACC_ROT
+    cv_acc_trans: float = CV_ACC_TRANS
 
     def validate(self) -> "ISAM2Config":
         check_motion_factors(self.motion_factors, (self.cv_acc_rot, self.cv_acc_trans))
@@ -96,7 +98,7 @@ class ISAM2Step:
 
     causal: FrameEstimate
     finalized: list[FrameEstimate]
-    events: list[str]
+    events: list[Event]
 
 
 class SlidingWindowISAM2:
@@ -145,7 +147,7 @@ class SlidingWindowISAM2:
         graph = gtsam.NonlinearFactorGraph()
         for f in factors:
             graph.add(f)
-        events: list[str] = []
+        events: list[Event] = []
         if not g.valid[k] and not linked:
             if not c.reanchor:
                 raise BackendError("no prior and no motion input: the frame is "
@@ -153,7 +155,7 @@ class SlidingWindowISAM2:
             sig = np.r_[[REANCHOR_SIGMAS[0]] * 3, [REANCHOR_SIGMAS[1]] * 3]
             graph.add(gtsam.PriorFactorPose3(X(k), guess,
                                              gtsam.noiseModel.Diagonal.Sigmas(sig)))
-            events.append("re-anchored")
+            events.append(Event(EventKind.REANCHORED))
         values = gtsam.Values()
         values.insert(X(k), guess)
         stamps = gtsam.FixedLagSmootherKeyTimestampMap()
@@ -197,7 +199,7 @@ class SlidingWindowISAM2:
         lagged: list = [None] * n
         lagged_cov = np.full((n, 6, 6), np.nan)
         secs = np.zeros(n)
-        events: dict[int, list[str]] = {}
+        events: dict[int, list[Event]] = {}
         it = range(n)
         if progress:
             it = tqdm(it, desc="iSAM2", unit="frame", leave=False, delay=1.0)

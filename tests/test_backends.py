@@ -42,8 +42,7 @@ def test_filter_covariance_is_the_chart_of_gtsam_prior(rng):
     xi = rng.multivariate_normal(np.zeros(6), P, 20000)
     T = np.array([mu.retract(x).matrix() for x in xi])
     pf = ParticleFilter(preset("default", n_particles=20000), seed=0)
-    pf.R, pf.t = T[:, :3, :3], T[:, :3, 3]
-    pf.logw = np.full(20000, -np.log(20000))
+    pf.set_particles(T[:, :3, :3], T[:, :3, 3])
     R, t, cov, _, _ = pf.estimate()
     noise = gtsam.noiseModel.Gaussian.Covariance(cov)
     f = gtsam.PriorFactorPose3(X(0), G.to_pose3(R, t), noise)
@@ -148,7 +147,7 @@ def test_unconstrained_frame_reanchors_or_raises_with_frame(rng):
     g.motions = list(g.motions)
     g.motions[8] = None
     r = SlidingWindowISAM2(ISAM2Config(lag_frames=5)).run(g)
-    assert r.events == {8: ["re-anchored"]}
+    assert {k: [str(e) for e in v] for k, v in r.events.items()} == {8: ["re-anchored"]}
     with pytest.raises(BackendError, match="frame 8"):
         SlidingWindowISAM2(ISAM2Config(lag_frames=5, reanchor=False)).run(g)
     # a gap bridged by the motion input needs no anchor

@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 from scipy import stats as sst
 
+from hybridloc.events import EventKind, as_text, has
 from hybridloc.lie import geometry as G
 from hybridloc.errors import ConfigError, InputError
 from hybridloc.frontends.pf.likelihood import paper_twist, relative_gaussian, relative_student_t
@@ -166,14 +167,14 @@ def test_underflow_is_recovered_never_nan(rng):
     z = noisy(gt, rng, 0.01)
     z.t[6] += 1000.0                                  # every likelihood is 0 in float64
     res = ParticleFilter(preset("default", likelihood="relative"), seed=0).run(z, OracleMotion(gt))
-    assert res.estimates[6].events[:2] == ["underflow", "reinit"]
+    assert as_text(res.estimates[6].events[:2]) == ["underflow", "reinit"]
     assert np.isfinite(res.trajectory.t).all() and np.isfinite(res.covs).all()
     # the heavy-tailed likelihood never underflows: the outlier barely moves the weights
     res = ParticleFilter(preset("default"), seed=0).run(z, OracleMotion(gt))
     assert not res.estimates[6].events
     assert np.linalg.norm(res.trajectory.t[6] - gt.t[6]) < 0.05
     res = ParticleFilter(preset("paper"), seed=0).run(z, OracleMotion(gt))
-    assert res.estimates[6].events == ["underflow"]   # paper: update skipped, predict only
+    assert as_text(res.estimates[6].events) == ["underflow"]   # paper: update skipped, predict only
     assert np.isfinite(res.trajectory.t).all()
     assert np.linalg.norm(res.trajectory.t[6] - gt.t[6]) < 0.5
 
@@ -204,7 +205,7 @@ def test_kidnapped_recovery_with_augmented_mcl(rng):
         res = ParticleFilter(cfg, seed=0).run(z, OracleMotion(gt))
         final[mcl] = np.linalg.norm(res.trajectory.t[-5:] - truth.t[-5:], axis=1).max()
         if mcl:
-            assert any(e.startswith("inject") for ev in res.events().values() for e in ev)
+            assert any(e.kind is EventKind.INJECT and e.count > 0 for ev in res.events().values() for e in ev)
     assert final[True] < 0.1 < 1.0 < final[False]
 
 
@@ -214,7 +215,7 @@ def test_missing_measurement_predicts_only(rng):
     valid = np.ones(10, bool)
     valid[5] = False
     res = ParticleFilter(preset("default"), seed=0).run(z, OracleMotion(gt), valid=valid)
-    assert "no-measurement" in res.estimates[5].events
+    assert has(res.estimates[5].events, EventKind.NO_MEASUREMENT)
     assert np.linalg.norm(res.trajectory.t[5] - gt.t[5]) < 0.1
 
 
@@ -303,14 +304,14 @@ def test_recovery_after_consecutive_gated_measurements(rng):
     truth_t = gt.t.copy()
     truth_t[20:] += jump
     res = ParticleFilter(preset("default", recover_after=3), seed=0).run(z, OracleMotion(gt))
-    k = next(k for k, ev in res.events().items() if "recover" in ev)
+    k = next(k for k, ev in res.events().items() if has(ev, EventKind.RECOVER))
     assert 22 <= k <= 24                                       # after 3 gated frames
     assert np.linalg.norm(res.trajectory.t[-5:] - truth_t[-5:], axis=1).max() < 0.1
     # a 2-frame burst of outliers does not trigger it
     z2 = noisy(gt, rng, 0.01)
     z2.t[15:17] += jump
     res2 = ParticleFilter(preset("default", recover_after=3), seed=0).run(z2, OracleMotion(gt))
-    assert not any("recover" in ev for ev in res2.events().values())
+    assert not any(has(ev, EventKind.RECOVER) for ev in res2.events().values())
     assert np.linalg.norm(res2.trajectory.t[15:17] - gt.t[15:17], axis=1).max() < 0.1
 
 
@@ -324,7 +325,7 @@ def test_recovery_gate_follows_the_motion(rng):
     for proposal in ("optimal", "prior"):
         cfg = preset("cnn", proposal=proposal, n_particles=2000)
         res = ParticleFilter(cfg, seed=0).run(z, OracleMotion(gt), covs)
-        assert not any("recover" in ev for ev in res.events().values()), proposal
+        assert not any(has(ev, EventKind.RECOVER) for ev in res.events().values()), proposal
         assert np.median(np.linalg.norm(res.trajectory.t - gt.t, axis=1)) < 0.01
 
 
@@ -334,7 +335,7 @@ def test_frames_before_the_first_measurement_take_the_first_estimate(rng):
     valid = np.ones(10, bool)
     valid[:2] = False
     res = ParticleFilter(preset("default"), seed=0).run(z, OracleMotion(gt), valid=valid)
-    assert res.estimates[0].events == ["before-first-measurement"]
+    assert as_text(res.estimates[0].events) == ["before-first-measurement"]
     assert np.array_equal(res.trajectory.t[0], res.trajectory.t[2])
     with pytest.raises(InputError, match="no measurement at all"):
         ParticleFilter(preset("default"), seed=0).run(z, OracleMotion(gt),
@@ -353,8 +354,7 @@ def test_progressive_correction_beats_plain_update_on_a_sharp_measurement(rng):
             pf = ParticleFilter(preset("default", progressive_ess=pe, n_particles=500), seed=seed)
             pf.rng = np.random.default_rng(seed)
             xi = pf.rng.normal(scale=0.1, size=(500, 6))
-            pf.R, pf.t = G.se3_exp(xi)
-            pf.logw = np.full(500, -np.log(500))
+            pf.set_particles(*G.se3_exp(xi))
             n, _ = pf.update(np.eye(3), np.zeros(3), sharp)
             R, t, *_ = pf.estimate()
             e_all.append(np.linalg.norm(G.se3_log(R, t)))
@@ -397,12 +397,11 @@ def test_optimal_proposal_reaches_the_gtsam_posterior(likelihood, rng):
         cfg = preset("default", n_particles=n, likelihood=likelihood, proposal=proposal,
                      student_dof=30.0, roughening=0.0)
         pf = ParticleFilter(cfg, seed=1)
-        pf.R, pf.t = G.retract(*x0, rng.normal(size=(n, 6)) @ np.linalg.cholesky(P0).T)
-        pf.logw = np.full(n, -np.log(n))
+        pf.set_particles(*G.retract(*x0, rng.normal(size=(n, 6)) @ np.linalg.cholesky(P0).T))
         pf._last = (x0[0], x0[1], P0)
         est = pf.step(z, motion, S)
         res[proposal] = est
-        assert "proposal:prior" not in est.events
+        assert not has(est.events, EventKind.PRIOR_PROPOSAL)
     e = res["optimal"]
     d = G.local_coordinates(Rg, tg, e.R, e.t)
     assert d @ np.linalg.solve(Pg, d) < 0.01                     # a tenth of a sigma
@@ -417,7 +416,7 @@ def test_optimal_proposal_falls_back_for_an_outlier(rng):
     first = pf.step((np.eye(3), np.zeros(3)), None, np.diag([0.01] * 6) ** 2)
     motion = MotionInput(np.eye(3), np.array([0.05, 0, 0]), np.zeros(6), Q)
     far = pf.step((np.eye(3), np.array([1.5, 0, 0])), motion, np.diag([0.01] * 6) ** 2)
-    assert "proposal:prior" in far.events
+    assert has(far.events, EventKind.PRIOR_PROPOSAL)
     assert np.linalg.norm(far.t - first.t) < 0.3                 # the outlier did not pull it
     with pytest.raises(ConfigError, match="optimal"):
         preset("paper", proposal="optimal")
@@ -458,8 +457,7 @@ def test_update_priors_give_the_measurement_back_for_a_sharp_update(rng):
                  roughening=0.0)
     pf = ParticleFilter(cfg, seed=2, report_updates=True)
     P0 = np.diag([0.05] * 3 + [0.08] * 3) ** 2
-    pf.R, pf.t = G.retract(np.eye(3), np.zeros(3), rng.normal(size=(n, 6)) @ np.sqrt(P0))
-    pf.logw = np.full(n, -np.log(n))
+    pf.set_particles(*G.retract(np.eye(3), np.zeros(3), rng.normal(size=(n, 6)) @ np.sqrt(P0)))
     pf._last = (np.eye(3), np.zeros(3), P0)
     Q = np.diag([0.03] * 3 + [0.05] * 3) ** 2
     S = np.diag([0.01] * 3 + [0.02] * 3) ** 2

@@ -64,8 +64,8 @@ def twin_filters(cfg: PFConfig, rng, device="cpu"):
     b = ParticleFilter(replace(cfg, engine="torch", device=device), seed=0)
     R, t = G.se3_exp(rng.normal(scale=0.2, size=(cfg.n_particles, 6)))
     logw = np.log(rng.random(cfg.n_particles))
-    a.R, a.t, a.logw = R, t, logw - np.log(np.exp(logw).sum())
-    b.R, b.t, b.logw = (torch.as_tensor(x, device=device) for x in (a.R, a.t, a.logw))
+    a.set_particles(R, t, logw - np.log(np.exp(logw).sum()))
+    b.set_particles(*(torch.as_tensor(x, device=device) for x in (a.R, a.t, a.logw)))
     return a, b
 
 

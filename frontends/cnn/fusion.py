@@ -17,6 +17,7 @@ from dataclasses import dataclass
 import gtsam
 import numpy as np
 
+from hybridloc.defaults import CHI2_6DOF_999
 from hybridloc.lie.geometry import (between, compose_with_covariance, from_pose3, local_coordinates,
                                 to_pose3)
 
@@ -54,7 +55,7 @@ class MotionFusion:
     """Constant-velocity prediction fused with locator poses, frame by frame. ``Q``: process
     noise per frame (6x6, gtsam chart); ``gate``: Mahalanobis^2 threshold (chi^2, 6 dof)."""
 
-    def __init__(self, Q: np.ndarray, gate: float = 22.46, max_misses: int = 3) -> None:
+    def __init__(self, Q: np.ndarray, gate: float = CHI2_6DOF_999, max_misses: int = 3) -> None:
         self.Q, self.gate = np.asarray(Q, dtype=np.float64), gate
         self.max_misses = max_misses
         self.history: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []

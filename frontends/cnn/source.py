@@ -17,6 +17,7 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
+from hybridloc.defaults import CHI2_6DOF_95
 from hybridloc.io.datasets import ImageDataset, read_tum_rgbd
 from hybridloc.errors import ConfigError, InputError
 from hybridloc.lie.geometry import local_coordinates
@@ -52,7 +53,7 @@ class CNNConfig:
 
     candidates: int = 5
     select: str = "fuse"
-    agree_gate: float = 12.59
+    agree_gate: float = CHI2_6DOF_95
     feed: str = "fused"
     rot_std: float = 0.05
     trans_std: float = 0.05

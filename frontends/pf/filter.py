@@ -17,205 +17,31 @@ mean: what ``gtsam.PriorFactorPose3`` expects.
 from __future__ import annotations
 
 import time
-from dataclasses import asdict, dataclass, field, replace
-from typing import Literal, Sequence
+from dataclasses import dataclass, field
+from typing import Sequence
 
 import numpy as np
 from tqdm import tqdm
 
-from hybridloc.lie.arrays import amax, amin, copy, full, like_of, namespace, to_numpy
+from hybridloc.defaults import FLOAT64_LOG_UNDERFLOW
 from hybridloc.errors import ConfigError, InputError
-from hybridloc.lie.geometry import (compose, compose_with_covariance, euler_zyx_to_matrix,
-                                local_coordinates, retract, to_pose3)
-from hybridloc.lie.means import check_covariance
-from hybridloc.io.trajectory import ORTHONORMAL_TOL, Trajectory
-
-from hybridloc.frontends.pf.engines.torch_device import TorchRandom, torch_device
-from hybridloc.frontends.pf.likelihood import LIKELIHOODS
-from hybridloc.frontends.pf.motion import MotionInput, MotionSource, NoiseReading
+from hybridloc.events import Event, EventKind, has
+from hybridloc.frontends.pf.config import (ENGINES, MAX_PARTICLES, PRESETS, PFConfig,
+                                           check_measurement, preset)
 from hybridloc.frontends.pf.engines.ops import ops_for
-from hybridloc.frontends.pf.resampling import RESAMPLERS
+from hybridloc.frontends.pf.engines.torch_device import TorchRandom
+from hybridloc.frontends.pf.motion import MotionInput, MotionSource
+from hybridloc.frontends.pf.updates import update_information
+from hybridloc.frontends.pf.weights import Weights
+from hybridloc.io.trajectory import Trajectory
+from hybridloc.lie.arrays import amax, amin, copy, like_of, namespace, to_numpy
+from hybridloc.lie.geometry import (compose, compose_with_covariance, euler_zyx_to_matrix,
+                                    local_coordinates, retract, to_pose3)
+from hybridloc.lie.means import check_covariance
 
-MAX_PARTICLES = 10 ** 7
-#: The particle filter's array engines (PFConfig.engine).
-ENGINES = ("numpy", "numba", "torch")
-
-
-@dataclass(frozen=True)
-class PFConfig:
-    """Particle filter settings. Angles in degrees where the name says so, lengths in metres.
-
-    ``likelihood``: ``paper-twist`` (the paper), ``relative`` (Gaussian on ``Log(x^-1 z)``) or
-    ``student-t``. ``measurement_cov``: 6x6, in paper order ``[v, omega]`` for ``paper-twist``,
-    in gtsam's chart for the others; a per-frame covariance from the source replaces it for the
-    relative likelihoods, plus ``measurement_cov_floor^2`` on the diagonal (rad, m: a per-frame
-    covariance far sharper than the particle cloud leaves every particle in the flat tail).
-    ``motion_model``: ``paper`` (eq. 3 with noise ``motion_noise_fraction``
-    of the input, read as ``motion_noise_reading``) or ``body`` (the input's relative pose and
-    covariance). ``init``: ``uniform`` (the paper: a box of ``+-init_translation`` m and
-    ``+-init_rotation_deg`` per Euler angle) or ``gaussian`` (``z Exp(xi)``, ``xi ~ N(0,
-    init_cov_scale * cov)`` with the measurement covariance in gtsam chart).
-    ``estimator``: ``paper`` (eqs. 7, 8) or ``karcher``; ``weighted_mean``: whether the paper's
-    eqs. (7, 8) use the particle weights (the paper and its authors' code average the particles
-    with equal weight; the Karcher mean is always weighted). ``augmented_mcl``: inject particles
-    drawn around the measurement (covariance
-    ``injection_cov_scale * cov``) when the short-term average likelihood (``alpha_fast``) falls
-    below the long-term one (``alpha_slow``), at most ``max_injection`` of the set per frame; they
-    join after the frame's estimate, so they must explain the next measurement to survive.
-    ``recover_after``: when that many consecutive measurements fail the gate
-    ``e^T (P + cov)^-1 e <= recover_gate`` (``e = Log(x^-1 z)``, x the last estimate moved by
-    the frame's motion input, P its chart covariance carried along with the input's;
-    22.46 is the 0.999 quantile of chi^2 with 6 dof), re-initialize around the
-    measurement (event ``recover``); 0 turns it off. Isolated outliers and short bursts never
-    trigger it; a filter that drifted away from consistent measurements does.
-    ``progressive_ess``: progressive correction (Oudjane and Musso) when > 0: the likelihood is
-    applied in up to ``progressive_stages`` tempered stages, each taking the largest fraction
-    that keeps n_eff above ``progressive_ess * N``, with resampling and roughening between
-    stages, so that a measurement much sharper than the particle cloud does not collapse the
-    weights onto a few particles.
-    ``on_underflow``: what a
-    step does when every particle's likelihood is zero in float64: ``skip`` the update (predict
-    only) or ``reinit`` around the measurement; either is reported in the step's events.
-    ``proposal``: ``prior`` (the paper's bootstrap filter: move by the motion model, weight by
-    the likelihood) or ``optimal`` (body motion and a relative likelihood only): each particle is
-    drawn from the Gaussian that fuses its motion prediction ``x U`` (covariance Q, the input's)
-    with the measurement (covariance S) in its chart, ``x U Exp(d)``, ``d ~ N(K e, (I - K) Q)``,
-    ``K = Q (Q + S)^-1``, ``e = Log((x U)^-1 z)``, and weighted by the predictive likelihood of
-    ``e`` under ``Q + S`` (the configured Gaussian or Student-t). A measurement much sharper than
-    the motion's spread then moves the particles instead of leaving a handful with all the
-    weight. A frame whose measurement lies outside ``recover_gate`` for every particle (an
-    outlier against the prediction) takes the prior proposal (event ``proposal:prior``), so that
-    an outlier cannot pull the particles to itself; only such frames feed augmented MCL's
-    likelihood averages.
-    ``engine``: where the particles live (the array engine; "backend" names the graph
-    smoothers): ``numpy`` (float64, CPU), ``numba`` (numpy float64
-    arrays, the hot stages as fused parallel kernels, :mod:`.numba_kernels`; needs the ``fast``
-    extra) or ``torch`` on ``device`` (``cpu``, ``cuda``, ``cuda:N``) in ``dtype`` (``float64``
-    or ``float32``); every option runs on all, estimates come back as numpy float64 either way.
-    numba draws numpy's random numbers in numpy's order, so a seeded numba run equals the numpy
-    run to rounding; torch draws its own, so torch runs agree with them in distribution, not
-    sample for sample; in float32 the paper's linear weights underflow below a log-likelihood
-    of about -87 rather than -745.
-    """
-
-    n_particles: int = 200
-    init: Literal["uniform", "gaussian"] = "uniform"
-    init_translation: float = 0.25
-    init_rotation_deg: float = 45.0
-    init_cov_scale: float = 4.0
-    motion_model: Literal["paper", "body"] = "paper"
-    motion_noise_fraction: float = 0.05
-    motion_noise_reading: NoiseReading = "std"
-    likelihood: str = "paper-twist"
-    measurement_cov: tuple[float, ...] | None = None   # 36 numbers, row major; None: I6
-    measurement_cov_floor: float = 0.0
-    student_dof: float = 4.0
-    log_weights: bool = False
-    on_underflow: Literal["skip", "reinit"] = "skip"
-    resampler: str = "systematic"
-    resample_threshold: float = 1.0 / 3.0
-    roughening: float = 0.0
-    estimator: Literal["paper", "karcher"] = "paper"
-    weighted_mean: bool = False
-    augmented_mcl: bool = False
-    alpha_slow: float = 0.05
-    alpha_fast: float = 0.5
-    injection_cov_scale: float = 1.0
-    max_injection: float = 0.1
-    recover_after: int = 0
-    recover_gate: float = 22.46
-    progressive_ess: float = 0.0
-    progressive_stages: int = 4
-    proposal: Literal["prior", "optimal"] = "prior"
-    engine: Literal["numpy", "numba", "torch"] = "numpy"
-    device: str = "cpu"
-    dtype: Literal["float64", "float32"] = "float64"
-
-    def validate(self) -> "PFConfig":
-        if not isinstance(self.n_particles, (int, np.integer)) or self.n_particles < 1:
-            raise ConfigError(f"n_particles must be a positive integer, got {self.n_particles!r}")
-        if self.n_particles > MAX_PARTICLES:
-            raise ConfigError(f"n_particles {self.n_particles} exceeds {MAX_PARTICLES}")
-        if self.likelihood not in LIKELIHOODS:
-            raise ConfigError(f"unknown likelihood {self.likelihood!r}; one of "
-                              f"{', '.join(LIKELIHOODS)}")
-        if self.resampler not in RESAMPLERS:
-            raise ConfigError(f"unknown resampler {self.resampler!r}; one of "
-                              f"{', '.join(RESAMPLERS)}")
-        for name, allowed in (("motion_model", ("paper", "body")),
-                              ("estimator", ("paper", "karcher")),
-                              ("init", ("uniform", "gaussian")),
-                              ("on_underflow", ("skip", "reinit")),
-                              ("proposal", ("prior", "optimal")),
-                              ("motion_noise_reading", ("std", "variance"))):
-            if getattr(self, name) not in allowed:
-                raise ConfigError(f"{name} must be one of {allowed}, got {getattr(self, name)!r}")
-        if not 0 < self.resample_threshold <= 1:
-            raise ConfigError("resample_threshold must be in (0, 1]")
-        if self.measurement_cov is not None:
-            check_covariance(np.reshape(self.measurement_cov, (6, 6)), "measurement_cov")
-        if self.proposal == "optimal" and (self.motion_model != "body" or
-                                           self.likelihood == "paper-twist"):
-            raise ConfigError("proposal 'optimal' needs motion_model 'body' and a relative "
-                              f"likelihood (got {self.motion_model!r}, {self.likelihood!r})")
-        if self.engine not in ENGINES:
-            raise ConfigError(f"engine must be 'numpy', 'numba' or 'torch', got "
-                              f"{self.engine!r}")
-        if self.engine != "torch" and (self.device != "cpu" or self.dtype != "float64"):
-            raise ConfigError(f"the {self.engine} engine runs float64 on the cpu (device "
-                              f"{self.device!r}, dtype {self.dtype!r} asked for); set "
-                              f"engine = \"torch\" for another device or float32")
-        if self.engine == "torch":
-            torch_device(self.device, self.dtype)
-        if self.engine == "numba":
-            ops_for("numba")                      # ConfigError when numba is not installed
-        return self
-
-    def cov_matrix(self) -> np.ndarray:
-        return np.eye(6) if self.measurement_cov is None else \
-            np.reshape(np.asarray(self.measurement_cov, dtype=np.float64), (6, 6))
-
-    def to_dict(self) -> dict:
-        return asdict(self)
-
-
-def _diag_cov(rot_std: float, trans_std: float) -> tuple[float, ...]:
-    return tuple(np.diag([rot_std ** 2] * 3 + [trans_std ** 2] * 3).ravel().tolist())
-
-
-#: Named presets. ``paper`` is Section 2.2 exactly; ``default`` the improved filter.
-PRESETS: dict[str, PFConfig] = {
-    "paper": PFConfig(),
-    "default": PFConfig(n_particles=1000, init="gaussian", motion_model="body",
-                        likelihood="student-t", measurement_cov=_diag_cov(0.03, 0.03),
-                        student_dof=2.0, log_weights=True, on_underflow="reinit",
-                        estimator="karcher", weighted_mean=True, roughening=0.1),
-}
-
-
-#: For CNN streams with per-frame covariances: a small floor on them (2 mm / 2 mrad; the
-#: locator's covariances are calibrated in the median), the optimal proposal (sharp
-#: measurements, vague motion), progressive correction where it falls back to the prior
-#: proposal, and recovery from drift.
-PRESETS["cnn"] = replace(PRESETS["default"], n_particles=5000, measurement_cov_floor=0.002,
-                          recover_after=3, progressive_ess=0.5, proposal="optimal")
-
-
-def preset(name: str, **overrides) -> PFConfig:
-    """A named preset (``paper`` or ``default``) with fields replaced by ``overrides``."""
-    if name not in PRESETS:
-        raise ConfigError(f"unknown preset {name!r}; one of {', '.join(PRESETS)}")
-    return replace(PRESETS[name], **overrides).validate()
-
-
-def check_measurement(R: np.ndarray, t: np.ndarray, frame: int | None = None) -> None:
-    """Raise :class:`InputError` for a NaN/inf pose or a rotation that is not orthonormal."""
-    if not (np.isfinite(R).all() and np.isfinite(t).all()):
-        raise InputError("measurement has NaN or inf", frame=frame)
-    err = np.abs(R.T @ R - np.eye(3)).max()
-    if err > ORTHONORMAL_TOL or np.linalg.det(R) < 0:
-        raise InputError(f"measurement rotation is not orthonormal (max |R^T R - I| = {err:.2e}, "
-                         f"tolerance {ORTHONORMAL_TOL:g})", frame=frame)
+__all__ = ["ENGINES", "MAX_PARTICLES", "PRESETS", "PFConfig", "preset", "FilterEstimate",
+           "FilterResult", "ParticleFilter", "FilterTracker", "TrackedFrame",
+           "ParticleFilterFrontend"]
 
 
 @dataclass
@@ -240,7 +66,7 @@ class FilterEstimate:
     paper_cov: np.ndarray
     n_eff: float
     resampled: bool
-    events: list[str] = field(default_factory=list)
+    events: list[Event] = field(default_factory=list)
     update: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
 
     def pose3(self):
@@ -298,62 +124,9 @@ class FilterResult:
         return Trajectory(tr.timestamps, np.array(R), np.array(t), tr.names, tr.segments), \
             np.array(covs)
 
-    def events(self) -> dict[int, list[str]]:
+    def events(self) -> dict[int, list[Event]]:
         return {k: e.events for k, e in enumerate(self.estimates) if e.events}
 
-
-def _normalized(logw: np.ndarray) -> np.ndarray:
-    """Log-weights normalized with log-sum-exp."""
-    xp = namespace(logw)
-    m = logw.max()
-    return logw - (m + xp.log(xp.exp(logw - m).sum()))
-
-
-#: Information gain, relative to the prediction's information in the same direction, below
-#: which a direction of an update counts as not measured (particle covariances carry a
-#: sampling error of about sqrt(2 / n_eff), a few percent): the equivalent measurement then
-#: holds 1e-6 of the prediction's information there and no offset.
-MIN_UPDATE_GAIN = 0.05
-#: An equivalent measurement further than this (squared Mahalanobis distance, 6 dof: the 0.999
-#: quantile) from the posterior is the sampling noise of a weak update, not a measurement.
-UPDATE_GATE = 22.46
-
-
-def update_information(P: np.ndarray, C: np.ndarray, m: np.ndarray
-                       ) -> tuple[np.ndarray, np.ndarray] | None:
-    """The equivalent measurement of a filter update, in the chart at the posterior mean.
-
-    ``P``: posterior covariance, ``C``: covariance of the prediction and ``m`` its mean, all in
-    the chart at the posterior mean (which is 0 there). In the prediction's whitened
-    coordinates (``C = L L^T``) the update's information is ``G = L^T P^-1 L - I``; directions
-    with a gain below :data:`MIN_UPDATE_GAIN` are dropped. Back in the chart: information
-    ``Lambda = P^-1 - C^-1`` and offset ``d = -Lambda^-1 C^-1 m``, so that fusing the
-    prediction ``N(m, C)`` with ``N(d, Lambda^-1)`` gives back ``N(0, P)``. Returns ``(d,
-    Lambda^-1)``, or None when the covariances are not positive definite or the offset lies
-    outside :data:`UPDATE_GATE` (the caller then takes the posterior itself)."""
-    try:
-        L = np.linalg.cholesky(0.5 * (C + C.T))
-        Li = np.linalg.inv(L)
-        G = np.linalg.inv(Li @ P @ Li.T) - np.eye(6)
-    except np.linalg.LinAlgError:
-        return None
-    ev, V = np.linalg.eigh(0.5 * (G + G.T))
-    if not np.isfinite(ev).all():
-        return None
-    seen = ev > MIN_UPDATE_GAIN
-    ev = np.where(seen, ev, 1e-6)
-    dw = -V @ np.where(seen, (V.T @ (Li @ m)) / ev, 0.0)
-    if float(dw @ (V @ ((V.T @ dw) * ev))) > UPDATE_GATE:
-        return None
-    S = L @ ((V / ev) @ V.T) @ L.T
-    return L @ dw, 0.5 * (S + S.T)
-
-
-def _ess(logw: np.ndarray) -> float:
-    """n_eff = 1 / sum w^2 of unnormalized log-weights."""
-    w = namespace(logw).exp(logw - logw.max())
-    w = w / w.sum()
-    return float(1.0 / (w * w).sum())
 
 
 class ParticleFilter:
@@ -378,7 +151,7 @@ class ParticleFilter:
         self.resampler = self.ops.resampler(self.config.resampler)
         self.R: np.ndarray | None = None
         self.t: np.ndarray | None = None
-        self.logw: np.ndarray | None = None
+        self.W: Weights | None = None
         self.w_slow = self.w_fast = None
         self._frame = 0
         self._rv_of: np.ndarray | None = None
@@ -386,7 +159,6 @@ class ParticleFilter:
         self._gated_out = 0
         self._last: tuple | None = None
         self._rv: np.ndarray | None = None
-        self._w = self._w_of = None
         self._predicted: tuple | None = None
 
     # ---------------------------------------------------------------- particle set
@@ -396,12 +168,23 @@ class ParticleFilter:
 
     @property
     def weights(self) -> np.ndarray:
-        """Normalized weights, an array of the engine's kind (computed once per log-weight
-        array: the filter replaces ``logw``, it never changes it in place)."""
-        if self._w_of is not self.logw:
-            w = namespace(self.logw).exp(self.logw - self.logw.max())
-            self._w, self._w_of = w / w.sum(), self.logw
-        return self._w
+        """Normalized weights, an array of the engine's kind (see :class:`Weights`)."""
+        return self.W.w
+
+    @property
+    def logw(self) -> np.ndarray | None:
+        """The particles' log-weights (None before initialization)."""
+        return None if self.W is None else self.W.log
+
+    def set_particles(self, R: np.ndarray, t: np.ndarray, logw: np.ndarray | None = None
+                      ) -> None:
+        """Replace the particle set: ``R (N,3,3)``, ``t (N,3)`` camera-to-world, log-weights
+        ``(N,)`` (uniform when None), arrays of the filter's engine; N must be the
+        configured ``n_particles``."""
+        if len(R) != self.n or len(t) != self.n or (logw is not None and len(logw) != self.n):
+            raise ConfigError(f"set_particles: {len(R)} poses for a filter of {self.n} particles")
+        self.R, self.t = R, t
+        self.W = Weights.uniform(self.n, self._like) if logw is None else Weights(logw)
 
     def initialize(self, R0: np.ndarray, t0: np.ndarray, cov: np.ndarray | None = None) -> None:
         """Particles around ``(R0, t0)``. ``uniform``: each translation component within
@@ -415,14 +198,14 @@ class ParticleFilter:
             L = like_of(np.linalg.cholesky(c.init_cov_scale * cov).T, like)
             xi = self.rng.normal(size=(self.n, 6)) @ L
             self.R, self.t = retract(like_of(R0, like), like_of(t0, like), xi)
-            self.logw = full(self.n, -np.log(self.n), like)
+            self.W = Weights.uniform(self.n, like)
             return
         a = np.radians(c.init_rotation_deg)
         rpy = self.rng.uniform(-a, a, size=(self.n, 3))
         dt = self.rng.uniform(-c.init_translation, c.init_translation, size=(self.n, 3))
         self.R = like_of(R0, like) @ euler_zyx_to_matrix(rpy)
         self.t = like_of(t0, like) + dt
-        self.logw = full(self.n, -np.log(self.n), like)
+        self.W = Weights.uniform(self.n, like)
 
     def _inject_around(self, R_z, t_z, cov, count: int) -> None:
         """Replace ``count`` random particles by draws ``z Exp(xi)``, ``xi ~ N(0, cov)``
@@ -432,7 +215,7 @@ class ParticleFilter:
         R, t = copy(self.R), copy(self.t)            # new arrays: the cached so3_log is stale
         R[idx], t[idx] = retract(R_z, t_z, xi)
         self.R, self.t = R, t
-        self.logw = full(self.n, -np.log(self.n), self._like)
+        self.W = Weights.uniform(self.n, self._like)
 
     # ---------------------------------------------------------------------- steps
     def predict(self, motion: MotionInput) -> None:
@@ -456,7 +239,7 @@ class ParticleFilter:
                ) -> tuple[float, list[str]]:
         """Weight the particles by the measurement ``(R_z, t_z)``; returns ``(n_eff, events)``."""
         c = self.config
-        events: list[str] = []
+        events: list[Event] = []
         cov = self._measurement_cov(cov)
         ll = self._score(R_z, t_z, cov)
         xp = namespace(ll)
@@ -467,25 +250,23 @@ class ParticleFilter:
             self.w_slow += c.alpha_slow * (w_avg - self.w_slow)
             self.w_fast += c.alpha_fast * (w_avg - self.w_fast)
         if c.log_weights:
-            underflow = float(ll.max()) < -745.0       # exp() of every value is 0 in float64
+            underflow = float(ll.max()) < FLOAT64_LOG_UNDERFLOW    # exp() of each is 0
             if not underflow and c.progressive_ess > 0:
                 stages = self._progressive(ll, R_z, t_z, cov)
                 if stages > 1:
-                    events.append(f"progressive:{stages}")
+                    events.append(Event(EventKind.PROGRESSIVE, stages))
             elif not underflow:
-                self.logw = _normalized(self.logw + ll)
+                self.W = self.W.times(ll)
         else:
-            w = xp.exp(self.logw) * xp.exp(ll)
-            s = float(w.sum())
-            underflow = not (s > 0 and np.isfinite(s))
-            if not underflow:
-                with np.errstate(divide="ignore"):
-                    self.logw = xp.log(w / s)
+            linear = self.W.times_linear(ll)
+            underflow = linear is None
+            if linear is not None:
+                self.W = linear
         if underflow:
-            events.append("underflow")
+            events.append(Event(EventKind.UNDERFLOW))
             if c.on_underflow == "reinit":
                 self.initialize(R_z, t_z, cov)
-                events.append("reinit")
+                events.append(Event(EventKind.REINIT))
         elif c.augmented_mcl and self.w_slow > 0:
             # injected after this frame's estimate: the new particles must explain the next
             # measurement to survive, so a lone outlier does not pull the estimate
@@ -493,9 +274,8 @@ class ParticleFilter:
             count = int(round(p * self.n))
             if count > 0:
                 self._pending = (R_z, t_z, c.injection_cov_scale * cov, count)
-                events.append(f"inject:{count}")
-        w = self.weights
-        return float(1.0 / (w * w).sum()), events
+                events.append(Event(EventKind.INJECT, count))
+        return self.W.n_eff, events
 
     def update_optimal(self, motion: MotionInput, R_z: np.ndarray, t_z: np.ndarray,
                        cov: np.ndarray | None = None) -> tuple[float, list[str]]:
@@ -510,19 +290,18 @@ class ParticleFilter:
         e, m2 = self.ops.residual_m2(Rb, tb, R_z, t_z, QS)
         if float(m2.min()) > c.recover_gate:
             self.predict(motion)
-            self._predicted = (self.R, self.t, self.logw, None)
+            self._predicted = (self.R, self.t, self.W, None)
             n_eff, events = self.update(R_z, t_z, cov)
-            return n_eff, ["proposal:prior"] + events
+            return n_eff, [Event(EventKind.PRIOR_PROPOSAL)] + events
         ll, _ = self.ops.likelihood(c.likelihood, Rb, tb, R_z, t_z, QS, c.student_dof, m2=m2)
         K = np.linalg.solve(QS.T, Q.T).T                 # Q (Q + S)^-1
         P = Q - K @ Q
         L = np.linalg.cholesky(0.5 * (P + P.T) + 1e-15 * np.eye(6))
         d = e @ like_of(K.T, e) + self.ops.normal(self.rng, (self.n, 6)) @ like_of(L.T, e)
-        self._predicted = (Rb, tb, self.logw, Q)
+        self._predicted = (Rb, tb, self.W, Q)
         self.R, self.t = self.ops.retract(Rb, tb, d)
-        self.logw = _normalized(self.logw + ll)
-        w = self.weights
-        return float(1.0 / (w * w).sum()), []
+        self.W = self.W.times(ll)
+        return self.W.n_eff, []
 
     def _rotvec(self) -> np.ndarray:
         """``so3_log`` of the particle rotations, computed once per particle set."""
@@ -550,13 +329,13 @@ class ParticleFilter:
         remaining = 1.0
         for stage in range(1, c.progressive_stages + 1):
             beta = remaining
-            if stage < c.progressive_stages and _ess(self.logw + beta * ll) < target:
+            if stage < c.progressive_stages and self.W.ess_of(ll, beta) < target:
                 lo, hi = 0.0, remaining
                 for _ in range(30):
                     mid = 0.5 * (lo + hi)
-                    lo, hi = (mid, hi) if _ess(self.logw + mid * ll) >= target else (lo, mid)
+                    lo, hi = (mid, hi) if self.W.ess_of(ll, mid) >= target else (lo, mid)
                 beta = max(lo, 1e-3 * remaining)
-            self.logw = _normalized(self.logw + beta * ll)
+            self.W = self.W.times(ll, beta)
             remaining -= beta
             if remaining <= 1e-9:
                 return stage
@@ -585,7 +364,7 @@ class ParticleFilter:
         """Draw N particles by the configured scheme; roughen when asked; weights reset."""
         idx = self.resampler(self.weights, self.n, self.rng)
         self.R, self.t = self.ops.take(self.R, self.t, idx)
-        self.logw = full(self.n, -np.log(self.n), self._like)
+        self.W = Weights.uniform(self.n, self._like)
         k = self.config.roughening
         if k > 0:
             # Gordon et al.: jitter of std K * (spread per tangent axis) * N^(-1/6), in the chart
@@ -616,47 +395,69 @@ class ParticleFilter:
 
     def step(self, measurement: tuple[np.ndarray, np.ndarray] | None,
              motion: MotionInput | None, cov: np.ndarray | None = None) -> FilterEstimate:
-        """One frame: predict (when there is motion), update (when there is a measurement),
-        estimate, resample when due. The first call initializes around the measurement."""
+        """One frame (Algorithm 1): predict (when there is motion), correct (when there is a
+        measurement), estimate, resample when due. The first call initializes around the
+        measurement. ``measurement``: ``(R, t)`` camera-to-world; ``cov``: its 6x6 covariance
+        in gtsam's chart (None: the configured noise)."""
         k = self._frame
-        events: list[str] = []
-        if measurement is not None:
-            check_measurement(*measurement, frame=k)
-        if cov is not None:
-            check_covariance(cov, "measurement covariance", frame=k)
-        if self.R is None:
-            if measurement is None:
-                raise InputError("the first frame needs a measurement to initialize", frame=k)
-            self.initialize(*measurement, cov)
-            started = True
-        else:
-            started = False
-            if motion is None:
-                events.append("no-motion")
+        self._check_inputs(measurement, cov, k)
+        events: list[Event] = []
+        started = self._start(measurement, cov, k)
+        if not started and motion is None:
+            events.append(Event(EventKind.NO_MOTION))
         optimal = (self.config.proposal == "optimal" and not started and motion is not None
                    and measurement is not None)
         self._predicted = None
         if not started and motion is not None and not optimal:
             self.predict(motion)
-            self._predicted = (self.R, self.t, self.logw, None)
+            self._predicted = (self.R, self.t, self.W, None)
         if measurement is not None and self._check_recovery(measurement, cov, motion):
-            self.initialize(*measurement, cov)
-            events.append("recover")
+            self._recover(measurement, cov, events)
             optimal = False
-            self._predicted = None
+        n_eff = self._correct(measurement, cov, motion, optimal, events)
+        estimate = self._estimate_frame(measurement, n_eff, events)
+        self._frame += 1
+        return estimate
+
+    def _check_inputs(self, measurement, cov, k: int) -> None:
         if measurement is not None:
-            n_eff, ev = (self.update_optimal(motion, *measurement, cov) if optimal else
-                         self.update(*measurement, cov))
-            events += ev
-        else:
-            events.append("no-measurement")
-            w = self.weights
-            n_eff = float(1.0 / (w * w).sum())
+            check_measurement(*measurement, frame=k)
+        if cov is not None:
+            check_covariance(cov, "measurement covariance", frame=k)
+
+    def _start(self, measurement, cov, k: int) -> bool:
+        """Initialize around the measurement on the first frame; whether it did."""
+        if self.R is not None:
+            return False
+        if measurement is None:
+            raise InputError("the first frame needs a measurement to initialize", frame=k)
+        self.initialize(*measurement, cov)
+        return True
+
+    def _recover(self, measurement, cov, events: list[Event]) -> None:
+        """Recovery: re-initialize around a measurement the filter kept gating out."""
+        self.initialize(*measurement, cov)
+        events.append(Event(EventKind.RECOVER))
+        self._predicted = None
+
+    def _correct(self, measurement, cov, motion, optimal: bool, events: list[Event]) -> float:
+        """The measurement update (the optimal proposal's, or the likelihood's); n_eff after."""
+        if measurement is None:
+            events.append(Event(EventKind.NO_MEASUREMENT))
+            return self.W.n_eff
+        n_eff, ev = (self.update_optimal(motion, *measurement, cov) if optimal else
+                     self.update(*measurement, cov))
+        events += ev
+        return n_eff
+
+    def _estimate_frame(self, measurement, n_eff: float, events: list[Event]) -> FilterEstimate:
+        """Estimate (and the update as a prior when asked), then resample when due and add
+        the particles augmented MCL injects."""
         R, t, cov_c, pm, pc = self.estimate()
         self._last = (R, t, cov_c)
         update = None
         if (self.report_updates and self._predicted is not None and measurement is not None and
-                not {"underflow", "reinit"} & set(events)):
+                not has(events, EventKind.UNDERFLOW, EventKind.REINIT)):
             update = self._update_prior(R, t, cov_c)
         resampled = n_eff < self.config.resample_threshold * self.n
         if resampled:
@@ -664,15 +465,13 @@ class ParticleFilter:
         if self._pending is not None:
             self._inject_around(*self._pending)
             self._pending = None
-        self._frame += 1
         return FilterEstimate(R, t, cov_c, pm, pc, n_eff, resampled, events, update)
 
     def _update_prior(self, R, t, P) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
         """This frame's update as an equivalent measurement (:func:`update_information`) from
         the predicted particles kept in ``_predicted``."""
-        Rp, tp, logw, Q = self._predicted
-        w = namespace(logw).exp(logw - logw.max())
-        w = w / w.sum()
+        Rp, tp, W, Q = self._predicted
+        w = W.w
         xi = local_coordinates(R, t, Rp, tp)
         m = w @ xi
         d = xi - m
@@ -762,10 +561,11 @@ class FilterTracker:
             return []
         e = pf.step(measurement, mi, cov)
         done = [TrackedFrame(j, FilterEstimate(e.R, e.t, e.cov, e.paper_mean, e.paper_cov,
-                                               e.n_eff, False, ["before-first-measurement"]),
+                                               e.n_eff, False,
+                                               [Event(EventKind.BEFORE_FIRST)]),
                              None) for j in self.waiting]
         self.waiting = []
-        if "recover" in e.events or "reinit" in e.events:
+        if has(e.events, EventKind.RECOVER, EventKind.REINIT):
             self.history = []          # the jump is no motion: restart the velocity estimate
         self.history.append((e.R, e.t))
         return done + [TrackedFrame(k, e, mi)]

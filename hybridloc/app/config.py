@@ -26,6 +26,7 @@ from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any
 
+from hybridloc.defaults import CV_ACC_ROT, CV_ACC_TRANS, HUBER_THRESHOLD
 from hybridloc.errors import ConfigError
 from hybridloc.frontends.pf.filter import PFConfig
 
@@ -117,11 +118,11 @@ class BackendConfig:
     lag_frames: int | None = 30
     lag_seconds: float | None = None
     robust: str = "auto"
-    robust_threshold: float = 1.345
+    robust_threshold: float = HUBER_THRESHOLD
     priors: str = "auto"
     motion_factors: str = "auto"
-    cv_acc_rot: float = 0.3
-    cv_acc_trans: float = 0.15
+    cv_acc_rot: float = CV_ACC_ROT
+    cv_acc_trans: float = CV_ACC_TRANS
     cv_acc_source: str = "config"
 
 

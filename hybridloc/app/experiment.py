@@ -31,6 +31,7 @@ from hybridloc.app.registry import make_backends, make_frontend
 from hybridloc.app.sources import make_motion
 from hybridloc.backends.factors import measured_cv_acc
 from hybridloc.evaluation import plots
+from hybridloc.events import as_text
 from hybridloc.app.pipeline import (MeasurementStream, PipelineResult, evaluate, run_pipeline,
                        table1_over_runs)
 from hybridloc.io.trajectory import write_tum
@@ -95,7 +96,7 @@ def metrics_document(results: Sequence[PipelineResult], per_run: Sequence[dict],
             "table1": table1_over_runs(results) if has_gt else {},
             "timings_ms_per_frame": timings,
             "latency_ms": results[0].latency_ms if results else {},
-            "events": {str(r.seed): {k: {str(f): e for f, e in v.items()}
+            "events": {str(r.seed): {k: {str(f): as_text(e) for f, e in v.items()}
                                      for k, v in r.events.items()} for r in results},
             "info": stream.info}
 

@@ -32,6 +32,7 @@ from hybridloc.app.registry import make_backends, make_filter_config
 from hybridloc.app.sources import motion_source
 from hybridloc.backends.factors import GraphInput
 from hybridloc.errors import ConfigError, InputError
+from hybridloc.events import Event
 from hybridloc.frontends.pf.filter import FilterEstimate, FilterTracker, ParticleFilter, PFConfig
 from hybridloc.frontends.pf.motion import MotionInput, MotionSource
 from hybridloc.io.streams import EstimateStream
@@ -198,7 +199,7 @@ class Localizer:
         self.recorder = _Recorder()
         self.filter_estimates: dict[int, FilterEstimate] = {}
         self.motions: dict[int, MotionInput | None] = {}
-        self.events: dict[str, dict[int, list[str]]] = {}
+        self.events: dict[str, dict[int, list[Event]]] = {}
         self.latency: list[dict[str, float]] = []
         self._last_segment: int | None = None
         self._finished = False

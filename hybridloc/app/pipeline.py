@@ -15,6 +15,7 @@ from tqdm import tqdm
 
 from hybridloc.app.localizer import PRIORS, Frame, Localizer, latency_summary
 from hybridloc.errors import ConfigError
+from hybridloc.events import Event
 from hybridloc.evaluation.metrics import ate_rpe_summary, paper_statistics, table1
 from hybridloc.frontends.pf.filter import PFConfig
 from hybridloc.frontends.pf.motion import MotionSource
@@ -51,7 +52,7 @@ class PipelineResult:
     streams: dict[str, EstimateStream]
     groundtruth: Trajectory | None
     timings_ms_per_frame: dict[str, float]
-    events: dict[str, dict[int, list[str]]]
+    events: dict[str, dict[int, list[Event]]]
     latency_ms: dict[str, dict[str, float]] = field(default_factory=dict)
 
 

@@ -33,10 +33,10 @@ Array = NDArray[np.float64]
 # Below this angle (rad) the closed forms are replaced by Taylor series accurate to ~1e-18 in
 # float64; in float32 the closed forms lose digits to cancellation much earlier (1 - cos t), so
 # the series (truncation error below 1e-9 there) take over below 0.1.
-_SMALL = 1e-3
-_SMALL_F32 = 0.1
-# Above this angle (cos < _NEAR_PI_COS) the rotation axis is read from the symmetric part.
-_NEAR_PI_COS = -0.9
+SMALL_ANGLE = 1e-3
+SMALL_ANGLE_F32 = 0.1
+#: Above this angle (cos < NEAR_PI_COS) the rotation axis is read from the symmetric part.
+NEAR_PI_COS = -0.9
 
 
 def _f64(x: ArrayLike) -> Array:
@@ -45,8 +45,8 @@ def _f64(x: ArrayLike) -> Array:
 
 def _small(x) -> float:
     if type(x) is np.ndarray or not _is_tensor(x):
-        return _SMALL                             # numpy here is always float64
-    return _SMALL if x.dtype is _torch().float64 else _SMALL_F32
+        return SMALL_ANGLE                             # numpy here is always float64
+    return SMALL_ANGLE if x.dtype is _torch().float64 else SMALL_ANGLE_F32
 
 
 # ----------------------------------------------------------------------------------------- SO(3)
@@ -186,7 +186,7 @@ def so3_log(R: ArrayLike) -> Array:
     ratio = xp.where(small, 1 + t2 / 6 + 7 * t2 * t2 / 360,
                      theta / xp.where(small, 1.0, xp.clip(sin, 1e-300, None)))
     w = ratio[..., None] * s
-    near_pi = cos < _NEAR_PI_COS
+    near_pi = cos < NEAR_PI_COS
     if xp.any(near_pi):
         Rp, sp, cp, tp = R[near_pi], s[near_pi], cos[near_pi], theta[near_pi]
         B = 0.5 * (Rp + xp.swapaxes(Rp, -1, -2)) - cp[:, None, None] * _eye3(R)
@@ -294,7 +294,7 @@ def matrix_to_quat_wxyz(R: ArrayLike) -> Array:
     """Unit quaternion ``[w, x, y, z]`` with ``w >= 0`` of each rotation (..., 3, 3) -> (..., 4)."""
     w = so3_log(R)
     theta = np.linalg.norm(w, axis=-1)
-    small = theta < _SMALL
+    small = theta < SMALL_ANGLE
     t = np.where(small, 1.0, theta)
     half_sinc = np.where(small, 0.5 - theta * theta / 48, np.sin(t / 2) / t)
     return np.concatenate([np.cos(theta / 2)[..., None], half_sinc[..., None] * w], -1)

@@ -24,8 +24,9 @@ import types
 import numpy as np
 from numba import njit, prange
 
-SMALL = 1e-3            # geometry._SMALL
-NEAR_PI_COS = -0.9      # geometry._NEAR_PI_COS
+from hybridloc.lie.geometry import NEAR_PI_COS, SMALL_ANGLE
+
+SMALL = SMALL_ANGLE     # the series branches of hybridloc.lie.geometry, the same thresholds
 CHUNKS = 32
 PARALLEL_MIN = 4096
 

@@ -1,0 +1,22 @@
+"""Named constants used across hybridloc: one home for each gate, threshold and default.
+
+Each is a standard value, not one tuned on the shared data (see tests/test_defaults.py, which
+checks the statistical ones against scipy).
+"""
+from __future__ import annotations
+
+#: The 0.999 quantile of chi-square with 6 degrees of freedom: the Mahalanobis^2 gate of a 6-D
+#: pose residual (recovery, the fusion's outlier test, the optimal proposal's fallback, the
+#: update prior's gate).
+CHI2_6DOF_999 = 22.46
+#: The 0.95 quantile of chi-square with 6 degrees of freedom (agreement of two pose estimates).
+CHI2_6DOF_95 = 12.59
+#: Huber's threshold in standard deviations: 95% efficiency under Gaussian noise.
+HUBER_THRESHOLD = 1.345
+#: Default velocity change of the zero-acceleration factors: rad/s and m/s per sqrt(s) (a hand
+#: held or head mounted camera; ``--cv-acc measured`` estimates them from the stream instead).
+CV_ACC_ROT = 0.3
+CV_ACC_TRANS = 0.15
+#: Below this log value ``exp`` gives at most float64's smallest subnormal (about e^-744.4):
+#: no usable weight; the filter treats a likelihood whose largest value lies below as underflow.
+FLOAT64_LOG_UNDERFLOW = -745.0
