@@ -8,14 +8,21 @@ from dataclasses import dataclass
 import gtsam
 import numpy as np
 
-
-from hybridloc.defaults import CV_ACC_ROT, CV_ACC_TRANS, HUBER_THRESHOLD
-from hybridloc.events import Event, EventKind
-from hybridloc.errors import BackendError
-
-from hybridloc.backends.factors import (BackendResult, GraphInput, EstimateStream, X, check_motion_factors,
-                      frame_factors, indeterminate_hint, initial_guess, poses_to_trajectory)
+from hybridloc.backends.factors import (
+    BackendResult,
+    EstimateStream,
+    GraphInput,
+    X,
+    check_motion_factors,
+    frame_factors,
+    indeterminate_hint,
+    initial_guess,
+    poses_to_trajectory,
+)
 from hybridloc.backends.isam2 import REANCHOR_SIGMAS
+from hybridloc.defaults import CV_ACC_ROT, CV_ACC_TRANS, HUBER_THRESHOLD
+from hybridloc.errors import BackendError
+from hybridloc.events import Event, EventKind
 
 
 @dataclass(frozen=True)
@@ -35,10 +42,11 @@ class BatchConfig:
 def build_graph(g: GraphInput, robust: str = "none", threshold: float = HUBER_THRESHOLD,
                 reanchor: bool = True, motion_factors: str = "between",
                 cv_acc: tuple[float, float] = (CV_ACC_ROT, CV_ACC_TRANS)
-                ) -> tuple["gtsam.NonlinearFactorGraph", "gtsam.Values", dict[int, list[str]]]:
+                ) -> tuple["gtsam.NonlinearFactorGraph", "gtsam.Values", dict[int, list[Event]]]:
     """All frames' factors and initial values in one graph."""
     check_motion_factors(motion_factors, cv_acc)
-    graph, values, events = gtsam.NonlinearFactorGraph(), gtsam.Values(), {}
+    graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
+    events: dict[int, list[Event]] = {}
     previous = None
     for k in range(len(g)):
         factors, linked = frame_factors(g, k, robust, threshold, motion_factors, cv_acc)

@@ -9,18 +9,18 @@ Covariances are 6x6 in gtsam's ``[rotation, translation]`` body-frame chart, whi
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Sequence
+from typing import Any, Sequence
 
 import gtsam
 import numpy as np
 
 from hybridloc.defaults import CV_ACC_ROT, CV_ACC_TRANS, HUBER_THRESHOLD
 from hybridloc.errors import ConfigError, InputError
-from hybridloc.lie.geometry import between, se3_log, to_pose3
-from hybridloc.lie.means import check_covariance
 from hybridloc.events import Event
 from hybridloc.io.streams import EstimateStream
 from hybridloc.io.trajectory import Trajectory
+from hybridloc.lie.geometry import between, se3_log, to_pose3
+from hybridloc.lie.means import check_covariance
 
 ROBUST_KERNELS = ("none", "huber", "cauchy", "tukey", "geman-mcclure", "dcs", "welsch")
 
@@ -37,7 +37,8 @@ def robust_kernel(name: str, threshold: float):
              "geman-mcclure": m.GemanMcClure, "dcs": m.DCS, "welsch": m.Welsch}
     if name not in table:
         raise ConfigError(f"unknown robust kernel {name!r}; one of {', '.join(ROBUST_KERNELS)}")
-    return table[name].Create(float(threshold))
+    kernel: Any = table[name]
+    return kernel.Create(float(threshold))
 
 
 @dataclass
@@ -49,8 +50,8 @@ class GraphInput:
 
     priors: Trajectory
     prior_covs: np.ndarray
-    motions: Sequence[object | None]
-    valid: np.ndarray = field(default=None)  # type: ignore[assignment]
+    motions: Sequence[Any]
+    valid: np.ndarray = field(default=None)  # type: ignore[arg-type]
 
     def __post_init__(self) -> None:
         n = len(self.priors)
@@ -86,7 +87,7 @@ class GraphBuffer:
     def __init__(self) -> None:
         self.priors = _GrowingTrajectory()
         self.prior_covs: list[np.ndarray] = []
-        self.motions: list[object | None] = []
+        self.motions: list[Any] = []
         self.valid: list[bool] = []
 
     def __len__(self) -> int:
@@ -130,13 +131,13 @@ def frame_factors(g: GraphInput, k: int, robust: str = "none",
     ``constant-velocity`` (a :func:`constant_velocity_factor` on frames k-2, k-1, k instead, with
     ``cv_acc = (rad, m)`` per s^1.5: the standard deviation of the velocity change is
     ``cv_acc * sqrt(dt)``) or ``both``."""
-    factors = []
+    factors: list[Any] = []
     if g.valid[k]:
         R, t = g.priors.R[k], g.priors.t[k]
         if not (np.isfinite(R).all() and np.isfinite(t).all()):
             raise InputError("prior pose has NaN or inf", frame=k)
         cov = check_covariance(g.prior_covs[k], "prior covariance", k)
-        noise = gtsam.noiseModel.Gaussian.Covariance(cov)
+        noise: Any = gtsam.noiseModel.Gaussian.Covariance(cov)
         if robust != "none":
             noise = gtsam.noiseModel.Robust.Create(robust_kernel(robust, threshold), noise)
         factors.append(gtsam.PriorFactorPose3(X(k), to_pose3(R, t), noise))

@@ -26,13 +26,20 @@ from dataclasses import dataclass
 
 import gtsam
 import numpy as np
-
 from tqdm import tqdm
 
+from hybridloc.backends.factors import (
+    BackendResult,
+    GraphBuffer,
+    GraphInput,
+    X,
+    check_motion_factors,
+    frame_factors,
+    indeterminate_hint,
+    initial_guess,
+    poses_to_trajectory,
+)
 from hybridloc.defaults import CV_ACC_ROT, CV_ACC_TRANS, HUBER_THRESHOLD
-from hybridloc.backends.factors import (BackendResult, GraphBuffer, GraphInput, X,
-                                        check_motion_factors, frame_factors, indeterminate_hint,
-                                        initial_guess, poses_to_trajectory)
 from hybridloc.errors import BackendError, ConfigError
 from hybridloc.events import Event, EventKind
 from hybridloc.io.streams import EstimateStream
@@ -114,8 +121,10 @@ class SlidingWindowISAM2:
     def __init__(self, config: ISAM2Config | None = None) -> None:
         self.config = (config or ISAM2Config()).validate()
         c = self.config
-        self.lag = float(c.lag_frames - 1e-9 if c.lag_frames is not None else c.lag_seconds)
-        self.smoother: gtsam.IncrementalFixedLagSmoother | None = None
+        lag = c.lag_frames - 1e-9 if c.lag_frames is not None else c.lag_seconds
+        assert lag is not None                      # validate(): exactly one of the two
+        self.lag = float(lag)
+        self.smoother: gtsam.IncrementalFixedLagSmoother
         self.start()
 
     def start(self) -> None:

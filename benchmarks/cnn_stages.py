@@ -15,11 +15,11 @@ from pathlib import Path
 
 import numpy as np
 
-from hybridloc.io.datasets import read_tum_rgbd
-from hybridloc.frontends.cnn.source import CNNConfig, CNNLocalizer
 from hybridloc.frontends.cnn.descriptor import NetConfig
 from hybridloc.frontends.cnn.locator import LocatorConfig
+from hybridloc.frontends.cnn.source import CNNConfig, CNNLocalizer
 from hybridloc.frontends.cnn.training import TrainConfig, train
+from hybridloc.io.datasets import read_tum_rgbd
 from hybridloc.lie.geometry import rotation_angle
 from hybridloc.simulation.synth import SynthConfig, synthesize
 

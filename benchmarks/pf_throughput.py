@@ -15,9 +15,9 @@ import time
 import numpy as np
 from scipy.stats import multivariate_normal
 
-from hybridloc.lie import geometry as G
-from hybridloc.frontends.pf.motion import motion_from_poses
 from hybridloc.frontends.pf.filter import ParticleFilter, preset
+from hybridloc.frontends.pf.motion import motion_from_poses
+from hybridloc.lie import geometry as G
 
 
 def scene(steps: int, rng):

@@ -12,10 +12,10 @@ from pathlib import Path
 
 from hybridloc.app.config import BackendConfig, FilterConfig, InputConfig, MotionConfig, RunConfig
 from hybridloc.app.experiment import run_experiment
-from hybridloc.io.files import write_json
-from hybridloc.frontends.cnn.source import CNNConfig, CNNMeasurements
 from hybridloc.frontends.cnn.descriptor import NetConfig
+from hybridloc.frontends.cnn.source import CNNConfig, CNNMeasurements
 from hybridloc.frontends.cnn.training import TrainConfig, train
+from hybridloc.io.files import write_json
 
 
 def main() -> None:

@@ -20,11 +20,11 @@ from pathlib import Path
 
 import numpy as np
 
-from hybridloc.evaluation import plots
-from hybridloc.cli.run import parse_cv_acc
 from hybridloc.app.config import BackendConfig, FilterConfig, InputConfig, MotionConfig, RunConfig
 from hybridloc.app.experiment import run_experiment
 from hybridloc.app.sources import FileMeasurements
+from hybridloc.cli.run import parse_cv_acc
+from hybridloc.evaluation import plots
 
 STREAMS = ("pf", "isam2_causal", "isam2_lagged", "batch")
 
@@ -69,7 +69,8 @@ def check(name: str, motion: str, doc) -> tuple[dict, list[str]]:
         if motion == "oracle" and name == "floor":
             ok = bool((mean <= 0.025).all() and (rot <= 0.05).all())
             res[s] = {"target": "mean dt <= 0.025 m and mean dR <= 0.05 on every seed", "ok": ok,
-                      "worst_seed_mean_dt": float(mean.max()), "worst_seed_mean_dR": float(rot.max())}
+                      "worst_seed_mean_dt": float(mean.max()),
+                      "worst_seed_mean_dR": float(rot.max())}
         elif motion == "oracle":
             ok = bool((mean <= raw["mean"] / 2).all() and (worst <= raw["max"] / 3).all())
             res[s] = {"target": "mean <= raw/2 and worst <= raw worst/3 on every seed", "ok": ok,
@@ -141,8 +142,8 @@ def main() -> None:
                               for q in ("mean", "median", "max")}
                           for s in doc["runs"][0]["streams"]}
             for s in doc["runs"][0]["streams"]:
-                table[key][s]["rotation_mean"] = [float(seeds_stat(doc, s, "rotation", "mean").min()),
-                                                  float(seeds_stat(doc, s, "rotation", "mean").max())]
+                rot_means = seeds_stat(doc, s, "rotation", "mean")
+                table[key][s]["rotation_mean"] = [float(rot_means.min()), float(rot_means.max())]
             checks[key], n = check(name, motion, doc)
             notes += n
             print(f"\n{key} ({len(doc['runs'])} seeds; translation error in m, min..max over "
@@ -154,8 +155,8 @@ def main() -> None:
                 print(f"  {s:<15}{f(v['mean']):>19}{f(v['median']):>19}{f(v['max']):>19}"
                       f"{f(v['rotation_mean']):>19}")
             for s, c in checks[key].items():
-                print(f"  target {s}: {'HOLDS' if c['ok'] else 'MISSED'} "
-                      f"({', '.join(f'{k}={v:.3f}' for k, v in c.items() if isinstance(v, float))})")
+                figures = ", ".join(f"{k}={v:.3f}" for k, v in c.items() if isinstance(v, float))
+                print(f"  target {s}: {'HOLDS' if c['ok'] else 'MISSED'} ({figures})")
     a.out.mkdir(parents=True, exist_ok=True)
     (a.out / "summary.json").write_text(json.dumps({"table": table, "checks": checks,
                                                      "notes": notes}, indent=2) + "\n")

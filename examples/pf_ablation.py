@@ -14,13 +14,13 @@ from pathlib import Path
 
 import numpy as np
 
-from hybridloc.lie import geometry as G
 from hybridloc.errors import ConfigError
-from hybridloc.frontends.pf.motion import OracleMotion
-from hybridloc.frontends.pf.filter import PRESETS, ParticleFilter
 from hybridloc.evaluation.metrics import paper_statistics
-from hybridloc.simulation.poses import handheld_path
+from hybridloc.frontends.pf.filter import PRESETS, ParticleFilter
+from hybridloc.frontends.pf.motion import OracleMotion
 from hybridloc.io.trajectory import Trajectory, read_npy
+from hybridloc.lie import geometry as G
+from hybridloc.simulation.poses import handheld_path
 
 VARIANTS = {
     "default preset": {},

@@ -21,11 +21,11 @@ from pathlib import Path
 
 import numpy as np
 
+from hybridloc.app.config import InputConfig, MotionConfig
+from hybridloc.app.sources import FileMeasurements, make_motion
 from hybridloc.backends.batch import BatchConfig, BatchSmoother
 from hybridloc.backends.factors import MAX_STIFFNESS, GraphInput, measured_cv_acc
-from hybridloc.app.config import InputConfig, MotionConfig
 from hybridloc.evaluation.metrics import frame_errors
-from hybridloc.app.sources import FileMeasurements, make_motion
 
 
 def running_mean_error(s) -> np.ndarray:
@@ -62,7 +62,8 @@ def error_autocorrelation(s, lags=(1, 10, 30, 100), gross: float = 0.5) -> tuple
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--data", type=Path, default=Path("../shared/data/7scenes_relocalizer_estimates"))
+    ap.add_argument("--data", type=Path,
+                    default=Path("../shared/data/7scenes_relocalizer_estimates"))
     ap.add_argument("--scenes", nargs="+", default=["chess", "fire", "heads", "office"])
     ap.add_argument("--methods", nargs="+", default=["dsac_rgb"])
     ap.add_argument("--sigma", type=float, default=0.03, help="prior std (m and rad)")

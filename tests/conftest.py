@@ -11,11 +11,38 @@ ROOT = Path(__file__).resolve().parents[1]
 SHARED = Path(os.environ.get("HYBRIDLOC_SHARED", ROOT.parent / "shared" / "data"))
 
 
+#: Under CI (``CI=true``) the shared data must be there: a missing folder fails the tests that
+#: need it instead of skipping them, so that a broken checkout cannot pass by skipping.
+IN_CI = os.environ.get("CI", "").lower() in ("1", "true", "yes")
+
+#: Test modules by speed (see the README): unit tests are pure functions on small arrays;
+#: integration tests run the pipeline or the CLI on small inputs; end-to-end tests run examples,
+#: the demo or a wheel build. ``pytest -m unit`` is the fast subset for development.
+INTEGRATION = {"test_cli", "test_localizer", "test_cnn", "test_datasets", "test_render",
+               "test_model_security"}
+END_TO_END = {"test_examples", "test_packaging"}
+
+
 def shared(*parts: str) -> Path:
     p = SHARED.joinpath(*parts)
     if not p.exists():
+        if IN_CI:
+            pytest.fail(f"shared data not found under CI: {p} (../shared/data beside the "
+                        "checkout, or $HYBRIDLOC_SHARED)")
         pytest.skip(f"shared data not found: {p}")
     return p
+
+
+def pytest_collection_modifyitems(config, items) -> None:
+    """Mark every test unit, integration or e2e by its module (slow tests count as e2e)."""
+    for item in items:
+        mod = item.module.__name__.rsplit(".", 1)[-1]
+        if mod in END_TO_END or item.get_closest_marker("slow"):
+            item.add_marker(pytest.mark.e2e)
+        elif mod in INTEGRATION:
+            item.add_marker(pytest.mark.integration)
+        else:
+            item.add_marker(pytest.mark.unit)
 
 
 @pytest.fixture

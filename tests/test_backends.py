@@ -6,14 +6,14 @@ import gtsam
 import numpy as np
 import pytest
 
-from hybridloc.lie import geometry as G
 from hybridloc.backends.batch import BatchSmoother
 from hybridloc.backends.factors import GraphInput, X
 from hybridloc.backends.isam2 import ISAM2Config, SlidingWindowISAM2, isam2_params
 from hybridloc.errors import BackendError, ConfigError, InputError
-from hybridloc.frontends.pf.motion import motion_from_poses
 from hybridloc.frontends.pf.filter import ParticleFilter, preset
+from hybridloc.frontends.pf.motion import motion_from_poses
 from hybridloc.io.trajectory import Trajectory
+from hybridloc.lie import geometry as G
 
 SIG_PRIOR = np.diag([0.03 ** 2] * 3 + [0.05 ** 2] * 3)
 SIG_MOTION = np.diag([0.01 ** 2] * 3 + [0.01 ** 2] * 3)
@@ -205,7 +205,7 @@ def test_bad_input(rng):
         GraphInput(g.priors, g.prior_covs, g.motions[:5])
 
 
-# ------------------------------------------------------- the constant-velocity (zero-acceleration) graph
+# ------------------------------------------------ the constant-velocity (zero-acceleration) graph
 
 def cv_chain(rng, n=60, dt=0.1):
     """A camera at constant body velocity (the zero-acceleration model holds exactly), priors

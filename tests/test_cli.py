@@ -10,13 +10,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from hybridloc.cli.main import main
 from hybridloc.app import config as config_mod
 from hybridloc.app.config import BackendConfig, FilterConfig, InputConfig, MotionConfig, RunConfig
 from hybridloc.app.experiment import resolve_config
-from hybridloc.app.registry import make_backends, make_frontend
 from hybridloc.app.pipeline import evaluate, run_pipeline
+from hybridloc.app.registry import make_backends, make_frontend
 from hybridloc.app.sources import FileMeasurements, make_motion
+from hybridloc.cli.main import main
 from hybridloc.io.trajectory import read_tum
 
 STATS = {"min", "max", "mean", "var", "median", "rmse"}
@@ -30,10 +30,15 @@ def check_schema(doc: dict, streams: set[str]) -> None:
         for s in run["streams"].values():
             for k in ("translation", "rotation", "rotation_deg"):
                 assert set(s[k]) == STATS and all(np.isfinite(list(s[k].values())))
-            assert "ate" in s and "rpe" in s and s["ate"]["translation"]["rmse"] >= 0
+            assert "ate" in s and "rpe" in s and s["ate"]["translation"]["rmse"] > 0
     for row, v in doc["table1"].items():
         assert set(v) == {"min", "max", "mean", "var"}, row
-    assert all(v >= 0 for v in doc["timings_ms_per_frame"].values())
+    # every stage that ran was timed (a stage left out of the timing reads 0)
+    assert "pf" in doc["timings_ms_per_frame"]
+    assert all(v > 0 for v in doc["timings_ms_per_frame"].values())
+    lat = doc["latency_ms"]
+    assert all(lat[k]["p50"] <= lat[k]["p95"] <= lat[k]["max"] for k in lat)
+    assert lat["total"]["max"] >= lat["filter"]["max"]
 
 
 def test_run_on_floor_matches_library_api(floor_dir, tmp_path, capsys):
@@ -107,7 +112,8 @@ def test_run_on_7scenes_stream(sevenscenes_dir, tmp_path):
     cfg = RunConfig(InputConfig(measurements=str(sevenscenes_dir / "estimates" / "heads_as.txt"),
                                 groundtruth=str(sevenscenes_dir / "groundtruth" /
                                                 "heads_test.txt")),
-                    MotionConfig("constant-velocity"), FilterConfig("default", {"n_particles": 200}),
+                    MotionConfig("constant-velocity"),
+                    FilterConfig("default", {"n_particles": 200}),
                     BackendConfig(["isam2"]))
     cfg = resolve_config(cfg)          # constant velocity: zero-acceleration graph, update priors
     assert (cfg.backend.motion_factors, cfg.backend.priors, cfg.backend.robust) == \

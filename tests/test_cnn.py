@@ -9,18 +9,29 @@ import numpy as np
 import pytest
 import torch
 
-from hybridloc.lie import geometry as G
 from hybridloc.cli.main import main
-from hybridloc.io.datasets import read_tum_rgbd
 from hybridloc.errors import ConfigError, InputError
-from hybridloc.frontends.cnn.descriptor import (INCEPTION, GoogLeNetDescriptor, Inception, NetConfig,
-                                            Siamese, contrastive_loss)
+from hybridloc.frontends.cnn.descriptor import (
+    INCEPTION,
+    GoogLeNetDescriptor,
+    Inception,
+    NetConfig,
+    Siamese,
+    contrastive_loss,
+)
 from hybridloc.frontends.cnn.fusion import MotionFusion, fuse_information
-from hybridloc.frontends.cnn.locator import (GeometricLocator, LocatorConfig, projection_matrices,
-                                         reprojection, triangulate)
+from hybridloc.frontends.cnn.locator import (
+    GeometricLocator,
+    LocatorConfig,
+    projection_matrices,
+    reprojection,
+    triangulate,
+)
 from hybridloc.frontends.cnn.retrieval import Database, similar_poses
-from hybridloc.simulation.synth import SynthConfig, synthesize
+from hybridloc.io.datasets import read_tum_rgbd
 from hybridloc.io.trajectory import Trajectory
+from hybridloc.lie import geometry as G
+from hybridloc.simulation.synth import SynthConfig, synthesize
 
 
 @pytest.fixture(scope="module")
@@ -142,6 +153,7 @@ def test_failing_locator_says_so(rendered):
 def test_ratio_test_equals_opencv_brute_force(rendered):
     """One matrix product for all keyframes gives OpenCV's BFMatcher knnMatch(k=2) matches."""
     import cv2
+
     from hybridloc.frontends.cnn.locator import extract, ratio_test_matches
     train, query, _ = rendered
     sift = cv2.SIFT_create(nfeatures=1500)
@@ -162,12 +174,20 @@ def test_ratio_test_equals_opencv_brute_force(rendered):
 
 def test_precomputed_database_features_equal_lazy_ones(rendered):
     train, _, _ = rendered
-    a = GeometricLocator(train.poses(), train.gray, train.camera, cache=4)
+    loads = []
+
+    def counted(i):
+        loads.append(i)
+        return train.gray(i)
+    a = GeometricLocator(train.poses(), counted, train.camera, cache=4)
     b = GeometricLocator(train.poses(), train.gray, train.camera, cache=4)
-    assert a.precompute(len(train)) >= 0 and len(a._cache) == len(train)
+    a.precompute(len(train))
+    assert sorted(loads) == list(range(len(train)))      # every database image read once
+    loads.clear()
     for i in (0, 7, len(train) - 1):
         assert np.array_equal(a.features(i).desc, b.features(i).desc)
         assert np.array_equal(a.features(i).pts, b.features(i).pts)
+    assert loads == []                                   # served from the precomputed map
 
 
 class _Scripted:
@@ -250,14 +270,15 @@ def test_fusion_falls_back_and_flags():
 def test_filter_gets_measurements_not_predictions():
     """Fused poses feed the filter; a prediction alone (the locator failed) does not; where
     the locator's pose was an outlier against the fusion's prediction, that pose does."""
-    from hybridloc.frontends.cnn.source import filter_measurements
     from hybridloc.frontends.cnn.fusion import FusedPose
     from hybridloc.frontends.cnn.locator import LocatorResult
+    from hybridloc.frontends.cnn.source import filter_measurements
     I, c = np.eye(3), np.eye(6) * 1e-4
     loc = [LocatorResult(True, I, np.full(3, k), c * (k + 1)) for k in range(4)]
     loc[2] = LocatorResult(False, reason="no keyframes")
     fused = [FusedPose(I, np.zeros(3), c, "unfused-only"), FusedPose(I, np.ones(3), c, "fused"),
-             FusedPose(I, np.full(3, 9.0), c, "failed"), FusedPose(I, np.full(3, 8.0), c, "outlier")]
+             FusedPose(I, np.full(3, 9.0), c, "failed"),
+             FusedPose(I, np.full(3, 8.0), c, "outlier")]
     z = filter_measurements(loc, fused)
     assert np.allclose(z[0][1], 0) and np.allclose(z[1][1], 1) and z[2] is None
     assert np.allclose(z[3][1], 3) and np.allclose(z[3][2], c * 4)     # the locator's own pose
@@ -294,7 +315,8 @@ def test_train_and_run_images_cli(rendered, tmp_path):
                  "--quiet"]) == 0
     toml = (out2 / "config.toml").read_text()
     assert 'preset = "cnn"' in toml and 'cnn_select = "first"' in toml
-    assert "cnn_candidates = 2" in toml and 'cnn_select = "fuse"' in (out / "config.toml").read_text()
+    assert "cnn_candidates = 2" in toml
+    assert 'cnn_select = "fuse"' in (out / "config.toml").read_text()
     assert main(["run", "--images", str(syn / "query"), "--model", str(model), "--backend",
                  "none", "--cnn-candidates", "0", "--out", str(tmp_path / "bad"), "--quiet"]) == 2
     # another network configuration in the same model folder is refused

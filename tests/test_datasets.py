@@ -5,13 +5,13 @@ from __future__ import annotations
 import cv2
 import numpy as np
 import pytest
-
 from conftest import shared
-from hybridloc.lie import geometry as G
+
 from hybridloc.cli.main import main
-from hybridloc.io.datasets import (SEVEN_SCENES_CAMERA, TUM_CAMERAS, read_7scenes, read_tum_rgbd)
 from hybridloc.errors import InputError
+from hybridloc.io.datasets import SEVEN_SCENES_CAMERA, TUM_CAMERAS, read_7scenes, read_tum_rgbd
 from hybridloc.io.trajectory import associate, read_tum
+from hybridloc.lie import geometry as G
 
 
 def test_tum_real_fr1_rpy():

@@ -3,7 +3,8 @@ from __future__ import annotations
 
 import gtsam
 import numpy as np
-from hypothesis import given, settings, strategies as st
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from hybridloc.lie import geometry as G
 

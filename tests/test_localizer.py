@@ -107,8 +107,9 @@ def test_sidecar_covariances_replace_the_configured_noise(floor_dir, tmp_path):
     rng = np.random.default_rng(0)
     s = np.exp(rng.uniform(np.log(0.005), np.log(0.05), n))
     covs = np.array([np.diag([x ** 2] * 3 + [(2 * x) ** 2] * 3) for x in s])
-    base = ["run", "--measurements", str(poses), "--groundtruth", str(floor_dir / "groundtruth.npy"),
-            "--motion", "oracle", "--particles", "300", "--backend", "none", "--quiet"]
+    base = ["run", "--measurements", str(poses), "--groundtruth",
+            str(floor_dir / "groundtruth.npy"), "--motion", "oracle", "--particles", "300",
+            "--backend", "none", "--quiet"]
     assert main(base + ["--out", str(tmp_path / "plain")]) == 0
     np.save(tmp_path / "reloc_cov.npy", covs)
     assert main(base + ["--out", str(tmp_path / "side")]) == 0

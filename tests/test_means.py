@@ -5,8 +5,13 @@ import gtsam
 import numpy as np
 
 from hybridloc.lie import geometry as G
-from hybridloc.lie.means import (circular_mean, karcher_mean, paper_mean_cov, paper_mean_pose,
-                             sample_cov_in_chart)
+from hybridloc.lie.means import (
+    circular_mean,
+    karcher_mean,
+    paper_mean_cov,
+    paper_mean_pose,
+    sample_cov_in_chart,
+)
 
 
 def random_spd(rng, scale):

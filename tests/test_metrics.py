@@ -4,10 +4,21 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from hybridloc.lie import geometry as G
-from hybridloc.evaluation.metrics import (ape, ate_rpe_summary, chordal_distance, evo_stats, frame_errors,
-                               rotation_error_deg, rpe, stats, table1, translation_error, umeyama)
+from hybridloc.evaluation.metrics import (
+    ape,
+    ate_rpe_summary,
+    chordal_distance,
+    evo_stats,
+    frame_errors,
+    rotation_error_deg,
+    rpe,
+    stats,
+    table1,
+    translation_error,
+    umeyama,
+)
 from hybridloc.io.trajectory import Trajectory, align_pair, read_colmap_list, read_npy
+from hybridloc.lie import geometry as G
 
 RELATIONS = ["translation_part", "rotation_angle_deg", "rotation_angle_rad", "rotation_part",
              "full_transformation"]

@@ -11,17 +11,21 @@ import pytest
 
 pytest.importorskip("numba")
 
-from hybridloc.lie import geometry as G  # noqa: E402
-from hybridloc.lie import means  # noqa: E402
 from hybridloc.errors import ConfigError  # noqa: E402
 from hybridloc.frontends.pf.engines import numba_kernels as K  # noqa: E402
 from hybridloc.frontends.pf.engines import ops as O  # noqa: E402
-from hybridloc.frontends.pf.likelihood import LIKELIHOODS, whitening  # noqa: E402
-from hybridloc.frontends.pf.motion import (ConstantVelocityMotion, OracleMotion,  # noqa: E402
-                                        apply_body_motion, apply_paper_motion)
 from hybridloc.frontends.pf.filter import ParticleFilter, preset  # noqa: E402
+from hybridloc.frontends.pf.likelihood import LIKELIHOODS, whitening  # noqa: E402
+from hybridloc.frontends.pf.motion import (  # noqa: E402
+    ConstantVelocityMotion,
+    OracleMotion,
+    apply_body_motion,
+    apply_paper_motion,
+)
 from hybridloc.frontends.pf.resampling import systematic  # noqa: E402
 from hybridloc.io.trajectory import read_npy  # noqa: E402
+from hybridloc.lie import geometry as G  # noqa: E402
+from hybridloc.lie import means  # noqa: E402
 
 # below and above the parallel threshold: both compilations of every kernel run
 COUNTS = [600, K.PARALLEL_MIN + 600]
@@ -178,7 +182,10 @@ def test_bad_numba_settings(monkeypatch):
     with pytest.raises(ConfigError, match="numba engine"):
         preset("paper", engine="numba", device="cuda")
     monkeypatch.setattr(O, "_NUMBA", None)
-    monkeypatch.setitem(sys.modules, "hybridloc.frontends.pf.engines.numba_kernels", None)   # numba missing
+    # numba missing
+    monkeypatch.setitem(sys.modules, "hybridloc.frontends.pf.engines.numba_kernels", None)
     with pytest.raises(ConfigError, match=r"needs numba: pip install 'hybridloc\[fast\]'"):
         preset("paper", engine="numba")
-    assert replace(preset("paper"), engine="numba").engine == "numba"     # validated lazily
+    lazy = replace(preset("paper"), engine="numba")          # no check until the filter is made
+    with pytest.raises(ConfigError, match="needs numba"):
+        ParticleFilter(lazy)

@@ -6,7 +6,6 @@ import sys
 import zipfile
 
 import pytest
-
 from conftest import ROOT
 
 
@@ -23,10 +22,10 @@ def test_wheel_imports_subpackages(tmp_path):
     target = tmp_path / "site"
     subprocess.run([sys.executable, "-m", "pip", "install", "--no-deps", "-q", "--target",
                     str(target), str(wheel)], check=True)
-    code = ("import sys; sys.path.insert(0, %r); import hybridloc.frontends as f, "
+    code = (f"import sys; sys.path.insert(0, {str(target)!r}); import hybridloc.frontends as f, "
             "hybridloc.backends as b, hybridloc; print(f.__file__); print(b.__file__); "
             "import importlib.util as u; print(u.find_spec('backends') is None or "
-            "'site-packages' in str(u.find_spec('backends').origin))" % str(target))
+            "'site-packages' in str(u.find_spec('backends').origin))")
     out = subprocess.run([sys.executable, "-c", code], check=True, capture_output=True,
                          text=True, cwd=tmp_path).stdout.split()
     assert out[0].startswith(str(target)) and out[1].startswith(str(target))

@@ -7,17 +7,22 @@ import numpy as np
 import pytest
 from scipy import stats as sst
 
-from hybridloc.events import EventKind, as_text, has
-from hybridloc.lie import geometry as G
 from hybridloc.errors import ConfigError, InputError
-from hybridloc.frontends.pf.likelihood import paper_twist, relative_gaussian, relative_student_t
-from hybridloc.frontends.pf.motion import (ConstantVelocityMotion, MotionInput, OracleMotion,
-                                        apply_paper_motion, motion_from_poses, paper_noise_std)
-from hybridloc.frontends.pf.filter import (ParticleFilter, PFConfig, preset,
-                                               update_information)
-from hybridloc.frontends.pf.resampling import RESAMPLERS, residual, systematic
 from hybridloc.evaluation.metrics import paper_statistics
+from hybridloc.events import EventKind, as_text, has
+from hybridloc.frontends.pf.filter import ParticleFilter, PFConfig, preset, update_information
+from hybridloc.frontends.pf.likelihood import paper_twist, relative_gaussian, relative_student_t
+from hybridloc.frontends.pf.motion import (
+    ConstantVelocityMotion,
+    MotionInput,
+    OracleMotion,
+    apply_paper_motion,
+    motion_from_poses,
+    paper_noise_std,
+)
+from hybridloc.frontends.pf.resampling import RESAMPLERS, residual, systematic
 from hybridloc.io.trajectory import Trajectory, read_npy
+from hybridloc.lie import geometry as G
 
 
 def cloud(rng, n, scale=0.3):
@@ -205,7 +210,8 @@ def test_kidnapped_recovery_with_augmented_mcl(rng):
         res = ParticleFilter(cfg, seed=0).run(z, OracleMotion(gt))
         final[mcl] = np.linalg.norm(res.trajectory.t[-5:] - truth.t[-5:], axis=1).max()
         if mcl:
-            assert any(e.kind is EventKind.INJECT and e.count > 0 for ev in res.events().values() for e in ev)
+            assert any(e.kind is EventKind.INJECT and e.count > 0
+                       for ev in res.events().values() for e in ev)
     assert final[True] < 0.1 < 1.0 < final[False]
 
 

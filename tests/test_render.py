@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 
 from hybridloc.lie import geometry as G
-from hybridloc.simulation.render import FREIBURG1, TEXELS_PER_M, Camera, Renderer, make_room
 from hybridloc.simulation.poses import look_at
+from hybridloc.simulation.render import FREIBURG1, TEXELS_PER_M, Camera, Renderer, make_room
 
 CAM = Camera(320, 240, 258.65, 258.25, 159.05, 127.4)
 

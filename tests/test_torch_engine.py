@@ -10,13 +10,13 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
-from hybridloc.lie import geometry as G  # noqa: E402
 from hybridloc.errors import ConfigError  # noqa: E402
-from hybridloc.frontends.pf.motion import OracleMotion  # noqa: E402
-from hybridloc.frontends.pf.filter import ParticleFilter, PFConfig, preset  # noqa: E402
-from hybridloc.frontends.pf.resampling import RESAMPLERS  # noqa: E402
 from hybridloc.evaluation.metrics import frame_errors  # noqa: E402
+from hybridloc.frontends.pf.filter import ParticleFilter, PFConfig, preset  # noqa: E402
+from hybridloc.frontends.pf.motion import OracleMotion  # noqa: E402
+from hybridloc.frontends.pf.resampling import RESAMPLERS  # noqa: E402
 from hybridloc.io.trajectory import read_npy  # noqa: E402
+from hybridloc.lie import geometry as G  # noqa: E402
 
 TOL = {"float64": 1e-11, "float32": 2e-5}
 

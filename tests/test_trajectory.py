@@ -1,17 +1,27 @@
 """Trajectory file formats: round trips, evo reading what we write, and every bad-input case."""
 from __future__ import annotations
 
-
 import numpy as np
 import pytest
-from hypothesis import given, settings, strategies as st
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
-from hybridloc.lie import geometry as G
 from hybridloc.errors import InputError
-from hybridloc.io.trajectory import (Trajectory, associate, detect_format, format_tum,
-                                  read_7scenes_folder, read_colmap_list, read_npy,
-                                  read_trajectory, read_tum, write_colmap_list, write_npy,
-                                  write_tum)
+from hybridloc.io.trajectory import (
+    Trajectory,
+    associate,
+    detect_format,
+    format_tum,
+    read_7scenes_folder,
+    read_colmap_list,
+    read_npy,
+    read_trajectory,
+    read_tum,
+    write_colmap_list,
+    write_npy,
+    write_tum,
+)
+from hybridloc.lie import geometry as G
 
 
 def random_traj(rng, n=40, t0=1305031229.7282):

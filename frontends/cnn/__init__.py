@@ -1,1 +1,3 @@
-"""The CNN frontend: Siamese descriptor, training, retrieval, geometric locator, fusion, and the measurement source."""
+"""The CNN frontend: Siamese descriptor, training, retrieval, geometric locator, fusion, and the
+measurement source.
+"""

@@ -80,6 +80,9 @@ class Inception(nn.Module):
 class GoogLeNetDescriptor(nn.Module):
     """One branch: images (B, 3, H, W) in [0, 1] -> L2-normalized descriptors (B, dim)."""
 
+    mean: torch.Tensor                       # registered buffers (ImageNet normalization)
+    std: torch.Tensor
+
     def __init__(self, cfg: NetConfig = NetConfig()) -> None:
         super().__init__()
         self.cfg = cfg

@@ -18,8 +18,13 @@ import gtsam
 import numpy as np
 
 from hybridloc.defaults import CHI2_6DOF_999
-from hybridloc.lie.geometry import (between, compose_with_covariance, from_pose3, local_coordinates,
-                                to_pose3)
+from hybridloc.lie.geometry import (
+    between,
+    compose_with_covariance,
+    from_pose3,
+    local_coordinates,
+    to_pose3,
+)
 
 
 @dataclass

@@ -29,9 +29,9 @@ import cv2
 import gtsam
 import numpy as np
 
+from hybridloc.io.trajectory import Trajectory
 from hybridloc.lie.geometry import from_pose3, inverse, rotation_angle, to_pose3
 from hybridloc.simulation.render import Camera
-from hybridloc.io.trajectory import Trajectory
 
 STAGES = ("matching", "triangulation", "refinement")
 
@@ -87,7 +87,7 @@ def extract(gray: np.ndarray, camera: Camera, sift) -> Features:
     kp, desc = sift.detectAndCompute(gray, None)
     if desc is None or not kp:
         return Features(np.zeros((0, 2)), np.zeros((0, 128), np.float32))
-    pts = np.float64([k.pt for k in kp])
+    pts = np.array([k.pt for k in kp], dtype=np.float64)
     if any(camera.dist):
         pts = cv2.undistortPoints(pts[:, None], camera.K, np.array(camera.dist),
                                   P=camera.K)[:, 0].astype(np.float64)
@@ -172,7 +172,7 @@ class GeometricLocator:
     def __init__(self, poses: Trajectory, image: Callable[[int], np.ndarray], camera: Camera,
                  config: LocatorConfig = LocatorConfig(), cache: int = 2048) -> None:
         self.poses, self.image, self.camera, self.cfg = poses, image, camera, config
-        self.sift = cv2.SIFT_create(nfeatures=config.n_features)
+        self.sift = cv2.SIFT_create(nfeatures=config.n_features)  # type: ignore[attr-defined]
         self._cache: OrderedDict[int, Features] = OrderedDict()
         self._cache_size = cache
 
@@ -240,10 +240,10 @@ class GeometricLocator:
                                      f"{len(ratio[0][0])} ratio-test matches (< {need})",
                                      seconds=secs)
         ratio += self._ratio_matches(q, [self.features(j) for j in kfs[len(ratio):]])
-        ratio = [(j, qi, ki) for j, (qi, ki) in zip(kfs, ratio) if len(qi) >= need]
+        kept = [(j, qi, ki) for j, (qi, ki) in zip(kfs, ratio) if len(qi) >= need]
         obs: dict[int, dict[int, np.ndarray]] = {}
         used = []
-        for j, qi, ki in (ratio if len(ratio) >= cfg.min_keyframes else []):
+        for j, qi, ki in (kept if len(kept) >= cfg.min_keyframes else []):
             f = self.features(j)
             qi, ki = self._fit_f(q, f, qi, ki)
             if len(qi) < cfg.min_matches:

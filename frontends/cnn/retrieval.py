@@ -8,8 +8,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from hybridloc.errors import InputError
-from hybridloc.lie.geometry import rotation_angle
 from hybridloc.io.trajectory import Trajectory
+from hybridloc.lie.geometry import rotation_angle
 
 
 def similar_poses(Ra, ta, Rb, tb, max_dist: float = 0.4, max_deg: float = 20.0) -> np.ndarray:

@@ -18,16 +18,15 @@ import numpy as np
 from tqdm import tqdm
 
 from hybridloc.defaults import CHI2_6DOF_95
-from hybridloc.io.datasets import ImageDataset, read_tum_rgbd
 from hybridloc.errors import ConfigError, InputError
-from hybridloc.lie.geometry import local_coordinates
-from hybridloc.io.streams import MeasurementStream
-from hybridloc.io.trajectory import Trajectory, fill_missing
-
 from hybridloc.frontends.cnn.fusion import MotionFusion, fuse_information
 from hybridloc.frontends.cnn.locator import GeometricLocator, LocatorConfig, LocatorResult, extract
 from hybridloc.frontends.cnn.retrieval import similar_poses
 from hybridloc.frontends.cnn.training import frame_range, load_model
+from hybridloc.io.datasets import ImageDataset, read_tum_rgbd
+from hybridloc.io.streams import MeasurementStream
+from hybridloc.io.trajectory import Trajectory, fill_missing
+from hybridloc.lie.geometry import local_coordinates
 
 log = logging.getLogger("hybridloc")
 
@@ -253,7 +252,8 @@ def _trajectory(ts, poses, names) -> tuple[Trajectory, np.ndarray]:
 
 @dataclass
 class CNNMeasurements:
-    """Query images through the CNN frontend (:class:`~hybridloc.app.pipeline.MeasurementSource`)."""
+    """Query images through the CNN frontend (a
+    :class:`~hybridloc.app.pipeline.MeasurementSource`)."""
 
     images: str | Path
     model: str | Path

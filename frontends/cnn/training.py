@@ -8,17 +8,17 @@ import time
 import zipfile
 from dataclasses import asdict, dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
 
-from hybridloc.io.datasets import ImageDataset, read_tum_rgbd
 from hybridloc.errors import ConfigError, InputError
-from hybridloc.io.files import atomic_write, write_json
-from hybridloc.io.trajectory import Trajectory
-
 from hybridloc.frontends.cnn.descriptor import NetConfig, Siamese, contrastive_loss, preprocess
 from hybridloc.frontends.cnn.retrieval import Database, similar_poses
+from hybridloc.io.datasets import ImageDataset, read_tum_rgbd
+from hybridloc.io.files import atomic_write, write_json
+from hybridloc.io.trajectory import Trajectory
 
 log = logging.getLogger("hybridloc")
 
@@ -190,7 +190,7 @@ def train(data: str | Path, out: str | Path, net_cfg: NetConfig = NetConfig(),
     for epoch in range(start, cfg.epochs):
         net.train()
         a, b, y = sample_pairs(poses, tr, steps * cfg.batch, cfg, rng)
-        it = range(steps)
+        it: Any = range(steps)
         if progress:
             from tqdm import tqdm
             it = tqdm(it, desc=f"epoch {epoch + 1}/{cfg.epochs}", unit="batch", leave=False)

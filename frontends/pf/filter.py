@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
-from typing import Sequence
+from typing import Any, Sequence
 
 import numpy as np
 from tqdm import tqdm
@@ -26,8 +26,14 @@ from tqdm import tqdm
 from hybridloc.defaults import FLOAT64_LOG_UNDERFLOW
 from hybridloc.errors import ConfigError, InputError
 from hybridloc.events import Event, EventKind, has
-from hybridloc.frontends.pf.config import (ENGINES, MAX_PARTICLES, PRESETS, PFConfig,
-                                           check_measurement, preset)
+from hybridloc.frontends.pf.config import (
+    ENGINES,
+    MAX_PARTICLES,
+    PRESETS,
+    PFConfig,
+    check_measurement,
+    preset,
+)
 from hybridloc.frontends.pf.engines.ops import ops_for
 from hybridloc.frontends.pf.engines.torch_device import TorchRandom
 from hybridloc.frontends.pf.motion import MotionInput, MotionSource
@@ -35,9 +41,18 @@ from hybridloc.frontends.pf.updates import update_information
 from hybridloc.frontends.pf.weights import Weights
 from hybridloc.io.trajectory import Trajectory
 from hybridloc.lie.arrays import amax, amin, copy, like_of, namespace, to_numpy
-from hybridloc.lie.geometry import (compose, compose_with_covariance, euler_zyx_to_matrix,
-                                    local_coordinates, retract, to_pose3)
+from hybridloc.lie.geometry import (
+    compose,
+    compose_with_covariance,
+    euler_zyx_to_matrix,
+    local_coordinates,
+    retract,
+    to_pose3,
+)
 from hybridloc.lie.means import check_covariance
+
+#: A frame's measurement: ``(R (3,3), t (3,))`` camera-to-world, or None.
+Measurement = tuple[np.ndarray, np.ndarray] | None
 
 __all__ = ["ENGINES", "MAX_PARTICLES", "PRESETS", "PFConfig", "preset", "FilterEstimate",
            "FilterResult", "ParticleFilter", "FilterTracker", "TrackedFrame",
@@ -149,10 +164,12 @@ class ParticleFilter:
             self._like = np.zeros(())
         self.ops = ops_for(c.engine)
         self.resampler = self.ops.resampler(self.config.resampler)
-        self.R: np.ndarray | None = None
-        self.t: np.ndarray | None = None
-        self.W: Weights | None = None
-        self.w_slow = self.w_fast = None
+        # the particle set: arrays of the engine (numpy or torch); R is None until initialized
+        self.R: Any = None
+        self.t: Any = None
+        self.W: Weights = Weights.uniform(1, self._like)
+        self.w_slow: float | None = None
+        self.w_fast: float | None = None
         self._frame = 0
         self._rv_of: np.ndarray | None = None
         self._pending: tuple | None = None
@@ -174,7 +191,7 @@ class ParticleFilter:
     @property
     def logw(self) -> np.ndarray | None:
         """The particles' log-weights (None before initialization)."""
-        return None if self.W is None else self.W.log
+        return None if self.R is None else self.W.log
 
     def set_particles(self, R: np.ndarray, t: np.ndarray, logw: np.ndarray | None = None
                       ) -> None:
@@ -236,7 +253,7 @@ class ParticleFilter:
         return self.config.cov_matrix()
 
     def update(self, R_z: np.ndarray, t_z: np.ndarray, cov: np.ndarray | None = None
-               ) -> tuple[float, list[str]]:
+               ) -> tuple[float, list[Event]]:
         """Weight the particles by the measurement ``(R_z, t_z)``; returns ``(n_eff, events)``."""
         c = self.config
         events: list[Event] = []
@@ -245,10 +262,10 @@ class ParticleFilter:
         xp = namespace(ll)
         if c.augmented_mcl:
             w_avg = float(xp.exp(ll).mean())
-            if self.w_slow is None:
-                self.w_slow = self.w_fast = w_avg
-            self.w_slow += c.alpha_slow * (w_avg - self.w_slow)
-            self.w_fast += c.alpha_fast * (w_avg - self.w_fast)
+            slow = w_avg if self.w_slow is None else self.w_slow
+            fast = w_avg if self.w_fast is None else self.w_fast
+            self.w_slow = slow + c.alpha_slow * (w_avg - slow)
+            self.w_fast = fast + c.alpha_fast * (w_avg - fast)
         if c.log_weights:
             underflow = float(ll.max()) < FLOAT64_LOG_UNDERFLOW    # exp() of each is 0
             if not underflow and c.progressive_ess > 0:
@@ -267,7 +284,7 @@ class ParticleFilter:
             if c.on_underflow == "reinit":
                 self.initialize(R_z, t_z, cov)
                 events.append(Event(EventKind.REINIT))
-        elif c.augmented_mcl and self.w_slow > 0:
+        elif c.augmented_mcl and self.w_slow and self.w_fast is not None and self.w_slow > 0:
             # injected after this frame's estimate: the new particles must explain the next
             # measurement to survive, so a lone outlier does not pull the estimate
             p = min(c.max_injection, max(0.0, 1.0 - self.w_fast / self.w_slow))
@@ -278,7 +295,7 @@ class ParticleFilter:
         return self.W.n_eff, events
 
     def update_optimal(self, motion: MotionInput, R_z: np.ndarray, t_z: np.ndarray,
-                       cov: np.ndarray | None = None) -> tuple[float, list[str]]:
+                       cov: np.ndarray | None = None) -> tuple[float, list[Event]]:
         """Predict and update in one: draw every particle from its optimal (motion-and-
         measurement) Gaussian proposal and weight it by the predictive likelihood (see
         ``proposal``); falls back to :meth:`predict` + :meth:`update` for an outlier."""
@@ -303,7 +320,7 @@ class ParticleFilter:
         self.W = self.W.times(ll)
         return self.W.n_eff, []
 
-    def _rotvec(self) -> np.ndarray:
+    def _rotvec(self) -> Any:
         """``so3_log`` of the particle rotations, computed once per particle set."""
         if self._rv_of is not self.R:
             self._rv, self._rv_of = self.ops.so3_log(self.R), self.R
@@ -419,13 +436,13 @@ class ParticleFilter:
         self._frame += 1
         return estimate
 
-    def _check_inputs(self, measurement, cov, k: int) -> None:
+    def _check_inputs(self, measurement: Measurement, cov: np.ndarray | None, k: int) -> None:
         if measurement is not None:
             check_measurement(*measurement, frame=k)
         if cov is not None:
             check_covariance(cov, "measurement covariance", frame=k)
 
-    def _start(self, measurement, cov, k: int) -> bool:
+    def _start(self, measurement: Measurement, cov: np.ndarray | None, k: int) -> bool:
         """Initialize around the measurement on the first frame; whether it did."""
         if self.R is not None:
             return False
@@ -434,23 +451,28 @@ class ParticleFilter:
         self.initialize(*measurement, cov)
         return True
 
-    def _recover(self, measurement, cov, events: list[Event]) -> None:
+    def _recover(self, measurement: tuple[np.ndarray, np.ndarray], cov: np.ndarray | None,
+                 events: list[Event]) -> None:
         """Recovery: re-initialize around a measurement the filter kept gating out."""
         self.initialize(*measurement, cov)
         events.append(Event(EventKind.RECOVER))
         self._predicted = None
 
-    def _correct(self, measurement, cov, motion, optimal: bool, events: list[Event]) -> float:
+    def _correct(self, measurement: Measurement, cov: np.ndarray | None,
+                 motion: MotionInput | None, optimal: bool, events: list[Event]) -> float:
         """The measurement update (the optimal proposal's, or the likelihood's); n_eff after."""
         if measurement is None:
             events.append(Event(EventKind.NO_MEASUREMENT))
             return self.W.n_eff
-        n_eff, ev = (self.update_optimal(motion, *measurement, cov) if optimal else
-                     self.update(*measurement, cov))
+        if optimal and motion is not None:
+            n_eff, ev = self.update_optimal(motion, *measurement, cov)
+        else:
+            n_eff, ev = self.update(*measurement, cov)
         events += ev
         return n_eff
 
-    def _estimate_frame(self, measurement, n_eff: float, events: list[Event]) -> FilterEstimate:
+    def _estimate_frame(self, measurement: Measurement, n_eff: float, events: list[Event]
+                        ) -> FilterEstimate:
         """Estimate (and the update as a prior when asked), then resample when due and add
         the particles augmented MCL injects."""
         R, t, cov_c, pm, pc = self.estimate()
@@ -470,6 +492,7 @@ class ParticleFilter:
     def _update_prior(self, R, t, P) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
         """This frame's update as an equivalent measurement (:func:`update_information`) from
         the predicted particles kept in ``_predicted``."""
+        assert self._predicted is not None
         Rp, tp, W, Q = self._predicted
         w = W.w
         xi = local_coordinates(R, t, Rp, tp)

@@ -19,7 +19,8 @@ from typing import Callable
 import numpy as np
 
 from hybridloc.lie.arrays import like_of, namespace
-from hybridloc.lie.geometry import local_coordinates, paper_twist as _paper_twist
+from hybridloc.lie.geometry import local_coordinates
+from hybridloc.lie.geometry import paper_twist as _paper_twist
 
 Likelihood = Callable[..., np.ndarray]
 

@@ -17,10 +17,16 @@ from typing import Literal, Protocol, Sequence
 
 import numpy as np
 
-from hybridloc.lie.arrays import like_of
-from hybridloc.lie.geometry import (between, compose, euler_zyx_to_matrix, matrix_to_euler_zyx,
-                                se3_exp, se3_log)
 from hybridloc.io.trajectory import Trajectory
+from hybridloc.lie.arrays import like_of
+from hybridloc.lie.geometry import (
+    between,
+    compose,
+    euler_zyx_to_matrix,
+    matrix_to_euler_zyx,
+    se3_exp,
+    se3_log,
+)
 
 NoiseReading = Literal["std", "variance"]
 
@@ -96,7 +102,8 @@ def apply_paper_motion(R: np.ndarray, t: np.ndarray, paper: np.ndarray, rng: np.
 
 def apply_body_motion(R: np.ndarray, t: np.ndarray, U_R: np.ndarray, U_t: np.ndarray,
                       cov: np.ndarray, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
-    """Body-frame odometry on N particles: ``x <- x U Exp(xi)``, ``xi ~ N(0, cov)`` (gtsam chart)."""
+    """Body-frame odometry on N particles: ``x <- x U Exp(xi)``, ``xi ~ N(0, cov)`` (gtsam
+    chart)."""
     n = len(t)
     xi = rng.normal(size=(n, 6)) @ like_of(np.linalg.cholesky(cov).T, t)
     dR, dt = se3_exp(xi)

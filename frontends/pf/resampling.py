@@ -2,8 +2,8 @@
 
 ``weights`` are normalized probabilities; the returned indices select the surviving particles.
 ``weights`` may be a numpy array (``rng`` a ``numpy.random.Generator``) or a torch tensor (``rng``
-a :class:`~hybridloc.frontends.pf.engines.torch_device.TorchRandom` on its device); the indices are of the same
-kind.
+a :class:`~hybridloc.frontends.pf.engines.torch_device.TorchRandom` on its device); the indices
+are of the same kind.
 """
 from __future__ import annotations
 

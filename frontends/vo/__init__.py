@@ -1,1 +1,2 @@
-"""Visual odometry frontends (relative motion from images): room for RGB-D and monocular odometry."""
+"""Visual odometry frontends (relative motion from images): room for RGB-D and monocular odometry.
+"""

@@ -1,1 +1,3 @@
-"""The application layer: run configuration, the streaming Localizer, the offline pipeline and the experiment that writes an output folder."""
+"""The application layer: run configuration, the streaming Localizer, the offline pipeline and the
+experiment that writes an output folder.
+"""

@@ -141,7 +141,8 @@ def resolve_backend(backend: BackendConfig, motion_source: str) -> BackendConfig
     auto = {"motion_factors": "constant-velocity" if cv else "between",
             "priors": "update" if cv else "posterior",
             "robust": "huber" if cv or motion_source == "oracle" else "none"}
-    return replace(backend, **{k: v for k, v in auto.items() if getattr(backend, k) == "auto"})
+    chosen: dict[str, Any] = {k: v for k, v in auto.items() if getattr(backend, k) == "auto"}
+    return replace(backend, **chosen)
 
 
 @dataclass

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import logging
 from dataclasses import replace
+from functools import partial
 from pathlib import Path
 from typing import Any, Callable, Sequence
 
@@ -25,15 +26,20 @@ import numpy as np
 
 from hybridloc.app import config as cfgmod
 from hybridloc.app.config import RunConfig
-from hybridloc.io.files import atomic_write, write_json, write_text
-from hybridloc.evaluation.metrics import frame_errors
+from hybridloc.app.pipeline import (
+    MeasurementStream,
+    PipelineResult,
+    evaluate,
+    run_pipeline,
+    table1_over_runs,
+)
 from hybridloc.app.registry import make_backends, make_frontend
 from hybridloc.app.sources import make_motion
 from hybridloc.backends.factors import measured_cv_acc
 from hybridloc.evaluation import plots
+from hybridloc.evaluation.metrics import frame_errors
 from hybridloc.events import as_text
-from hybridloc.app.pipeline import (MeasurementStream, PipelineResult, evaluate, run_pipeline,
-                       table1_over_runs)
+from hybridloc.io.files import atomic_write, write_json, write_text
 from hybridloc.io.trajectory import write_tum
 
 log = logging.getLogger("hybridloc")
@@ -66,13 +72,16 @@ def decide_cv_acc(cfg: RunConfig, stream: MeasurementStream) -> RunConfig:
     return replace(cfg, backend=replace(b, cv_acc_rot=rot, cv_acc_trans=trans))
 
 
+def _save_npy(array: np.ndarray, f) -> None:
+    np.save(f, array)
+
+
 def write_run(out: Path, k: int, r: PipelineResult) -> Path:
     d = out / f"run_{k:03d}"
     for name, s in r.streams.items():
         write_tum(d / f"{name}.txt", s.evaluated())
         if s.covs is not None:
-            covs = s.covs
-            atomic_write(d / f"{name}_cov.npy", lambda f, c=covs: np.save(f, c), binary=True)
+            atomic_write(d / f"{name}_cov.npy", partial(_save_npy, s.covs), binary=True)
     return d
 
 
@@ -128,11 +137,14 @@ def report_markdown(doc: dict[str, Any], title: str, figures: Sequence[str]) -> 
                      + " |")
     lines += ["", "## Per stream, mean over runs", "",
               "| stream | mean Δt (m) | median Δt (m) | max Δt (m) | mean ΔR (chordal) | "
-              "median ΔR (deg) | ATE RMSE (m) | RPE RMSE (m) |", "|---|---|---|---|---|---|---|---|"]
+              "median ΔR (deg) | ATE RMSE (m) | RPE RMSE (m) |",
+              "|---|---|---|---|---|---|---|---|"]
     names = list(doc["runs"][0]["streams"]) if doc["runs"] else []
     for n in names:
         ss = [r["streams"][n] for r in doc["runs"]]
         m = lambda f: float(np.mean([f(s) for s in ss]))  # noqa: E731
+        rpe = m(lambda s: s['rpe']['translation']['rmse']) if ss[0]['rpe']['translation'] \
+            else float('nan')
         lines.append(
             f"| {n} | {_fmt(m(lambda s: s['translation']['mean']))} | "
             f"{_fmt(m(lambda s: s['translation']['median']))} | "
@@ -140,7 +152,7 @@ def report_markdown(doc: dict[str, Any], title: str, figures: Sequence[str]) -> 
             f"{_fmt(m(lambda s: s['rotation']['mean']))} | "
             f"{_fmt(m(lambda s: s['rotation_deg']['median']))} | "
             f"{_fmt(m(lambda s: s['ate']['translation']['rmse']))} | "
-            f"{_fmt(m(lambda s: s['rpe']['translation']['rmse']) if ss[0]['rpe']['translation'] else float('nan'))} |")
+            f"{_fmt(rpe)} |")
     lines += ["", "## Timings (ms per frame)", "", "| stage | ms/frame |", "|---|---|"]
     lines += [f"| {k} | {v:.3f} |" for k, v in doc["timings_ms_per_frame"].items()]
     lines += [""] + _latency_lines(doc)

@@ -334,16 +334,16 @@ class Localizer:
                 self.recorder.add(name, e)
         if self.offline:
             g = self.graph_input()
-            for b in self.offline:
+            for ob in self.offline:
                 t0 = time.perf_counter()
-                r = b.run(g, progress=progress)
-                self.offline_seconds[b.backend_name] = time.perf_counter() - t0
+                r = ob.run(g, progress=progress)
+                self.offline_seconds[ob.backend_name] = time.perf_counter() - t0
                 for sname, s in r.streams.items():
                     for k in range(len(s.trajectory)):
                         self.recorder.add(sname, PoseEstimate(k, s.trajectory.R[k],
                                                               s.trajectory.t[k], s.covs[k]))
                 if r.events:
-                    self.events[b.backend_name] = r.events
+                    self.events[ob.backend_name] = r.events
         return out
 
     # ------------------------------------------------------------------------------- results
@@ -382,7 +382,7 @@ class Localizer:
             out[n] = s
         return out
 
-    def filter_events(self) -> dict[str, dict[int, list[str]]]:
+    def filter_events(self) -> dict[str, dict[int, list[Event]]]:
         """Events by stage and frame (the filter's ``recover``, ``reinit``, ...; iSAM2's
         ``re-anchored``)."""
         return self.events

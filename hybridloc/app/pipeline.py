@@ -2,9 +2,9 @@
 :class:`~hybridloc.app.localizer.Localizer` (filter frontend with a motion source, then the
 backends), and :func:`evaluate` for the paper's metrics of every stream.
 
-Frontends and backends are found by name in :mod:`hybridloc.app.registry`. Every stream is a camera-to-world :class:`~hybridloc.io.trajectory.Trajectory` over the
-same frames, with per-frame 6x6 covariances in gtsam's ``[rotation, translation]`` body chart
-when known.
+Frontends and backends are found by name in :mod:`hybridloc.app.registry`. Every stream is a
+camera-to-world :class:`~hybridloc.io.trajectory.Trajectory` over the same frames, with
+per-frame 6x6 covariances in gtsam's ``[rotation, translation]`` body chart when known.
 """
 from __future__ import annotations
 
@@ -15,8 +15,8 @@ from tqdm import tqdm
 
 from hybridloc.app.localizer import PRIORS, Frame, Localizer, latency_summary
 from hybridloc.errors import ConfigError
-from hybridloc.events import Event
 from hybridloc.evaluation.metrics import ate_rpe_summary, paper_statistics, table1
+from hybridloc.events import Event
 from hybridloc.frontends.pf.filter import PFConfig
 from hybridloc.frontends.pf.motion import MotionSource
 from hybridloc.io.streams import EstimateStream, MeasurementStream
@@ -134,6 +134,8 @@ def table1_over_runs(results: Sequence[PipelineResult], single=("unfused", "fuse
         return {}
     first = results[0]
     gt = first.groundtruth
+    if gt is None:
+        raise ConfigError("Table 1 needs ground truth")
     rows: dict[str, dict[str, float]] = {}
     singles = {}
     for name in single:

@@ -40,7 +40,7 @@ def make_backend(name: str, options: dict[str, Any]):
     ignored, so that one ``[backend]`` table serves every backend)."""
     if name not in BACKENDS:
         raise ConfigError(f"unknown backend {name!r}; one of none, {', '.join(sorted(BACKENDS))}")
-    cls = BACKENDS[name]
+    cls: Any = BACKENDS[name]
     cfg_cls = cls.config_class
     names = set(cfg_cls.__dataclass_fields__)
     return cls(cfg_cls(**{k: v for k, v in options.items() if k in names}))

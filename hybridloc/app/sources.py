@@ -15,11 +15,15 @@ import numpy as np
 
 from hybridloc.app.config import InputConfig, MotionConfig
 from hybridloc.errors import ConfigError, InputError
-from hybridloc.frontends.pf.motion import (ConstantVelocityMotion, MotionSource, OdometryMotion,
-                                           OracleMotion)
+from hybridloc.frontends.pf.motion import (
+    ConstantVelocityMotion,
+    MotionSource,
+    OdometryMotion,
+    OracleMotion,
+)
 from hybridloc.io.streams import MeasurementStream
-from hybridloc.lie.means import check_covariance
 from hybridloc.io.trajectory import Trajectory, associate, fill_missing, read_trajectory, read_tum
+from hybridloc.lie.means import check_covariance
 
 
 def _fmt(f: str) -> str | None:

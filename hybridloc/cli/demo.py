@@ -17,8 +17,8 @@ import numpy as np
 
 from hybridloc.app import config as C
 from hybridloc.io.streams import MeasurementStream
-from hybridloc.simulation.poses import cnn_like_measurements, handheld_path
 from hybridloc.io.trajectory import write_tum
+from hybridloc.simulation.poses import cnn_like_measurements, handheld_path
 
 log = logging.getLogger("hybridloc")
 
@@ -57,8 +57,8 @@ def poses_only_stream(out: Path, frames: int, seed: int) -> MeasurementStream:
 
 
 def image_stream(out: Path, frames: int, seed: int, progress: bool, cfg: C.RunConfig):
-    from hybridloc.frontends.cnn.source import CNNConfig, CNNMeasurements
     from hybridloc.frontends.cnn.descriptor import NetConfig
+    from hybridloc.frontends.cnn.source import CNNConfig, CNNMeasurements
     from hybridloc.frontends.cnn.training import TrainConfig, train
     from hybridloc.simulation.synth import SynthConfig, synthesize
     t0 = time.perf_counter()
@@ -79,8 +79,8 @@ def image_stream(out: Path, frames: int, seed: int, progress: bool, cfg: C.RunCo
 
 
 def command(args) -> int:
-    from hybridloc.cli.run import summary
     from hybridloc.app.experiment import run_experiment
+    from hybridloc.cli.run import summary
     t0 = time.perf_counter()
     out = Path(args.out)
     images = not args.poses_only

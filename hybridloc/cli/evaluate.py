@@ -1,15 +1,15 @@
 """``hybridloc evaluate``: the paper's statistics and evo-equal ATE/RPE of one estimate."""
 from __future__ import annotations
 
-from hybridloc.errors import InputError
-from hybridloc.io.files import write_json
-from hybridloc.evaluation.metrics import ate_rpe_summary, paper_statistics
 from hybridloc.app.sources import align_to_reference
+from hybridloc.errors import InputError
+from hybridloc.evaluation.metrics import Alignment, ate_rpe_summary, paper_statistics
+from hybridloc.io.files import write_json
 from hybridloc.io.trajectory import read_trajectory
 
 
 def evaluate_files(estimate: str, groundtruth: str, fmt: str | None = None,
-                   alignment: str = "none") -> dict:
+                   alignment: Alignment = "none") -> dict:
     est = read_trajectory(estimate, None if fmt in (None, "auto") else fmt)
     gt = read_trajectory(groundtruth)
     frames, valid, gt_al, dropped = align_to_reference(est, gt, 0.02)

@@ -1,5 +1,5 @@
-"""The ``hybridloc`` command: ``run``, ``evaluate``, ``synth``, ``train``, ``demo`` (commands import their work
-lazily so that ``hybridloc --help`` starts fast).
+"""The ``hybridloc`` command: ``run``, ``evaluate``, ``synth``, ``train``, ``demo`` (commands
+import their work lazily so that ``hybridloc --help`` starts fast).
 
 Exit codes: 0 success, 2 bad input or configuration (one line on stderr naming the file and
 problem), 130 interrupted (finished runs are kept).

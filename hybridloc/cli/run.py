@@ -105,7 +105,7 @@ def cnn_stream(cfg: C.RunConfig, device: str = "cpu", train_data: str | None = N
     from hybridloc.frontends.cnn.source import CNNConfig, CNNMeasurements
     if not cfg.input.model:
         raise ConfigError("--images needs --model (a folder of 'hybridloc train')")
-    if not Path(cfg.input.images).is_dir():
+    if not cfg.input.images or not Path(cfg.input.images).is_dir():
         raise InputError("folder not found", cfg.input.images)
     if train_data and not (Path(cfg.input.model) / "model.json").exists():
         from hybridloc.frontends.cnn.training import TrainConfig, train

@@ -1,1 +1,2 @@
-"""Evaluation: the paper's metrics and evo's ATE/RPE, the figures, and the Markdown report."""
+"""Evaluation: the paper's metrics and evo's ATE/RPE, the figures, and the Markdown report.
+"""

@@ -20,8 +20,8 @@ from typing import Iterable, Literal, Mapping, Sequence
 
 import numpy as np
 
-from hybridloc.lie.geometry import Array, between, rotation_angle
 from hybridloc.io.trajectory import Trajectory
+from hybridloc.lie.geometry import Array, between, rotation_angle
 
 Relation = Literal["translation_part", "rotation_angle_deg", "rotation_angle_rad",
                    "rotation_part", "full_transformation"]

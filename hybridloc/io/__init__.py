@@ -1,1 +1,3 @@
-"""I/O: trajectory formats and association, image datasets and camera models, atomic file writing. Imports only hybridloc.lie and errors."""
+"""I/O: trajectory formats and association, image datasets and camera models, atomic file writing.
+Imports only hybridloc.lie and errors.
+"""

@@ -22,8 +22,8 @@ import cv2
 import numpy as np
 
 from hybridloc.errors import InputError
-from hybridloc.simulation.render import Camera
 from hybridloc.io.trajectory import Trajectory, associate, read_7scenes_pose, read_tum
+from hybridloc.simulation.render import Camera
 
 TUM_CAMERAS = {
     "freiburg1": Camera(640, 480, 517.3, 516.5, 318.6, 255.3,
@@ -93,8 +93,9 @@ class ImageDataset:
         fr = [f for f in self.frames if f.pose is not None]
         if not fr:
             raise InputError("no frame has a ground-truth pose", self.root)
-        return Trajectory(np.array([f.timestamp for f in fr]), np.array([f.pose[0] for f in fr]),
-                          np.array([f.pose[1] for f in fr]), [f.name for f in fr],
+        poses = [f.pose for f in fr if f.pose is not None]
+        return Trajectory(np.array([f.timestamp for f in fr]), np.array([p[0] for p in poses]),
+                          np.array([p[1] for p in poses]), [f.name for f in fr],
                           np.array([f.segment for f in fr]))
 
     def subset(self, idx) -> "ImageDataset":
@@ -180,8 +181,8 @@ def read_tum_rgbd(root: str | Path, camera: Camera | None = None, max_time_diff:
     stamps = np.array([ts for _, ts, _ in rgb])
     pose_of: dict[int, tuple[np.ndarray, np.ndarray]] = {}
     if gt is not None:
-        i, j = associate(stamps, gt.timestamps, max_time_diff)
-        pose_of = {int(a): (gt.R[b], gt.t[b]) for a, b in zip(i, j)}
+        ia, ja = associate(stamps, gt.timestamps, max_time_diff)
+        pose_of = {int(a): (gt.R[b], gt.t[b]) for a, b in zip(ia, ja)}
     frames = [Frame(ts, root / name, depth_map.get(ts), pose_of.get(k), name)
               for k, (_, ts, name) in enumerate(rgb)]
     info = {"camera": source, "frames": len(frames),

@@ -27,8 +27,15 @@ import numpy as np
 
 from hybridloc.errors import InputError
 from hybridloc.io.files import atomic_write
-from hybridloc.lie.geometry import (Array, as_matrix, inverse, matrix_to_quat_xyzw, project_to_so3,
-                       quat_wxyz_to_matrix, quat_xyzw_to_matrix)
+from hybridloc.lie.geometry import (
+    Array,
+    as_matrix,
+    inverse,
+    matrix_to_quat_xyzw,
+    project_to_so3,
+    quat_wxyz_to_matrix,
+    quat_xyzw_to_matrix,
+)
 
 #: Largest allowed ``max |R^T R - I|`` for a matrix read from a file to count as a rotation.
 ORTHONORMAL_TOL = 1e-6
@@ -50,7 +57,7 @@ class Trajectory:
     R: Array
     t: Array
     names: list[str] | None = None
-    segments: np.ndarray = field(default=None)  # type: ignore[assignment]
+    segments: np.ndarray = field(default=None)  # type: ignore[arg-type]
 
     def __post_init__(self) -> None:
         self.timestamps = np.asarray(self.timestamps, dtype=np.float64).reshape(-1)
@@ -264,7 +271,8 @@ def read_7scenes_folder(path: str | Path, project: bool = False) -> Trajectory:
     files = sorted(path.glob("seq-*/frame-*.pose.txt")) or sorted(path.glob("frame-*.pose.txt"))
     if not files:
         raise InputError("no frame-NNNNNN.pose.txt files found", path)
-    Rs, ts, names, seg, stamps = [], [], [], [], []
+    Rs, ts, names, seg = [], [], [], []
+    stamps: list[float] = []
     for f in files:
         R, t = read_7scenes_pose(f, project)
         rel = f.relative_to(path).as_posix()
@@ -287,7 +295,8 @@ def read_colmap_list(path: str | Path) -> Trajectory:
     """
     path = Path(path)
     rows = _data_lines(path)
-    names, vals, lines, seg, stamps = [], [], [], [], []
+    names, vals, lines, seg = [], [], [], []
+    stamps: list[float] = []
     for i, f in rows:
         if len(f) < 8:
             raise InputError(f"too few columns: {len(f)}, expected at least 8 "

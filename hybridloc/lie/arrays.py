@@ -12,7 +12,6 @@ import sys
 
 import numpy as np
 
-
 _TENSOR: type | None = None        # torch.Tensor once torch is loaded (the checks are hot)
 
 

@@ -25,8 +25,13 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from hybridloc.lie.arrays import as_array as _arr, as_arrays as _arrays, empty as _empty, eye3 as _eye3, \
-    is_tensor as _is_tensor, namespace as _xp, torch_module as _torch
+from hybridloc.lie.arrays import as_array as _arr
+from hybridloc.lie.arrays import as_arrays as _arrays
+from hybridloc.lie.arrays import empty as _empty
+from hybridloc.lie.arrays import eye3 as _eye3
+from hybridloc.lie.arrays import is_tensor as _is_tensor
+from hybridloc.lie.arrays import namespace as _xp
+from hybridloc.lie.arrays import torch_module as _torch
 
 Array = NDArray[np.float64]
 

@@ -18,8 +18,8 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import ArrayLike
 
-from hybridloc.lie.arrays import as_array, as_arrays, full, like_of, namespace
 from hybridloc.errors import InputError
+from hybridloc.lie.arrays import as_array, as_arrays, full, like_of, namespace
 from hybridloc.lie.geometry import Array, local_coordinates, retract, so3_exp, so3_log, wrap_angle
 
 

@@ -12,8 +12,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from hybridloc.lie.geometry import retract, so3_exp
 from hybridloc.io.trajectory import Trajectory
+from hybridloc.lie.geometry import retract, so3_exp
 
 
 def look_at(p: np.ndarray, target: np.ndarray, up=(0.0, 0.0, 1.0)) -> np.ndarray:

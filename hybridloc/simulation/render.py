@@ -135,8 +135,8 @@ def _procedural(h: int, w: int, rng: np.random.Generator, photos: list[np.ndarra
         mortar = ((yy % s) < 3) | (((xx + off) % (2 * s)) < 3)
         img[mortar] *= 0.55
     elif kind == 1:  # stripes
-        s = rng.uniform(15, 40)
-        img *= (0.8 + 0.2 * np.sin(2 * np.pi * (xx + 0.3 * yy) / s))[..., None]
+        period = rng.uniform(15, 40)
+        img *= (0.8 + 0.2 * np.sin(2 * np.pi * (xx + 0.3 * yy) / period))[..., None]
     img = img.astype(np.uint8)
     for _ in range(int(h * w / 6000) + 3):   # shapes: corners and blobs for features
         c = tuple(int(v) for v in rng.integers(0, 255, 3))
@@ -306,6 +306,7 @@ class Renderer:
         mx = np.clip(pa * TEXELS_PER_M, 0, self.f_w[face] - 1)
         my = np.clip(pb * TEXELS_PER_M, 0, self.f_h[face] - 1)
         my = np.where(fb == 2, self.f_h[face] - 1 - my, my) + self.f_row0[face]  # walls: up
+        assert self.room.atlas is not None
         img = cv2.remap(self.room.atlas, mx.reshape(cam.height, cam.width).astype(np.float32),
                         my.reshape(cam.height, cam.width).astype(np.float32), cv2.INTER_LINEAR,
                         borderMode=cv2.BORDER_REPLICATE)
@@ -327,7 +328,7 @@ def apply_effects(img: np.ndarray, rng: np.random.Generator, noise: float = 0.0,
         dx, dy = np.cos(blur_angle), np.sin(blur_angle)
         for s in np.linspace(-blur_px / 2, blur_px / 2, 2 * n):
             k[int(round(c + s * dy)), int(round(c + s * dx))] = 1.0
-        out = cv2.filter2D(out, -1, k / k.sum())
+        out = np.asarray(cv2.filter2D(out, -1, k / k.sum()), dtype=np.float32)
     if noise > 0:
         out = out + rng.normal(scale=noise, size=out.shape).astype(np.float32)
     return np.clip(out, 0, 255).astype(np.uint8)

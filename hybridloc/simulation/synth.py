@@ -1,7 +1,7 @@
 """Rendered indoor sequences with exact ground truth, written in the TUM RGB-D layout.
 
-``synthesize(out, seed, frames, size)`` renders one room (:mod:`hybridloc.simulation.render`) along two
-hand-held camera paths, a training path (two loops at different radii and heights) and a
+``synthesize(out, seed, frames, size)`` renders one room (:mod:`hybridloc.simulation.render`)
+along two hand-held camera paths, a training path (two loops at different radii and heights) and a
 different query path through the same room, and writes ``out/train/`` and ``out/query/``, each a
 complete TUM RGB-D folder: ``rgb.txt``, ``rgb/``, ``depth.txt``, ``depth/`` (16-bit PNG, depth x
 5000), ``groundtruth.txt`` (camera-to-world, ``timestamp tx ty tz qx qy qz qw``) and
@@ -19,10 +19,10 @@ import numpy as np
 
 from hybridloc.errors import HybridlocError
 from hybridloc.io.files import write_text
-from hybridloc.lie.geometry import so3_exp
-from hybridloc.simulation.render import FREIBURG1, Camera, Renderer, Room, apply_effects, make_room
-from hybridloc.simulation.poses import look_at
 from hybridloc.io.trajectory import Trajectory, format_tum
+from hybridloc.lie.geometry import so3_exp
+from hybridloc.simulation.poses import look_at
+from hybridloc.simulation.render import FREIBURG1, Camera, Renderer, Room, apply_effects, make_room
 
 TUM_DEPTH_SCALE = 5000.0
 

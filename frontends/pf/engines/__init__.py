@@ -1,1 +1,3 @@
-"""Array engines of the particle filter: numpy (reference), numba (fused kernels) and torch (any device)."""
+"""Array engines of the particle filter: numpy (reference), numba (fused kernels) and torch (any
+device).
+"""

@@ -3,8 +3,8 @@
 The numpy engine runs a filter step as about two hundred array passes over the particles; each
 kernel here is one pass that does a whole stage per particle (the motion model, the measurement
 residual and its Mahalanobis norm, the moments of an estimate), in parallel over particles.
-The formulas are those of :mod:`hybridloc.lie.geometry` and :mod:`hybridloc.lie.means`, written for one
-pose at a time (the same branches: Taylor series below 1e-3 rad, the axis from the symmetric
+The formulas are those of :mod:`hybridloc.lie.geometry` and :mod:`hybridloc.lie.means`, written
+for one pose at a time (the same branches: Taylor series below 1e-3 rad, the axis from the symmetric
 part above ``cos < -0.9``), so a kernel equals its numpy counterpart to rounding (tested).
 
 Conventions are the project's: poses ``(R (N,3,3), t (N,3))`` camera-to-world, tangent vectors

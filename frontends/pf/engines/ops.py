@@ -2,11 +2,11 @@
 
 :class:`ArrayOps` (numpy and torch) is the array code of :mod:`hybridloc.lie.geometry`,
 :mod:`hybridloc.lie.means`, :mod:`.motion` and :mod:`.likelihood`. :class:`NumbaOps` (engine
-``numba``) does the same on numpy float64 arrays with the fused kernels of :mod:`.numba_kernels`: each
-is one parallel pass over the particles instead of tens of array passes. Both draw their random
-numbers from the filter's generator in the same order and the same amounts (numba's
-``Generator.standard_normal`` is numpy's ziggurat on the same bit generator), so a seeded numba
-run equals the numpy run to rounding (tested).
+``numba``) does the same on numpy float64 arrays with the fused kernels of
+:mod:`.numba_kernels`: each is one parallel pass over the particles instead of tens of array
+passes. Both draw their random numbers from the filter's generator in the same order and the
+same amounts (numba's ``Generator.standard_normal`` is numpy's ziggurat on the same bit
+generator), so a seeded numba run equals the numpy run to rounding (tested).
 
 Every method keeps the signature of the function it replaces; conventions are those of
 :mod:`hybridloc.lie.geometry` (camera-to-world poses, ``[omega, v]`` body chart).
@@ -19,12 +19,11 @@ import sys
 import numpy as np
 
 from hybridloc.errors import ConfigError
-from hybridloc.lie.geometry import local_coordinates, retract, so3_log
-from hybridloc.lie.means import karcher_mean, paper_mean_cov, paper_mean_pose, sample_cov_in_chart
-
 from hybridloc.frontends.pf.likelihood import LIKELIHOODS, mahalanobis2, whitening
 from hybridloc.frontends.pf.motion import apply_body_motion, apply_paper_motion, paper_noise_std
 from hybridloc.frontends.pf.resampling import RESAMPLERS, systematic
+from hybridloc.lie.geometry import local_coordinates, retract, so3_log
+from hybridloc.lie.means import karcher_mean, paper_mean_cov, paper_mean_pose, sample_cov_in_chart
 
 
 class ArrayOps:
