@@ -12,7 +12,8 @@ import time
 import numpy as np
 
 from hybridloc.cli.synth import parse_size
-from hybridloc.simulation.render import FREIBURG1, Renderer, make_room
+from hybridloc.io.camera import FREIBURG1
+from hybridloc.simulation.render import Renderer, make_room
 from hybridloc.simulation.synth import SynthConfig, paths, synthesize
 
 

@@ -7,9 +7,10 @@ import cv2
 import numpy as np
 import pytest
 
+from hybridloc.io.camera import FREIBURG1, Camera
 from hybridloc.lie import geometry as G
 from hybridloc.simulation.poses import look_at
-from hybridloc.simulation.render import FREIBURG1, TEXELS_PER_M, Camera, Renderer, make_room
+from hybridloc.simulation.render import TEXELS_PER_M, Renderer, make_room
 
 CAM = Camera(320, 240, 258.65, 258.25, 159.05, 127.4)
 

@@ -29,9 +29,9 @@ import cv2
 import gtsam
 import numpy as np
 
+from hybridloc.io.camera import Camera
 from hybridloc.io.trajectory import Trajectory
 from hybridloc.lie.geometry import from_pose3, inverse, rotation_angle, to_pose3
-from hybridloc.simulation.render import Camera
 
 STAGES = ("matching", "triangulation", "refinement")
 

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
 import sys
 from typing import Sequence
 
@@ -159,6 +160,19 @@ def main(argv: Sequence[str] | None = None) -> int:
         return command(args)
     except HybridlocError as e:
         print(f"hybridloc {args.command}: error: {e}", file=sys.stderr)
+        return 2
+    except BrokenPipeError:
+        # the reader of our output went away (``| head``): not an error of the run
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+        return 0
+    except MemoryError:
+        print(f"hybridloc {args.command}: error: out of memory (fewer particles, frames or a "
+              "smaller image size)", file=sys.stderr)
+        return 2
+    except OSError as e:
+        where = f"{e.filename}: " if e.filename else ""
+        print(f"hybridloc {args.command}: error: {where}{e.strerror or e}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print(f"hybridloc {args.command}: interrupted; finished runs are kept", file=sys.stderr)

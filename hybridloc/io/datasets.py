@@ -22,8 +22,8 @@ import cv2
 import numpy as np
 
 from hybridloc.errors import InputError
+from hybridloc.io.camera import Camera
 from hybridloc.io.trajectory import Trajectory, associate, read_7scenes_pose, read_tum
-from hybridloc.simulation.render import Camera
 
 TUM_CAMERAS = {
     "freiburg1": Camera(640, 480, 517.3, 516.5, 318.6, 255.3,

@@ -18,11 +18,12 @@ import cv2
 import numpy as np
 
 from hybridloc.errors import HybridlocError
+from hybridloc.io.camera import FREIBURG1, Camera
 from hybridloc.io.files import write_text
 from hybridloc.io.trajectory import Trajectory, format_tum
 from hybridloc.lie.geometry import so3_exp
 from hybridloc.simulation.poses import look_at
-from hybridloc.simulation.render import FREIBURG1, Camera, Renderer, Room, apply_effects, make_room
+from hybridloc.simulation.render import Renderer, Room, apply_effects, make_room
 
 TUM_DEPTH_SCALE = 5000.0
 
