@@ -2,6 +2,7 @@
 (they are not timed here: speed is what the benchmarks print, not what tests assert)."""
 from __future__ import annotations
 
+import json
 import subprocess
 import sys
 
@@ -57,13 +58,15 @@ def test_benchmarks_run(tmp_path):
     assert "frames/s" in run("benchmarks/synth_speed.py", "--frames", "10")
     assert "total ms" in run("benchmarks/cnn_stages.py", "--frames", "10", "--out",
                              str(tmp_path))
+    out = run("benchmarks/localizer_latency.py", "--data",
+              str(shared("7scenes_relocalizer_estimates")), "--frames", "40", "--lag", "10")
+    assert out.count(" total ") == 4 and "p95 ms" in out
 
 
 @pytest.mark.slow
 def test_online_localization(tmp_path):
     out = run("examples/online_localization.py", str(shared("tum_fr1_rpy_10hz")), "--out",
               str(tmp_path), "--train-fraction", "0.9", "--epochs", "1", "--speed", "4")
-    import json
     s = json.loads((tmp_path / "online_summary.json").read_text())
     assert s["frames_localized"] + s["dropped"] == s["frames_offered"] and s["frames_localized"] > 0
     assert {"cnn", "filter", "isam2", "total"} <= set(s["latency_ms"])

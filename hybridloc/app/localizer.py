@@ -370,9 +370,12 @@ class Localizer:
             for b in self.streaming:
                 lag = f"{b.backend_name}_lagged"
                 if lag in self.recorder.poses:
-                    self.recorder.poses[f"{b.backend_name}_smoothed"] = \
-                        dict(self.recorder.poses[lag])
-                    names.append(f"{b.backend_name}_smoothed")
+                    # the final estimate of every frame: the window's from the last solution,
+                    # older ones from just before they left it (what the lagged stream holds)
+                    smoothed = f"{b.backend_name}_smoothed"
+                    self.recorder.poses[smoothed] = dict(self.recorder.poses[lag])
+                    names = [n for n in names if n != smoothed]
+                    names.insert(names.index(lag) + 1, smoothed)
         out = {}
         for n in dict.fromkeys(names):
             s = self.recorder.stream(n, placeholder)
