@@ -64,6 +64,7 @@ def test_run_on_floor_matches_library_api(floor_dir, tmp_path, capsys):
                                 groundtruth=str(floor_dir / "groundtruth.npy")),
                     MotionConfig("oracle"), FilterConfig("paper", {"n_particles": 200}),
                     BackendConfig(["isam2", "batch"]))
+    cfg = resolve_config(cfg)
     stream = FileMeasurements(cfg.input).load()
     r = run_pipeline(stream, make_motion(cfg.motion, stream), make_frontend(cfg),
                      make_backends(cfg), seed=4)
@@ -288,6 +289,7 @@ def test_update_priors_need_a_reporting_frontend(floor_dir):
                                 groundtruth=str(floor_dir / "groundtruth.npy")),
                     MotionConfig("oracle"), FilterConfig("default", {"n_particles": 100}),
                     BackendConfig(["isam2"], priors="update"))
+    cfg = resolve_config(cfg)
     stream = FileMeasurements(cfg.input).load()
     motion = make_motion(cfg.motion, stream)
     silent = ParticleFilterFrontend(preset("default", n_particles=100))

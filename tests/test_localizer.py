@@ -7,7 +7,14 @@ import json
 import numpy as np
 import pytest
 
-from hybridloc.app.config import BackendConfig, FilterConfig, InputConfig, MotionConfig, RunConfig
+from hybridloc.app.config import (
+    BackendConfig,
+    FilterConfig,
+    InputConfig,
+    MotionConfig,
+    RunConfig,
+    resolve,
+)
 from hybridloc.app.localizer import Frame, Localizer, latency_summary
 from hybridloc.app.pipeline import run_pipeline, stream_frame
 from hybridloc.app.registry import make_backends, make_frontend
@@ -18,10 +25,10 @@ LAG = 10
 
 
 def _cfg(floor_dir, motion="constant-velocity", names=("isam2", "batch")):
-    return RunConfig(InputConfig(fused=str(floor_dir / "fused.npy"),
+    return resolve(RunConfig(InputConfig(fused=str(floor_dir / "fused.npy"),
                                  groundtruth=str(floor_dir / "groundtruth.npy")),
                      MotionConfig(motion), FilterConfig("default", {"n_particles": 300}),
-                     BackendConfig(list(names), lag_frames=LAG))
+                     BackendConfig(list(names), lag_frames=LAG)))
 
 
 @pytest.mark.parametrize("motion", ["constant-velocity", "oracle"])
@@ -123,6 +130,7 @@ def test_sidecar_covariances_replace_the_configured_noise(floor_dir, tmp_path):
                                 groundtruth=str(floor_dir / "groundtruth.npy")),
                     MotionConfig("oracle"), FilterConfig("default", {"n_particles": 300}),
                     BackendConfig(["none"]))
+    cfg = resolve(cfg)
     stream = FileMeasurements(cfg.input).load()
     assert np.array_equal(stream.covs, covs)
     r = run_pipeline(stream, make_motion(cfg.motion, stream), make_frontend(cfg), [], seed=0)

@@ -119,6 +119,7 @@ class CNNLocalizer:
         self.train = train.subset([by_name[n] for n in self.model.names])
         self.locator = GeometricLocator(self.model.database.poses, self.train.gray,
                                         self.train.camera, config.locator)
+        self.fusion: MotionFusion | None = None
 
     def begin(self, progress: bool = False) -> float:
         """Prepare for a query sequence: the database frames' SIFT features (the map's
@@ -138,8 +139,9 @@ class CNNLocalizer:
         if rgb.ndim != 3 or rgb.shape[2] != 3 or rgb.shape[:2] != (cam.height, cam.width):
             raise InputError(f"query image of shape {rgb.shape}, expected ({cam.height}, "
                              f"{cam.width}, 3) (the model's training images, RGB)")
-        if not hasattr(self, "fusion"):
+        if self.fusion is None:
             self.begin()
+        assert self.fusion is not None
         secs = {s: 0.0 for s in CNN_STAGES}
         t0 = time.perf_counter()
         desc = self.model.describe_images([rgb])[0]

@@ -145,6 +145,18 @@ def resolve_backend(backend: BackendConfig, motion_source: str) -> BackendConfig
     return replace(backend, **chosen)
 
 
+def resolve(cfg: "RunConfig") -> "RunConfig":
+    """``cfg`` with every ``auto`` field decided (:func:`resolve_backend`): what a run records
+    and runs. Done once per run, before anything is built."""
+    return replace(cfg, backend=resolve_backend(cfg.backend, cfg.motion.source))
+
+
+def is_resolved(cfg: "RunConfig") -> bool:
+    """Whether no ``auto`` field is left (:func:`resolve` was applied)."""
+    b = cfg.backend
+    return "auto" not in (b.priors, b.robust, b.motion_factors)
+
+
 @dataclass
 class RunConfig:
     input: InputConfig = field(default_factory=InputConfig)

@@ -47,10 +47,8 @@ log = logging.getLogger("hybridloc")
 SCHEMA_VERSION = 1
 
 
-def resolve_config(cfg: RunConfig) -> RunConfig:
-    """``cfg`` with the backend's ``auto`` fields decided for its motion source
-    (:func:`hybridloc.app.config.resolve_backend`): what a run records and runs."""
-    return replace(cfg, backend=cfgmod.resolve_backend(cfg.backend, cfg.motion.source))
+#: The configuration as a run records and runs it (see :func:`hybridloc.app.config.resolve`).
+resolve_config = cfgmod.resolve
 
 
 CV_ACC_SOURCES = ("config", "measurements")

@@ -27,7 +27,7 @@ from typing import Protocol, Sequence, runtime_checkable
 
 import numpy as np
 
-from hybridloc.app.config import RunConfig, resolve_backend
+from hybridloc.app.config import RunConfig, resolve
 from hybridloc.app.registry import make_backends, make_filter_config
 from hybridloc.app.sources import motion_source
 from hybridloc.backends.factors import GraphInput
@@ -214,7 +214,7 @@ class Localizer:
         ``cfg.motion`` names, with ``frame_interval`` s per frame for its noise and
         ``groundtruth`` for the oracle); ``model``: a model folder for image frames (default:
         ``cfg.input.model``)."""
-        backend = resolve_backend(cfg.backend, cfg.motion.source)
+        cfg = resolve(cfg)
         if motion is None:
             motion = motion_source(cfg.motion, frame_interval, groundtruth)
         cnn = None
@@ -224,7 +224,7 @@ class Localizer:
             feed = cfg.input.feed if cfg.input.feed in ("fused", "unfused") else "fused"
             cnn = CNNLocalizer(model, CNNConfig(feed=feed, candidates=cfg.input.cnn_candidates,
                                                 select=cfg.input.cnn_select), device)
-        return cls(make_filter_config(cfg), motion, make_backends(cfg), backend.priors,
+        return cls(make_filter_config(cfg), motion, make_backends(cfg), cfg.backend.priors,
                    cfg.seed if seed is None else seed, cnn)
 
     # ------------------------------------------------------------------------------ stepping

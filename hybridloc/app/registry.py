@@ -3,7 +3,7 @@
 :data:`FRONTENDS` and :data:`BACKENDS` are the two tables a new frontend or backend is added
 to (its class and one entry); :func:`make_frontend`, :func:`make_backends` and
 :func:`make_filter_config` build what a :class:`~hybridloc.app.config.RunConfig` asks for, its
-``auto`` fields resolved (:func:`~hybridloc.app.config.resolve_backend`).
+``auto`` fields already decided (:func:`~hybridloc.app.config.resolve`, once per run).
 """
 from __future__ import annotations
 
@@ -11,7 +11,7 @@ from typing import Any
 
 import numpy as np
 
-from hybridloc.app.config import RunConfig, resolve_backend
+from hybridloc.app.config import RunConfig, is_resolved
 from hybridloc.backends.batch import BatchSmoother
 from hybridloc.backends.isam2 import SlidingWindowISAM2
 from hybridloc.errors import ConfigError
@@ -54,16 +54,22 @@ def make_filter_config(cfg: RunConfig) -> PFConfig:
     return preset(cfg.filter.preset, **ov)
 
 
+def _require_resolved(cfg: RunConfig) -> None:
+    if not is_resolved(cfg):
+        raise ConfigError("the run configuration still has 'auto' fields: resolve it first "
+                          "(hybridloc.app.config.resolve)")
+
+
 def make_frontend(cfg: RunConfig) -> ParticleFilterFrontend:
     """The particle filter frontend of a configuration; it reports its updates when the
     backend's priors are ``update``."""
-    backend = resolve_backend(cfg.backend, cfg.motion.source)
+    _require_resolved(cfg)
     return ParticleFilterFrontend(make_filter_config(cfg),
-                                  report_updates=backend.priors == "update")
+                                  report_updates=cfg.backend.priors == "update")
 
 
 def make_backends(cfg: RunConfig) -> list:
     """The backends a configuration names, each configured from its ``[backend]`` table."""
-    backend = resolve_backend(cfg.backend, cfg.motion.source)
-    opts = {k: v for k, v in vars(backend).items() if k not in ("names", "priors")}
+    _require_resolved(cfg)
+    opts = {k: v for k, v in vars(cfg.backend).items() if k not in ("names", "priors")}
     return [make_backend(n, opts) for n in cfg.backends()]
