@@ -91,7 +91,7 @@ class BatchSmoother:
                 m = gtsam.Marginals(graph, est)
                 covs = np.array([m.marginalCovariance(X(k)) for k in range(len(g))])
         except RuntimeError as e:
-            raise BackendError(f"batch optimization could not solve: {e}{indeterminate_hint(e)}"
+            raise BackendError(f"batch optimization could not solve: {indeterminate_hint(e)}"
                                ) from None
         secs = np.full(len(g), (time.perf_counter() - t0) / max(1, len(g)))
         return BackendResult({"batch": EstimateStream(poses_to_trajectory(poses, g.priors), covs)},

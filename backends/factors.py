@@ -8,6 +8,7 @@ Covariances are 6x6 in gtsam's ``[rotation, translation]`` body-frame chart, whi
 """
 from __future__ import annotations
 
+import re
 from dataclasses import dataclass, field
 from typing import Any, Sequence
 
@@ -184,13 +185,17 @@ def stiffness_limited(cov: np.ndarray, g: GraphInput, k: int) -> np.ndarray:
 
 
 def indeterminate_hint(e: Exception) -> str:
-    """What to try when gtsam calls the system indeterminate (appended to the error)."""
-    if "Indeterminate" not in str(e):
-        return ""
-    return ("\nhybridloc: besides an unconstrained variable, gtsam reports this when factors "
-            "differ by about 1e6 in information (the between factors are kept at most "
-            f"{MAX_STIFFNESS:g} times tighter in standard deviation than the priors they link; "
-            "for oracle motion, a larger oracle_factor_std (--oracle-factor-std) helps).")
+    """gtsam's reason in one line, and what to try when it calls the system indeterminate."""
+    text = " ".join(str(e).split())
+    m = re.search(r"Indeterminate linear system detected while working near variable \d+ "
+                  r"\(Symbol: (\w+)\)", text)
+    if not m:
+        return text.split(". ")[0]
+    return (f"indeterminate linear system near {m.group(1)} (besides an unconstrained "
+            "variable, gtsam reports this when factors differ by about 1e6 in information; the "
+            f"between factors are kept at most {MAX_STIFFNESS:g} times tighter in standard "
+            "deviation than the priors they link; for oracle motion a larger "
+            "--oracle-factor-std helps)")
 
 
 MOTION_FACTORS = ("between", "constant-velocity", "both")

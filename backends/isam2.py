@@ -181,7 +181,7 @@ class SlidingWindowISAM2:
             self.smoother.update(graph, values, stamps)
             causal = self._estimate(self.smoother.calculateEstimate(), k)
         except RuntimeError as e:
-            raise BackendError(f"iSAM2 could not solve: {e}{indeterminate_hint(e)}",
+            raise BackendError(f"iSAM2 could not solve: {indeterminate_hint(e)}",
                                frame=k) from None
         self._in_window.append(k)
         self._previous = causal.pose
@@ -195,7 +195,7 @@ class SlidingWindowISAM2:
                 self.smoother.update()
             est = self.smoother.calculateEstimate()
         except RuntimeError as e:
-            raise BackendError(f"iSAM2 could not solve at the end: {e}{indeterminate_hint(e)}",
+            raise BackendError(f"iSAM2 could not solve at the end: {indeterminate_hint(e)}",
                                frame=len(self.buffer) - 1) from None
         return [self._estimate(est, j) for j in self._in_window]
 

@@ -358,11 +358,12 @@ def test_stiffness_limit_keeps_a_too_tight_chain_solvable(rng, monkeypatch):
     same = SlidingWindowISAM2(ISAM2Config(lag_frames=3)).run(at_floor).streams["isam2_causal"]
     np.testing.assert_allclose(limited.trajectory.t, same.trajectory.t, atol=1e-9)
     monkeypatch.setattr(factors, "MAX_STIFFNESS", 1e9)
-    with pytest.raises(BackendError, match=r"frame \d+: iSAM2 could not solve(?s:.*)"
-                                           r"oracle_factor_std"):
+    with pytest.raises(BackendError, match=r"^frame \d+: iSAM2 could not solve: indeterminate "
+                                           r"linear system near x\d+ .*--oracle-factor-std"):
         SlidingWindowISAM2(ISAM2Config(lag_frames=3)).run(g)
-    with pytest.raises(BackendError, match="oracle_factor_std"):
+    with pytest.raises(BackendError, match="oracle-factor-std") as e:
         BatchSmoother().run(g)
+    assert "\n" not in str(e.value)                  # one line on the command line
 
 
 def test_measured_cv_acc_recovers_the_generating_accelerations(rng):

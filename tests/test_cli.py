@@ -127,7 +127,8 @@ def test_run_on_7scenes_stream(sevenscenes_dir, tmp_path):
         assert doc["runs"][0]["streams"][name]["translation"]["mean"] == \
             pytest.approx(ev[name]["translation"]["mean"], rel=1e-12)
     raw = doc["runs"][0]["streams"]["measurements"]["translation"]
-    assert doc["runs"][0]["streams"]["isam2_lagged"]["translation"]["mean"] < 1.1 * raw["mean"]
+    # smoothing must not make the stream worse (measured: 0.90 of the raw mean)
+    assert doc["runs"][0]["streams"]["isam2_lagged"]["translation"]["mean"] < raw["mean"]
 
 
 def test_evaluate_command(floor_dir, tmp_path, capsys):

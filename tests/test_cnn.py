@@ -303,7 +303,9 @@ def test_train_and_run_images_cli(rendered, tmp_path):
     names = set(doc["runs"][0]["streams"])
     assert {"cnn_unfused", "cnn_fused", "pf", "isam2_causal", "isam2_lagged"} <= names
     assert {"cnn_descriptor", "cnn_matching", "cnn_refinement"} <= set(doc["timings_ms_per_frame"])
-    assert 0 <= doc["info"]["locator_failure_rate"] < 1
+    # a working locator localizes most rendered queries even with this two-minute model
+    # (measured 0.325 here, 0.03 in the demo); a 99% failure must not pass
+    assert doc["info"]["locator_failure_rate"] < 0.5
     # the filter's measurements: every frame but those where the locator failed
     flags = doc["info"]["fusion_flags"]
     assert doc["info"]["filter_measurements"] == doc["info"]["frames"] - \

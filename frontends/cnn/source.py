@@ -24,7 +24,7 @@ from hybridloc.frontends.cnn.locator import GeometricLocator, LocatorConfig, Loc
 from hybridloc.frontends.cnn.retrieval import similar_poses
 from hybridloc.frontends.cnn.training import frame_range, load_model
 from hybridloc.io.datasets import ImageDataset, read_tum_rgbd
-from hybridloc.io.streams import MeasurementStream
+from hybridloc.io.streams import MeasurementStream, check_unmatched
 from hybridloc.io.trajectory import Trajectory, fill_missing
 from hybridloc.lie.geometry import local_coordinates
 
@@ -263,14 +263,17 @@ class CNNMeasurements:
     device: str = "cpu"
     progress: bool = False
     fraction: tuple[float, float] | None = None
+    max_unmatched: float = 0.1
 
     def load(self) -> MeasurementStream:
         ds = read_tum_rgbd(self.images)
         ds = ds.subset(frame_range(len(ds), self.fraction))
-        keep = np.flatnonzero(ds.has_pose())
-        if len(keep) == 0:
-            raise InputError("no query frame has ground truth (groundtruth.txt)", self.images)
-        ds = ds.subset(keep)
+        has = ds.has_pose()
+        blind = not has.any()                 # no ground truth at all: localize every frame
+        if not blind:
+            check_unmatched(int((~has).sum()), len(ds), self.max_unmatched, self.images,
+                            "query images", "no ground truth in groundtruth.txt")
+            ds = ds.subset(np.flatnonzero(has))
         loc = CNNLocalizer(self.model, self.config, self.device)
         res = loc.localize(ds, self.progress)
         ts = np.array([f.timestamp for f in ds.frames])
@@ -288,7 +291,7 @@ class CNNMeasurements:
             covs = np.array([m[2] if m else big for m in z])
         else:
             frames, valid, covs = un, un_ok, un_cov
-        gt = ds.poses()
+        gt = None if blind else ds.poses()
         flags = [f.flag for f in res.fused]
         info = {"feed": f"cnn_{feed}", "images": str(self.images), "model": str(self.model),
                 "frames": len(ds), "locator_failures": int((~un_ok).sum()),
@@ -298,7 +301,7 @@ class CNNMeasurements:
                 "failure_reasons": sorted({r.reason for r in res.unfused if not r.ok}),
                 "cnn_ms_per_frame": res.seconds,
                 "cnn_database_features_s": res.setup_seconds,
-                "retrieval_recall_at_1": _recall(loc, res, gt)}
+                "retrieval_recall_at_1": None if gt is None else _recall(loc, res, gt)}
         return MeasurementStream(frames, valid, covs, gt, {"cnn_unfused": un, "cnn_fused": fu},
                                  info, {"cnn_unfused": un_ok, "cnn_fused": fu_ok})
 

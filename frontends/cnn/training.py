@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import logging
+import math
 import time
 import zipfile
 from dataclasses import asdict, dataclass
@@ -42,6 +43,23 @@ class TrainConfig:
     val_every: int = 10
     seed: int = 0
     device: str = "cpu"
+
+    def validate(self) -> "TrainConfig":
+        """Raise :class:`ConfigError` naming the first setting out of range."""
+        checks = [("epochs", self.epochs >= 1), ("batch", self.batch >= 1),
+                  ("pairs_per_epoch", self.pairs_per_epoch >= self.batch),
+                  ("lr", math.isfinite(self.lr) and self.lr > 0),
+                  ("margin", math.isfinite(self.margin) and self.margin > 0),
+                  ("max_dist", math.isfinite(self.max_dist) and self.max_dist > 0),
+                  ("max_deg", math.isfinite(self.max_deg) and self.max_deg > 0),
+                  ("positive_window", self.positive_window >= 1),
+                  ("val_every", self.val_every >= 2), ("seed", self.seed >= 0)]
+        for name, ok in checks:
+            if not ok:
+                raise ConfigError(f"training setting {name} = {getattr(self, name)!r} is out of "
+                                  "range (epochs, batch >= 1; pairs >= batch; lr, margin > 0 "
+                                  "and finite; seed >= 0)")
+        return self
 
 
 def load_images(ds: ImageDataset, size: tuple[int, int], progress: bool = False) -> torch.Tensor:
@@ -154,6 +172,7 @@ def train(data: str | Path, out: str | Path, net_cfg: NetConfig = NetConfig(),
     of its frames, in time order); write ``out/checkpoint.pt`` after every epoch (resumed when
     present and compatible), then ``out/database.npz`` and ``out/model.json``. Returns the
     training history."""
+    cfg.validate()
     data, out = Path(data), Path(out)
     ds = read_tum_rgbd(data)
     ds = ds.subset(frame_range(len(ds), fraction))

@@ -17,6 +17,7 @@ from typing import Literal, Protocol, Sequence
 
 import numpy as np
 
+from hybridloc.errors import InputError
 from hybridloc.io.trajectory import Trajectory
 from hybridloc.lie.arrays import like_of
 from hybridloc.lie.geometry import (
@@ -29,6 +30,9 @@ from hybridloc.lie.geometry import (
 )
 
 NoiseReading = Literal["std", "variance"]
+#: Positions beyond this many metres are refused as ground truth (no camera localizes there;
+#: squared, they overflow the covariances of the motion noise).
+MAX_COORDINATE = 1e9
 
 
 @dataclass(frozen=True)
@@ -144,6 +148,18 @@ class OracleMotion:
     floor: tuple[float, float] = (1e-3, 1e-3)
     factor_std: float | None = None
     name: str = "oracle"
+
+    def __post_init__(self) -> None:
+        g = self.groundtruth
+        bad = np.flatnonzero(~(np.isfinite(g.R).all(axis=(1, 2)) & np.isfinite(g.t).all(axis=1)))
+        if len(bad):
+            raise InputError("ground truth has NaN or inf: oracle motion needs a finite pose "
+                             "for every frame", frame=int(bad[0]))
+        far = np.flatnonzero(np.abs(g.t).max(axis=1) > MAX_COORDINATE)
+        if len(far):
+            raise InputError(f"ground truth position {g.t[far[0]].tolist()} is beyond "
+                             f"{MAX_COORDINATE:g} m (wrong units or a corrupt file?)",
+                             frame=int(far[0]))
 
     def motion(self, k, history=()):
         g = self.groundtruth

@@ -21,6 +21,7 @@ Unknown keys are errors (:class:`~hybridloc.errors.ConfigError`) naming the key.
 from __future__ import annotations
 
 import dataclasses
+import math
 import sys
 from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
@@ -42,8 +43,13 @@ class InputConfig:
     (both evaluated, ``feed`` says which feeds the filter), or ``images`` (a TUM RGB-D query
     folder with ground truth) through the CNN of ``model`` (``cnn_fused`` or ``cnn_unfused``);
     ``cnn_candidates`` and ``cnn_select``: the retrieval candidates per query image and how the
-    unfused pose comes from them (:class:`hybridloc.frontends.cnn.source.CNNConfig`). Formats: auto,
-    tum, npy, 7scenes, colmap. ``max_time_diff``: seconds for timestamp association."""
+    unfused pose comes from them (:class:`hybridloc.frontends.cnn.source.CNNConfig`);
+    ``measurement_covs``: an ``(N, 6, 6)`` ``.npy`` of per-frame covariances (gtsam chart) of the
+    fed file, used instead of the configured measurement noise (default: the sidecar
+    ``<stem>_cov.npy`` beside the fed file, when it exists). Formats: auto, tum, npy, 7scenes,
+    colmap, euroc. ``max_time_diff``: seconds for timestamp association; ``max_unmatched``: the
+    largest fraction of measurements (or query images) without ground truth that a run drops
+    with a warning; above it the run is refused (1 accepts any)."""
 
     measurements: str | None = None
     images: str | None = None
@@ -58,6 +64,7 @@ class InputConfig:
     format: str = "auto"
     groundtruth_format: str = "auto"
     max_time_diff: float = 0.02
+    max_unmatched: float = 0.1
 
 
 @dataclass
@@ -237,7 +244,47 @@ def check(cfg: "RunConfig") -> "RunConfig":
             raise ConfigError(f"{key} = {v!r}: expected an integer")
     if cfg.seed < 0:
         raise ConfigError(f"seed = {cfg.seed}: expected an integer >= 0")
+    if cfg.runs < 1:
+        raise ConfigError(f"runs = {cfg.runs}: expected an integer >= 1")
+    _check_ranges(cfg)
     return cfg
+
+
+def _positive(x: float) -> bool:
+    return math.isfinite(x) and x > 0
+
+
+def _non_negative(x: float) -> bool:
+    return math.isfinite(x) and x >= 0
+
+
+def _check_ranges(cfg: "RunConfig") -> None:
+    """Values of the right type but out of range (a negative or NaN noise, an unknown feed)."""
+    m, i, b = cfg.motion, cfg.input, cfg.backend
+    rules = [
+        ("motion", "rot_std", m.rot_std, _positive(m.rot_std), "> 0"),
+        ("motion", "trans_std", m.trans_std, _positive(m.trans_std), "> 0"),
+        ("motion", "noise_fraction", m.noise_fraction, _non_negative(m.noise_fraction), ">= 0"),
+        ("motion", "noise_reading", m.noise_reading, m.noise_reading in ("std", "variance"),
+         "std or variance"),
+        ("motion", "cv_window", m.cv_window, m.cv_window >= 1, ">= 1"),
+        ("motion", "floor_rad", m.floor_rad, _non_negative(m.floor_rad), ">= 0"),
+        ("motion", "floor_m", m.floor_m, _non_negative(m.floor_m), ">= 0"),
+        ("motion", "oracle_factor_std", m.oracle_factor_std,
+         _non_negative(m.oracle_factor_std), ">= 0"),
+        ("input", "feed", i.feed, i.feed in ("fused", "unfused"), "fused or unfused"),
+        ("input", "cnn_candidates", i.cnn_candidates, i.cnn_candidates >= 1, ">= 1"),
+        ("input", "max_time_diff", i.max_time_diff, _positive(i.max_time_diff), "> 0"),
+        ("input", "max_unmatched", i.max_unmatched,
+         _non_negative(i.max_unmatched) and i.max_unmatched <= 1, "in [0, 1]"),
+        ("backend", "robust_threshold", b.robust_threshold, _positive(b.robust_threshold),
+         "> 0"),
+        ("backend", "cv_acc_rot", b.cv_acc_rot, _positive(b.cv_acc_rot), "> 0"),
+        ("backend", "cv_acc_trans", b.cv_acc_trans, _positive(b.cv_acc_trans), "> 0"),
+    ]
+    for section, key, value, ok, want in rules:
+        if not ok:
+            raise ConfigError(f"[{section}] {key} = {value!r}: expected {want}")
 
 
 def _fill(cls, data: dict[str, Any], where: str):

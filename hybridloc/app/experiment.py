@@ -39,7 +39,7 @@ from hybridloc.backends.factors import measured_cv_acc
 from hybridloc.evaluation import plots
 from hybridloc.evaluation.metrics import frame_errors
 from hybridloc.events import as_text
-from hybridloc.io.files import atomic_write, write_json, write_text
+from hybridloc.io.files import OutputFolder, atomic_write, write_json, write_text
 from hybridloc.io.trajectory import write_tum
 
 log = logging.getLogger("hybridloc")
@@ -219,19 +219,35 @@ def write_figures(out: Path, all_runs: Sequence[PipelineResult]) -> list[str]:
 def run_experiment(cfg: RunConfig, stream: MeasurementStream, out: str | Path,
                    title: str = "hybridloc run", progress: bool = True,
                    extra_timings: dict[str, float] | None = None,
-                   on_run: Callable[[int, PipelineResult], None] | None = None
-                   ) -> dict[str, Any]:
+                   on_run: Callable[[int, PipelineResult], None] | None = None,
+                   inputs: Sequence[str | Path] = (), overwrite: bool = False,
+                   folder: OutputFolder | None = None) -> dict[str, Any]:
     """Run ``cfg.runs`` seeded repetitions (seeds ``cfg.seed + k``) on ``stream``, writing the
-    output folder as runs finish. Returns the metrics document. A KeyboardInterrupt leaves the
-    finished runs' results (``complete: false``) and is raised again."""
+    output folder as runs finish (:class:`~hybridloc.io.files.OutputFolder`: ``out`` must hold
+    none of ``inputs``; a non-empty earlier output is replaced only with ``overwrite``, and only
+    once the first run is written; a run that fails before leaves nothing). Returns the metrics
+    document. A KeyboardInterrupt leaves the finished runs' results (``complete: false``) and
+    is raised again. ``folder``: an output folder already staged (the demo writes its generated
+    inputs there first; ``out``, ``inputs`` and ``overwrite`` are then its own)."""
     cfg = resolve_config(cfg)
     cfg = decide_cv_acc(cfg, stream)
     # every part is built before the folder is written: a bad configuration leaves nothing
     frontend = make_frontend(cfg)
     backends = make_backends(cfg)
     make_motion(cfg.motion, stream)
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
+    folder = folder or OutputFolder(out, inputs, overwrite)
+    try:
+        return _run_into(folder, cfg, stream, frontend, backends, title, progress,
+                         extra_timings, on_run)
+    finally:
+        folder.abort()                # nothing is left of a run that failed before committing
+
+
+def _run_into(folder: OutputFolder, cfg: RunConfig, stream: MeasurementStream, frontend,
+              backends: list, title: str, progress: bool,
+              extra_timings: dict[str, float] | None,
+              on_run: Callable[[int, PipelineResult], None] | None) -> dict[str, Any]:
+    out = folder.path
     write_text(out / "config.toml", cfgmod.dumps(cfg))
     if stream.groundtruth is not None:
         write_tum(out / "groundtruth.txt", stream.groundtruth)
@@ -257,6 +273,8 @@ def run_experiment(cfg: RunConfig, stream: MeasurementStream, out: str | Path,
             doc = metrics_document(results, per_run, cfg.runs, stream, extra_timings)
             write_json(out / "metrics.json", doc)
             write_text(out / "report.md", report_markdown(doc, title, figures))
+            if k == 0:
+                out = folder.commit()        # the first run is written: it replaces any earlier
             if "pf" in per_run[-1]:
                 log.info("run %d (seed %d) done: pf mean translation error %.4f m", k, seed,
                          per_run[-1]["pf"]["translation"]["mean"])
@@ -266,11 +284,11 @@ def run_experiment(cfg: RunConfig, stream: MeasurementStream, out: str | Path,
             figures = write_figures(out, results)
             write_text(out / "report.md", report_markdown(doc, title, figures))
     except KeyboardInterrupt:
-        if results:
+        if results and folder.committed:
             doc = metrics_document(results, per_run, cfg.runs, stream, extra_timings)
             write_json(out / "metrics.json", doc)
             write_text(out / "report.md", report_markdown(doc, title, figures))
         log.warning("interrupted: %d of %d runs finished and written to %s", len(results),
-                    cfg.runs, out)
+                    cfg.runs, folder.target)
         raise
     return doc

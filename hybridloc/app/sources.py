@@ -21,7 +21,7 @@ from hybridloc.frontends.pf.motion import (
     OdometryMotion,
     OracleMotion,
 )
-from hybridloc.io.streams import MeasurementStream
+from hybridloc.io.streams import MeasurementStream, check_unmatched
 from hybridloc.io.trajectory import Trajectory, associate, fill_missing, read_trajectory, read_tum
 from hybridloc.lie.means import check_covariance
 
@@ -73,8 +73,10 @@ class FileMeasurements:
             raise ConfigError("no measurements given (measurements, or fused and/or unfused)")
         if c.measurements and (c.fused or c.unfused):
             raise ConfigError("give either measurements or fused/unfused, not both")
-        feed = "measurements" if c.measurements else (c.feed if c.feed in named else
-                                                      next(iter(named)))
+        if not c.measurements and c.feed not in named:
+            raise ConfigError(f"feed {c.feed!r} needs --{c.feed} (given: "
+                              f"{', '.join('--' + k for k in named)})")
+        feed = "measurements" if c.measurements else c.feed
         trajs = {k: read_trajectory(p, _fmt(c.format)) for k, p in named.items()}
         info: dict = {"feed": feed, "files": {k: str(p) for k, p in named.items()}}
         fed = trajs[feed]
@@ -90,6 +92,8 @@ class FileMeasurements:
         info.update(groundtruth=str(c.groundtruth), frames=len(frames),
                     frames_without_measurement=int((~valid).sum()),
                     measurements_without_groundtruth=dropped)
+        check_unmatched(dropped, len(fed), c.max_unmatched, named[feed], "measurements",
+                        f"no ground-truth frame in {c.groundtruth}")
         extra = {}
         for k, tr in trajs.items():
             if k == feed:

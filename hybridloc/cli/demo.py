@@ -16,6 +16,8 @@ from pathlib import Path
 import numpy as np
 
 from hybridloc.app import config as C
+from hybridloc.errors import ConfigError
+from hybridloc.io.files import OutputFolder
 from hybridloc.io.streams import MeasurementStream
 from hybridloc.io.trajectory import write_tum
 from hybridloc.simulation.poses import cnn_like_measurements, handheld_path
@@ -82,20 +84,32 @@ def command(args) -> int:
     from hybridloc.app.experiment import run_experiment
     from hybridloc.cli.run import summary
     t0 = time.perf_counter()
-    out = Path(args.out)
+    if args.runs < 1 or args.frames < 10:
+        raise ConfigError(f"demo needs --runs >= 1 and --frames >= 10 (got {args.runs}, "
+                          f"{args.frames})")
+    target = Path(args.out)
+    # the demo's generated inputs are part of its output: one staged folder holds both, and
+    # replaces an earlier demo output whole once the first run is written
+    folder = OutputFolder(target, overwrite=True)
+    out = folder.path
     images = not args.poses_only
     cfg = demo_config(args.runs, args.seed, images, args.frames)
-    if images:
-        stream = image_stream(out, args.frames, args.seed, not args.quiet, cfg)
-        extra = {f"cnn_{k}": v for k, v in stream.info["cnn_ms_per_frame"].items()}
-        title = "hybridloc demo: rendered room, CNN -> PF -> iSAM2"
-    else:
-        stream = poses_only_stream(out, args.frames, args.seed)
-        extra, title = None, "hybridloc demo: generated poses -> PF -> iSAM2"
-    doc = run_experiment(cfg, stream, out, title=title, progress=not args.quiet,
-                         extra_timings=extra)
+    try:
+        if images:
+            stream = image_stream(out, args.frames, args.seed, not args.quiet, cfg)
+            stream.info.update(images=str(target / "data" / "query"),
+                               model=str(target / "model"))
+            extra = {f"cnn_{k}": v for k, v in stream.info["cnn_ms_per_frame"].items()}
+            title = "hybridloc demo: rendered room, CNN -> PF -> iSAM2"
+        else:
+            stream = poses_only_stream(out, args.frames, args.seed)
+            extra, title = None, "hybridloc demo: generated poses -> PF -> iSAM2"
+        doc = run_experiment(cfg, stream, target, title=title, progress=not args.quiet,
+                             extra_timings=extra, folder=folder)
+    finally:
+        folder.abort()
     if not args.quiet:
-        print(summary(doc, out))
+        print(summary(doc, target))
         if images:
             i = stream.info
             print(f"CNN: retrieval recall@1 {i['retrieval_recall_at_1']:.2f}, locator failure "

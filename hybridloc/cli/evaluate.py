@@ -1,6 +1,8 @@
 """``hybridloc evaluate``: the paper's statistics and evo-equal ATE/RPE of one estimate."""
 from __future__ import annotations
 
+from pathlib import Path
+
 from hybridloc.app.sources import align_to_reference
 from hybridloc.errors import InputError
 from hybridloc.evaluation.metrics import Alignment, ate_rpe_summary, paper_statistics
@@ -24,6 +26,8 @@ def evaluate_files(estimate: str, groundtruth: str, fmt: str | None = None,
 
 
 def command(args) -> int:
+    if args.json and Path(args.json).is_dir():
+        raise InputError("--json names a folder; give a file name", args.json)
     res = evaluate_files(args.estimate, args.groundtruth, args.format, args.alignment)
     if args.json:
         write_json(args.json, res)

@@ -12,6 +12,8 @@ import os
 import sys
 from typing import Sequence
 
+import numpy as np
+
 
 def _common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--quiet", action="store_true", help="no progress bars, warnings only")
@@ -37,6 +39,9 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--measurement-covs", help="(N, 6, 6) .npy of per-frame covariances (gtsam "
                    "chart, rotation first) of the fed pose file (default: its sidecar "
                    "<stem>_cov.npy when present)")
+    r.add_argument("--max-unmatched", type=float, help="largest fraction of measurements (or "
+                   "query images) without ground truth that are dropped with a warning; above "
+                   "it the run is refused (default 0.1; 1 accepts any)")
     r.add_argument("--images", help="TUM RGB-D query folder: localize its images with the CNN "
                    "(ground truth from its groundtruth.txt)")
     r.add_argument("--model", help="model folder of 'hybridloc train' (with --images)")
@@ -50,9 +55,10 @@ def build_parser() -> argparse.ArgumentParser:
                         "that pose alone (inliers), or the first candidate that localizes "
                         "(first, the fastest)")
     r.add_argument("--device", default="cpu", help="torch device for the CNN (cpu, cuda)")
-    r.add_argument("--format", choices=["auto", "tum", "npy", "7scenes", "colmap"],
+    r.add_argument("--format", choices=["auto", "tum", "npy", "7scenes", "colmap", "euroc"],
                    help="format of the measurement files (default: detected)")
-    r.add_argument("--groundtruth-format", choices=["auto", "tum", "npy", "7scenes", "colmap"])
+    r.add_argument("--groundtruth-format",
+                   choices=["auto", "tum", "npy", "7scenes", "colmap", "euroc"])
     r.add_argument("--motion", help="oracle | constant-velocity | TUM odometry FILE")
     r.add_argument("--motion-rot-std", type=float, help="constant-velocity/odometry rotation "
                    "noise, rad per sqrt(s)")
@@ -90,13 +96,16 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--robust", help="robust kernel on the priors: none, huber, cauchy, ...")
     r.add_argument("--runs", type=int, help="repetitions, seeds S..S+K-1")
     r.add_argument("--seed", type=int, help="first seed S")
-    r.add_argument("--out", required=True, help="output folder")
+    r.add_argument("--out", required=True, help="output folder (new or empty; never one that "
+                   "holds an input of the run)")
+    r.add_argument("--overwrite", action="store_true", help="replace an earlier hybridloc "
+                   "output in --out (whole, once the new run's first result is written)")
     _common(r)
 
     e = sub.add_parser("evaluate", help="the paper's statistics and ATE/RPE of an estimate")
     e.add_argument("--estimate", required=True)
     e.add_argument("--groundtruth", required=True)
-    e.add_argument("--format", choices=["auto", "tum", "npy", "7scenes", "colmap"])
+    e.add_argument("--format", choices=["auto", "tum", "npy", "7scenes", "colmap", "euroc"])
     e.add_argument("--alignment", choices=["none", "se3", "sim3"], default="none")
     e.add_argument("--json", help="also write the result to this JSON file")
     _common(e)
@@ -166,6 +175,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         devnull = os.open(os.devnull, os.O_WRONLY)
         os.dup2(devnull, sys.stdout.fileno())
         return 0
+    except np.linalg.LinAlgError as e:
+        print(f"hybridloc {args.command}: error: numerical failure ({e}): a covariance or "
+              "system matrix is singular or not finite; check the inputs for huge or "
+              "degenerate values", file=sys.stderr)
+        return 2
     except MemoryError:
         print(f"hybridloc {args.command}: error: out of memory (fewer particles, frames or a "
               "smaller image size)", file=sys.stderr)

@@ -8,8 +8,9 @@ from hybridloc.app import config as C
 from hybridloc.app.experiment import resolve_config, run_experiment
 from hybridloc.app.localizer import PRIORS
 from hybridloc.app.registry import make_backends, make_frontend
-from hybridloc.app.sources import FileMeasurements
+from hybridloc.app.sources import FileMeasurements, sidecar_path
 from hybridloc.errors import ConfigError, InputError
+from hybridloc.io.files import OutputFolder
 
 
 def parse_cv_acc(text: str) -> dict:
@@ -36,6 +37,7 @@ FLAG_FIELDS: dict[str, tuple[str | None, str]] = {
     "groundtruth": ("input", "groundtruth"), "measurement_covs": ("input", "measurement_covs"),
     "format": ("input", "format"), "groundtruth_format": ("input", "groundtruth_format"),
     "images": ("input", "images"), "model": ("input", "model"),
+    "max_unmatched": ("input", "max_unmatched"),
     "cnn_candidates": ("input", "cnn_candidates"), "cnn_select": ("input", "cnn_select"),
     "motion": ("motion", "source"), "motion_rot_std": ("motion", "rot_std"),
     "motion_trans_std": ("motion", "trans_std"),
@@ -112,7 +114,21 @@ def cnn_stream(cfg: C.RunConfig, device: str = "cpu", train_data: str | None = N
         train(train_data, cfg.input.model, cfg=TrainConfig(device=device), progress=progress)
     feed = cfg.input.feed if cfg.input.feed in ("fused", "unfused") else "fused"
     cnn = CNNConfig(feed=feed, candidates=cfg.input.cnn_candidates, select=cfg.input.cnn_select)
-    return CNNMeasurements(cfg.input.images, cfg.input.model, cnn, device, progress).load()
+    return CNNMeasurements(cfg.input.images, cfg.input.model, cnn, device, progress,
+                           max_unmatched=cfg.input.max_unmatched).load()
+
+
+def run_inputs(cfg: C.RunConfig, args) -> list[str]:
+    """Every file and folder a run reads (the output folder must hold none of them)."""
+    i = cfg.input
+    paths = [i.measurements, i.fused, i.unfused, i.groundtruth, i.measurement_covs, i.images,
+             i.model, getattr(args, "train_data", None), getattr(args, "config", None)]
+    if cfg.motion.source not in ("oracle", "constant-velocity"):
+        paths.append(cfg.motion.source)
+    for p in (i.measurements, i.fused, i.unfused):
+        if p:
+            paths.append(str(sidecar_path(p)))
+    return [str(p) for p in paths if p]
 
 
 def command(args) -> int:
@@ -121,6 +137,8 @@ def command(args) -> int:
               cfg.input.measurement_covs):
         if p and not Path(p).exists():
             raise InputError("file not found", p)
+    inputs = run_inputs(cfg, args)
+    OutputFolder.check(args.out, inputs, args.overwrite)      # before any work
     extra = None
     if cfg.input.images:
         stream = cnn_stream(cfg, args.device, args.train_data, not args.quiet)
@@ -128,7 +146,8 @@ def command(args) -> int:
     else:
         stream = FileMeasurements(cfg.input).load()
     doc = run_experiment(cfg, stream, args.out, title=f"hybridloc run: {Path(args.out).name}",
-                         progress=not args.quiet, extra_timings=extra)
+                         progress=not args.quiet, extra_timings=extra, inputs=inputs,
+                         overwrite=args.overwrite)
     if not args.quiet:
         print(summary(doc, args.out))
     return 0

@@ -20,7 +20,7 @@ def command(args) -> int:
     if args.frames < 10:
         raise ConfigError(f"--frames must be >= 10, got {args.frames}")
     cfg = SynthConfig(seed=args.seed, frames=args.frames, width=w, height=h, noise=args.noise,
-                      motion_blur=not args.no_blur)
+                      motion_blur=not args.no_blur).validate()
     t0 = time.perf_counter()
     out = synthesize(args.out, cfg, progress=not args.quiet)
     n = 3 * args.frames

@@ -12,11 +12,13 @@ def command(args) -> int:
     m = re.fullmatch(r"(\d+)[xX](\d+)", args.input_size.strip())
     if not m:
         raise ConfigError(f"--input-size must be HxW, got {args.input_size!r}")
-    if args.epochs < 1 or args.pairs < args.batch or args.width <= 0:
-        raise ConfigError("--epochs >= 1, --pairs >= --batch and --width > 0 are needed")
+    if args.epochs < 1 or args.batch < 1 or args.pairs < args.batch or not args.width > 0:
+        raise ConfigError("--epochs >= 1, --batch >= 1, --pairs >= --batch and --width > 0 "
+                          f"are needed (got {args.epochs}, {args.batch}, {args.pairs}, "
+                          f"{args.width})")
     net = NetConfig(input_size=(int(m.group(1)), int(m.group(2))), width=args.width)
     cfg = TrainConfig(epochs=args.epochs, pairs_per_epoch=args.pairs, batch=args.batch,
-                      lr=args.lr, seed=args.seed, device=args.device)
+                      lr=args.lr, seed=args.seed, device=args.device).validate()
     res = train(args.data, args.out, net, cfg, resume=not args.no_resume,
                 progress=not args.quiet)
     if not args.quiet:

@@ -20,6 +20,7 @@ from typing import Iterable, Literal, Mapping, Sequence
 
 import numpy as np
 
+from hybridloc.errors import InputError
 from hybridloc.io.trajectory import Trajectory
 from hybridloc.lie.geometry import Array, between, rotation_angle
 
@@ -101,6 +102,19 @@ def table1(single: Mapping[str, Trajectory], runs: Sequence[Trajectory], gt: Tra
 
 # --------------------------------------------------------------------------- evo's metrics
 
+def check_alignable(positions: Array, alignment: str) -> None:
+    """Raise :class:`InputError` when an ``se3``/``sim3`` alignment of these positions (N, 3)
+    is not unique: fewer than 3 frames, or all on one line (the rotation about it is free, and
+    an ATE after it says nothing)."""
+    p = np.asarray(positions, dtype=np.float64)
+    if len(p) < 3:
+        raise InputError(f"--alignment {alignment} needs at least 3 frames, got {len(p)}")
+    sv = np.linalg.svd(p - p.mean(0), compute_uv=False)
+    if not sv[1] > 1e-9 * max(sv[0], 1e-300):
+        raise InputError(f"--alignment {alignment}: the {len(p)} positions lie on a line, so the "
+                         "alignment is not unique")
+
+
 def umeyama(x: Array, y: Array, with_scale: bool = False) -> tuple[Array, Array, float]:
     """Least-squares ``y ~ c R x + t`` for point sets x, y of shape (N, 3) (Umeyama 1991).
 
@@ -128,6 +142,7 @@ def align(est: Trajectory, ref: Trajectory, alignment: Alignment = "none") -> Tr
     ``PoseTrajectory3D.align``: positions scaled by c, then every pose left-multiplied."""
     if alignment == "none":
         return est
+    check_alignable(est.t, alignment)
     R, t, c = umeyama(est.t, ref.t, with_scale=(alignment == "sim3"))
     return Trajectory(est.timestamps, R @ est.R, c * est.t @ R.T + t, est.names, est.segments)
 

@@ -6,12 +6,17 @@ body chart at each pose.
 """
 from __future__ import annotations
 
+import logging
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from hybridloc.errors import InputError
 from hybridloc.io.trajectory import Trajectory
+
+log = logging.getLogger("hybridloc")
 
 
 @dataclass
@@ -69,3 +74,17 @@ class MeasurementStream:
         """The ``extra`` streams as estimate streams over the frames they cover."""
         return {name: EstimateStream(tr, None, self.extra_valid.get(name, self.valid))
                 for name, tr in self.extra.items()}
+
+
+def check_unmatched(dropped: int, total: int, max_fraction: float, path: str | Path,
+                    what: str, why: str) -> None:
+    """Say on stderr how many of ``total`` ``what`` were dropped (``why``), and refuse the run
+    when they are more than ``max_fraction`` of them (``--max-unmatched``)."""
+    if dropped == 0:
+        return
+    frac = dropped / max(1, total)
+    msg = f"{dropped} of {total} {what} ({100 * frac:.1f}%) dropped: {why}"
+    if frac > max_fraction:
+        raise InputError(f"{msg}; above --max-unmatched {max_fraction:g} (give a larger one to "
+                         "go on)", path)
+    log.warning("%s: %s", path, msg)

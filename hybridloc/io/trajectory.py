@@ -132,9 +132,17 @@ def _check_times(ts: Array, segments: np.ndarray, path: str | Path, lines: Seque
         raise InputError(f"{kind} timestamp {ts[k]!r} (previous {ts[k - 1]!r})", path, lines[k])
 
 
+def check_regular_file(path: Path) -> None:
+    """Raise :class:`InputError` for a path that exists but is no regular file (a named pipe, a
+    socket, a device: reading one could block for ever)."""
+    if path.exists() and not path.is_file() and not path.is_dir():
+        raise InputError("not a regular file (a pipe, socket or device); give a file", path)
+
+
 def _data_lines(path: Path) -> list[tuple[int, list[str]]]:
+    check_regular_file(path)
     try:
-        text = path.read_text(encoding="utf-8")
+        text = path.read_text(encoding="utf-8-sig")      # a byte order mark is dropped
     except FileNotFoundError:
         raise InputError("file not found", path) from None
     except IsADirectoryError:
@@ -194,6 +202,25 @@ def read_tum(path: str | Path) -> Trajectory:
     return Trajectory(a[:, 0], quat_xyzw_to_matrix(a[:, 4:8]), a[:, 1:4])
 
 
+def read_euroc(path: str | Path) -> Trajectory:
+    """Read an EuRoC / ASL ``data.csv`` (``timestamp [ns], p_x, p_y, p_z, q_w, q_x, q_y, q_z
+    [, more columns]``, body-to-world): timestamps in seconds, quaternions ``w`` first."""
+    path = Path(path)
+    rows = _data_lines(path)
+    lines = [i for i, _ in rows]
+    vals = []
+    for i, f in rows:
+        if len(f) < 8:
+            raise InputError(f"too few columns: {len(f)}, expected at least 8 (timestamp [ns] "
+                             "p_x p_y p_z q_w q_x q_y q_z)", path, i)
+        vals.append(_floats(f[:8], path, i))
+    a = np.array(vals)
+    _quats(a[:, 4:8], path, lines)
+    ts = a[:, 0] * 1e-9
+    _check_times(ts, np.zeros(len(a), dtype=np.int64), path, lines)
+    return Trajectory(ts, quat_wxyz_to_matrix(a[:, 4:8]), a[:, 1:4])
+
+
 def format_tum(traj: Trajectory, precision: int = 9, time_precision: int = 6) -> str:
     """TUM text of ``traj``; quaternions with ``w >= 0``."""
     q = matrix_to_quat_xyzw(traj.R)
@@ -212,15 +239,35 @@ def write_tum(path: str | Path, traj: Trajectory, precision: int = 9, time_preci
 
 # ------------------------------------------------------------------------------------- .npy
 
+NPY_MAGIC = b"\x93NUMPY"
+
+
+def load_npy_array(path: Path) -> np.ndarray:
+    """An array from a ``.npy`` file, never through pickle; :class:`InputError` naming the file
+    for a missing one, a text file (no NumPy header) or a corrupt one."""
+    check_regular_file(path)
+    try:
+        with open(path, "rb") as f:
+            magic = f.read(len(NPY_MAGIC))
+    except FileNotFoundError:
+        raise InputError("file not found", path) from None
+    except IsADirectoryError:
+        raise InputError("is a directory, expected a .npy file", path) from None
+    if magic != NPY_MAGIC:
+        raise InputError("not a .npy file (no NumPy header; a text trajectory? give --format "
+                         "tum or colmap)", path)
+    try:
+        return np.load(path, allow_pickle=False)
+    except (ValueError, OSError, EOFError) as e:
+        raise InputError(f"not a readable .npy array ({e})", path) from None
+
+
 def read_npy(path: str | Path, project: bool = False) -> Trajectory:
     """Read an ``(N, 4, 4)`` stack of camera-to-world matrices; frame k gets timestamp k s."""
     path = Path(path)
-    try:
-        T = np.load(path, allow_pickle=False)
-    except FileNotFoundError:
-        raise InputError("file not found", path) from None
-    except (ValueError, OSError) as e:
-        raise InputError(f"not a readable .npy array ({e})", path) from None
+    T = load_npy_array(path)
+    if T.dtype.kind not in "fiu":
+        raise InputError(f"an array of {T.dtype}, expected numbers (float)", path)
     if T.ndim != 3 or T.shape[1:] != (4, 4):
         raise InputError(f"shape {T.shape} is not (N, 4, 4)", path)
     if len(T) == 0:
@@ -334,20 +381,39 @@ def write_colmap_list(path: str | Path, traj: Trajectory) -> Path:
 
 # ----------------------------------------------------------------------- format detection
 
-FORMATS = ("tum", "npy", "7scenes", "colmap")
+FORMATS = ("tum", "npy", "7scenes", "colmap", "euroc")
+
+
+def _is_euroc(path: Path, rows: list[tuple[int, list[str]]]) -> bool:
+    """EuRoC / ASL ``data.csv``: a ``#timestamp [ns]`` header, or integer nanosecond stamps
+    (since 1970, above 1e15) in a comma-separated file."""
+    with open(path, encoding="utf-8-sig", errors="replace") as f:
+        head = f.readline()
+    if head.startswith("#") and "[ns]" in head:
+        return True
+    first = rows[0][1]
+    return "," in head and first[0].isdigit() and len(first[0]) >= 16
 
 
 def detect_format(path: str | Path) -> str:
-    """Guess the format of ``path``: ``npy`` by suffix, ``7scenes`` for a folder or a 4x4 pose
-    file, ``colmap`` when the first column is a name, else ``tum``."""
+    """Guess the format of ``path``: ``npy`` by suffix (or by its NumPy header), ``7scenes``
+    for a folder or a 4x4 pose file, ``euroc`` for an EuRoC/ASL ``data.csv`` (nanosecond
+    stamps, ``w x y z`` quaternions), ``colmap`` when the first column is a name, else
+    ``tum``."""
     path = Path(path)
     if path.is_dir():
         return "7scenes"
-    if path.suffix == ".npy":
-        return "npy"
     if not path.exists():
         raise InputError("file not found", path)
+    check_regular_file(path)
+    with open(path, "rb") as f:
+        if f.read(len(NPY_MAGIC)) == NPY_MAGIC:
+            return "npy"
+    if path.suffix == ".npy":
+        return "npy"                        # read_npy says what is wrong with it
     rows = _data_lines(path)
+    if _is_euroc(path, rows):
+        return "euroc"
     first = rows[0][1]
     try:
         float(first[0])
@@ -368,6 +434,8 @@ def read_trajectory(path: str | Path, fmt: str | None = None, project: bool = Fa
         return read_npy(path, project)
     if fmt == "colmap":
         return read_colmap_list(path)
+    if fmt == "euroc":
+        return read_euroc(path)
     if fmt == "7scenes":
         p = Path(path)
         if p.is_dir():

@@ -10,6 +10,7 @@ complete TUM RGB-D folder: ``rgb.txt``, ``rgb/``, ``depth.txt``, ``depth/`` (16-
 from __future__ import annotations
 
 import json
+import math
 import shutil
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -17,7 +18,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from hybridloc.errors import HybridlocError
+from hybridloc.errors import ConfigError, HybridlocError
 from hybridloc.io.camera import FREIBURG1, Camera
 from hybridloc.io.files import write_text
 from hybridloc.io.trajectory import Trajectory, format_tum
@@ -84,6 +85,10 @@ def free_loop(room: Room, rng: np.random.Generator, attempts: int = 50, **kw) ->
                          "try another seed")
 
 
+#: The largest image synthesize renders (pixels): 4096 x 4096.
+MAX_PIXELS = 4096 * 4096
+
+
 @dataclass(frozen=True)
 class SynthConfig:
     """Settings of :func:`synthesize`; ``noise`` (grey levels), ``exposure`` (relative std of a
@@ -97,6 +102,23 @@ class SynthConfig:
     noise: float = 2.0
     exposure: float = 0.05
     motion_blur: bool = True
+
+    def validate(self) -> "SynthConfig":
+        """Raise :class:`ConfigError` for a setting out of range, before anything is allocated
+        (an image larger than :data:`MAX_PIXELS`, a negative noise)."""
+        if not (16 <= self.width and 16 <= self.height and
+                self.width * self.height <= MAX_PIXELS):
+            raise ConfigError(f"image size {self.width}x{self.height}: each side >= 16 and at "
+                              f"most {MAX_PIXELS} pixels (4096x4096)")
+        if self.frames < 10:
+            raise ConfigError(f"frames must be >= 10, got {self.frames}")
+        for name in ("noise", "exposure", "hz"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v >= 0) or (name == "hz" and v <= 0):
+                raise ConfigError(f"{name} = {v!r}: must be finite and >= 0 (hz > 0)")
+        if self.seed < 0:
+            raise ConfigError(f"seed must be >= 0, got {self.seed}")
+        return self
 
 
 def paths(room: Room, cfg: SynthConfig) -> dict[str, Trajectory]:
@@ -170,6 +192,7 @@ def write_tum_rgbd(folder: Path, traj: Trajectory, renderer: Renderer, cfg: Synt
 def synthesize(out: str | Path, cfg: SynthConfig = SynthConfig(), progress: bool = True
                ) -> dict[str, Path]:
     """Render the training and query sequences into ``out/train`` and ``out/query``."""
+    cfg.validate()
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     room = make_room(cfg.seed)
