@@ -235,3 +235,69 @@ def test_euroc_is_read_as_euroc_not_as_tum(tmp_path, floor):
     e = read_trajectory(tmp_path / "data.csv")
     assert np.allclose(e.t, gt.t) and np.allclose(e.R, gt.R, atol=1e-12)
     assert np.allclose(np.diff(e.timestamps), 0.05)
+
+
+@pytest.mark.slow
+def test_out_of_memory_is_one_line_and_leaves_nothing(tmp_path, floor):
+    """10^7 particles under a 3 GiB address-space limit: exit 2, one line, no output."""
+    import resource
+    import subprocess
+    import sys
+
+    def limit():
+        resource.setrlimit(resource.RLIMIT_AS, (3 * 2 ** 30, 3 * 2 ** 30))
+    res = subprocess.run([sys.executable, "-m", "hybridloc.cli.main", "run", "--fused",
+                          floor["fused"], "--motion", "constant-velocity", "--particles",
+                          "10000000", "--backend", "none", "--quiet", "--out",
+                          str(tmp_path / "out")], preexec_fn=limit, capture_output=True,
+                         text=True, timeout=600)
+    assert res.returncode == 2 and "Traceback" not in res.stderr
+    assert res.stderr.strip().splitlines()[-1].startswith("hybridloc run: error: out of memory")
+    assert not list(tmp_path.iterdir())
+
+
+def test_interrupted_overwrite_keeps_the_earlier_output_whole(tmp_path, floor, monkeypatch):
+    """A rerun with --overwrite interrupted before its first run is written leaves the earlier
+    output as it was (no config.toml of the new run beside the old metrics) and no staging."""
+    out = tmp_path / "out"
+    base = ["run", "--fused", floor["fused"], "--groundtruth", floor["gt"], "--particles", "100",
+            "--backend", "none", "--quiet", "--out", str(out)]
+    assert main(base + ["--seed", "3"]) == 0
+    before = {p.name: p.read_bytes() for p in out.iterdir() if p.is_file()}
+    from hybridloc.app.localizer import Localizer
+
+    def interrupted(self, *a, **k):
+        raise KeyboardInterrupt
+    monkeypatch.setattr(Localizer, "finish", interrupted)
+    assert main(base + ["--seed", "7", "--overwrite"]) == 130
+    after = {p.name: p.read_bytes() for p in out.iterdir() if p.is_file()}
+    assert after == before
+    assert not list(tmp_path.glob(".out.*"))
+
+
+def test_unreadable_input_is_one_line(tmp_path, floor, capsys, monkeypatch):
+    """A file that cannot be read (permission denied; root reads everything, so the error is
+    raised by hand where the reader opens it) ends in one line naming it."""
+    import pathlib
+    real = pathlib.Path.read_text
+    target = tmp_path / "m.txt"
+    write_tum(target, read_npy(floor["fused"]))
+
+    def denied(self, *a, **k):
+        if self == target:
+            raise PermissionError(13, "Permission denied", str(self))
+        return real(self, *a, **k)
+    monkeypatch.setattr(pathlib.Path, "read_text", denied)
+    assert main(["run", "--measurements", str(target), "--motion", "constant-velocity",
+                 "--backend", "none", "--quiet", "--out", str(tmp_path / "out")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err == f"hybridloc run: error: {target}: Permission denied"
+
+
+def test_oracle_motion_refuses_nan_ground_truth_by_frame(floor):
+    from hybridloc.errors import InputError
+    from hybridloc.frontends.pf.motion import OracleMotion
+    gt = read_npy(floor["gt"])
+    gt.t[7, 1] = np.nan
+    with pytest.raises(InputError, match="frame 7: ground truth has NaN or inf"):
+        OracleMotion(gt)

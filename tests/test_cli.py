@@ -318,7 +318,7 @@ def test_oracle_factor_std_is_recorded_and_checked(floor_dir, tmp_path, capsys):
     assert means["3e-5"] != pytest.approx(means["0"], rel=1e-3)
     bad = tmp_path / "bad"
     assert main([*base, "--oracle-factor-std", "-1", "--out", str(bad)]) == 2
-    assert "oracle_factor_std must be >= 0" in capsys.readouterr().err
+    assert "[motion] oracle_factor_std = -1.0: expected >= 0" in capsys.readouterr().err
     assert not bad.exists()
 
 

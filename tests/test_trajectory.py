@@ -183,6 +183,37 @@ def test_tum_parser_fuzz_parses_or_raises_input_error(tmp_path_factory, text):
     assert np.all(np.diff(tr.timestamps) > 0)
 
 
+VALID_TUM = ["1305031102.175304 1.3 0.62 1.61 0.6574 0.6126 -0.2949 -0.3248",
+             "1305031102.211214 1.31 0.63 1.62 0.6579 0.6123 -0.2941 -0.3245"]
+
+
+@settings(max_examples=200, deadline=None)
+@given(bom=st.booleans(), newline=st.sampled_from(["\n", "\r\n", "\r"]),
+       comments=st.lists(st.sampled_from(["# tum", "#", "# timestamp tx ty tz qx qy qz qw"]),
+                         max_size=2),
+       noise=st.text(alphabet=st.sampled_from(list("0123456789.-e ,#\r\n\ufeff")), max_size=40))
+def test_detection_reads_tum_whatever_the_bom_and_line_ends(tmp_path_factory, bom, newline,
+                                                            comments, noise):
+    """A TUM file with or without a UTF-8 byte order mark, with \\n, \\r\\n or \\r line ends and
+    comment lines is detected as TUM and read to the same poses; appended noise is either
+    read or refused with an InputError (never a traceback, never another format silently)."""
+    d = tmp_path_factory.mktemp("det")
+    text = newline.join(comments + VALID_TUM) + newline
+    p = d / "t.txt"
+    p.write_bytes((b"\xef\xbb\xbf" if bom else b"") + text.encode())
+    assert detect_format(p) == "tum"
+    tr = read_trajectory(p)
+    np.testing.assert_allclose(tr.timestamps, [1305031102.175304, 1305031102.211214])
+    q = d / "n.txt"
+    q.write_bytes((b"\xef\xbb\xbf" if bom else b"") + (text + noise).encode())
+    try:
+        fmt = detect_format(q)
+        read_trajectory(q)
+    except InputError:
+        return
+    assert fmt in ("tum", "colmap")
+
+
 def test_fill_missing_takes_the_last_valid_pose():
     from hybridloc.io.trajectory import fill_missing
     R = np.stack([G.so3_exp(np.array([0.0, 0.0, a])) for a in range(5)])

@@ -18,7 +18,7 @@ from hybridloc.errors import ConfigError, InputError
 from hybridloc.frontends.cnn.descriptor import NetConfig, Siamese, contrastive_loss, preprocess
 from hybridloc.frontends.cnn.retrieval import Database, similar_poses
 from hybridloc.io.datasets import ImageDataset, read_tum_rgbd
-from hybridloc.io.files import atomic_write, write_json
+from hybridloc.io.files import atomic_write, check_regular_file, write_json
 from hybridloc.io.trajectory import Trajectory
 
 log = logging.getLogger("hybridloc")
@@ -269,6 +269,7 @@ def load_model(folder: str | Path, device: str = "cpu", data: str | Path | None 
     for p in (meta_p, ckpt_p, db_p):
         if not p.exists():
             raise InputError("not found: is this a model folder written by 'hybridloc train'?", p)
+        check_regular_file(p)
     meta = read_json(meta_p)
     if meta.get("format") != MODEL_FORMAT:
         raise InputError(f"model format {meta.get('format')!r}, expected {MODEL_FORMAT}", meta_p)

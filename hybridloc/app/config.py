@@ -30,6 +30,7 @@ from typing import Any
 from hybridloc.defaults import CV_ACC_ROT, CV_ACC_TRANS, HUBER_THRESHOLD
 from hybridloc.errors import ConfigError
 from hybridloc.frontends.pf.filter import PFConfig
+from hybridloc.io.files import check_regular_file
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -337,6 +338,7 @@ def load(path: str | Path) -> RunConfig:
     """Read a TOML run configuration."""
     path = Path(path)
     try:
+        check_regular_file(path)
         with open(path, "rb") as f:
             return from_dict(tomllib.load(f))
     except FileNotFoundError:

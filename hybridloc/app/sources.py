@@ -147,7 +147,8 @@ def motion_source(cfg: MotionConfig, frame_interval: float,
     cov = dt * np.diag([cfg.rot_std ** 2] * 3 + [cfg.trans_std ** 2] * 3)
     if cfg.source == "oracle":
         if groundtruth is None:
-            raise ConfigError("oracle motion needs ground truth (--groundtruth)")
+            raise ConfigError("oracle motion (the default) needs ground truth: give --groundtruth, "
+                              "or --motion constant-velocity")
         if not (np.isfinite(cfg.oracle_factor_std) and cfg.oracle_factor_std >= 0):
             raise ConfigError(f"oracle_factor_std must be >= 0 (rad and m per frame), got "
                               f"{cfg.oracle_factor_std!r}")

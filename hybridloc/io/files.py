@@ -45,6 +45,13 @@ def atomic_write(path: str | Path, write: Callable[[IO[Any]], object], binary: b
     return path
 
 
+def check_regular_file(path: Path) -> None:
+    """Raise :class:`InputError` for a path that exists but is no regular file (a named pipe, a
+    socket, a device: reading one could block for ever)."""
+    if path.exists() and not path.is_file() and not path.is_dir():
+        raise InputError("not a regular file (a pipe, socket or device); give a file", path)
+
+
 #: A folder holding this file was written by hybridloc (``--overwrite`` may replace it).
 OUTPUT_MARKER = "config.toml"
 

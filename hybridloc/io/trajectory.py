@@ -26,7 +26,7 @@ from typing import Iterable, Sequence
 import numpy as np
 
 from hybridloc.errors import InputError
-from hybridloc.io.files import atomic_write
+from hybridloc.io.files import atomic_write, check_regular_file
 from hybridloc.lie.geometry import (
     Array,
     as_matrix,
@@ -130,13 +130,6 @@ def _check_times(ts: Array, segments: np.ndarray, path: str | Path, lines: Seque
         k = int(bad[0]) + 1
         kind = "duplicate" if ts[k] == ts[k - 1] else "decreasing"
         raise InputError(f"{kind} timestamp {ts[k]!r} (previous {ts[k - 1]!r})", path, lines[k])
-
-
-def check_regular_file(path: Path) -> None:
-    """Raise :class:`InputError` for a path that exists but is no regular file (a named pipe, a
-    socket, a device: reading one could block for ever)."""
-    if path.exists() and not path.is_file() and not path.is_dir():
-        raise InputError("not a regular file (a pipe, socket or device); give a file", path)
 
 
 def _data_lines(path: Path) -> list[tuple[int, list[str]]]:
