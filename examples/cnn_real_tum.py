@@ -1,6 +1,6 @@
 """The CNN frontend on real images: TUM RGB-D fr1/rpy (every third frame, 10 Hz). Trains on the
-first 60% of the frames, localizes the rest, then filters (PF, constant-velocity and oracle
-motion) and smooths (iSAM2); prints retrieval recall@1, the locator's failure rate and the
+first 60% of the frames, localizes the rest, then filters (PF; constant-velocity, RGB-D
+odometry and oracle motion, side by side) and smooths (iSAM2); prints retrieval recall@1, the locator's failure rate and the
 median/mean errors of every stream, and writes one report folder per motion.
 
     python examples/cnn_real_tum.py ../shared/data/tum_fr1_rpy_10hz --out out/tum_rpy
@@ -30,7 +30,7 @@ def main() -> None:
     hist = train(a.data, model, NetConfig(), TrainConfig(epochs=a.epochs), resume=False,
                  fraction=(0.0, a.train_fraction))["history"]
     stream = CNNMeasurements(a.data, model, CNNConfig(), progress=True,
-                             fraction=(a.train_fraction, 1.0)).load()
+                             fraction=(a.train_fraction, 1.0), odometry=True).load()
     info = stream.info
     summary = {"train_history": hist, "frames": info["frames"],
                "retrieval_recall_at_1": info["retrieval_recall_at_1"],
@@ -38,7 +38,9 @@ def main() -> None:
                "failure_reasons": info["failure_reasons"],
                "cnn_ms_per_frame": info["cnn_ms_per_frame"], "motions": {}}
     extra = {f"cnn_{k}": v for k, v in info["cnn_ms_per_frame"].items()}
-    for motion in ("constant-velocity", "oracle"):
+    summary["vo"] = info["vo"]
+    extra["vo"] = info["vo"]["ms_per_frame"]
+    for motion in ("constant-velocity", "vo-rgbd", "oracle"):
         cfg = RunConfig(InputConfig(images=str(a.data), model=str(model)),
                         MotionConfig(motion, rot_std=0.3, trans_std=0.2), FilterConfig("cnn", {}),
                         BackendConfig(["isam2"], lag_frames=10), a.runs, 0)

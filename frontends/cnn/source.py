@@ -23,6 +23,7 @@ from hybridloc.frontends.cnn.fusion import MotionFusion, fuse_information
 from hybridloc.frontends.cnn.locator import GeometricLocator, LocatorConfig, LocatorResult, extract
 from hybridloc.frontends.cnn.retrieval import similar_poses
 from hybridloc.frontends.cnn.training import frame_range, load_model
+from hybridloc.frontends.vo.rgbd import RGBDOdometry, VOConfig, calibrate_floor
 from hybridloc.io.datasets import ImageDataset, read_tum_rgbd
 from hybridloc.io.streams import MeasurementStream, check_unmatched
 from hybridloc.io.trajectory import Trajectory, fill_missing
@@ -264,6 +265,7 @@ class CNNMeasurements:
     progress: bool = False
     fraction: tuple[float, float] | None = None
     max_unmatched: float = 0.1
+    odometry: bool = False
 
     def load(self) -> MeasurementStream:
         ds = read_tum_rgbd(self.images)
@@ -302,8 +304,44 @@ class CNNMeasurements:
                 "cnn_ms_per_frame": res.seconds,
                 "cnn_database_features_s": res.setup_seconds,
                 "retrieval_recall_at_1": None if gt is None else _recall(loc, res, gt)}
+        odo = None
+        if self.odometry:
+            odo, info["vo"] = rgbd_odometry(ds, loc.model.data, self.progress)
         return MeasurementStream(frames, valid, covs, gt, {"cnn_unfused": un, "cnn_fused": fu},
-                                 info, {"cnn_unfused": un_ok, "cnn_fused": fu_ok})
+                                 info, {"cnn_unfused": un_ok, "cnn_fused": fu_ok}, odo)
+
+
+def rgbd_odometry(ds: ImageDataset, train_folder: str | Path, progress: bool = False
+                  ) -> tuple[list, dict]:
+    """RGB-D odometry over the query frames (``RGBDOdometry``; a new segment starts anew), its
+    covariance floor learned on the model's training frames (``calibrate_floor``: they have
+    ground truth, the query frames' is never read). Returns the per-frame results and what to
+    record (floor, failures, ms per frame)."""
+    if any(f.depth is None for f in ds.frames):
+        missing = next(i for i, f in enumerate(ds.frames) if f.depth is None)
+        raise InputError(f"--motion vo-rgbd needs a depth image for every frame; frame {missing} "
+                         f"({ds.frames[missing].name}) has none in depth.txt", ds.root)
+    t0 = time.perf_counter()
+    cal = calibrate_floor(read_tum_rgbd(train_folder))
+    vo = RGBDOdometry(ds.camera, VOConfig(floor_rad=cal.floor_rad, floor_m=cal.floor_m))
+    out: list = []
+    it = range(len(ds))
+    if progress:
+        it = tqdm(it, desc="RGB-D odometry", unit="frame", leave=False, delay=1.0)
+    for k in it:
+        if k > 0 and ds.frames[k].segment != ds.frames[k - 1].segment:
+            vo.reset()
+        out.append(vo.step(ds.gray(k), ds.depth(k)))
+    done = [r for r in out if r is not None]
+    failures = [i for i, r in enumerate(out) if r is not None and not r.ok]
+    info = {"floor_rad": cal.floor_rad, "floor_m": cal.floor_m, "calibration_pairs": cal.pairs,
+            "calibration_nees": cal.nees_calibrated, "failures": len(failures),
+            "failure_reasons": sorted({out[i].reason for i in failures}),
+            "methods": {m: sum(r.method == m for r in done) for m in ("dense", "features",
+                                                                      "failed")},
+            "ms_per_frame": float(np.mean([r.ms for r in done])) if done else 0.0,
+            "setup_seconds": time.perf_counter() - t0}
+    return out, info
 
 
 def _recall(loc: CNNLocalizer, res: CNNResult, gt: Trajectory) -> float:

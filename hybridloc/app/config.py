@@ -144,11 +144,14 @@ def resolve_backend(backend: BackendConfig, motion_source: str) -> BackendConfig
     a frame the filter got wrong (Huber). Oracle and odometry inputs are measurements of the
     motion: between factors and the filter's posterior, as issue 4 specifies. The oracle's
     between factors hold a chain (nearly) rigid (``MotionConfig.oracle_factor_std``), so one
-    frame the filter got wrong would pull all of it: Huber on the priors there too."""
+    frame the filter got wrong would pull all of it: Huber on the priors there too. Visual
+    odometry (``vo``, ``vo-rgbd``) is a measured motion with its own millimetre-level
+    covariance: between factors, posterior priors and Huber, as the oracle."""
     cv = motion_source == "constant-velocity"
+    tight = motion_source == "oracle" or motion_source.startswith("vo")
     auto = {"motion_factors": "constant-velocity" if cv else "between",
             "priors": "update" if cv else "posterior",
-            "robust": "huber" if cv or motion_source == "oracle" else "none"}
+            "robust": "huber" if cv or tight else "none"}
     chosen: dict[str, Any] = {k: v for k, v in auto.items() if getattr(backend, k) == "auto"}
     return replace(backend, **chosen)
 

@@ -19,6 +19,7 @@ from hybridloc.evaluation.metrics import ate_rpe_summary, paper_statistics, tabl
 from hybridloc.events import Event
 from hybridloc.frontends.pf.filter import PFConfig
 from hybridloc.frontends.pf.motion import MotionSource
+from hybridloc.frontends.vo.motion import VisualOdometryMotion
 from hybridloc.io.streams import EstimateStream, MeasurementStream
 from hybridloc.io.trajectory import Trajectory
 
@@ -93,6 +94,9 @@ def run_pipeline(stream: MeasurementStream, motion: MotionSource, frontend: Filt
     loc.finish(progress)
     streams = stream.extra_streams()
     streams.update(loc.streams())
+    if isinstance(motion, VisualOdometryMotion) and "pf" in streams:
+        pf = streams["pf"].trajectory         # the odometry alone, from the first estimate
+        streams["vo"] = EstimateStream(motion.chained((pf.R[0], pf.t[0]), pf))
     lat = latency_summary(loc.latency)
     n = max(1, len(stream))
     timings = {frontend.frontend_name: lat["filter"]["mean"]} if "filter" in lat else {}

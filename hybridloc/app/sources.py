@@ -21,6 +21,7 @@ from hybridloc.frontends.pf.motion import (
     OdometryMotion,
     OracleMotion,
 )
+from hybridloc.frontends.vo.motion import VisualOdometryMotion
 from hybridloc.io.streams import MeasurementStream, check_unmatched
 from hybridloc.io.trajectory import Trajectory, associate, fill_missing, read_trajectory, read_tum
 from hybridloc.lie.means import check_covariance
@@ -160,6 +161,18 @@ def motion_source(cfg: MotionConfig, frame_interval: float,
                       "a live localizer takes oracle or constant-velocity")
 
 
+#: Visual odometry sources: ``vo`` (RGB-D where the frames have depth), ``vo-rgbd``,
+#: ``vo-mono`` (monocular: not implemented yet).
+VO_SOURCES = ("vo", "vo-rgbd", "vo-mono")
+
+
+def check_vo_source(source: str) -> None:
+    """Refuse what is not implemented yet, in one line."""
+    if source == "vo-mono":
+        raise ConfigError("--motion vo-mono (monocular odometry, scale-free factors) is not "
+                          "implemented yet; vo-rgbd needs depth")
+
+
 def frame_interval(stream: MeasurementStream) -> float:
     """The stream's median frame interval in seconds (1 when it has no positive one)."""
     ts = stream.frames.timestamps
@@ -173,6 +186,14 @@ def make_motion(cfg: MotionConfig, stream: MeasurementStream) -> MotionSource:
     dt = frame_interval(stream)
     if cfg.source in ("oracle", "constant-velocity"):
         return motion_source(cfg, dt, stream.groundtruth)
+    if cfg.source in VO_SOURCES:
+        check_vo_source(cfg.source)
+        if stream.odometry is None:
+            raise ConfigError(f"--motion {cfg.source} needs image frames with depth (--images "
+                              "on a TUM RGB-D folder with depth.txt)")
+        cv = ConstantVelocityMotion(dt * np.diag([cfg.rot_std ** 2] * 3 + [cfg.trans_std ** 2]
+                                                 * 3), window=cfg.cv_window)
+        return VisualOdometryMotion(stream.odometry, cv)
     cov = dt * np.diag([cfg.rot_std ** 2] * 3 + [cfg.trans_std ** 2] * 3)
     p = Path(cfg.source)
     if not p.exists():

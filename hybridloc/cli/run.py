@@ -8,7 +8,7 @@ from hybridloc.app import config as C
 from hybridloc.app.experiment import resolve_config, run_experiment
 from hybridloc.app.localizer import PRIORS
 from hybridloc.app.registry import make_backends, make_frontend
-from hybridloc.app.sources import FileMeasurements, sidecar_path
+from hybridloc.app.sources import FileMeasurements, check_vo_source, sidecar_path
 from hybridloc.errors import ConfigError, InputError
 from hybridloc.io.files import OutputFolder
 
@@ -96,6 +96,10 @@ def config_from_args(args) -> C.RunConfig:
     cfg = resolve_config(cfg)
     make_frontend(cfg)
     make_backends(cfg)
+    if cfg.motion.source.startswith("vo"):
+        check_vo_source(cfg.motion.source)
+        if not cfg.input.images:
+            raise ConfigError(f"--motion {cfg.motion.source} needs --images (frames with depth)")
     if cfg.backend.priors not in PRIORS:
         raise ConfigError(f"backend priors must be one of {PRIORS}, got {cfg.backend.priors!r}")
     return cfg
@@ -115,7 +119,8 @@ def cnn_stream(cfg: C.RunConfig, device: str = "cpu", train_data: str | None = N
     feed = cfg.input.feed if cfg.input.feed in ("fused", "unfused") else "fused"
     cnn = CNNConfig(feed=feed, candidates=cfg.input.cnn_candidates, select=cfg.input.cnn_select)
     return CNNMeasurements(cfg.input.images, cfg.input.model, cnn, device, progress,
-                           max_unmatched=cfg.input.max_unmatched).load()
+                           max_unmatched=cfg.input.max_unmatched,
+                           odometry=cfg.motion.source.startswith("vo")).load()
 
 
 def run_inputs(cfg: C.RunConfig, args) -> list[str]:
@@ -143,6 +148,8 @@ def command(args) -> int:
     if cfg.input.images:
         stream = cnn_stream(cfg, args.device, args.train_data, not args.quiet)
         extra = {f"cnn_{k}": v for k, v in stream.info["cnn_ms_per_frame"].items()}
+        if "vo" in stream.info:
+            extra["vo"] = stream.info["vo"]["ms_per_frame"]
     else:
         stream = FileMeasurements(cfg.input).load()
     doc = run_experiment(cfg, stream, args.out, title=f"hybridloc run: {Path(args.out).name}",

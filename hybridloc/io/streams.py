@@ -56,7 +56,8 @@ class MeasurementStream:
     ``groundtruth``: aligned to the frames, or None; ``extra``: further streams to evaluate,
     aligned to the frames (``unfused``/``fused`` or ``measurements``), each evaluated on the
     frames of ``extra_valid[name]`` (default: ``valid``); ``info``: what loading found (dropped
-    frames and the like).
+    frames and the like); ``odometry``: per frame the relative motion an image source measured
+    (``VOResult`` of :mod:`hybridloc.frontends.vo.rgbd`), for ``--motion vo``.
     """
 
     frames: Trajectory
@@ -66,6 +67,8 @@ class MeasurementStream:
     extra: dict[str, Trajectory] = field(default_factory=dict)
     info: dict[str, Any] = field(default_factory=dict)
     extra_valid: dict[str, np.ndarray] = field(default_factory=dict)
+    #: per frame the visual odometry from the previous frame (image sources with depth), or None
+    odometry: list[Any] | None = None
 
     def __len__(self) -> int:
         return len(self.frames)

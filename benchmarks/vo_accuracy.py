@@ -1,0 +1,109 @@
+"""RGB-D odometry against ground truth, frame to frame: translation and rotation error of the
+relative pose of consecutive frames (median, 90th percentile), failures, ms per frame, and the
+consistency of its covariance (mean NEES of ``Log(U^-1 U_gt)``; 6 is perfect, 3-12 is the
+calibration target), for the three estimators of ``hybridloc.frontends.vo.rgbd``: features
+(SIFT + depth, PnP), dense (``cv2.Odometry`` RGB_DEPTH alone, as it comes) and the two together
+(dense where it agrees with the features, the default).
+
+    python benchmarks/vo_accuracy.py FOLDER [FOLDER ...] [--frames 100]
+
+FOLDER: a ``hybridloc synth`` output (the covariance floor is learned on its ``train`` folder,
+measured on ``query``) or a TUM RGB-D folder with depth such as
+``../shared/data/tum_fr1_rpy_10hz`` (learned on its first ``--split`` of the frames, measured on
+the rest), so that the NEES is always of frames the calibration did not see.
+"""
+from __future__ import annotations
+
+import argparse
+import time
+from pathlib import Path
+
+import numpy as np
+
+from hybridloc.frontends.cnn.training import frame_range
+from hybridloc.frontends.vo.rgbd import RGBDOdometry, VOConfig, calibrate_floor
+from hybridloc.io.datasets import read_tum_rgbd
+from hybridloc.lie.geometry import between, local_coordinates, rotation_angle
+
+
+def split(folder: Path, fraction: float):
+    """(calibration frames, measured frames) of a synth output or a TUM folder."""
+    if (folder / "train").is_dir() and (folder / "query").is_dir():
+        return read_tum_rgbd(folder / "train"), read_tum_rgbd(folder / "query")
+    ds = read_tum_rgbd(folder)
+    return ds.subset(frame_range(len(ds), (0.0, fraction))), \
+        ds.subset(frame_range(len(ds), (fraction, 1.0)))
+
+
+def run(ds, frames: int, cfg: VOConfig, dense_only: bool = False) -> dict:
+    keep = np.flatnonzero(ds.has_pose() & np.array([f.depth is not None for f in ds.frames]))
+    ds = ds.subset(keep[:frames])
+    gt = ds.poses()
+    vo = RGBDOdometry(ds.camera, cfg)
+    et, er, nees, fails, methods = [], [], [], 0, {}
+    t0 = time.perf_counter()
+    for k in range(len(ds)):
+        gray, depth = ds.gray(k), ds.depth(k)
+        if dense_only:
+            r = None
+            if k > 0:
+                res = vo._dense(prev[0], prev[1], gray, depth)  # noqa: F821
+                r = res
+            prev = (gray, depth)  # noqa: F841
+            if k == 0:
+                continue
+            if r is None:
+                fails += 1
+                continue
+            R, t, cov = r[0], r[1], None
+        else:
+            res = vo.step(gray, depth)
+            if res is None:
+                continue
+            methods[res.method] = methods.get(res.method, 0) + 1
+            if not res.ok:
+                fails += 1
+                continue
+            R, t, cov = res.R, res.t, res.cov
+        Rg, tg = between(gt.R[k - 1], gt.t[k - 1], gt.R[k], gt.t[k])
+        et.append(np.linalg.norm(t - tg) * 1e3)
+        er.append(np.degrees(rotation_angle(R.T @ Rg)))
+        if cov is not None:
+            e = local_coordinates(R, t, Rg, tg)
+            nees.append(float(e @ np.linalg.solve(cov, e)))
+    ms = (time.perf_counter() - t0) / max(1, len(ds) - 1) * 1e3
+    et, er = np.array(et), np.array(er)
+    return {"pairs": len(ds) - 1, "fails": fails, "t_med": np.median(et), "t_p90":
+            np.percentile(et, 90), "r_med": np.median(er), "r_p90": np.percentile(er, 90),
+            "nees": float(np.mean(nees)) if nees else float("nan"),
+            "nees_med": float(np.median(nees)) if nees else float("nan"), "ms": ms,
+            "methods": methods, "size": f"{ds.camera.width}x{ds.camera.height}"}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("folders", nargs="+", type=Path)
+    ap.add_argument("--frames", type=int, default=100)
+    ap.add_argument("--split", type=float, default=0.6)
+    a = ap.parse_args()
+    print(f"{'folder':<22}{'estimator':<20}{'pairs':>6}{'fails':>6}{'t med mm':>9}{'t p90':>8}"
+          f"{'R med deg':>10}{'R p90':>7}{'NEES':>7}{'NEES med':>9}{'ms/frame':>9}")
+    for folder in a.folders:
+        train, query = split(folder, a.split)
+        cal = calibrate_floor(train)
+        print(f"{folder.name}: floor learned on {cal.pairs} training pairs: "
+              f"{cal.floor_rad:.4f} rad, {cal.floor_m * 1e3:.2f} mm (training NEES "
+              f"{cal.nees_fit:.1f} -> {cal.nees_calibrated:.1f})")
+        floor = {"floor_rad": cal.floor_rad, "floor_m": cal.floor_m}
+        for name, cfg, dense_only in (("features", VOConfig(dense=False, **floor), False),
+                                      ("dense (cv2.Odometry)", VOConfig(), True),
+                                      ("features + dense", VOConfig(**floor), False)):
+            r = run(query, a.frames, cfg, dense_only)
+            label = f"{folder.name[:12]} {r['size']}"
+            print(f"{label:<22}{name:<20}{r['pairs']:>6}{r['fails']:>6}{r['t_med']:>9.2f}"
+                  f"{r['t_p90']:>8.2f}{r['r_med']:>10.3f}{r['r_p90']:>7.3f}{r['nees']:>7.1f}"
+                  f"{r['nees_med']:>9.1f}{r['ms']:>9.1f}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,313 @@
+"""RGB-D visual odometry: the metric relative pose of consecutive frames, with a covariance.
+
+Two estimators, measured against each other (``benchmarks/vo_accuracy.py``):
+
+* **features**: SIFT keypoints of frame k-1 back-projected with its depth (undistorted, pinhole
+  intrinsics), matched to frame k by Lowe's ratio test, ``cv2.solvePnPRansac`` (EPnP inside
+  RANSAC) and ``cv2.solvePnPRefineLM`` on the inliers. Robust to large motions.
+* **dense**: OpenCV 5's ``cv2.Odometry`` (``RGB_DEPTH``: photometric and ICP terms, coarse to
+  fine). Sub-millimetre where it converges, but it starts from the identity and fails or
+  converges to a wrong pose on larger motions.
+
+:class:`RGBDOdometry` runs both and keeps the dense pose only where it converged and agrees
+with the feature pose (a chi-square gate under the feature fit's covariance): the feature pose
+is the check that the dense search found the right basin.
+
+Conventions: the relative pose is ``U = x_{k-1}^-1 x_k`` (camera k in camera k-1's frame,
+camera-to-world poses), its covariance 6x6 in gtsam's ``[rotation, translation]`` chart
+(``U_true = U Exp(xi)``), what a ``BetweenFactorPose3`` states. The covariance comes from the
+feature fit: ``sigma^2 (J^T J)^-1`` with J the Jacobian of the inliers' reprojection residuals
+with respect to ``xi`` (central differences) and ``sigma^2`` their variance per coordinate,
+plus the points' depth noise, plus a floor for the errors the fit cannot see, learned on posed
+training frames (:func:`calibrate_floor`).
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, replace
+
+import cv2
+import numpy as np
+
+from hybridloc.defaults import CHI2_6DOF_95
+from hybridloc.errors import InputError
+from hybridloc.io.camera import Camera
+from hybridloc.lie.geometry import between, local_coordinates, retract
+
+#: Wide motion covariance (rad, m per frame) of a frame whose odometry failed: a motion input
+#: that says how little is known, never a confident wrong one.
+FAILED_SIGMAS = (0.5, 0.5)
+
+
+@dataclass(frozen=True)
+class VOConfig:
+    """Settings of :class:`RGBDOdometry`. Depth outside ``[min_depth, max_depth]`` m is unknown.
+    ``min_inliers``: fewer PnP inliers is a failure; ``dense``: try ``cv2.Odometry`` and keep
+    it where it agrees with the feature pose (Mahalanobis^2 under the feature fit's covariance at
+    most ``agree_gate``, chi-square's 0.95 quantile: the covariance stated stays true);
+    ``floor_rad``, ``floor_m``: standard deviations per axis added to the fit's covariance for
+    what the fit cannot see (calibration, depth-to-colour registration, rolling shutter),
+    learned on posed frames by :func:`calibrate_floor`."""
+
+    n_features: int = 1000
+    ratio: float = 0.8
+    ransac_px: float = 2.0
+    min_inliers: int = 20
+    min_depth: float = 0.1
+    max_depth: float = 8.0
+    dense: bool = True
+    agree_gate: float = CHI2_6DOF_95
+    floor_rad: float = 0.0
+    floor_m: float = 0.0
+
+
+@dataclass
+class VOResult:
+    """One relative motion ``(R, t)`` = ``x_{k-1}^-1 x_k`` with ``cov`` (gtsam chart), the
+    estimator that gave it (``dense``, ``features`` or ``failed``), the PnP inliers, why it
+    failed, and the ms it took."""
+
+    ok: bool
+    R: np.ndarray
+    t: np.ndarray
+    cov: np.ndarray
+    method: str
+    inliers: int = 0
+    reason: str = ""
+    ms: float = 0.0
+
+
+def failed_result(reason: str, ms: float = 0.0) -> VOResult:
+    """The identity motion with :data:`FAILED_SIGMAS` (a wide input), flagged as failed."""
+    cov = np.diag([FAILED_SIGMAS[0] ** 2] * 3 + [FAILED_SIGMAS[1] ** 2] * 3)
+    return VOResult(False, np.eye(3), np.zeros(3), cov, "failed", 0, reason, ms)
+
+
+def _project(K: np.ndarray, P: np.ndarray) -> np.ndarray:
+    """Pinhole projection of camera-frame points (N, 3) -> pixels (N, 2)."""
+    z = P[:, 2:3]
+    return (P[:, :2] / z) * np.array([K[0, 0], K[1, 1]]) + np.array([K[0, 2], K[1, 2]])
+
+
+#: Standard deviation of a depth reading at depth z (m): ``DEPTH_NOISE * z^2`` (Khoshelham and
+#: Elberink 2012, structured-light depth cameras such as the Kinect of TUM RGB-D).
+DEPTH_NOISE = 1.425e-3
+#: The smallest pixel noise the fit's covariance assumes (px): a perfect fit (two identical
+#: frames, rendered images) must not claim an exact motion.
+MIN_PIXEL_SIGMA = 0.5
+
+
+def fit_covariance(K: np.ndarray, X: np.ndarray, uv: np.ndarray, R: np.ndarray, t: np.ndarray,
+                   eps: float = 1e-6) -> np.ndarray:
+    """Covariance (gtsam chart, 6x6) of the relative pose ``U = (R, t)`` (camera k in k-1)
+    fitted to points ``X`` (N, 3, camera k-1, back-projected from depth) seen at undistorted
+    pixels ``uv`` (N, 2) in frame k, by weighted least squares: each residual's covariance is
+    ``sigma_px^2 I`` (the residuals' own variance, at least :data:`MIN_PIXEL_SIGMA`) plus its
+    point's depth noise along the viewing ray (:data:`DEPTH_NOISE`) carried through the
+    projection; ``cov = (sum_i J_i^T W_i J_i)^-1``, J by central differences."""
+    def project(Xw: np.ndarray, Rk: np.ndarray, tk: np.ndarray) -> np.ndarray:
+        return _project(K, (Xw - tk) @ Rk)        # camera k: U^-1 X = R^T (X - t)
+    r0 = project(X, R, t) - uv
+    n = len(r0)
+    J = np.empty((n, 2, 6))
+    for i in range(6):
+        d = np.zeros(6)
+        d[i] = eps
+        Rp, tp = retract(R, t, d)
+        Rm, tm = retract(R, t, -d)
+        J[:, :, i] = (project(X, Rp, tp) - project(X, Rm, tm)) / (2 * eps)
+    sigma2 = max(float((r0 * r0).sum()) / max(1, 2 * n - 6), MIN_PIXEL_SIGMA ** 2)
+    # depth noise of each point along its ray, through the projection (finite differences)
+    z = X[:, 2:3]
+    ray = X / z
+    dz = 1e-4
+    Jz = (project(X + dz * ray, R, t) - project(X - dz * ray, R, t)) / (2 * dz)   # (N, 2)
+    sz2 = (DEPTH_NOISE * z[:, 0] ** 2) ** 2
+    C = sigma2 * np.eye(2)[None] + sz2[:, None, None] * Jz[:, :, None] * Jz[:, None, :]
+    W = np.linalg.inv(C)
+    info = np.einsum("nai,nab,nbj->ij", J, W, J)
+    cov = np.linalg.inv(info)
+    return 0.5 * (cov + cov.T)
+
+
+class RGBDOdometry:
+    """Frame-to-frame RGB-D odometry over a stream: :meth:`step` takes frame k's grey image
+    (uint8) and depth (float metres, 0 unknown) and returns the motion from frame k-1 (None for
+    the first frame of a stream)."""
+
+    def __init__(self, camera: Camera, config: VOConfig = VOConfig()) -> None:
+        self.camera = camera
+        self.cfg = config
+        self.K = camera.K.astype(np.float64)
+        self.dist = np.array(camera.dist, dtype=np.float64) if any(camera.dist) else None
+        self.sift = cv2.SIFT_create(nfeatures=config.n_features)  # type: ignore[attr-defined]
+        self.dense = None
+        if config.dense:
+            st = cv2.OdometrySettings()
+            st.setCameraMatrix(self.K.astype(np.float32))
+            st.setMinDepth(config.min_depth)
+            st.setMaxDepth(config.max_depth)
+            self.dense = cv2.Odometry(cv2.OdometryType_RGB_DEPTH, st,
+                                      cv2.OdometryAlgoType_COMMON)
+        self._prev: tuple | None = None
+
+    def reset(self) -> None:
+        """Forget the previous frame (a new segment starts)."""
+        self._prev = None
+
+    def _check(self, gray: np.ndarray, depth: np.ndarray) -> None:
+        h, w = self.camera.height, self.camera.width
+        if gray.shape[:2] != (h, w) or depth.shape[:2] != (h, w):
+            raise InputError(f"image {gray.shape[1]}x{gray.shape[0]} and depth "
+                             f"{depth.shape[1]}x{depth.shape[0]}: both must be the camera's "
+                             f"{w}x{h}")
+
+    def step(self, gray: np.ndarray, depth: np.ndarray) -> VOResult | None:
+        """The motion from the previous frame to this one (None on the first frame)."""
+        self._check(gray, depth)
+        depth = np.where((depth >= self.cfg.min_depth) & (depth <= self.cfg.max_depth),
+                         depth, 0).astype(np.float32)
+        kp, desc = self.sift.detectAndCompute(gray, None)
+        prev, self._prev = self._prev, (gray, depth, kp, desc)
+        if prev is None:
+            return None
+        t0 = time.perf_counter()
+        res = self._estimate(prev, (gray, depth, kp, desc))
+        res.ms = (time.perf_counter() - t0) * 1e3
+        return res
+
+    def _points(self, kp, depth: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Undistorted pixels of keypoints and their back-projected 3D points (NaN without
+        depth)."""
+        px = np.array([k.pt for k in kp], dtype=np.float64).reshape(-1, 2)
+        uv = cv2.undistortPoints(px[:, None], self.K, self.dist, P=self.K)[:, 0] \
+            if self.dist is not None and len(px) else px
+        h, w = depth.shape
+        z = depth[np.clip(np.round(px[:, 1]).astype(int), 0, h - 1),
+                  np.clip(np.round(px[:, 0]).astype(int), 0, w - 1)].astype(np.float64)
+        K = self.K
+        X = np.c_[(uv[:, 0] - K[0, 2]) * z / K[0, 0], (uv[:, 1] - K[1, 2]) * z / K[1, 1], z]
+        X[z <= 0] = np.nan
+        return uv, X
+
+    def _estimate(self, a: tuple, b: tuple) -> VOResult:
+        g0, d0, k0, de0 = a
+        g1, d1, k1, de1 = b
+        c = self.cfg
+        if de0 is None or de1 is None or len(k0) < c.min_inliers or len(k1) < c.min_inliers:
+            return failed_result("too few keypoints (a frame without texture?)")
+        if not (d0 > 0).any():
+            return failed_result("no valid depth in the previous frame")
+        pairs = cv2.BFMatcher(cv2.NORM_L2).knnMatch(de0, de1, k=2)
+        good = [m[0] for m in pairs if len(m) == 2 and m[0].distance < c.ratio * m[1].distance]
+        if len(good) < c.min_inliers:
+            return failed_result(f"{len(good)} ratio-test matches (< {c.min_inliers})")
+        _, X0 = self._points([k0[m.queryIdx] for m in good], d0)
+        uv1, _ = self._points([k1[m.trainIdx] for m in good], d1)
+        ok = np.isfinite(X0).all(1)
+        if ok.sum() < c.min_inliers:
+            return failed_result(f"{int(ok.sum())} matches with depth (< {c.min_inliers})")
+        X, uv = X0[ok], uv1[ok]
+        found, rvec, tvec, inl = cv2.solvePnPRansac(X, uv, self.K, None,
+                                                    reprojectionError=c.ransac_px,
+                                                    iterationsCount=200,
+                                                    flags=cv2.SOLVEPNP_EPNP)
+        if not found or inl is None or len(inl) < c.min_inliers:
+            return failed_result(f"PnP RANSAC found {0 if inl is None else len(inl)} inliers "
+                                 f"(< {c.min_inliers})")
+        idx = inl[:, 0]
+        rvec, tvec = cv2.solvePnPRefineLM(X[idx], uv[idx], self.K, None, rvec, tvec)
+        Rk, _ = cv2.Rodrigues(rvec)
+        R, t = Rk.T, -Rk.T @ tvec[:, 0]          # U = [Rk | tk]^-1: camera k in camera k-1
+        cov = fit_covariance(self.K, X[idx], uv[idx], R, t) + np.diag(
+            [c.floor_rad ** 2] * 3 + [c.floor_m ** 2] * 3)
+        res = VOResult(True, R, t, cov, "features", len(idx))
+        if self.dense is not None:
+            dense = self._dense(g0, d0, g1, d1)
+            if dense is not None:
+                Rd, td = dense
+                e = local_coordinates(R, t, Rd, td)
+                if float(e @ np.linalg.solve(cov, e)) <= c.agree_gate:
+                    res = VOResult(True, Rd, td, cov, "dense", len(idx))
+        return res
+
+    def _dense(self, g0, d0, g1, d1) -> tuple[np.ndarray, np.ndarray] | None:
+        """``cv2.Odometry``'s relative pose (camera k in k-1), or None where it failed."""
+        assert self.dense is not None
+        ok, Rt = self.dense.compute(d0, g0, d1, g1)
+        if not ok or Rt is None or not np.isfinite(Rt).all():
+            return None
+        # cv2.Odometry's Rt maps frame k-1's points into frame k: U is its inverse
+        Rk, tk = Rt[:3, :3].astype(np.float64), Rt[:3, 3].astype(np.float64)
+        return Rk.T, -Rk.T @ tk
+
+
+@dataclass(frozen=True)
+class FloorCalibration:
+    """What :func:`calibrate_floor` learned: the floor per axis (rad, m), the pairs it used,
+    and the mean NEES of those pairs before and after."""
+
+    floor_rad: float
+    floor_m: float
+    pairs: int
+    nees_fit: float
+    nees_calibrated: float
+
+
+#: The mean NEES a calibrated 6-D covariance gives (chi-square with 6 degrees of freedom).
+NEES_TARGET = 6.0
+
+
+def calibrate_floor(ds, config: VOConfig = VOConfig(), max_pairs: int = 150
+                    ) -> FloorCalibration:
+    """Learn the covariance floor of :class:`RGBDOdometry` on posed frames with depth (a
+    training folder): its shape is the robust variance per axis (1.4826 MAD, squared) of the
+    error ``Log(U^-1 U_gt)`` less the fit's own median variance on that axis, averaged over the
+    three rotation and the three translation axes; its size makes the mean NEES over these
+    pairs 6; none where the fit alone is already at most 6 (rendered frames)."""
+    keep = np.flatnonzero(ds.has_pose() & np.array([f.depth is not None for f in ds.frames]))
+    if len(keep) < 3:
+        raise InputError("the covariance calibration needs posed frames with depth", ds.root)
+    sub = ds.subset(keep[:max_pairs + 1])
+    gt = sub.poses()
+    vo = RGBDOdometry(sub.camera, replace(config, floor_rad=0.0, floor_m=0.0))
+    errs, fit_var, covs = [], [], []
+    for k in range(len(sub)):
+        if k > 0 and sub.frames[k].segment != sub.frames[k - 1].segment:
+            vo.reset()
+        r = vo.step(sub.gray(k), sub.depth(k))
+        if r is None or not r.ok:
+            continue
+        Rg, tg = between(gt.R[k - 1], gt.t[k - 1], gt.R[k], gt.t[k])
+        errs.append(local_coordinates(r.R, r.t, Rg, tg))
+        fit_var.append(np.diag(r.cov))
+        covs.append(r.cov)
+    if len(errs) < 10:
+        raise InputError(f"only {len(errs)} frame pairs gave odometry; the covariance "
+                         "calibration needs at least 10", ds.root)
+    e, v = np.array(errs), np.array(fit_var)
+    robust = (1.4826 * np.median(np.abs(e - np.median(e, 0)), 0)) ** 2
+    extra = np.maximum(0.0, robust - np.median(v, 0))
+    shape = np.diag([extra[:3].mean()] * 3 + [extra[3:].mean()] * 3)
+
+    def nees(add: np.ndarray) -> float:
+        return float(np.mean([x @ np.linalg.solve(c + add, x) for x, c in zip(errs, covs)]))
+    # the floor's shape from the robust variances, its size so that the mean NEES over these
+    # pairs is chi-square's mean, 6 (outlier pairs count: the mean is what a graph pays for)
+    scale = 0.0
+    if nees(np.zeros((6, 6))) > NEES_TARGET and shape.any():
+        lo, hi = 0.0, 1.0
+        while nees(hi * shape) > NEES_TARGET and hi < 1e6:
+            hi *= 4.0
+        for _ in range(50):
+            mid = 0.5 * (lo + hi)
+            lo, hi = (mid, hi) if nees(mid * shape) > NEES_TARGET else (lo, mid)
+        scale = hi
+    floor = scale * shape
+    return FloorCalibration(float(np.sqrt(floor[0, 0])), float(np.sqrt(floor[3, 3])), len(errs),
+                            nees(np.zeros((6, 6))), nees(floor))
+
+
+def relative_groundtruth(R: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``x_{k-1}^-1 x_k`` of consecutive camera-to-world poses (N-1 of them)."""
+    return between(R[:-1], t[:-1], R[1:], t[1:])

@@ -1,0 +1,153 @@
+"""RGB-D visual odometry: its covariance against a Monte Carlo of the same fit, its accuracy on
+rendered frames against their exact ground truth, its calibration, its failures and bad input,
+and --motion vo through the command line."""
+from __future__ import annotations
+
+import json
+
+import cv2
+import numpy as np
+import pytest
+
+from hybridloc.cli.main import main
+from hybridloc.errors import InputError
+from hybridloc.frontends.pf.motion import ConstantVelocityMotion
+from hybridloc.frontends.vo.motion import VisualOdometryMotion
+from hybridloc.frontends.vo.rgbd import (
+    DEPTH_NOISE,
+    RGBDOdometry,
+    VOConfig,
+    VOResult,
+    calibrate_floor,
+    failed_result,
+    fit_covariance,
+)
+from hybridloc.io.camera import Camera
+from hybridloc.io.datasets import read_tum_rgbd
+from hybridloc.lie import geometry as G
+from hybridloc.simulation.synth import SynthConfig, synthesize
+
+
+@pytest.fixture(scope="module")
+def rendered(tmp_path_factory):
+    out = tmp_path_factory.mktemp("vo")
+    synthesize(out, SynthConfig(frames=40, seed=2), progress=False)
+    return out
+
+
+def test_fit_covariance_matches_a_monte_carlo_of_the_fit(rng):
+    """Points back-projected with depth noise (DEPTH_NOISE z^2) and seen with 1 px noise: the
+    spread of the refined pose over 400 noise draws equals fit_covariance (trace within 20%)."""
+    K = np.array([[300.0, 0, 160], [0, 300.0, 120], [0, 0, 1]])
+    n = 150
+    uv0 = rng.uniform([10, 10], [310, 230], (n, 2))
+    z = rng.uniform(1.0, 3.0, n)
+    X = np.c_[(uv0 - K[:2, 2]) / K[0, 0] * z[:, None], z]
+    R, t = G.se3_exp(np.array([0.02, -0.03, 0.01, 0.05, 0.01, -0.02]))
+    Pk = (X - t) @ R
+    uv_true = Pk[:, :2] / Pk[:, 2:] * 300.0 + K[:2, 2]
+    errs, covs = [], []
+    for _ in range(400):
+        Xn = X * (1 + rng.normal(0, DEPTH_NOISE * z, n) / z)[:, None]    # noise along the ray
+        uv = uv_true + rng.normal(0, 1.0, (n, 2))
+        Rk0, tk0 = R.T, -R.T @ t
+        rvec, tvec = cv2.solvePnPRefineLM(Xn, uv, K, None, cv2.Rodrigues(Rk0)[0],
+                                          tk0.reshape(3, 1))
+        Rk = cv2.Rodrigues(rvec)[0]
+        Re, te = Rk.T, -Rk.T @ tvec[:, 0]
+        errs.append(G.local_coordinates(R, t, Re, te))
+        covs.append(fit_covariance(K, Xn, uv, Re, te))
+    emp = np.cov(np.array(errs).T)
+    pred = np.mean(covs, axis=0)
+    assert np.trace(pred) == pytest.approx(np.trace(emp), rel=0.2)
+    e = np.array(errs)
+    nees = np.mean([x @ np.linalg.solve(pred, x) for x in e])
+    assert 4.5 < nees < 7.5                               # 6 for a consistent covariance
+
+
+def test_rendered_odometry_against_exact_ground_truth(rendered):
+    ds = read_tum_rgbd(rendered / "query")
+    gt = ds.poses()
+    vo = RGBDOdometry(ds.camera)
+    et, step, nees = [], [], []
+    for k in range(len(ds)):
+        r = vo.step(ds.gray(k), ds.depth(k))
+        if r is None:
+            assert k == 0
+            continue
+        assert r.ok, r.reason
+        Rg, tg = G.between(gt.R[k - 1], gt.t[k - 1], gt.R[k], gt.t[k])
+        et.append(np.linalg.norm(r.t - tg))
+        step.append(np.linalg.norm(tg))
+        e = G.local_coordinates(r.R, r.t, Rg, tg)
+        nees.append(e @ np.linalg.solve(r.cov, e))
+    # this short sequence moves about 8 cm per frame: the error is a small fraction of it
+    assert np.median(et) < 0.1 * np.median(step) and np.percentile(et, 90) < 0.25 * np.median(step)
+    assert 1.0 < np.mean(nees) < 12.0
+
+
+def test_calibration_leaves_a_consistent_fit_alone_and_fits_the_nees(rendered):
+    cal = calibrate_floor(read_tum_rgbd(rendered / "train"))
+    assert cal.pairs >= 30
+    if cal.nees_fit <= 6:
+        assert cal.floor_rad == cal.floor_m == 0.0 and cal.nees_calibrated == cal.nees_fit
+    else:
+        assert cal.nees_calibrated == pytest.approx(6.0, rel=1e-3)
+
+
+def test_failures_are_flagged_never_confident(rendered):
+    ds = read_tum_rgbd(rendered / "query")
+    g, d = ds.gray(0), ds.depth(0)
+    vo = RGBDOdometry(ds.camera)
+    assert vo.step(g, d) is None                          # the first frame has no motion
+    same = vo.step(g, d)                                   # two identical frames
+    assert same.ok and np.linalg.norm(same.t) < 1e-6
+    assert np.isfinite(same.cov).all() and np.linalg.eigvalsh(same.cov)[0] > 0
+    flat = vo.step(np.full_like(g, 128), d)                # no texture
+    assert not flat.ok and "keypoints" in flat.reason
+    vo.reset()
+    vo.step(g, np.zeros_like(d))
+    nodepth = vo.step(g, d)                                # the previous frame had no depth
+    assert not nodepth.ok and "depth" in nodepth.reason
+    assert np.all(np.linalg.eigvalsh(nodepth.cov) >= 0.25 - 1e-12)      # wide
+    with pytest.raises(InputError, match="both must be the camera's 320x240"):
+        vo.step(g, d[:100])
+
+
+def test_motion_source_uses_the_odometry_and_falls_back_wide():
+    U = G.se3_exp(np.array([0.0, 0.0, 0.1, 0.2, 0.0, 0.0]))
+    ok = VOResult(True, U[0], U[1], np.eye(6) * 1e-6, "features", 100)
+    cv = ConstantVelocityMotion(np.eye(6) * 1e-2)
+    m = VisualOdometryMotion([None, ok, failed_result("x")], cv)
+    a = m.motion(1, [(np.eye(3), np.array([1.0, 0, 0]))])
+    assert np.allclose(a.R, U[0]) and np.allclose(a.t, U[1]) and np.allclose(a.between_cov, ok.cov)
+    assert np.allclose(a.paper[:3], U[1])               # world translation from the last pose
+    b = m.motion(2, [(np.eye(3), np.zeros(3)), (np.eye(3), np.array([0.1, 0, 0]))])
+    assert np.allclose(b.cov, cv.cov)                   # the filter predicts as constant velocity
+    assert np.all(np.linalg.eigvalsh(b.between_cov) >= 0.25 - 1e-12)  # the graph is told little
+    assert m.motion(0, []) is None
+
+
+def test_vo_motion_through_the_cli(rendered, tmp_path):
+    model = tmp_path / "model"
+    assert main(["train", "--data", str(rendered / "train"), "--out", str(model), "--epochs", "1",
+                 "--pairs", "64", "--width", "0.125", "--quiet"]) == 0
+    out = tmp_path / "run"
+    assert main(["run", "--images", str(rendered / "query"), "--model", str(model), "--motion",
+                 "vo", "--backend", "isam2", "--out", str(out), "--quiet"]) == 0
+    doc = json.loads((out / "metrics.json").read_text())
+    s = doc["runs"][0]["streams"]
+    assert {"vo", "pf", "isam2_causal"} <= set(s)
+    assert doc["info"]["vo"]["failures"] == 0 and "vo" in doc["timings_ms_per_frame"]
+    assert 'source = "vo"' in (out / "config.toml").read_text()
+    # the odometry alone, chained: it drifts slowly from where it started
+    from hybridloc.io.trajectory import read_tum
+    vo, gt = read_tum(out / "run_000" / "vo.txt"), read_tum(out / "groundtruth.txt")
+    rel_vo = G.between(vo.R[0], vo.t[0], vo.R, vo.t)[1]
+    rel_gt = G.between(gt.R[0], gt.t[0], gt.R, gt.t)[1]
+    assert np.linalg.norm(rel_vo - rel_gt, axis=1).max() < 0.1 * np.linalg.norm(
+        np.diff(gt.t, axis=0), axis=1).sum()          # under 10% of the path length
+    assert main(["run", "--measurements", str(rendered / "query" / "groundtruth.txt"),
+                 "--motion", "vo", "--out", str(tmp_path / "bad"), "--quiet"]) == 2
+    assert main(["run", "--images", str(rendered / "query"), "--model", str(model), "--motion",
+                 "vo-mono", "--out", str(tmp_path / "bad2"), "--quiet"]) == 2
