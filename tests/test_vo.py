@@ -16,13 +16,11 @@ from hybridloc.frontends.vo.motion import VisualOdometryMotion
 from hybridloc.frontends.vo.rgbd import (
     DEPTH_NOISE,
     RGBDOdometry,
-    VOConfig,
     VOResult,
     calibrate_floor,
     failed_result,
     fit_covariance,
 )
-from hybridloc.io.camera import Camera
 from hybridloc.io.datasets import read_tum_rgbd
 from hybridloc.lie import geometry as G
 from hybridloc.simulation.synth import SynthConfig, synthesize
