@@ -1,7 +1,8 @@
 """The CNN frontend on real images: TUM RGB-D fr1/rpy (every third frame, 10 Hz). Trains on the
 first 60% of the frames, localizes the rest, then filters (PF; constant-velocity, RGB-D
-odometry and oracle motion, side by side) and smooths (iSAM2); prints retrieval recall@1, the locator's failure rate and the
-median/mean errors of every stream, and writes one report folder per motion.
+odometry and oracle motion, side by side) and smooths (iSAM2); prints retrieval recall@1, the
+locator's failure rate and the median/mean errors of every stream, and writes one report
+folder per motion.
 
     python examples/cnn_real_tum.py ../shared/data/tum_fr1_rpy_10hz --out out/tum_rpy
 """
