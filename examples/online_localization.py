@@ -1,5 +1,6 @@
 """A live camera, replayed: frames of a TUM RGB-D folder arrive at their own timestamps and
-go one at a time through :class:`hybridloc.Localizer` (CNN, particle filter, iSAM2). Where the
+go one at a time through :class:`hybridloc.Localizer` (CNN, RGB-D odometry where the folder
+has depth, particle filter, iSAM2). Where the
 localizer is still busy when the next frame has arrived, the waiting frame is dropped, as a
 live system would; prints the latency table, the achieved rate, the dropped count and, where
 the folder has ground truth, the causal stream's error on the frames it localized.
@@ -43,7 +44,8 @@ def replay(loc: Localizer, ds, speed: float = 1.0, drop: bool = True) -> dict:
             continue
         if now < arrival:
             time.sleep(arrival - now)
-        r = loc.step(Frame(float(ts[i]), image=ds.image(i), name=ds.frames[i].name))
+        depth = ds.depth(i) if loc.odometry is not None else None
+        r = loc.step(Frame(float(ts[i]), image=ds.image(i), depth=depth, name=ds.frames[i].name))
         if r.pose is not None:
             done.append(i)
             poses.append((r.pose.R, r.pose.t))
@@ -62,6 +64,8 @@ def main() -> None:
     ap.add_argument("--speed", type=float, default=1.0)
     ap.add_argument("--no-drop", action="store_true")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--motion", default=None, help="vo (RGB-D odometry; the default where the "
+                    "folder has depth) or constant-velocity")
     a = ap.parse_args()
     model = a.model or a.out / "model"
     if not (model / "model.json").exists():
@@ -70,20 +74,23 @@ def main() -> None:
     ds = read_tum_rgbd(a.data)
     ds = ds.subset(frame_range(len(ds), (a.train_fraction, 1.0)))
     ts = np.array([f.timestamp for f in ds.frames])
+    motion = a.motion or ("vo" if all(f.depth is not None for f in ds.frames) else
+                          "constant-velocity")
     cfg = RunConfig(InputConfig(model=str(model)),
-                    MotionConfig("constant-velocity", rot_std=0.3, trans_std=0.2),
+                    MotionConfig(motion, rot_std=0.3, trans_std=0.2),
                     FilterConfig("cnn", {}), BackendConfig(["isam2"], lag_frames=10), 1, a.seed)
     loc = Localizer.from_config(cfg, frame_interval=float(np.median(np.diff(ts))))
     res = replay(loc, ds, a.speed, not a.no_drop)
     lat = latency_summary(loc.latency)
     n_in, n_done = len(ds), len(res["frames"])
     rate_in = (n_in - 1) / max(1e-9, (ts[-1] - ts[0]) / a.speed)
-    print(f"\n{n_in} frames offered at {rate_in:.1f} Hz; {n_done} localized, "
+    print(f"\n{motion} motion: {n_in} frames offered at {rate_in:.1f} Hz; {n_done} localized, "
           f"{res['dropped']} dropped; achieved {n_done / res['wall_s']:.2f} frames/s")
     print(f"{'stage':<10}{'p50 ms':>10}{'p95 ms':>10}{'max ms':>10}")
     for k, v in lat.items():
         print(f"{k:<10}{v['p50']:>10.1f}{v['p95']:>10.1f}{v['max']:>10.1f}")
-    summary = {"frames_offered": n_in, "frames_localized": n_done, "dropped": res["dropped"],
+    summary = {"motion": motion, "frames_offered": n_in, "frames_localized": n_done,
+               "dropped": res["dropped"],
                "rate_offered_hz": rate_in, "rate_achieved_hz": n_done / res["wall_s"],
                "latency_ms": lat, "speed": a.speed, "drop": not a.no_drop}
     has = ds.has_pose()

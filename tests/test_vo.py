@@ -126,10 +126,48 @@ def test_motion_source_uses_the_odometry_and_falls_back_wide():
     assert m.motion(0, []) is None
 
 
-def test_vo_motion_through_the_cli(rendered, tmp_path):
-    model = tmp_path / "model"
-    assert main(["train", "--data", str(rendered / "train"), "--out", str(model), "--epochs", "1",
+@pytest.fixture(scope="module")
+def model(rendered, tmp_path_factory):
+    m = tmp_path_factory.mktemp("vo_model") / "model"
+    assert main(["train", "--data", str(rendered / "train"), "--out", str(m), "--epochs", "1",
                  "--pairs", "64", "--width", "0.125", "--quiet"]) == 0
+    return m
+
+
+def test_live_localizer_with_odometry_equals_the_offline_run(rendered, model):
+    """Image and depth frames stepped through Localizer (CNN, RGB-D odometry, filter, iSAM2)
+    give the offline run's streams to the last digit (CNN and odometry per frame in both)."""
+    from hybridloc import Frame, Localizer
+    from hybridloc.app.config import (BackendConfig, FilterConfig, InputConfig, MotionConfig,
+                                      RunConfig, resolve)
+    from hybridloc.app.pipeline import run_pipeline
+    from hybridloc.app.registry import make_backends, make_frontend
+    from hybridloc.app.sources import make_motion
+    from hybridloc.frontends.cnn.source import CNNMeasurements
+    cfg = resolve(RunConfig(InputConfig(images=str(rendered / "query"), model=str(model)),
+                            MotionConfig("vo"), FilterConfig("cnn", {"n_particles": 500}),
+                            BackendConfig(["isam2"], lag_frames=5)))
+    stream = CNNMeasurements(rendered / "query", model, odometry=True).load()
+    offline = run_pipeline(stream, make_motion(cfg.motion, stream), make_frontend(cfg),
+                           make_backends(cfg), seed=2, priors=cfg.backend.priors)
+    ds = read_tum_rgbd(rendered / "query")
+    ts = np.array([f.timestamp for f in ds.frames])
+    loc = Localizer.from_config(cfg, seed=2, frame_interval=float(np.median(np.diff(ts))))
+    for k in range(len(ds)):
+        r = loc.step(Frame(ts[k], image=ds.image(k), depth=ds.depth(k)))
+        assert "vo" in r.latency_ms
+    loc.finish()
+    live = loc.streams()
+    for name in ("pf", "isam2_causal", "isam2_lagged"):
+        assert np.array_equal(live[name].trajectory.t, offline.streams[name].trajectory.t), name
+        assert np.array_equal(live[name].covs, offline.streams[name].covs), name
+    with pytest.raises(InputError, match="frame 1: RGB-D odometry needs an image and its depth"):
+        loc2 = Localizer.from_config(cfg, seed=2)
+        loc2.step(Frame(ts[0], image=ds.image(0), depth=ds.depth(0)))
+        loc2.step(Frame(ts[1], image=ds.image(1)))
+
+
+def test_vo_motion_through_the_cli(rendered, model, tmp_path):
     out = tmp_path / "run"
     assert main(["run", "--images", str(rendered / "query"), "--model", str(model), "--motion",
                  "vo", "--backend", "isam2", "--out", str(out), "--quiet"]) == 0

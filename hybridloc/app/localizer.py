@@ -21,20 +21,23 @@ Poses are camera-to-world ``(R (3,3), t (3,))``; covariances 6x6 in gtsam's
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Protocol, Sequence, runtime_checkable
 
+import cv2
 import numpy as np
 
 from hybridloc.app.config import RunConfig, resolve
 from hybridloc.app.registry import make_backends, make_filter_config
-from hybridloc.app.sources import motion_source
+from hybridloc.app.sources import VO_SOURCES, check_vo_source, motion_source
 from hybridloc.backends.factors import GraphInput
 from hybridloc.errors import ConfigError, InputError
 from hybridloc.events import Event
 from hybridloc.frontends.pf.filter import FilterEstimate, FilterTracker, ParticleFilter, PFConfig
-from hybridloc.frontends.pf.motion import MotionInput, MotionSource
+from hybridloc.frontends.pf.motion import ConstantVelocityMotion, MotionInput, MotionSource
+from hybridloc.frontends.vo.motion import VisualOdometryMotion
+from hybridloc.frontends.vo.rgbd import RGBDOdometry, VOConfig, calibrate_floor
 from hybridloc.io.streams import EstimateStream
 from hybridloc.io.trajectory import Trajectory, fill_missing
 from hybridloc.lie.means import check_covariance
@@ -173,7 +176,7 @@ class Localizer:
 
     def __init__(self, filter_config: PFConfig, motion: MotionSource,
                  backends: Sequence[object] = (), priors: str = "posterior", seed: int = 0,
-                 cnn=None) -> None:
+                 cnn=None, odometry: RGBDOdometry | None = None) -> None:
         if priors not in PRIORS:
             raise ConfigError(f"priors must be one of {PRIORS}, got {priors!r}")
         self.seed = seed
@@ -182,6 +185,9 @@ class Localizer:
         self.tracker = FilterTracker(self.pf, motion)
         self.motion = motion
         self.cnn = cnn
+        self.odometry = odometry
+        if odometry is not None and not isinstance(motion, VisualOdometryMotion):
+            raise ConfigError("odometry needs a VisualOdometryMotion source to feed")
         if cnn is not None:
             cnn.begin()           # the map's features, before the first frame arrives
         self.streaming: list[StreamingBackend] = []
@@ -215,8 +221,6 @@ class Localizer:
         ``groundtruth`` for the oracle); ``model``: a model folder for image frames (default:
         ``cfg.input.model``)."""
         cfg = resolve(cfg)
-        if motion is None:
-            motion = motion_source(cfg.motion, frame_interval, groundtruth)
         cnn = None
         model = model or cfg.input.model
         if model:
@@ -224,8 +228,23 @@ class Localizer:
             feed = cfg.input.feed if cfg.input.feed in ("fused", "unfused") else "fused"
             cnn = CNNLocalizer(model, CNNConfig(feed=feed, candidates=cfg.input.cnn_candidates,
                                                 select=cfg.input.cnn_select), device)
+        odometry = None
+        if motion is None and cfg.motion.source in VO_SOURCES:
+            check_vo_source(cfg.motion.source)
+            if cnn is None:
+                raise ConfigError(f"--motion {cfg.motion.source} needs image frames with depth "
+                                  "and a model folder (its training frames calibrate the "
+                                  "odometry's covariance)")
+            cal = calibrate_floor(cnn.train)
+            odometry = RGBDOdometry(cnn.train.camera, VOConfig(floor_rad=cal.floor_rad,
+                                                               floor_m=cal.floor_m))
+            cv = motion_source(replace(cfg.motion, source="constant-velocity"), frame_interval)
+            assert isinstance(cv, ConstantVelocityMotion)
+            motion = VisualOdometryMotion([], cv)
+        if motion is None:
+            motion = motion_source(cfg.motion, frame_interval, groundtruth)
         return cls(make_filter_config(cfg), motion, make_backends(cfg), cfg.backend.priors,
-                   cfg.seed if seed is None else seed, cnn)
+                   cfg.seed if seed is None else seed, cnn, odometry)
 
     # ------------------------------------------------------------------------------ stepping
 
@@ -272,6 +291,10 @@ class Localizer:
         meas, cov = self._measure(k, frame, out)
         if frame.image is not None:
             lat["cnn"] = (time.perf_counter() - t0) * 1e3
+        if self.odometry is not None:
+            t0 = time.perf_counter()
+            self._odometry(k, frame, new_segment)
+            lat["vo"] = (time.perf_counter() - t0) * 1e3
         t0 = time.perf_counter()
         done = self.tracker.step(k, meas, cov, new_segment)
         lat["filter"] = (time.perf_counter() - t0) * 1e3
@@ -293,6 +316,19 @@ class Localizer:
         lat["total"] = (time.perf_counter() - t_start) * 1e3
         self.latency.append(lat)
         return StepResult(k, out, lat, self.primary)
+
+    def _odometry(self, k: int, f: Frame, new_segment: bool) -> None:
+        """RGB-D odometry from the previous frame into this one, for the motion source."""
+        assert self.odometry is not None and isinstance(self.motion, VisualOdometryMotion)
+        if f.image is None or f.depth is None:
+            raise InputError("RGB-D odometry needs an image and its depth in every frame",
+                             frame=k)
+        if new_segment:
+            self.odometry.reset()
+        gray = cv2.cvtColor(f.image, cv2.COLOR_RGB2GRAY)
+        results = self.motion.results
+        assert isinstance(results, list)
+        results.append(self.odometry.step(gray, np.asarray(f.depth, dtype=np.float32)))
 
     def _prior(self, j: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         e = self.filter_estimates[j]
