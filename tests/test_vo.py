@@ -138,8 +138,14 @@ def test_live_localizer_with_odometry_equals_the_offline_run(rendered, model):
     """Image and depth frames stepped through Localizer (CNN, RGB-D odometry, filter, iSAM2)
     give the offline run's streams to the last digit (CNN and odometry per frame in both)."""
     from hybridloc import Frame, Localizer
-    from hybridloc.app.config import (BackendConfig, FilterConfig, InputConfig, MotionConfig,
-                                      RunConfig, resolve)
+    from hybridloc.app.config import (
+        BackendConfig,
+        FilterConfig,
+        InputConfig,
+        MotionConfig,
+        RunConfig,
+        resolve,
+    )
     from hybridloc.app.pipeline import run_pipeline
     from hybridloc.app.registry import make_backends, make_frontend
     from hybridloc.app.sources import make_motion
