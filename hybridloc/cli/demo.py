@@ -2,9 +2,10 @@
 
 It renders a photo-textured room along a training and a query path (``OUT/data/``), trains a
 small descriptor network briefly (``OUT/model/``), localizes the query images with the CNN
-frontend (``cnn_unfused``, ``cnn_fused``), filters them with the particle filter under
-constant-velocity motion (no ground truth in the loop), smooths with iSAM2 and the batch
-reference, and writes the report. ``--poses-only`` skips the images: a generated hand-held
+frontend (``cnn_unfused``, ``cnn_fused``), measures the camera's motion by RGB-D odometry
+(``vo``), filters with the particle filter under that motion (no ground truth in the loop),
+smooths with iSAM2 and the batch reference, and writes the report, which ends with the first
+seed under constant-velocity, odometry and oracle motion side by side. ``--poses-only`` skips the images: a generated hand-held
 trajectory with CNN-like errors and outliers goes straight to the filter (a few seconds)."""
 from __future__ import annotations
 
@@ -17,7 +18,7 @@ import numpy as np
 
 from hybridloc.app import config as C
 from hybridloc.errors import ConfigError
-from hybridloc.io.files import OutputFolder
+from hybridloc.io.files import OutputFolder, write_json, write_text
 from hybridloc.io.streams import MeasurementStream
 from hybridloc.io.trajectory import write_tum
 from hybridloc.simulation.poses import cnn_like_measurements, handheld_path
@@ -30,7 +31,9 @@ def demo_config(runs: int, seed: int, images: bool, frames: int = 100) -> C.RunC
     if images:
         from hybridloc.simulation.synth import SynthConfig
         inp = C.InputConfig(images="data/query", model="model")
-        motion = C.MotionConfig(source="constant-velocity", rot_std=0.3, trans_std=0.2)
+        # RGB-D odometry: measured better than constant velocity on the rendered rooms
+        # (docs/RESULTS.md); constant velocity with these noises is its fallback
+        motion = C.MotionConfig(source="vo", rot_std=0.3, trans_std=0.2)
         filt = C.FilterConfig("cnn", {})
         # the default accelerations suit synth's default query loop; the demo renders the same
         # loop in `frames` (100) frames: speed scales with 1/frames, acceleration with its square
@@ -74,10 +77,45 @@ def image_stream(out: Path, frames: int, seed: int, progress: bool, cfg: C.RunCo
     log.info("trained in %.1f s: validation recall@1 %.2f", t2 - t1, hist[-1]["val_recall_at_1"])
     cnn = CNNConfig(candidates=cfg.input.cnn_candidates, select=cfg.input.cnn_select)
     stream = CNNMeasurements(out / "data" / "query", out / "model", cnn,
-                             progress=progress).load()
+                             progress=progress, odometry=True).load()
     log.info("localized %d query frames in %.1f s", len(stream), time.perf_counter() - t2)
     stream.info.update(train_history=hist, render_seconds=t1 - t0, train_seconds=t2 - t1)
     return stream
+
+
+SIDE_BY_SIDE = ("constant-velocity", "vo", "oracle")
+
+
+def motions_side_by_side(cfg: C.RunConfig, stream: MeasurementStream, out: Path,
+                         doc: dict) -> None:
+    """The first seed again with each motion of :data:`SIDE_BY_SIDE` (the same CNN stream and
+    odometry), as a table at the end of the report and ``motion_comparison`` in metrics.json."""
+    from hybridloc.app.pipeline import evaluate, run_pipeline
+    from hybridloc.app.registry import make_backends, make_frontend
+    from hybridloc.app.sources import make_motion
+    rows = {}
+    for m in SIDE_BY_SIDE:
+        c = C.resolve(replace(cfg, motion=replace(cfg.motion, source=m)))
+        r = run_pipeline(stream, make_motion(c.motion, stream), make_frontend(c),
+                         make_backends(c), cfg.seed, priors=c.backend.priors)
+        ev = evaluate(r)
+        rows[m] = {s: {q: ev[s]["translation"][q] for q in ("mean", "median", "max")}
+                   for s in ("cnn_unfused", "pf", "isam2_causal", "isam2_lagged") if s in ev}
+    doc["motion_comparison"] = {"seed": cfg.seed, "streams": rows}
+    write_json(out / "metrics.json", doc)
+    lines = ["", f"## Motions side by side (seed {cfg.seed}, translation error in m)", "",
+             "| motion | pf mean | isam2_causal mean | isam2_causal median | isam2_lagged mean | "
+             "isam2_lagged max |", "|---|---|---|---|---|---|"]
+    for m, s in rows.items():
+        lines.append(f"| {m} | {s['pf']['mean']:.4f} | {s['isam2_causal']['mean']:.4f} | "
+                     f"{s['isam2_causal']['median']:.4f} | {s['isam2_lagged']['mean']:.4f} | "
+                     f"{s['isam2_lagged']['max']:.4f} |")
+    u = rows[SIDE_BY_SIDE[0]]["cnn_unfused"]
+    lines += ["", f"cnn_unfused: mean {u['mean']:.4f}, median {u['median']:.4f}, max "
+              f"{u['max']:.4f}. The oracle reads ground truth (the paper's experiment); constant "
+              "velocity and odometry do not.", ""]
+    report = (out / "report.md").read_text()
+    write_text(out / "report.md", report + "\n".join(lines))
 
 
 def command(args) -> int:
@@ -100,7 +138,8 @@ def command(args) -> int:
             stream.info.update(images=str(target / "data" / "query"),
                                model=str(target / "model"))
             extra = {f"cnn_{k}": v for k, v in stream.info["cnn_ms_per_frame"].items()}
-            title = "hybridloc demo: rendered room, CNN -> PF -> iSAM2"
+            extra["vo"] = stream.info["vo"]["ms_per_frame"]
+            title = "hybridloc demo: rendered room, CNN + RGB-D odometry -> PF -> iSAM2"
         else:
             stream = poses_only_stream(out, args.frames, args.seed)
             extra, title = None, "hybridloc demo: generated poses -> PF -> iSAM2"
@@ -108,6 +147,8 @@ def command(args) -> int:
                              extra_timings=extra, folder=folder)
     finally:
         folder.abort()
+    if images:
+        motions_side_by_side(cfg, stream, target, doc)
     if not args.quiet:
         print(summary(doc, target))
         if images:
