@@ -92,9 +92,11 @@ def main() -> None:
         train, query = split(folder, a.split)
         cal = calibrate_floor(train)
         print(f"{folder.name}: floor learned on {cal.pairs} training pairs: "
-              f"{cal.floor_rad:.4f} rad, {cal.floor_m * 1e3:.2f} mm (training NEES "
+              f"{cal.floor_rad:.4f} rad, {cal.floor_m * 1e3:.2f} mm, scale {cal.cov_scale:.2f} "
+              f"(training NEES "
               f"{cal.nees_fit:.1f} -> {cal.nees_calibrated:.1f})")
-        floor = {"floor_rad": cal.floor_rad, "floor_m": cal.floor_m}
+        floor = {"floor_rad": cal.floor_rad, "floor_m": cal.floor_m,
+                 "cov_scale": cal.cov_scale}
         for name, cfg, dense_only in (("features", VOConfig(dense=False, **floor), False),
                                       ("dense (cv2.Odometry)", VOConfig(), True),
                                       ("features + dense", VOConfig(**floor), False)):

@@ -50,6 +50,11 @@ def test_cnn_real_tum(tmp_path):
 
 
 @pytest.mark.slow
+def main_synth(out) -> bool:
+    from hybridloc.cli.main import main
+    return main(["synth", "--out", str(out), "--frames", "12", "--quiet"]) == 0
+
+
 def test_benchmarks_run(tmp_path):
     assert "ratio loop / vectorized" in run("benchmarks/pf_throughput.py", "--steps", "2",
                                             "--max-particles", "1000", "--loop-steps", "1")
@@ -61,6 +66,10 @@ def test_benchmarks_run(tmp_path):
     out = run("benchmarks/localizer_latency.py", "--data",
               str(shared("7scenes_relocalizer_estimates")), "--frames", "40", "--lag", "10")
     assert out.count(" total ") == 4 and "p95 ms" in out
+    syn = tmp_path / "syn"
+    assert main_synth(syn)
+    out = run("benchmarks/vo_accuracy.py", str(syn), "--frames", "12")
+    assert "features + dense" in out and "floor learned on" in out
 
 
 @pytest.mark.slow

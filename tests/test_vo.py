@@ -16,6 +16,7 @@ from hybridloc.frontends.vo.motion import VisualOdometryMotion
 from hybridloc.frontends.vo.rgbd import (
     DEPTH_NOISE,
     RGBDOdometry,
+    VOConfig,
     VOResult,
     calibrate_floor,
     failed_result,
@@ -84,13 +85,32 @@ def test_rendered_odometry_against_exact_ground_truth(rendered):
     assert 1.0 < np.mean(nees) < 12.0
 
 
-def test_calibration_leaves_a_consistent_fit_alone_and_fits_the_nees(rendered):
-    cal = calibrate_floor(read_tum_rgbd(rendered / "train"))
+def test_calibration_brings_the_training_nees_to_six(rendered):
+    """A conservative fit is scaled down (no floor), an overconfident one gets a floor (scale
+    1); measured again with what was learned, the training pairs' mean NEES is about 6."""
+    train = read_tum_rgbd(rendered / "train")
+    cal = calibrate_floor(train)
     assert cal.pairs >= 30
-    if cal.nees_fit <= 6:
-        assert cal.floor_rad == cal.floor_m == 0.0 and cal.nees_calibrated == cal.nees_fit
+    if cal.nees_fit < 6:
+        assert cal.floor_rad == cal.floor_m == 0.0
+        assert cal.cov_scale == pytest.approx(cal.nees_fit / 6)
     else:
+        assert cal.cov_scale == 1.0 and cal.floor_rad > 0 and cal.floor_m > 0
         assert cal.nees_calibrated == pytest.approx(6.0, rel=1e-3)
+    gt = train.poses()
+    vo = RGBDOdometry(train.camera, VOConfig(floor_rad=cal.floor_rad, floor_m=cal.floor_m,
+                                             cov_scale=cal.cov_scale))
+    nees = []
+    for k in range(len(train)):
+        if k and train.frames[k].segment != train.frames[k - 1].segment:
+            vo.reset()
+        r = vo.step(train.gray(k), train.depth(k))
+        if r is None or not r.ok:
+            continue
+        Rg, tg = G.between(gt.R[k - 1], gt.t[k - 1], gt.R[k], gt.t[k])
+        e = G.local_coordinates(r.R, r.t, Rg, tg)
+        nees.append(e @ np.linalg.solve(r.cov, e))
+    assert 3.0 < np.mean(nees) < 12.0
 
 
 def test_failures_are_flagged_never_confident(rendered):
@@ -193,3 +213,18 @@ def test_vo_motion_through_the_cli(rendered, model, tmp_path):
                  "--motion", "vo", "--out", str(tmp_path / "bad"), "--quiet"]) == 2
     assert main(["run", "--images", str(rendered / "query"), "--model", str(model), "--motion",
                  "vo-mono", "--out", str(tmp_path / "bad2"), "--quiet"]) == 2
+
+
+def test_a_missing_depth_frame_is_named(rendered, model, tmp_path, capsys):
+    import shutil
+    q = tmp_path / "query"
+    shutil.copytree(rendered / "query", q)
+    lines = (q / "depth.txt").read_text().splitlines()
+    kept = [ln for ln in lines if ln.startswith("#")] + [ln for ln in lines
+                                                         if not ln.startswith("#")][:-1]
+    (q / "depth.txt").write_text("\n".join(kept) + "\n")
+    assert main(["run", "--images", str(q), "--model", str(model), "--motion", "vo",
+                 "--out", str(tmp_path / "out"), "--quiet"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()[-1]
+    assert "needs a depth image for every frame; frame 39" in err and "depth.txt" in err
+    assert not (tmp_path / "out").exists()

@@ -323,7 +323,8 @@ def rgbd_odometry(ds: ImageDataset, train_folder: str | Path, progress: bool = F
                          f"({ds.frames[missing].name}) has none in depth.txt", ds.root)
     t0 = time.perf_counter()
     cal = calibrate_floor(read_tum_rgbd(train_folder))
-    vo = RGBDOdometry(ds.camera, VOConfig(floor_rad=cal.floor_rad, floor_m=cal.floor_m))
+    vo = RGBDOdometry(ds.camera, VOConfig(floor_rad=cal.floor_rad, floor_m=cal.floor_m,
+                                          cov_scale=cal.cov_scale))
     out: list = []
     it = range(len(ds))
     if progress:
@@ -334,7 +335,8 @@ def rgbd_odometry(ds: ImageDataset, train_folder: str | Path, progress: bool = F
         out.append(vo.step(ds.gray(k), ds.depth(k)))
     done = [r for r in out if r is not None]
     failures = [i for i, r in enumerate(out) if r is not None and not r.ok]
-    info = {"floor_rad": cal.floor_rad, "floor_m": cal.floor_m, "calibration_pairs": cal.pairs,
+    info = {"floor_rad": cal.floor_rad, "floor_m": cal.floor_m, "cov_scale": cal.cov_scale,
+            "calibration_pairs": cal.pairs,
             "calibration_nees": cal.nees_calibrated, "failures": len(failures),
             "failure_reasons": sorted({out[i].reason for i in failures}),
             "methods": {m: sum(r.method == m for r in done) for m in ("dense", "features",

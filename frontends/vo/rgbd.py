@@ -46,8 +46,10 @@ class VOConfig:
     it where it agrees with the feature pose (Mahalanobis^2 under the feature fit's covariance at
     most ``agree_gate``, chi-square's 0.95 quantile: the covariance stated stays true);
     ``floor_rad``, ``floor_m``: standard deviations per axis added to the fit's covariance for
-    what the fit cannot see (calibration, depth-to-colour registration, rolling shutter),
-    learned on posed frames by :func:`calibrate_floor`."""
+    what the fit cannot see (calibration, depth-to-colour registration, rolling shutter);
+    ``cov_scale``: the factor on the fit's covariance where it is conservative (exact rendered
+    depth against the depth-noise model); both learned on posed frames by
+    :func:`calibrate_floor`."""
 
     n_features: int = 1000
     ratio: float = 0.8
@@ -59,6 +61,7 @@ class VOConfig:
     agree_gate: float = CHI2_6DOF_95
     floor_rad: float = 0.0
     floor_m: float = 0.0
+    cov_scale: float = 1.0
 
 
 @dataclass
@@ -219,7 +222,7 @@ class RGBDOdometry:
         rvec, tvec = cv2.solvePnPRefineLM(X[idx], uv[idx], self.K, None, rvec, tvec)
         Rk, _ = cv2.Rodrigues(rvec)
         R, t = Rk.T, -Rk.T @ tvec[:, 0]          # U = [Rk | tk]^-1: camera k in camera k-1
-        cov = fit_covariance(self.K, X[idx], uv[idx], R, t) + np.diag(
+        cov = c.cov_scale * fit_covariance(self.K, X[idx], uv[idx], R, t) + np.diag(
             [c.floor_rad ** 2] * 3 + [c.floor_m ** 2] * 3)
         res = VOResult(True, R, t, cov, "features", len(idx))
         if self.dense is not None:
@@ -244,11 +247,12 @@ class RGBDOdometry:
 
 @dataclass(frozen=True)
 class FloorCalibration:
-    """What :func:`calibrate_floor` learned: the floor per axis (rad, m), the pairs it used,
-    and the mean NEES of those pairs before and after."""
+    """What :func:`calibrate_floor` learned: the floor per axis (rad, m), the scale on the
+    fit's covariance, the pairs it used, and the mean NEES of those pairs before and after."""
 
     floor_rad: float
     floor_m: float
+    cov_scale: float
     pairs: int
     nees_fit: float
     nees_calibrated: float
@@ -261,16 +265,18 @@ NEES_TARGET = 6.0
 def calibrate_floor(ds, config: VOConfig = VOConfig(), max_pairs: int = 150
                     ) -> FloorCalibration:
     """Learn the covariance floor of :class:`RGBDOdometry` on posed frames with depth (a
-    training folder): its shape is the robust variance per axis (1.4826 MAD, squared) of the
-    error ``Log(U^-1 U_gt)`` less the fit's own median variance on that axis, averaged over the
-    three rotation and the three translation axes; its size makes the mean NEES over these
-    pairs 6; none where the fit alone is already at most 6 (rendered frames)."""
+    training folder), so that the mean NEES of its consecutive pairs is 6. Where the fit's own
+    covariance gives more (overconfident: real sensors), a floor is added: its shape is the
+    robust variance per axis (1.4826 MAD, squared) of the error ``Log(U^-1 U_gt)`` less the
+    fit's median variance on that axis, averaged over the three rotation and the three
+    translation axes, its size found by bisection. Where it gives less (conservative: rendered
+    frames with exact depth), the fit's covariance is scaled down instead."""
     keep = np.flatnonzero(ds.has_pose() & np.array([f.depth is not None for f in ds.frames]))
     if len(keep) < 3:
         raise InputError("the covariance calibration needs posed frames with depth", ds.root)
     sub = ds.subset(keep[:max_pairs + 1])
     gt = sub.poses()
-    vo = RGBDOdometry(sub.camera, replace(config, floor_rad=0.0, floor_m=0.0))
+    vo = RGBDOdometry(sub.camera, replace(config, floor_rad=0.0, floor_m=0.0, cov_scale=1.0))
     errs, fit_var, covs = [], [], []
     for k in range(len(sub)):
         if k > 0 and sub.frames[k].segment != sub.frames[k - 1].segment:
@@ -295,7 +301,12 @@ def calibrate_floor(ds, config: VOConfig = VOConfig(), max_pairs: int = 150
     # the floor's shape from the robust variances, its size so that the mean NEES over these
     # pairs is chi-square's mean, 6 (outlier pairs count: the mean is what a graph pays for)
     scale = 0.0
-    if nees(np.zeros((6, 6))) > NEES_TARGET and shape.any():
+    fit = nees(np.zeros((6, 6)))
+    if fit < NEES_TARGET:
+        # conservative fit: scale it down to the target (the dense/feature gate uses the
+        # scaled covariance too, so the pairs are the same only to first order: measured)
+        return FloorCalibration(0.0, 0.0, fit / NEES_TARGET, len(errs), fit, NEES_TARGET)
+    if shape.any():
         lo, hi = 0.0, 1.0
         while nees(hi * shape) > NEES_TARGET and hi < 1e6:
             hi *= 4.0
@@ -304,8 +315,8 @@ def calibrate_floor(ds, config: VOConfig = VOConfig(), max_pairs: int = 150
             lo, hi = (mid, hi) if nees(mid * shape) > NEES_TARGET else (lo, mid)
         scale = hi
     floor = scale * shape
-    return FloorCalibration(float(np.sqrt(floor[0, 0])), float(np.sqrt(floor[3, 3])), len(errs),
-                            nees(np.zeros((6, 6))), nees(floor))
+    return FloorCalibration(float(np.sqrt(floor[0, 0])), float(np.sqrt(floor[3, 3])), 1.0,
+                            len(errs), fit, nees(floor))
 
 
 def relative_groundtruth(R: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

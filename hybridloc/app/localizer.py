@@ -236,8 +236,8 @@ class Localizer:
                                   "and a model folder (its training frames calibrate the "
                                   "odometry's covariance)")
             cal = calibrate_floor(cnn.train)
-            odometry = RGBDOdometry(cnn.train.camera, VOConfig(floor_rad=cal.floor_rad,
-                                                               floor_m=cal.floor_m))
+            odometry = RGBDOdometry(cnn.train.camera, VOConfig(
+                floor_rad=cal.floor_rad, floor_m=cal.floor_m, cov_scale=cal.cov_scale))
             cv = motion_source(replace(cfg.motion, source="constant-velocity"), frame_interval)
             assert isinstance(cv, ConstantVelocityMotion)
             motion = VisualOdometryMotion([], cv)

@@ -5,8 +5,9 @@ small descriptor network briefly (``OUT/model/``), localizes the query images wi
 frontend (``cnn_unfused``, ``cnn_fused``), measures the camera's motion by RGB-D odometry
 (``vo``), filters with the particle filter under that motion (no ground truth in the loop),
 smooths with iSAM2 and the batch reference, and writes the report, which ends with the first
-seed under constant-velocity, odometry and oracle motion side by side. ``--poses-only`` skips the images: a generated hand-held
-trajectory with CNN-like errors and outliers goes straight to the filter (a few seconds)."""
+seed under constant-velocity, odometry and oracle motion side by side. ``--poses-only`` skips
+the images: a generated hand-held trajectory with CNN-like errors and outliers goes straight to
+the filter (a few seconds)."""
 from __future__ import annotations
 
 import logging
