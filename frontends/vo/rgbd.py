@@ -43,8 +43,8 @@ FAILED_SIGMAS = (0.5, 0.5)
 class VOConfig:
     """Settings of :class:`RGBDOdometry`. Depth outside ``[min_depth, max_depth]`` m is unknown.
     ``min_inliers``: fewer PnP inliers is a failure; ``dense``: try ``cv2.Odometry`` and keep
-    it where it agrees with the feature pose (Mahalanobis^2 under the feature fit's covariance at
-    most ``agree_gate``, chi-square's 0.95 quantile: the covariance stated stays true);
+    it where it agrees with the feature pose (Mahalanobis^2 under the feature fit's own
+    covariance at most ``agree_gate``, chi-square's 0.95 quantile);
     ``floor_rad``, ``floor_m``: standard deviations per axis added to the fit's covariance for
     what the fit cannot see (calibration, depth-to-colour registration, rolling shutter);
     ``cov_scale``: the factor on the fit's covariance where it is conservative (exact rendered
@@ -222,15 +222,17 @@ class RGBDOdometry:
         rvec, tvec = cv2.solvePnPRefineLM(X[idx], uv[idx], self.K, None, rvec, tvec)
         Rk, _ = cv2.Rodrigues(rvec)
         R, t = Rk.T, -Rk.T @ tvec[:, 0]          # U = [Rk | tk]^-1: camera k in camera k-1
-        cov = c.cov_scale * fit_covariance(self.K, X[idx], uv[idx], R, t) + np.diag(
-            [c.floor_rad ** 2] * 3 + [c.floor_m ** 2] * 3)
+        fit = fit_covariance(self.K, X[idx], uv[idx], R, t)
+        cov = c.cov_scale * fit + np.diag([c.floor_rad ** 2] * 3 + [c.floor_m ** 2] * 3)
         res = VOResult(True, R, t, cov, "features", len(idx))
         if self.dense is not None:
             dense = self._dense(g0, d0, g1, d1)
             if dense is not None:
                 Rd, td = dense
                 e = local_coordinates(R, t, Rd, td)
-                if float(e @ np.linalg.solve(cov, e)) <= c.agree_gate:
+                # the gate asks whether the dense search found the feature fit's basin: under
+                # the fit's own covariance (the calibration changes what is stated, not this)
+                if float(e @ np.linalg.solve(fit, e)) <= c.agree_gate:
                     res = VOResult(True, Rd, td, cov, "dense", len(idx))
         return res
 
@@ -303,8 +305,8 @@ def calibrate_floor(ds, config: VOConfig = VOConfig(), max_pairs: int = 150
     scale = 0.0
     fit = nees(np.zeros((6, 6)))
     if fit < NEES_TARGET:
-        # conservative fit: scale it down to the target (the dense/feature gate uses the
-        # scaled covariance too, so the pairs are the same only to first order: measured)
+        # conservative fit: scale it down to the target (the dense/feature gate keeps the
+        # fit's own covariance, so the pairs and poses are the same: exact)
         return FloorCalibration(0.0, 0.0, fit / NEES_TARGET, len(errs), fit, NEES_TARGET)
     if shape.any():
         lo, hi = 0.0, 1.0
