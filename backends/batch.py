@@ -14,15 +14,13 @@ from hybridloc.backends.factors import (
     GraphInput,
     X,
     check_motion_factors,
-    frame_factors,
+    frame_graph,
     indeterminate_hint,
-    initial_guess,
     poses_to_trajectory,
 )
-from hybridloc.backends.isam2 import REANCHOR_SIGMAS
 from hybridloc.defaults import CV_ACC_ROT, CV_ACC_TRANS, HUBER_THRESHOLD
 from hybridloc.errors import BackendError
-from hybridloc.events import Event, EventKind
+from hybridloc.events import Event
 
 
 @dataclass(frozen=True)
@@ -49,17 +47,12 @@ def build_graph(g: GraphInput, robust: str = "none", threshold: float = HUBER_TH
     events: dict[int, list[Event]] = {}
     previous = None
     for k in range(len(g)):
-        factors, linked = frame_factors(g, k, robust, threshold, motion_factors, cv_acc)
+        factors, guess, ev = frame_graph(g, k, previous, robust, threshold, motion_factors,
+                                         cv_acc, reanchor)
         for f in factors:
             graph.add(f)
-        guess = initial_guess(g, k, previous if linked else None)
-        if not g.valid[k] and not linked:
-            if not reanchor:
-                raise BackendError("no prior and no motion input: the frame is unconstrained",
-                                   frame=k)
-            sig = np.r_[[REANCHOR_SIGMAS[0]] * 3, [REANCHOR_SIGMAS[1]] * 3]
-            graph.add(gtsam.PriorFactorPose3(X(k), guess, gtsam.noiseModel.Diagonal.Sigmas(sig)))
-            events.setdefault(k, []).append(Event(EventKind.REANCHORED))
+        if ev:
+            events[k] = ev
         values.insert(X(k), guess)
         previous = guess
     return graph, values, events

@@ -16,8 +16,8 @@ import gtsam
 import numpy as np
 
 from hybridloc.defaults import CV_ACC_ROT, CV_ACC_TRANS, HUBER_THRESHOLD
-from hybridloc.errors import ConfigError, InputError
-from hybridloc.events import Event
+from hybridloc.errors import BackendError, ConfigError, InputError
+from hybridloc.events import Event, EventKind
 from hybridloc.io.streams import EstimateStream
 from hybridloc.io.trajectory import Trajectory
 from hybridloc.lie.geometry import between, se3_log, to_pose3
@@ -256,6 +256,31 @@ def measured_cv_acc(traj: Trajectory, valid: np.ndarray | None = None, min_tripl
     a = (v1 - v0) / np.sqrt(0.5 * (dt0 + dt1))[:, None]
     sd = 1.4826 * np.median(np.abs(a - np.median(a, 0)), 0)
     return float(np.sqrt(np.mean(sd[:3] ** 2))), float(np.sqrt(np.mean(sd[3:] ** 2)))
+
+
+#: Standard deviations (rad, m) of the weak prior that re-anchors an unconstrained frame.
+REANCHOR_SIGMAS = (np.pi, 100.0)
+
+
+def frame_graph(g, k: int, previous, robust: str, threshold: float, motion_factors: str,
+                cv_acc: tuple[float, float], reanchor: bool
+                ) -> tuple[list, "gtsam.Pose3", list[Event]]:
+    """Frame k's factors (:func:`frame_factors`), its initial value (:func:`initial_guess`
+    from ``previous``, the estimate of frame k-1) and events: a frame with neither a prior nor
+    a motion factor gets a weak prior (:data:`REANCHOR_SIGMAS`) at its guess when ``reanchor``,
+    else :class:`BackendError` names it. The one rule both smoothers follow."""
+    factors, linked = frame_factors(g, k, robust, threshold, motion_factors, cv_acc)
+    guess = initial_guess(g, k, previous if linked else None)
+    events: list[Event] = []
+    if not g.valid[k] and not linked:
+        if not reanchor:
+            raise BackendError("no prior and no motion input: the frame is unconstrained "
+                               "(reanchor is off)", frame=k)
+        sig = np.r_[[REANCHOR_SIGMAS[0]] * 3, [REANCHOR_SIGMAS[1]] * 3]
+        factors.append(gtsam.PriorFactorPose3(X(k), guess,
+                                              gtsam.noiseModel.Diagonal.Sigmas(sig)))
+        events.append(Event(EventKind.REANCHORED))
+    return factors, guess, events
 
 
 def initial_guess(g: GraphInput, k: int, previous) -> "gtsam.Pose3":

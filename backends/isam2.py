@@ -34,18 +34,14 @@ from hybridloc.backends.factors import (
     GraphInput,
     X,
     check_motion_factors,
-    frame_factors,
+    frame_graph,
     indeterminate_hint,
-    initial_guess,
     poses_to_trajectory,
 )
 from hybridloc.defaults import CV_ACC_ROT, CV_ACC_TRANS, HUBER_THRESHOLD
 from hybridloc.errors import BackendError, ConfigError
-from hybridloc.events import Event, EventKind
+from hybridloc.events import Event
 from hybridloc.io.streams import EstimateStream
-
-#: Standard deviations (rad, m) of the weak prior that re-anchors an unconstrained frame.
-REANCHOR_SIGMAS = (np.pi, 100.0)
 
 
 @dataclass(frozen=True)
@@ -150,21 +146,12 @@ class SlidingWindowISAM2:
         c = self.config
         g = self.buffer
         k = g.append(R, t, cov, valid, motion, timestamp, segment)
-        factors, linked = frame_factors(g, k, c.robust, c.robust_threshold,
-                                        c.motion_factors, (c.cv_acc_rot, c.cv_acc_trans))
-        guess = initial_guess(g, k, self._previous if linked else None)
+        factors, guess, events = frame_graph(g, k, self._previous, c.robust,
+                                             c.robust_threshold, c.motion_factors,
+                                             (c.cv_acc_rot, c.cv_acc_trans), c.reanchor)
         graph = gtsam.NonlinearFactorGraph()
         for f in factors:
             graph.add(f)
-        events: list[Event] = []
-        if not g.valid[k] and not linked:
-            if not c.reanchor:
-                raise BackendError("no prior and no motion input: the frame is "
-                                   "unconstrained (reanchor is off)", frame=k)
-            sig = np.r_[[REANCHOR_SIGMAS[0]] * 3, [REANCHOR_SIGMAS[1]] * 3]
-            graph.add(gtsam.PriorFactorPose3(X(k), guess,
-                                             gtsam.noiseModel.Diagonal.Sigmas(sig)))
-            events.append(Event(EventKind.REANCHORED))
         values = gtsam.Values()
         values.insert(X(k), guess)
         stamps = gtsam.FixedLagSmootherKeyTimestampMap()
