@@ -168,13 +168,13 @@ class RGBDOdometry:
     def step(self, gray: np.ndarray, depth: np.ndarray) -> VOResult | None:
         """The motion from the previous frame to this one (None on the first frame)."""
         self._check(gray, depth)
+        t0 = time.perf_counter()
         depth = np.where((depth >= self.cfg.min_depth) & (depth <= self.cfg.max_depth),
                          depth, 0).astype(np.float32)
         kp, desc = self.sift.detectAndCompute(gray, None)
         prev, self._prev = self._prev, (gray, depth, kp, desc)
         if prev is None:
             return None
-        t0 = time.perf_counter()
         res = self._estimate(prev, (gray, depth, kp, desc))
         res.ms = (time.perf_counter() - t0) * 1e3
         return res
