@@ -52,7 +52,7 @@ def test_cnn_real_tum(tmp_path):
 @pytest.mark.slow
 def main_synth(out) -> bool:
     from hybridloc.cli.main import main
-    return main(["synth", "--out", str(out), "--frames", "12", "--quiet"]) == 0
+    return main(["synth", "--out", str(out), "--frames", "40", "--quiet"]) == 0
 
 
 def test_benchmarks_run(tmp_path):

@@ -222,7 +222,13 @@ class RGBDOdometry:
         rvec, tvec = cv2.solvePnPRefineLM(X[idx], uv[idx], self.K, None, rvec, tvec)
         Rk, _ = cv2.Rodrigues(rvec)
         R, t = Rk.T, -Rk.T @ tvec[:, 0]          # U = [Rk | tk]^-1: camera k in camera k-1
-        fit = fit_covariance(self.K, X[idx], uv[idx], R, t)
+        try:
+            fit = fit_covariance(self.K, X[idx], uv[idx], R, t)
+        except np.linalg.LinAlgError:
+            fit = np.full((6, 6), np.nan)
+        if not (np.isfinite(fit).all() and np.linalg.eigvalsh(fit)[0] > 0):
+            return failed_result(f"degenerate PnP fit on {len(idx)} inliers (its information "
+                                 "matrix is singular)")
         cov = c.cov_scale * fit + np.diag([c.floor_rad ** 2] * 3 + [c.floor_m ** 2] * 3)
         res = VOResult(True, R, t, cov, "features", len(idx))
         if self.dense is not None:
