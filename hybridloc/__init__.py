@@ -1,6 +1,10 @@
 """hybridloc: monocular camera localization from CNN pose estimates, refined by an SE(3)
 particle filter and smoothed by a sliding-window iSAM2 factor graph.
 
+The centre is :class:`hybridloc.Localizer` (one frame in, its causal pose and covariance out;
+:mod:`hybridloc.app.localizer`), fed :class:`hybridloc.Frame` values. Layers: see
+docs/ARCHITECTURE.md.
+
 Poses are camera-to-world ``(R, t)``; tangent vectors and covariances use gtsam's
 ``[rotation, translation]`` body-frame chart everywhere (see :mod:`hybridloc.lie.geometry`).
 """
