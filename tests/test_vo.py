@@ -228,3 +228,14 @@ def test_a_missing_depth_frame_is_named(rendered, model, tmp_path, capsys):
     err = capsys.readouterr().err.strip().splitlines()[-1]
     assert "needs a depth image for every frame; frame 39" in err and "depth.txt" in err
     assert not (tmp_path / "out").exists()
+
+
+def test_image_runs_default_to_odometry_where_there_is_depth(rendered, tmp_path):
+    import shutil
+
+    from hybridloc.cli.run import default_image_motion
+    assert default_image_motion(str(rendered / "query")) == "vo"
+    q = tmp_path / "q"
+    shutil.copytree(rendered / "query", q)
+    (q / "depth.txt").unlink()
+    assert default_image_motion(str(q)) == "constant-velocity"

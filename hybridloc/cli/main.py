@@ -60,7 +60,8 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--groundtruth-format",
                    choices=["auto", "tum", "npy", "7scenes", "colmap", "euroc"])
     r.add_argument("--motion", help="oracle | constant-velocity | vo | vo-rgbd (RGB-D odometry "
-                   "of --images frames with depth) | TUM odometry FILE")
+                   "of --images frames with depth) | TUM odometry FILE (default: oracle; with "
+                   "--images, vo where every frame has depth, else constant-velocity)")
     r.add_argument("--motion-rot-std", type=float, help="constant-velocity/odometry rotation "
                    "noise, rad per sqrt(s)")
     r.add_argument("--motion-trans-std", type=float, help="constant-velocity/odometry "

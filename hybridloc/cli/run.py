@@ -10,6 +10,7 @@ from hybridloc.app.localizer import PRIORS
 from hybridloc.app.registry import make_backends, make_frontend
 from hybridloc.app.sources import FileMeasurements, check_vo_source, sidecar_path
 from hybridloc.errors import ConfigError, InputError
+from hybridloc.io.datasets import read_tum_rgbd
 from hybridloc.io.files import OutputFolder
 
 
@@ -56,6 +57,16 @@ PARSED_FLAGS = {
 }
 
 
+def default_image_motion(folder: str) -> str:
+    """``vo`` when every frame of the TUM RGB-D folder has a depth image, else
+    ``constant-velocity``."""
+    try:
+        ds = read_tum_rgbd(folder)
+    except InputError:
+        return "constant-velocity"          # the run itself reports what is wrong with it
+    return "vo" if all(f.depth is not None for f in ds.frames) else "constant-velocity"
+
+
 def config_from_args(args) -> C.RunConfig:
     """The run configuration: ``--config`` (or the defaults), then every flag given, through
     :data:`FLAG_FIELDS` and :data:`PARSED_FLAGS`; resolved and checked once, before any work."""
@@ -85,6 +96,11 @@ def config_from_args(args) -> C.RunConfig:
     # line or in a config file, --images runs take the 'cnn' preset (the 'default' preset's
     # 1000 particles collapse under them)
     preset = args.preset or (cfg.filter.preset if args.config or not args.images else "cnn")
+    if args.images and not args.config and "source" not in sections["motion"]:
+        # image runs measure their own motion: RGB-D odometry where every frame has depth (it
+        # measured better than constant velocity, docs/RESULTS.md section 6), else constant
+        # velocity; never the oracle by default (it reads ground truth)
+        sections["motion"]["source"] = default_image_motion(args.images)
     cfg = replace(cfg, input=replace(cfg.input, **inp),
                   motion=replace(cfg.motion, **sections["motion"]),
                   filter=C.FilterConfig(preset, filt),
