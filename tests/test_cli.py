@@ -31,6 +31,9 @@ def check_schema(doc: dict, streams: set[str]) -> None:
             for k in ("translation", "rotation", "rotation_deg"):
                 assert set(s[k]) == STATS and all(np.isfinite(list(s[k].values())))
             assert "ate" in s and "rpe" in s and s["ate"]["translation"]["rmse"] > 0
+            assert set(s["recall"]) == {"1cm_1deg", "2cm_2deg", "5cm_5deg", "10cm_5deg",
+                                        "25cm_2deg"}
+            assert all(0 <= v <= 1 for v in s["recall"].values())
     for row, v in doc["table1"].items():
         assert set(v) == {"min", "max", "mean", "var"}, row
     # every stage that ran was timed (a stage left out of the timing reads 0)

@@ -120,3 +120,22 @@ def test_summary_keys(floor_dir):
     gt = read_npy(floor_dir / "groundtruth.npy")
     s = ate_rpe_summary(read_npy(floor_dir / "unfused.npy"), gt)
     assert set(s) == {"ate", "rpe"} and s["ate"]["translation"]["rmse"] > 0
+
+
+def test_relocalization_recall_counts_frames_within_both_thresholds():
+    from hybridloc.errors import InputError
+    from hybridloc.evaluation.metrics import parse_recall_thresholds, recall
+    n = 4
+    gt = Trajectory(np.arange(n), np.tile(np.eye(3), (n, 1, 1)), np.zeros((n, 3)))
+    # errors: (0.5 cm, 0.5 deg), (1.5 cm, 0.5 deg), (0.5 cm, 3 deg), (30 cm, 0.1 deg)
+    t = np.array([[0.005, 0, 0], [0.015, 0, 0], [0, 0.005, 0], [0, 0, 0.3]])
+    ang = np.radians([0.5, 0.5, 3.0, 0.1])
+    R = np.array([G.so3_exp(np.array([0.0, 0.0, a])) for a in ang])
+    r = recall(Trajectory(np.arange(n), R, t), gt)
+    assert r == {"1cm_1deg": 0.25, "2cm_2deg": 0.5, "5cm_5deg": 0.75, "10cm_5deg": 0.75,
+                 "25cm_2deg": 0.5}
+    assert parse_recall_thresholds("0.05,5;0.1,5") == ((0.05, 5.0), (0.1, 5.0))
+    with pytest.raises(InputError, match="expected 'M,DEG"):
+        parse_recall_thresholds("5cm")
+    with pytest.raises(InputError, match="must be > 0"):
+        parse_recall_thresholds("0,5")

@@ -15,7 +15,7 @@ from tqdm import tqdm
 
 from hybridloc.app.localizer import PRIORS, Frame, Localizer, latency_summary
 from hybridloc.errors import ConfigError
-from hybridloc.evaluation.metrics import ate_rpe_summary, paper_statistics, table1
+from hybridloc.evaluation.metrics import ate_rpe_summary, paper_statistics, recall, table1
 from hybridloc.events import Event
 from hybridloc.frontends.pf.filter import PFConfig
 from hybridloc.frontends.pf.motion import MotionSource
@@ -111,9 +111,11 @@ def run_pipeline(stream: MeasurementStream, motion: MotionSource, frontend: Filt
 
 def evaluate_stream(est: Trajectory, gt: Trajectory) -> dict[str, Any]:
     """The metrics.json block of one stream: translation, rotation (chordal), rotation_deg
-    statistics over frames, plus ATE and RPE (evo's definitions, no alignment)."""
+    statistics over frames, ATE and RPE (evo's definitions, no alignment) and the
+    relocalization recall at :data:`~hybridloc.evaluation.metrics.RECALL_THRESHOLDS`."""
     out: dict[str, Any] = dict(paper_statistics(est, gt))
     out.update(ate_rpe_summary(est, gt))
+    out["recall"] = recall(est, gt)
     out["n_frames"] = len(est)
     return out
 

@@ -2,16 +2,25 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Sequence
 
 from hybridloc.app.sources import align_to_reference
 from hybridloc.errors import InputError
-from hybridloc.evaluation.metrics import Alignment, ate_rpe_summary, paper_statistics
+from hybridloc.evaluation.metrics import (
+    RECALL_THRESHOLDS,
+    Alignment,
+    ate_rpe_summary,
+    paper_statistics,
+    parse_recall_thresholds,
+    recall,
+)
 from hybridloc.io.files import write_json
 from hybridloc.io.trajectory import read_trajectory
 
 
 def evaluate_files(estimate: str, groundtruth: str, fmt: str | None = None,
-                   alignment: Alignment = "none") -> dict:
+                   alignment: Alignment = "none",
+                   thresholds: Sequence[tuple[float, float]] = RECALL_THRESHOLDS) -> dict:
     est = read_trajectory(estimate, None if fmt in (None, "auto") else fmt)
     gt = read_trajectory(groundtruth)
     frames, valid, gt_al, dropped = align_to_reference(est, gt, 0.02)
@@ -22,13 +31,16 @@ def evaluate_files(estimate: str, groundtruth: str, fmt: str | None = None,
            "unmatched_estimates": dropped}
     out.update(paper_statistics(frames, gt_al))
     out.update(ate_rpe_summary(frames, gt_al, alignment))
+    out["recall"] = recall(frames, gt_al, thresholds)
     return out
 
 
 def command(args) -> int:
     if args.json and Path(args.json).is_dir():
         raise InputError("--json names a folder; give a file name", args.json)
-    res = evaluate_files(args.estimate, args.groundtruth, args.format, args.alignment)
+    thresholds = parse_recall_thresholds(args.recall) if args.recall else RECALL_THRESHOLDS
+    res = evaluate_files(args.estimate, args.groundtruth, args.format, args.alignment,
+                         thresholds)
     if args.json:
         write_json(args.json, res)
     if args.quiet:
@@ -47,6 +59,7 @@ def command(args) -> int:
     if r["translation"]:
         print(f"RPE (delta {r['delta']} frame): translation RMSE {r['translation']['rmse']:.4f} "
               f"m, rotation RMSE {r['rotation_deg']['rmse']:.3f} deg")
+    print("recall: " + ", ".join(f"{k} {v:.3f}" for k, v in res["recall"].items()))
     if args.json is None:
         return 0
     print(f"wrote {args.json}")

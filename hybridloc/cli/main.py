@@ -110,6 +110,9 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--format", choices=["auto", "tum", "npy", "7scenes", "colmap", "euroc"])
     e.add_argument("--alignment", choices=["none", "se3", "sim3"], default="none")
     e.add_argument("--json", help="also write the result to this JSON file")
+    e.add_argument("--recall", metavar="M,DEG;M,DEG",
+                   help="relocalization recall thresholds, metres and degrees (default "
+                        "0.01,1;0.02,2;0.05,5;0.1,5;0.25,2)")
     _common(e)
 
     t = sub.add_parser("train", help="train the CNN descriptor on a posed TUM RGB-D folder")

@@ -46,6 +46,40 @@ def rotation_error_deg(R_est: Array, R_gt: Array) -> Array:
     return np.degrees(rotation_angle(np.swapaxes(R_gt, -1, -2) @ R_est))
 
 
+#: The relocalization community's recall thresholds (m, degrees): 1 cm/1 deg, 2 cm/2 deg,
+#: 5 cm/5 deg, 10 cm/5 deg and 25 cm/2 deg.
+RECALL_THRESHOLDS: tuple[tuple[float, float], ...] = ((0.01, 1.0), (0.02, 2.0), (0.05, 5.0),
+                                                       (0.10, 5.0), (0.25, 2.0))
+
+
+def recall_key(m: float, deg: float) -> str:
+    """``"5cm_5deg"``-style name of a threshold pair (m, degrees)."""
+    return f"{m * 100:g}cm_{deg:g}deg"
+
+
+def recall(est: Trajectory, gt: Trajectory,
+           thresholds: Sequence[tuple[float, float]] = RECALL_THRESHOLDS) -> dict[str, float]:
+    """Relocalization recall: for each ``(metres, degrees)`` pair the fraction of frames whose
+    translation error is at most the metres and whose rotation error is at most the degrees."""
+    et = translation_error(est.t, gt.t)
+    er = rotation_error_deg(est.R, gt.R)
+    return {recall_key(m, d): float(np.mean((et <= m) & (er <= d))) for m, d in thresholds}
+
+
+def parse_recall_thresholds(text: str) -> tuple[tuple[float, float], ...]:
+    """``"0.05,5;0.1,5"`` -> ``((0.05, 5.0), (0.1, 5.0))`` (metres, degrees; both > 0)."""
+    out = []
+    for part in text.split(";"):
+        try:
+            m, d = (float(x) for x in part.split(","))
+        except ValueError:
+            raise InputError(f"recall thresholds {text!r}: expected 'M,DEG;M,DEG;...'") from None
+        if not (m > 0 and d > 0 and np.isfinite(m) and np.isfinite(d)):
+            raise InputError(f"recall threshold {part!r}: both values must be > 0")
+        out.append((m, d))
+    return tuple(out)
+
+
 def stats(x: Array) -> dict[str, float]:
     """``min, max, mean, var`` (population), ``median``, ``rmse`` of a 1-D array."""
     x = np.asarray(x, dtype=np.float64)
