@@ -112,7 +112,6 @@ class SlidingWindowISAM2:
 
     backend_name = "isam2"
     config_class = ISAM2Config
-    stream_names = ("isam2_causal", "isam2_lagged", "isam2_smoothed")
 
     def __init__(self, config: ISAM2Config | None = None) -> None:
         self.config = (config or ISAM2Config()).validate()

@@ -41,21 +41,19 @@ def run(ds, frames: int, cfg: VOConfig, dense_only: bool = False) -> dict:
     gt = ds.poses()
     vo = RGBDOdometry(ds.camera, cfg)
     et, er, nees, fails, methods = [], [], [], 0, {}
+    prev = None
     t0 = time.perf_counter()
     for k in range(len(ds)):
         gray, depth = ds.gray(k), ds.depth(k)
-        if dense_only:
-            r = None
-            if k > 0:
-                res = vo._dense(prev[0], prev[1], gray, depth)  # noqa: F821
-                r = res
-            prev = (gray, depth)  # noqa: F841
-            if k == 0:
+        if dense_only:                       # cv2.Odometry as it comes, no feature check
+            pair, prev = prev, (gray, depth)
+            if pair is None:
                 continue
-            if r is None:
+            dense = vo._dense(*pair, gray, depth)
+            if dense is None:
                 fails += 1
                 continue
-            R, t, cov = r[0], r[1], None
+            (R, t), cov = dense, None
         else:
             res = vo.step(gray, depth)
             if res is None:

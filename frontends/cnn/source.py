@@ -23,7 +23,7 @@ from hybridloc.frontends.cnn.fusion import MotionFusion, fuse_information
 from hybridloc.frontends.cnn.locator import GeometricLocator, LocatorConfig, LocatorResult, extract
 from hybridloc.frontends.cnn.retrieval import similar_poses
 from hybridloc.frontends.cnn.training import frame_range, load_model
-from hybridloc.frontends.vo.rgbd import RGBDOdometry, VOConfig, calibrate_floor
+from hybridloc.frontends.vo.rgbd import calibrated_odometry
 from hybridloc.io.datasets import ImageDataset, read_tum_rgbd
 from hybridloc.io.streams import MeasurementStream, check_unmatched
 from hybridloc.io.trajectory import Trajectory, fill_missing
@@ -63,7 +63,8 @@ class CNNConfig:
 @dataclass
 class CNNFrame:
     """One query image through the CNN frontend: the locator's result (``unfused``), the
-    fusion's (``fused``), the filter's measurement ``(R, t, cov)`` or None, the first retrieval
+    fusion's (``fused``), the filter's measurement ``(R, t, cov)`` or None (of the ``feed``: the
+    fused stream as :func:`filter_measurement` says, or the locator's pose), the first retrieval
     candidate (``nearest``), the one the pose came from (``retrieved``), ms per stage."""
 
     unfused: LocatorResult
@@ -79,7 +80,8 @@ class CNNResult:
     """Per query frame: unfused and fused poses with covariances, flags, the nearest database
     frame (``nearest``) and the candidate the unfused pose came from (``retrieved``);
     ``seconds``: ms per frame of each stage; ``setup_seconds``: the one-time SIFT extraction of
-    the database frames (the map), which the per-frame figures leave out."""
+    the database frames (the map), which the per-frame figures leave out; ``measurements``: what
+    the filter gets of each frame (:attr:`CNNFrame.measurement`)."""
 
     unfused: list
     fused: list
@@ -87,6 +89,7 @@ class CNNResult:
     retrieved: np.ndarray
     seconds: dict[str, float]
     setup_seconds: float = 0.0
+    measurements: list = field(default_factory=list)
 
 
 def check_images(ds: ImageDataset, model_camera, where: str) -> None:
@@ -134,7 +137,7 @@ class CNNLocalizer:
     def measure(self, rgb: np.ndarray) -> CNNFrame:
         """One query image (uint8 RGB, the training images' size): descriptor, retrieval,
         locator (unfused), fusion (fused), and what the filter gets of it
-        (:func:`filter_measurement`). Stage times in ms."""
+        (:attr:`CNNFrame.measurement`). Stage times in ms."""
         c = self.config
         cam = self.train.camera
         if rgb.ndim != 3 or rgb.shape[2] != 3 or rgb.shape[:2] != (cam.height, cam.width):
@@ -158,7 +161,11 @@ class CNNLocalizer:
         t2 = time.perf_counter()
         fused = self.fusion.step((res.R, res.t, res.cov) if res and res.ok else None)
         secs["fusion"] = time.perf_counter() - t2
-        return CNNFrame(res, fused, filter_measurement(res, fused), int(cands[0]), int(retrieved),
+        if c.feed == "fused":
+            z = filter_measurement(res, fused)
+        else:
+            z = (res.R, res.t, res.cov) if res.ok else None
+        return CNNFrame(res, fused, z, int(cands[0]), int(retrieved),
                         {k: v * 1e3 for k, v in secs.items()})
 
     def localize(self, ds: ImageDataset, progress: bool = False) -> CNNResult:
@@ -176,7 +183,8 @@ class CNNLocalizer:
               for s in CNN_STAGES}
         return CNNResult([f.unfused for f in frames], [f.fused for f in frames],
                          np.array([f.nearest for f in frames], dtype=np.int64),
-                         np.array([f.retrieved for f in frames], dtype=np.int64), ms, setup)
+                         np.array([f.retrieved for f in frames], dtype=np.int64), ms, setup,
+                         [f.measurement for f in frames])
 
     def _locate(self, gray: np.ndarray, q, cands: list[int], secs: dict[str, float]):
         """The locator's result for one query from its retrieval candidates (``select``) and
@@ -284,15 +292,11 @@ class CNNMeasurements:
         fu_p = [(f.R, f.t) if f.R is not None else None for f in res.fused]
         un, un_ok = _trajectory(ts, un_p, names)
         fu, fu_ok = _trajectory(ts, fu_p, names)
-        big = np.diag([1.0] * 3 + [1.0] * 3)
-        un_cov = np.array([r.cov if r.ok else big for r in res.unfused])
+        big = np.eye(6)                       # placeholder covariance of frames without one
+        z = res.measurements
+        frames, valid = _trajectory(ts, [(m[0], m[1]) if m else None for m in z], names)
+        covs = np.array([m[2] if m else big for m in z])
         feed = self.config.feed
-        if feed == "fused":
-            z = filter_measurements(res.unfused, res.fused)
-            frames, valid = _trajectory(ts, [(m[0], m[1]) if m else None for m in z], names)
-            covs = np.array([m[2] if m else big for m in z])
-        else:
-            frames, valid, covs = un, un_ok, un_cov
         gt = None if blind else ds.poses()
         flags = [f.flag for f in res.fused]
         info = {"feed": f"cnn_{feed}", "images": str(self.images), "model": str(self.model),
@@ -306,12 +310,12 @@ class CNNMeasurements:
                 "retrieval_recall_at_1": None if gt is None else _recall(loc, res, gt)}
         odo = None
         if self.odometry:
-            odo, info["vo"] = rgbd_odometry(ds, loc.model.data, self.progress)
+            odo, info["vo"] = rgbd_odometry(ds, loc.train, self.progress)
         return MeasurementStream(frames, valid, covs, gt, {"cnn_unfused": un, "cnn_fused": fu},
                                  info, {"cnn_unfused": un_ok, "cnn_fused": fu_ok}, odo)
 
 
-def rgbd_odometry(ds: ImageDataset, train_folder: str | Path, progress: bool = False
+def rgbd_odometry(ds: ImageDataset, train: ImageDataset, progress: bool = False
                   ) -> tuple[list, dict]:
     """RGB-D odometry over the query frames (``RGBDOdometry``; a new segment starts anew), its
     covariance floor learned on the model's training frames (``calibrate_floor``: they have
@@ -322,9 +326,7 @@ def rgbd_odometry(ds: ImageDataset, train_folder: str | Path, progress: bool = F
         raise InputError(f"--motion vo-rgbd needs a depth image for every frame; frame {missing} "
                          f"({ds.frames[missing].name}) has none in depth.txt", ds.root)
     t0 = time.perf_counter()
-    cal = calibrate_floor(read_tum_rgbd(train_folder))
-    vo = RGBDOdometry(ds.camera, VOConfig(floor_rad=cal.floor_rad, floor_m=cal.floor_m,
-                                          cov_scale=cal.cov_scale))
+    vo, cal = calibrated_odometry(train, ds.camera)
     out: list = []
     it = range(len(ds))
     if progress:

@@ -193,6 +193,17 @@ class ParticleFilter:
         """The particles' log-weights (None before initialization)."""
         return None if self.R is None else self.W.log
 
+    def restart(self, frame: int) -> None:
+        """Forget the particles and the last estimate: the next measurement (frame ``frame``,
+        a new segment) initializes the filter again."""
+        self.R = None
+        self._frame = frame
+        self._last = None
+
+    def skip(self) -> None:
+        """Count a frame the filter could not step (no particles and no measurement yet)."""
+        self._frame += 1
+
     def set_particles(self, R: np.ndarray, t: np.ndarray, logw: np.ndarray | None = None
                       ) -> None:
         """Replace the particle set: ``R (N,3,3)``, ``t (N,3)`` camera-to-world, log-weights
@@ -572,15 +583,13 @@ class FilterTracker:
         if new_segment and self._seen:
             if self.waiting:
                 raise InputError("a segment has no measurement at all", frame=self.waiting[0])
-            pf.R = None
-            pf._frame = k
-            pf._last = None
+            pf.restart(k)
             self.history = []
         self._seen = True
         mi = None if new_segment else self.motion.motion(k, self.history)
         if pf.R is None and measurement is None:          # nothing to start from yet
             self.waiting.append(k)
-            pf._frame += 1
+            pf.skip()
             return []
         e = pf.step(measurement, mi, cov)
         done = [TrackedFrame(j, FilterEstimate(e.R, e.t, e.cov, e.paper_mean, e.paper_cov,

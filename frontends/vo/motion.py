@@ -9,7 +9,7 @@ FAILED_SIGMAS` for the graph: a wide input, never a confident wrong one.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Sequence
 
 import numpy as np
@@ -28,7 +28,6 @@ class VisualOdometryMotion:
     results: Sequence[VOResult | None]
     fallback: ConstantVelocityMotion
     name: str = "vo"
-    failures: list[int] = field(default_factory=list)
 
     def motion(self, k: int, history: Sequence[tuple[np.ndarray, np.ndarray]] = ()
                ) -> MotionInput | None:

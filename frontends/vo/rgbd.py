@@ -327,6 +327,10 @@ def calibrate_floor(ds, config: VOConfig = VOConfig(), max_pairs: int = 150
                             len(errs), fit, nees(floor))
 
 
-def relative_groundtruth(R: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """``x_{k-1}^-1 x_k`` of consecutive camera-to-world poses (N-1 of them)."""
-    return between(R[:-1], t[:-1], R[1:], t[1:])
+def calibrated_odometry(train, camera: Camera, config: VOConfig = VOConfig()
+                        ) -> tuple[RGBDOdometry, FloorCalibration]:
+    """An :class:`RGBDOdometry` for ``camera`` with its covariance calibrated on the posed
+    frames with depth of ``train`` (:func:`calibrate_floor`), and the calibration."""
+    cal = calibrate_floor(train, config)
+    return RGBDOdometry(camera, replace(config, floor_rad=cal.floor_rad, floor_m=cal.floor_m,
+                                        cov_scale=cal.cov_scale)), cal

@@ -32,15 +32,15 @@ from hybridloc.app.config import RunConfig, resolve
 from hybridloc.app.registry import make_backends, make_filter_config
 from hybridloc.app.sources import VO_SOURCES, check_vo_source, motion_source
 from hybridloc.backends.factors import GraphInput
+from hybridloc.backends.isam2 import FrameEstimate
 from hybridloc.errors import ConfigError, InputError
 from hybridloc.events import Event
 from hybridloc.frontends.pf.filter import FilterEstimate, FilterTracker, ParticleFilter, PFConfig
 from hybridloc.frontends.pf.motion import ConstantVelocityMotion, MotionInput, MotionSource
 from hybridloc.frontends.vo.motion import VisualOdometryMotion
-from hybridloc.frontends.vo.rgbd import RGBDOdometry, VOConfig, calibrate_floor
+from hybridloc.frontends.vo.rgbd import RGBDOdometry, calibrated_odometry
 from hybridloc.io.streams import EstimateStream
 from hybridloc.io.trajectory import Trajectory, fill_missing
-from hybridloc.lie.means import check_covariance
 
 #: The priors a smoother can take from the filter (see ``BackendConfig.priors``).
 PRIORS = ("posterior", "update")
@@ -126,6 +126,12 @@ class OfflineBackend(Protocol):
     def run(self, g: GraphInput, progress: bool = False): ...
 
 
+def _pose_estimate(f: FrameEstimate) -> PoseEstimate:
+    """A smoother's estimate (gtsam ``Pose3``) as a :class:`PoseEstimate`."""
+    return PoseEstimate(f.frame, f.pose.rotation().matrix(), np.asarray(f.pose.translation()),
+                        f.cov)
+
+
 class _Recorder:
     """Every stream's estimates by frame, assembled into :class:`EstimateStream` objects."""
 
@@ -144,9 +150,9 @@ class _Recorder:
     def add(self, name: str, e: PoseEstimate) -> None:
         self.poses.setdefault(name, {})[e.frame] = e
 
-    def stream(self, name: str, placeholder: Trajectory | None = None) -> EstimateStream:
-        """Stream ``name`` over all frames; frames it lacks take ``placeholder``'s pose (or its
-        previous pose) and are left out of ``valid``."""
+    def stream(self, name: str) -> EstimateStream:
+        """Stream ``name`` over all frames; frames it lacks take the previous pose it has (or
+        the first) and are left out of ``valid``."""
         n = len(self.timestamps)
         got = self.poses.get(name, {})
         valid = np.array([k in got for k in range(n)])
@@ -154,11 +160,8 @@ class _Recorder:
         covs = np.full((n, 6, 6), np.nan)
         for k, e in got.items():
             R[k], t[k], covs[k] = e.R, e.t, e.cov
-        if not valid.all():
-            if placeholder is not None:
-                R[~valid], t[~valid] = placeholder.R[~valid], placeholder.t[~valid]
-            else:
-                R, t = fill_missing(R, t, valid) if valid.any() else (R, t)
+        if not valid.all() and valid.any():
+            R, t = fill_missing(R, t, valid)
         names = None if any(x is None for x in self.names) else [str(x) for x in self.names]
         tr = Trajectory(np.array(self.timestamps), R, t, names, np.array(self.segments))
         return EstimateStream(tr, covs, None if valid.all() else valid)
@@ -235,9 +238,7 @@ class Localizer:
                 raise ConfigError(f"--motion {cfg.motion.source} needs image frames with depth "
                                   "and a model folder (its training frames calibrate the "
                                   "odometry's covariance)")
-            cal = calibrate_floor(cnn.train)
-            odometry = RGBDOdometry(cnn.train.camera, VOConfig(
-                floor_rad=cal.floor_rad, floor_m=cal.floor_m, cov_scale=cal.cov_scale))
+            odometry, _ = calibrated_odometry(cnn.train, cnn.train.camera)
             cv = motion_source(replace(cfg.motion, source="constant-velocity"), frame_interval)
             assert isinstance(cv, ConstantVelocityMotion)
             motion = VisualOdometryMotion([], cv)
@@ -256,23 +257,14 @@ class Localizer:
                 raise ConfigError("an image frame needs a model folder (Localizer.from_config("
                                   "..., model=...))")
             r = self.cnn.measure(f.image)
-            big = np.eye(6)
             if r.unfused.ok:
                 out["cnn_unfused"] = [PoseEstimate(k, r.unfused.R, r.unfused.t, r.unfused.cov)]
             if r.fused.R is not None:
                 out["cnn_fused"] = [PoseEstimate(k, r.fused.R, r.fused.t, r.fused.cov)]
-            if self.cnn.config.feed == "unfused":
-                z = (r.unfused.R, r.unfused.t, r.unfused.cov) if r.unfused.ok else None
-            else:
-                z = r.measurement
-            self.last_cnn = r
-            return (None, None) if z is None else ((z[0], z[1]), z[2] if z[2] is not None
-                                                    else big)
+            z = r.measurement
+            return (None, None) if z is None else ((z[0], z[1]), z[2])
         if f.pose is None:
-            return None, None
-        if f.cov is not None:
-            check_covariance(np.asarray(f.cov, dtype=np.float64), "measurement covariance",
-                             frame=k)
+            return None, None                 # the filter checks the pose and covariance
         return (np.asarray(f.pose[0], dtype=np.float64), np.asarray(f.pose[1], dtype=np.float64)
                 ), (None if f.cov is None else np.asarray(f.cov, dtype=np.float64))
 
@@ -341,13 +333,9 @@ class Localizer:
         rec = self.recorder
         s = b.add(R, t, cov, True, self.motions[j], rec.timestamps[j], rec.segments[j])
         name = b.backend_name
-        p = s.causal.pose
-        out.setdefault(f"{name}_causal", []).append(
-            PoseEstimate(j, p.rotation().matrix(), np.asarray(p.translation()), s.causal.cov))
-        for f in s.finalized:
-            out.setdefault(f"{name}_lagged", []).append(
-                PoseEstimate(f.frame, f.pose.rotation().matrix(), np.asarray(f.pose.translation()),
-                             f.cov))
+        out.setdefault(f"{name}_causal", []).append(_pose_estimate(s.causal))
+        if s.finalized:
+            out.setdefault(f"{name}_lagged", []).extend(_pose_estimate(f) for f in s.finalized)
         if s.events:
             self.events.setdefault(name, {})[j] = list(s.events)
 
@@ -361,13 +349,22 @@ class Localizer:
             name = b.backend_name
             if len(self.filter_estimates) == 0:
                 continue
-            for f in b.finish():
-                out.setdefault(f"{name}_lagged", []).append(
-                    PoseEstimate(f.frame, f.pose.rotation().matrix(),
-                                 np.asarray(f.pose.translation()), f.cov))
+            final = b.finish()
+            if final:
+                out.setdefault(f"{name}_lagged", []).extend(_pose_estimate(f) for f in final)
         for name, es in out.items():
             for e in es:
                 self.recorder.add(name, e)
+        for b in self.streaming:
+            # the final estimate of every frame: the window's from the last solution, older
+            # ones from just before they left it (what the lagged stream holds)
+            lag = f"{b.backend_name}_lagged"
+            items = list(self.recorder.poses.items())
+            names = [n for n, _ in items]
+            if lag in names:
+                items.insert(names.index(lag) + 1,
+                             (f"{b.backend_name}_smoothed", dict(self.recorder.poses[lag])))
+                self.recorder.poses = dict(items)
         if self.offline:
             g = self.graph_input()
             for ob in self.offline:
@@ -398,33 +395,17 @@ class Localizer:
         return GraphInput(priors, np.array([p[2] for p in pri]),
                           [self.motions[j] for j in range(n)])
 
-    def streams(self, placeholder: Trajectory | None = None) -> dict[str, EstimateStream]:
-        """Every stream so far as :class:`EstimateStream` over all frames (the CNN streams
-        only on the frames where they have a pose, placeholders from ``placeholder``)."""
-        names = list(self.recorder.poses)
-        if self._finished:
-            for b in self.streaming:
-                lag = f"{b.backend_name}_lagged"
-                if lag in self.recorder.poses:
-                    # the final estimate of every frame: the window's from the last solution,
-                    # older ones from just before they left it (what the lagged stream holds)
-                    smoothed = f"{b.backend_name}_smoothed"
-                    self.recorder.poses[smoothed] = dict(self.recorder.poses[lag])
-                    names = [n for n in names if n != smoothed]
-                    names.insert(names.index(lag) + 1, smoothed)
+    def streams(self) -> dict[str, EstimateStream]:
+        """Every stream so far as :class:`EstimateStream` over all frames (the CNN streams only
+        on the frames where they have a pose)."""
         out = {}
-        for n in dict.fromkeys(names):
-            s = self.recorder.stream(n, placeholder)
+        for n in self.recorder.poses:
+            s = self.recorder.stream(n)
             if n.startswith("cnn_"):
                 s = EstimateStream(s.trajectory, None, s.valid if s.valid is not None
                                    else np.ones(len(s.trajectory), bool))
             out[n] = s
         return out
-
-    def filter_events(self) -> dict[str, dict[int, list[Event]]]:
-        """Events by stage and frame (the filter's ``recover``, ``reinit``, ...; iSAM2's
-        ``re-anchored``)."""
-        return self.events
 
 
 def latency_summary(rows: Sequence[dict[str, float]]) -> dict[str, dict[str, float]]:

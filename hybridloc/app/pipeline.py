@@ -13,7 +13,7 @@ from typing import Any, Protocol, Sequence, runtime_checkable
 
 from tqdm import tqdm
 
-from hybridloc.app.localizer import PRIORS, Frame, Localizer, latency_summary
+from hybridloc.app.localizer import Frame, Localizer, latency_summary
 from hybridloc.errors import ConfigError
 from hybridloc.evaluation.metrics import ate_rpe_summary, paper_statistics, recall, table1
 from hybridloc.events import Event
@@ -80,8 +80,6 @@ def run_pipeline(stream: MeasurementStream, motion: MotionSource, frontend: Filt
     Streams: the measurement streams (``measurements`` or ``unfused``/``fused``, only on frames
     that have one), the filter's (``pf``), and each backend's.
     """
-    if priors not in PRIORS:
-        raise ConfigError(f"priors must be one of {PRIORS}, got {priors!r}")
     if priors == "update" and not frontend.report_updates:
         raise ConfigError(f"priors 'update' need a frontend that reports its updates; "
                           f"{frontend.frontend_name!r} does not (report_updates=False)")

@@ -139,13 +139,19 @@ def measurement_covariances(c: InputConfig, pose_file: str | Path, n: int, info:
     return covs
 
 
+def motion_cov(cfg: MotionConfig, dt: float) -> np.ndarray:
+    """The constant-velocity and odometry inputs' covariance over ``dt`` seconds (gtsam chart):
+    ``dt * diag(rot_std^2 I, trans_std^2 I)``."""
+    return dt * np.diag([cfg.rot_std ** 2] * 3 + [cfg.trans_std ** 2] * 3)
+
+
 def motion_source(cfg: MotionConfig, frame_interval: float,
                   groundtruth: Trajectory | None = None) -> MotionSource:
     """The oracle or constant-velocity motion source a configuration names, with its noise
     scaled to ``frame_interval`` seconds per frame (``cov = dt * diag(rot_std^2 I,
     trans_std^2 I)``, gtsam chart); the oracle needs ``groundtruth`` (frame-aligned)."""
     dt = frame_interval if frame_interval > 0 else 1.0
-    cov = dt * np.diag([cfg.rot_std ** 2] * 3 + [cfg.trans_std ** 2] * 3)
+    cov = motion_cov(cfg, dt)
     if cfg.source == "oracle":
         if groundtruth is None:
             raise ConfigError("oracle motion (the default) needs ground truth: give --groundtruth, "
@@ -191,10 +197,9 @@ def make_motion(cfg: MotionConfig, stream: MeasurementStream) -> MotionSource:
         if stream.odometry is None:
             raise ConfigError(f"--motion {cfg.source} needs image frames with depth (--images "
                               "on a TUM RGB-D folder with depth.txt)")
-        cv = ConstantVelocityMotion(dt * np.diag([cfg.rot_std ** 2] * 3 + [cfg.trans_std ** 2]
-                                                 * 3), window=cfg.cv_window)
+        cv = ConstantVelocityMotion(motion_cov(cfg, dt), window=cfg.cv_window)
         return VisualOdometryMotion(stream.odometry, cv)
-    cov = dt * np.diag([cfg.rot_std ** 2] * 3 + [cfg.trans_std ** 2] * 3)
+    cov = motion_cov(cfg, dt)
     p = Path(cfg.source)
     if not p.exists():
         raise ConfigError(f"motion source {cfg.source!r} is neither oracle, constant-velocity "

@@ -35,12 +35,6 @@ class EstimateStream:
         """The poses that are evaluated: all, or those of the frames in ``valid``."""
         return self.trajectory if self.valid is None else self.trajectory.subset(self.valid)
 
-    def evaluated_covs(self) -> np.ndarray | None:
-        """The covariances of the frames :meth:`evaluated` returns (None without covariances)."""
-        if self.covs is None:
-            return None
-        return self.covs if self.valid is None else self.covs[np.asarray(self.valid, bool)]
-
     def reference(self, gt: Trajectory) -> Trajectory:
         """The ground truth of the frames :meth:`evaluated` returns."""
         return gt if self.valid is None else gt.subset(self.valid)
