@@ -4,7 +4,9 @@ Runs the particle filter of "Localization Through Particle Filter Powered Neural
 Estimated Monocular Camera Poses" on its own CNN stream (``floor_cnn_estimates``: unfused and
 fused CNN poses with ground truth): 10 runs of the ``paper`` preset with oracle motion (ground
 truth differences with 5% noise), the paper's Table 1 rows (unfused, fused, PF upper and lower
-bound over the runs) and Figures 2 to 5; then the same with the improved ``default`` preset.
+bound over the runs) and Figures 2 to 5; then the same with the improved ``default`` preset and
+iSAM2. The grid ``examples/grids/reproduce_paper.toml`` (run by ``hybridloc sweep``), then the
+paper's bands checked on its two cells.
 
     python examples/reproduce_paper.py ../shared/data/floor_cnn_estimates --out out/paper
 """
@@ -16,9 +18,10 @@ from pathlib import Path
 
 import numpy as np
 
-from hybridloc.app.config import BackendConfig, FilterConfig, InputConfig, MotionConfig, RunConfig
-from hybridloc.app.experiment import run_experiment
-from hybridloc.app.sources import FileMeasurements
+from hybridloc.app.grid import load_grid
+from hybridloc.app.sweep import cell_folder, make_runner, run_sweep
+
+GRID = Path(__file__).parent / "grids" / "reproduce_paper.toml"
 
 #: The paper's PF mean errors over its 10 runs (45-frame stream): translation m, chordal.
 PAPER_PF_MEAN_T = (0.025, 0.113)
@@ -31,16 +34,18 @@ def main() -> None:
     ap.add_argument("--out", type=Path, default=Path("out/reproduce_paper"))
     ap.add_argument("--runs", type=int, default=10)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--workers", type=int, default=None, help="parallel cells (default: cores)")
     a = ap.parse_args()
-    inp = InputConfig(fused=str(a.data / "fused.npy"), unfused=str(a.data / "unfused.npy"),
-                      groundtruth=str(a.data / "groundtruth.npy"))
-    stream = FileMeasurements(inp).load()
-    docs = {}
-    for preset, backends in (("paper", []), ("default", ["isam2"])):
-        cfg = RunConfig(inp, MotionConfig("oracle"), FilterConfig(preset, {}),
-                        BackendConfig(backends or ["none"], lag_frames=10), a.runs, a.seed)
-        docs[preset] = run_experiment(cfg, stream, a.out / preset,
-                                      title=f"the paper's experiment, {preset} preset")
+    grid = load_grid(GRID, {"data": "."})
+    for c in grid.cells:                  # the folder and runs given here, not the grid's
+        c.config.update(runs=a.runs, seed=a.seed)
+        c.config["input"].update({k: str(a.data / f"{k}.npy")
+                                  for k in ("fused", "unfused", "groundtruth")})
+    res = run_sweep(grid, a.out, make_runner("local", a.workers))
+    if res.failed:
+        raise SystemExit(f"{len(res.failed)} cell(s) failed: see {a.out}/failures.json")
+    docs = {c.values["filter.preset"]: json.loads((cell_folder(a.out, c) / "metrics.json")
+                                                  .read_text()) for c in grid.cells}
     print("\nTable 1 (translation m, rotation chordal); paper preset, oracle motion, "
           f"{a.runs} runs:")
     print(f"{'row':<26}{'min':>9}{'max':>9}{'mean':>9}{'var':>11}")
@@ -74,7 +79,7 @@ def main() -> None:
               f"{v['runs_in_paper_band_rotation']}/{a.runs} (R); better than the paper's best on "
               f"both: {v['runs_beating_paper_best']}/{a.runs}")
     (a.out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
-    print(f"\nreports: {a.out}/paper/report.md, {a.out}/default/report.md")
+    print("\nreports: " + ", ".join(f"{cell_folder(a.out, c)}/report.md" for c in grid.cells))
 
 
 if __name__ == "__main__":

@@ -21,7 +21,9 @@ def run(script: str, *args: str, cwd=None) -> str:
 def test_reproduce_paper(tmp_path):
     out = run("examples/reproduce_paper.py", str(shared("floor_cnn_estimates")), "--out",
               str(tmp_path), "--runs", "2")
-    assert "pf_upper.translation" in out and (tmp_path / "paper" / "report.md").exists()
+    assert "pf_upper.translation" in out
+    assert (tmp_path / "cells" / "stream=floor__preset=paper__names=none" / "report.md").exists()
+    assert (tmp_path / "summary.csv").exists()
     assert (tmp_path / "summary.json").exists()
 
 

@@ -26,6 +26,7 @@ import numpy as np
 
 from hybridloc.app import config as cfgmod
 from hybridloc.app.config import RunConfig
+from hybridloc.app.localizer import PRIORS
 from hybridloc.app.pipeline import (
     MeasurementStream,
     PipelineResult,
@@ -34,8 +35,9 @@ from hybridloc.app.pipeline import (
     table1_over_runs,
 )
 from hybridloc.app.registry import make_backends, make_frontend
-from hybridloc.app.sources import make_motion
+from hybridloc.app.sources import check_vo_source, make_motion
 from hybridloc.backends.factors import measured_cv_acc
+from hybridloc.errors import ConfigError
 from hybridloc.evaluation import plots
 from hybridloc.evaluation.metrics import frame_errors
 from hybridloc.events import as_text
@@ -52,6 +54,25 @@ resolve_config = cfgmod.resolve
 
 
 CV_ACC_SOURCES = ("config", "measurements")
+
+
+def prepare_config(cfg: RunConfig) -> RunConfig:
+    """Check a run configuration whole, before any work (types and ranges, the names of the
+    filter preset, frontend, backends and motion source), and resolve it (``auto`` choices made,
+    :func:`hybridloc.app.config.resolve`)."""
+    cfgmod.check(cfg)
+    if cfg.runs < 1:
+        raise ConfigError(f"--runs must be >= 1, got {cfg.runs}")
+    cfg = resolve_config(cfg)
+    make_frontend(cfg)
+    make_backends(cfg)
+    if cfg.motion.source.startswith("vo"):
+        check_vo_source(cfg.motion.source)
+        if not cfg.input.images:
+            raise ConfigError(f"--motion {cfg.motion.source} needs --images (frames with depth)")
+    if cfg.backend.priors not in PRIORS:
+        raise ConfigError(f"backend priors must be one of {PRIORS}, got {cfg.backend.priors!r}")
+    return cfg
 
 
 def decide_cv_acc(cfg: RunConfig, stream: MeasurementStream) -> RunConfig:

@@ -10,10 +10,11 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Iterable
 
 import numpy as np
 
-from hybridloc.app.config import InputConfig, MotionConfig
+from hybridloc.app.config import InputConfig, MotionConfig, RunConfig
 from hybridloc.errors import ConfigError, InputError
 from hybridloc.frontends.pf.motion import (
     ConstantVelocityMotion,
@@ -210,3 +211,40 @@ def make_motion(cfg: MotionConfig, stream: MeasurementStream) -> MotionSource:
         raise InputError(f"odometry has poses for {len(i)} of {len(stream)} frames "
                          "(timestamps within 0.02 s)", p)
     return OdometryMotion(odo.subset(j), cov)
+
+
+def load_stream(cfg: RunConfig, device: str = "cpu", progress: bool = True
+                ) -> tuple[MeasurementStream, dict[str, float] | None]:
+    """The measurement stream a run configuration names: its pose files, or its ``images``
+    through the CNN of ``model`` (with RGB-D odometry when the motion is ``vo*``). Returns the
+    stream and the per-frame timings of the image frontends (None for pose files)."""
+    if not cfg.input.images:
+        return FileMeasurements(cfg.input).load(), None
+    from hybridloc.frontends.cnn.source import CNNConfig, CNNMeasurements
+    if not cfg.input.model:
+        raise ConfigError("--images needs --model (a folder of 'hybridloc train')")
+    if not Path(cfg.input.images).is_dir():
+        raise InputError("folder not found", cfg.input.images)
+    feed = cfg.input.feed if cfg.input.feed in ("fused", "unfused") else "fused"
+    cnn = CNNConfig(feed=feed, candidates=cfg.input.cnn_candidates, select=cfg.input.cnn_select)
+    stream = CNNMeasurements(cfg.input.images, cfg.input.model, cnn, device, progress,
+                             max_unmatched=cfg.input.max_unmatched,
+                             odometry=cfg.motion.source.startswith("vo")).load()
+    extra = {f"cnn_{k}": v for k, v in stream.info["cnn_ms_per_frame"].items()}
+    if "vo" in stream.info:
+        extra["vo"] = stream.info["vo"]["ms_per_frame"]
+    return stream, extra
+
+
+def run_inputs(cfg: RunConfig, extra: Iterable[str | Path | None] = ()) -> list[str]:
+    """Every file and folder a run reads (its output folder must hold none of them); ``extra``:
+    more of them (a config file, training data)."""
+    i = cfg.input
+    paths = [i.measurements, i.fused, i.unfused, i.groundtruth, i.measurement_covs, i.images,
+             i.model, *extra]
+    if cfg.motion.source not in ("oracle", "constant-velocity", *VO_SOURCES):
+        paths.append(cfg.motion.source)
+    for p in (i.measurements, i.fused, i.unfused):
+        if p:
+            paths.append(str(sidecar_path(p)))
+    return [str(p) for p in paths if p]

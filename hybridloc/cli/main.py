@@ -1,8 +1,9 @@
-"""The ``hybridloc`` command: ``run``, ``evaluate``, ``synth``, ``train``, ``demo`` (commands
-import their work lazily so that ``hybridloc --help`` starts fast).
+"""The ``hybridloc`` command: ``run``, ``sweep``, ``evaluate``, ``synth``, ``train``, ``demo``
+(commands import their work lazily so that ``hybridloc --help`` starts fast).
 
-Exit codes: 0 success, 2 bad input or configuration (one line on stderr naming the file and
-problem), 130 interrupted (finished runs are kept).
+Exit codes: 0 success, 1 a sweep with failed cells (the others are kept), 2 bad input or
+configuration (one line on stderr naming the file and problem), 130 interrupted (finished runs
+are kept).
 """
 from __future__ import annotations
 
@@ -115,6 +116,26 @@ def build_parser() -> argparse.ArgumentParser:
                         "0.01,1;0.02,2;0.05,5;0.1,5;0.25,2)")
     _common(e)
 
+    w = sub.add_parser("sweep", help="run a grid of experiments (cells of hybridloc run) on "
+                       "local processes or Ray, resumably, with a summary")
+    w.add_argument("grid", help="grid file (TOML: [base] run configuration, [streams], [axes], "
+                   "[[zip]]; see docs/SWEEPS.md)")
+    w.add_argument("--out", required=True, help="sweep folder: cells/<cell>/ run folders, "
+                   "summary.csv, summary.md, figures (a rerun skips the complete cells)")
+    w.add_argument("--engine", choices=["local", "ray"], default="local",
+                   help="local: a process pool on this machine (default); ray: Ray tasks "
+                        "(pip install -e '.[ray]')")
+    w.add_argument("--workers", type=int, help="parallel cells (default: the core count; "
+                   "with ray and no --address, the local Ray's CPUs)")
+    w.add_argument("--address", help="with --engine ray: join the Ray cluster at this address "
+                   "(default: start a local one)")
+    w.add_argument("--var", action="append", default=[], metavar="NAME=VALUE",
+                   help="set a ${NAME} variable of the grid file (repeatable)")
+    w.add_argument("--overwrite", action="store_true", help="replace cell folders that hold a "
+                   "run of another configuration")
+    w.add_argument("--list", action="store_true", help="print the cell names and exit")
+    _common(w)
+
     t = sub.add_parser("train", help="train the CNN descriptor on a posed TUM RGB-D folder")
     t.add_argument("--data", required=True, help="TUM RGB-D folder with groundtruth.txt")
     t.add_argument("--out", required=True, help="model folder (checkpoint, database)")
@@ -161,6 +182,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         if args.command == "run":
             from hybridloc.cli.run import command
+        elif args.command == "sweep":
+            from hybridloc.cli.sweep import command
         elif args.command == "evaluate":
             from hybridloc.cli.evaluate import command
         elif args.command == "synth":

@@ -5,10 +5,8 @@ from dataclasses import replace
 from pathlib import Path
 
 from hybridloc.app import config as C
-from hybridloc.app.experiment import resolve_config, run_experiment
-from hybridloc.app.localizer import PRIORS
-from hybridloc.app.registry import make_backends, make_frontend
-from hybridloc.app.sources import FileMeasurements, check_vo_source, sidecar_path
+from hybridloc.app.experiment import prepare_config, run_experiment
+from hybridloc.app.sources import load_stream, run_inputs
 from hybridloc.errors import ConfigError, InputError
 from hybridloc.io.datasets import read_tum_rgbd
 from hybridloc.io.files import OutputFolder
@@ -105,51 +103,16 @@ def config_from_args(args) -> C.RunConfig:
                   motion=replace(cfg.motion, **sections["motion"]),
                   filter=C.FilterConfig(preset, filt),
                   backend=replace(cfg.backend, **sections["backend"]), **sections[None])
-    C.check(cfg)
-    if cfg.runs < 1:
-        raise ConfigError(f"--runs must be >= 1, got {cfg.runs}")
-    # fail early, before any work, on names that do not exist
-    cfg = resolve_config(cfg)
-    make_frontend(cfg)
-    make_backends(cfg)
-    if cfg.motion.source.startswith("vo"):
-        check_vo_source(cfg.motion.source)
-        if not cfg.input.images:
-            raise ConfigError(f"--motion {cfg.motion.source} needs --images (frames with depth)")
-    if cfg.backend.priors not in PRIORS:
-        raise ConfigError(f"backend priors must be one of {PRIORS}, got {cfg.backend.priors!r}")
-    return cfg
+    return prepare_config(cfg)
 
 
 def cnn_stream(cfg: C.RunConfig, device: str = "cpu", train_data: str | None = None,
                progress: bool = True):
     """The CNN measurement stream of ``--images`` (training the model first when asked)."""
-    from hybridloc.frontends.cnn.source import CNNConfig, CNNMeasurements
-    if not cfg.input.model:
-        raise ConfigError("--images needs --model (a folder of 'hybridloc train')")
-    if not cfg.input.images or not Path(cfg.input.images).is_dir():
-        raise InputError("folder not found", cfg.input.images)
-    if train_data and not (Path(cfg.input.model) / "model.json").exists():
+    if train_data and cfg.input.model and not (Path(cfg.input.model) / "model.json").exists():
         from hybridloc.frontends.cnn.training import TrainConfig, train
         train(train_data, cfg.input.model, cfg=TrainConfig(device=device), progress=progress)
-    feed = cfg.input.feed if cfg.input.feed in ("fused", "unfused") else "fused"
-    cnn = CNNConfig(feed=feed, candidates=cfg.input.cnn_candidates, select=cfg.input.cnn_select)
-    return CNNMeasurements(cfg.input.images, cfg.input.model, cnn, device, progress,
-                           max_unmatched=cfg.input.max_unmatched,
-                           odometry=cfg.motion.source.startswith("vo")).load()
-
-
-def run_inputs(cfg: C.RunConfig, args) -> list[str]:
-    """Every file and folder a run reads (the output folder must hold none of them)."""
-    i = cfg.input
-    paths = [i.measurements, i.fused, i.unfused, i.groundtruth, i.measurement_covs, i.images,
-             i.model, getattr(args, "train_data", None), getattr(args, "config", None)]
-    if cfg.motion.source not in ("oracle", "constant-velocity"):
-        paths.append(cfg.motion.source)
-    for p in (i.measurements, i.fused, i.unfused):
-        if p:
-            paths.append(str(sidecar_path(p)))
-    return [str(p) for p in paths if p]
+    return load_stream(cfg, device, progress)
 
 
 def command(args) -> int:
@@ -158,16 +121,9 @@ def command(args) -> int:
               cfg.input.measurement_covs):
         if p and not Path(p).exists():
             raise InputError("file not found", p)
-    inputs = run_inputs(cfg, args)
+    inputs = run_inputs(cfg, [args.train_data, args.config])
     OutputFolder.check(args.out, inputs, args.overwrite)      # before any work
-    extra = None
-    if cfg.input.images:
-        stream = cnn_stream(cfg, args.device, args.train_data, not args.quiet)
-        extra = {f"cnn_{k}": v for k, v in stream.info["cnn_ms_per_frame"].items()}
-        if "vo" in stream.info:
-            extra["vo"] = stream.info["vo"]["ms_per_frame"]
-    else:
-        stream = FileMeasurements(cfg.input).load()
+    stream, extra = cnn_stream(cfg, args.device, args.train_data, not args.quiet)
     doc = run_experiment(cfg, stream, args.out, title=f"hybridloc run: {Path(args.out).name}",
                          progress=not args.quiet, extra_timings=extra, inputs=inputs,
                          overwrite=args.overwrite)

@@ -206,3 +206,42 @@ def bars(values: Mapping[str, Sequence[float]], labels: Sequence[str], path: str
     if title:
         ax.set_title(title)
     return save(fig, path)
+
+
+def sweep_axis(panels: Mapping[str, Mapping[str, Sequence[Sequence[float]]]],
+               labels: Sequence[str], path: str | Path, xlabel: str, ylabel: str,
+               title: str = "") -> Path:
+    """A metric against the values of one sweep axis, one panel per input stream:
+    ``panels[panel][estimate][i]`` holds the values of every cell with ``labels[i]``; the line
+    is their mean, the band their min-max range (over the grid's other axes)."""
+    n = len(panels)
+    cols = min(n, 4)
+    rows = (n + cols - 1) // cols
+    w = max(5.0, 0.8 * len(labels))
+    fig, axes = plt.subplots(rows, cols, figsize=(w * cols, 3.6 * rows), squeeze=False)
+    x = np.arange(len(labels))
+    for ax, (panel, series) in zip(axes.ravel(), panels.items()):
+        finite = []
+        for i, (name, per_label) in enumerate(series.items()):
+            stats = np.array([(np.mean(v), np.min(v), np.max(v)) if len(v) else (np.nan,) * 3
+                              for v in per_label])
+            finite += [v for v in stats.ravel() if np.isfinite(v)]
+            c = _color(name, i)
+            ax.plot(x, stats[:, 0], "o-", color=c, label=name)
+            ax.fill_between(x, stats[:, 1], stats[:, 2], color=c, alpha=0.15)
+        tilt = len(labels) > 4
+        ax.set_xticks(x, labels, rotation=30 if tilt else 0, ha="right" if tilt else "center")
+        ax.set_xlabel(xlabel)
+        ax.set_ylabel(ylabel)
+        if finite and min(finite) > 0:
+            ax.set_yscale("log")
+        ax.grid(True, which="both", alpha=0.3)
+        if panel:
+            ax.set_title(panel, fontsize=9)
+    for ax in axes.ravel()[n:]:
+        ax.set_visible(False)
+    axes.ravel()[0].legend(fontsize=7)
+    if title:
+        fig.suptitle(title)
+    fig.tight_layout()
+    return save(fig, path)

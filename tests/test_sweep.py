@@ -1,0 +1,193 @@
+"""``hybridloc sweep``: grid expansion, engines that agree with each other and with a cell rerun
+alone, resuming, failing cells, the summary."""
+from __future__ import annotations
+
+import csv
+import importlib.util
+import json
+import os
+
+import pytest
+from conftest import IN_CI, shared
+
+from hybridloc.app.grid import load_grid, parse_grid
+from hybridloc.cli.main import main
+from hybridloc.errors import ConfigError
+
+
+def floor_grid(tmp_path, extra: str = "", axes: str = 'seed = [0, 1]\n"filter.n_particles" = '
+               '[100, 200]') -> str:
+    d = shared("floor_cnn_estimates")
+    text = f"""
+[vars]
+data = "{d}"
+[base]
+runs = 1
+[base.motion]
+source = "oracle"
+[base.filter]
+preset = "default"
+[base.backend]
+names = ["isam2"]
+lag_frames = 5
+[streams.floor]
+fused = "${{data}}/fused.npy"
+unfused = "${{data}}/unfused.npy"
+groundtruth = "${{data}}/groundtruth.npy"
+{extra}
+[axes]
+{axes}
+"""
+    p = tmp_path / "grid.toml"
+    p.write_text(text)
+    return str(p)
+
+
+def rows(folder) -> list[dict]:
+    with open(folder / "summary.csv") as f:
+        return sorted(csv.DictReader(f), key=lambda r: (r["cell"], r["estimate"]))
+
+
+# ------------------------------------------------------------------------ grid expansion
+
+def test_product_zip_and_streams():
+    doc = {"base": {"runs": 1, "motion": {"source": "oracle"}},
+           "streams": {"a": {"measurements": "a.txt"}, "b": {"measurements": "b.txt",
+                                                             "groundtruth": "g.txt"}},
+           "axes": {"seed": [0, 1, 2]},
+           "zip": [{"backend.robust": ["none", "huber"],
+                    "backend.motion_factors": ["between", "constant-velocity"]}]}
+    g = parse_grid(doc)
+    assert len(g.cells) == 2 * 3 * 2                  # streams x seeds x one zipped pair
+    assert list(g.axes) == ["stream", "seed", "backend.robust", "backend.motion_factors"]
+    pairs = {(c.config["backend"]["robust"], c.config["backend"]["motion_factors"])
+             for c in g.cells}
+    assert pairs == {("none", "between"), ("huber", "constant-velocity")}
+    b = [c for c in g.cells if c.values["stream"] == "b"][0]
+    assert b.config["input"] == {"measurements": "b.txt", "groundtruth": "g.txt"}
+    assert b.config["motion"] == {"source": "oracle"}            # base kept
+    assert len({c.name for c in g.cells}) == len(g.cells)
+
+
+@pytest.mark.parametrize("doc, message", [
+    ({"axes": {"seed": []}}, "non-empty list"),
+    ({"axes": {"nosuch.field": [1]}}, "SECTION.FIELD"),
+    ({"axes": {"stream": ["x"]}}, "not in [streams]"),
+    ({"axes": {"filter.no_such_field": [1]}}, "cell"),
+    ({"axes": {"backend.lag_frames": ["ten"]}}, "lag_frames"),
+    ({"zip": [{"seed": [0, 1], "runs": [1]}]}, "equal lengths"),
+    ({"axes": {"seed": [0]}, "zip": [{"seed": [1]}]}, "given twice"),
+    ({"axes": {"seed": [0, 0]}}, "twice"),
+    ({"base": {"input": {"measurements": "${nope}/x.txt"}}}, "${nope}"),
+    ({"axis": {}}, "unknown key"),
+])
+def test_bad_grids_are_refused_before_any_work(doc, message):
+    with pytest.raises(ConfigError, match=message.replace("[", r"\[").replace("$", r"\$")):
+        parse_grid(doc)
+
+
+def test_variables_and_cli_override(tmp_path):
+    g = load_grid(floor_grid(tmp_path), {"data": "/elsewhere"})
+    assert all(c.config["input"]["fused"] == "/elsewhere/fused.npy" for c in g.cells)
+
+
+# ------------------------------------------------------------------------------ running
+
+def test_local_engine_worker_counts_agree_and_match_a_cell_rerun_alone(tmp_path, capsys):
+    grid = floor_grid(tmp_path)
+    one, two = tmp_path / "one", tmp_path / "two"
+    assert main(["sweep", grid, "--out", str(one), "--workers", "1", "--quiet"]) == 0
+    assert main(["sweep", grid, "--out", str(two), "--workers", "2", "--quiet"]) == 0
+    r1, r2 = rows(one), rows(two)
+    assert len(r1) == 4 * 6                    # 4 cells x (unfused, fused, pf, 3 isam2 streams)
+    assert r1 == r2
+    # a cell's config.toml reruns it alone with the same numbers
+    cell = sorted((one / "cells").iterdir())[0]
+    alone = tmp_path / "alone"
+    assert main(["run", "--config", str(cell / "config.toml"), "--out", str(alone),
+                 "--quiet"]) == 0
+    a = json.loads((alone / "metrics.json").read_text())["runs"][0]["streams"]
+    c = json.loads((cell / "metrics.json").read_text())["runs"][0]["streams"]
+    assert a["isam2_causal"]["translation"] == c["isam2_causal"]["translation"]
+    # the summary is the cell's metrics, and the ratio is to the fed stream (fused)
+    row = next(r for r in r1 if r["cell"] == cell.name and r["estimate"] == "pf")
+    assert float(row["translation_mean"]) == pytest.approx(c["pf"]["translation"]["mean"],
+                                                           rel=1e-5)
+    assert float(row["translation_mean_ratio"]) == pytest.approx(
+        c["pf"]["translation"]["mean"] / c["fused"]["translation"]["mean"], rel=1e-5)
+    md = (one / "summary.md").read_text()
+    assert "## isam2_causal" in md and "![sweep_seed.png](sweep_seed.png)" in md
+    for axis in ("seed", "filter_n_particles"):
+        assert (one / f"sweep_{axis}.png").stat().st_size > 10_000
+
+
+def test_resume_skips_complete_cells_and_reruns_unfinished(tmp_path, capsys):
+    grid = floor_grid(tmp_path, axes="seed = [0, 1, 2]")
+    out = tmp_path / "sw"
+    assert main(["sweep", grid, "--out", str(out), "--workers", "2", "--quiet"]) == 0
+    cells = sorted((out / "cells").iterdir())
+    stamp = {c.name: (c / "metrics.json").stat().st_mtime_ns for c in cells}
+    before = rows(out)
+    (cells[1] / "sweep_cell.json").unlink()            # as if interrupted before its end
+    capsys.readouterr()
+    assert main(["sweep", grid, "--out", str(out), "--workers", "1"]) == 0
+    assert "1 cells run, 2 already complete, 0 failed" in capsys.readouterr().out
+    after = {c.name: (c / "metrics.json").stat().st_mtime_ns for c in cells}
+    assert after[cells[0].name] == stamp[cells[0].name]
+    assert after[cells[2].name] == stamp[cells[2].name]
+    assert after[cells[1].name] != stamp[cells[1].name]
+    assert rows(out) == before                         # the same seed, the same numbers
+    # a changed grid does not silently replace a cell of another configuration
+    with open(grid) as f:
+        changed = f.read().replace("lag_frames = 5", "lag_frames = 6")
+    with open(grid, "w") as f:
+        f.write(changed)
+    assert main(["sweep", grid, "--out", str(out), "--workers", "1", "--quiet"]) == 1
+    fails = json.loads((out / "failures.json").read_text())
+    assert len(fails) == 3 and all("--overwrite" in e for e in fails.values())
+    assert main(["sweep", grid, "--out", str(out), "--workers", "1", "--quiet",
+                 "--overwrite"]) == 0
+    assert not (out / "failures.json").exists()
+
+
+def test_a_failing_cell_is_reported_and_does_not_stop_the_others(tmp_path, capsys):
+    extra = """[streams.broken]
+measurements = "${data}/no_such_file.txt"
+groundtruth = "${data}/groundtruth.npy"
+"""
+    grid = floor_grid(tmp_path, extra, axes='stream = ["floor", "broken"]\nseed = [0]')
+    out = tmp_path / "sw"
+    assert main(["sweep", grid, "--out", str(out), "--workers", "2"]) == 1
+    text = capsys.readouterr().out
+    assert "1 cells run, 0 already complete, 1 failed" in text
+    fails = json.loads((out / "failures.json").read_text())
+    (name, err), = fails.items()
+    assert name.startswith("stream=broken") and "no_such_file.txt" in err
+    assert not (out / "cells" / name).exists()         # nothing half written
+    assert {r["stream"] for r in rows(out)} == {"floor"}
+    assert "## Failed cells" in (out / "summary.md").read_text()
+
+
+def test_bad_engine_options_are_one_line_errors(tmp_path, capsys):
+    grid = floor_grid(tmp_path)
+    assert main(["sweep", grid, "--out", str(tmp_path / "x"), "--workers", "0"]) == 2
+    assert main(["sweep", grid, "--out", str(tmp_path / "x"), "--address", "a:1"]) == 2
+    assert main(["sweep", str(tmp_path / "none.toml"), "--out", str(tmp_path / "x")]) == 2
+    err = capsys.readouterr().err
+    assert "--workers must be >= 1" in err and "--engine ray" in err and "none.toml" in err
+    assert not (tmp_path / "x").exists()
+
+
+HAS_RAY = importlib.util.find_spec("ray") is not None
+
+
+@pytest.mark.skipif(not HAS_RAY and not IN_CI, reason="ray not installed (pip install "
+                    "-e '.[ray]'); required under CI")
+def test_ray_engine_gives_the_local_numbers(tmp_path, capsys):
+    grid = floor_grid(tmp_path)
+    local, ray_out = tmp_path / "local", tmp_path / "ray"
+    assert main(["sweep", grid, "--out", str(local), "--workers", "2", "--quiet"]) == 0
+    os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
+    assert main(["sweep", grid, "--out", str(ray_out), "--engine", "ray", "--workers", "2",
+                 "--quiet"]) == 0
+    assert rows(local) == rows(ray_out)
