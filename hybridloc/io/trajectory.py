@@ -11,7 +11,15 @@ Formats read and written here:
 * 7-Scenes pose files: ``frame-NNNNNN.pose.txt``, one 4x4 camera-to-world matrix each.
 * COLMAP-style lists: ``name qw qx qy qz tx ty tz [extra ...]``, **world-to-camera**
   (``p_cam = R(q) p_world + t``), inverted here to camera-to-world. Names like
-  ``seq-03/frame-000226.color.png`` give the segment (03) and the time (frame / 30 Hz).
+  ``seq-03/frame-000226.color.png`` (7-Scenes) or ``seq2/frame00001.png`` (Cambridge
+  Landmarks) give the segment (the sequence) and the time (frame / 30 Hz); frames are sorted by
+  (sequence, frame).
+* COLMAP models: ``images.txt``, ``images.bin`` or a model folder holding one
+  (:mod:`hybridloc.io.colmap_model`), world-to-camera, names as for the lists.
+* EuRoC / ASL ``data.csv``: ``timestamp [ns], p_x, p_y, p_z, q_w, q_x, q_y, q_z, ...``.
+* KITTI poses: 12 numbers per line, the row-major 3x4 camera-to-world matrix ``[R | t]``; no
+  timestamps: from a ``times.txt`` (one time in seconds per line; given, or beside the pose
+  file), else frame / ``rate`` Hz (:data:`KITTI_HZ` by default).
 
 Every loader raises :class:`~hybridloc.errors.InputError` naming the file and line.
 """
@@ -26,6 +34,7 @@ from typing import Iterable, Sequence
 import numpy as np
 
 from hybridloc.errors import InputError
+from hybridloc.io import colmap_model
 from hybridloc.io.files import atomic_write, check_regular_file
 from hybridloc.lie.geometry import (
     Array,
@@ -43,6 +52,8 @@ ORTHONORMAL_TOL = 1e-6
 QUATERNION_NORM_TOL = 1e-2
 #: Frame rate of 7-Scenes sequences, used to turn frame numbers into timestamps.
 SEVEN_SCENES_HZ = 30.0
+#: Frame rate of KITTI odometry sequences: the times of a pose file without ``times.txt``.
+KITTI_HZ = 10.0
 
 
 @dataclass
@@ -285,7 +296,8 @@ def write_npy(path: str | Path, traj: Trajectory) -> Path:
 
 # ---------------------------------------------------------------------------------- 7-Scenes
 
-_FRAME = re.compile(r"(?:seq-(\d+)/)?frame-(\d+)")
+#: ``seq-XX/frame-NNNNNN`` (7-Scenes) or ``seqN/frameNNNNN`` (Cambridge Landmarks).
+_FRAME = re.compile(r"(?:seq-?(\d+)/)?frame-?(\d+)")
 
 
 def read_7scenes_pose(path: str | Path, project: bool = False) -> tuple[Array, Array]:
@@ -327,16 +339,42 @@ def read_7scenes_folder(path: str | Path, project: bool = False) -> Trajectory:
 
 # ------------------------------------------------------------------------------ COLMAP lists
 
+def _names_order(names: Sequence[str], path: Path, lines: Sequence[int]
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(order, timestamps, segments) of named frames: sorted by (sequence, frame) parsed from
+    the names; an unparsed name keeps its place (time = its index)."""
+    seen: dict[str, int] = {}
+    for n, i in zip(names, lines):
+        if n in seen:
+            raise InputError(f"duplicate image name {n!r} (first on line {seen[n]})", path, i)
+        seen[n] = i
+    seg, stamps = [], []
+    for k, n in enumerate(names):
+        m = _FRAME.search(n)
+        seg.append(int(m.group(1)) if m and m.group(1) else 0)
+        stamps.append(int(m.group(2)) / SEVEN_SCENES_HZ if m else float(k))
+    order = np.lexsort((np.array(stamps), np.array(seg)))
+    return order, np.array(stamps)[order], np.array(seg, dtype=np.int64)[order]
+
+
+def _world_to_camera(names: list[str], q_wxyz: np.ndarray, t: np.ndarray, lines: list[int],
+                     path: Path) -> Trajectory:
+    _quats(q_wxyz, path, lines)
+    order, stamps, seg = _names_order(names, path, lines)
+    R, tc = inverse(quat_wxyz_to_matrix(q_wxyz[order]), t[order])
+    return Trajectory(stamps, R, tc, [names[k] for k in order], seg)
+
+
 def read_colmap_list(path: str | Path) -> Trajectory:
     """``name qw qx qy qz tx ty tz [extra...]`` world-to-camera lines -> camera-to-world poses.
 
-    Sorted by (sequence, frame) parsed from the name (``seq-XX/frame-NNNNNN``); timestamps are
-    frame / 30 Hz, segments the sequence number. Extra columns (focal length, scores) are ignored.
+    Sorted by (sequence, frame) parsed from the name (``seq-XX/frame-NNNNNN`` or
+    ``seqN/frameNNNNN``); timestamps are frame / 30 Hz, segments the sequence number. Extra
+    columns (focal length, scores) are ignored.
     """
     path = Path(path)
     rows = _data_lines(path)
-    names, vals, lines, seg = [], [], [], []
-    stamps: list[float] = []
+    names, vals, lines = [], [], []
     for i, f in rows:
         if len(f) < 8:
             raise InputError(f"too few columns: {len(f)}, expected at least 8 "
@@ -344,21 +382,66 @@ def read_colmap_list(path: str | Path) -> Trajectory:
         names.append(f[0])
         vals.append(_floats(f[1:8], path, i, first_col=2))
         lines.append(i)
-        m = _FRAME.search(f[0])
-        seg.append(int(m.group(1)) if m and m.group(1) else 0)
-        stamps.append(int(m.group(2)) / SEVEN_SCENES_HZ if m else float(len(stamps)))
-    seen: dict[str, int] = {}
-    for n, i in zip(names, lines):
-        if n in seen:
-            raise InputError(f"duplicate image name {n!r} (first on line {seen[n]})", path, i)
-        seen[n] = i
     a = np.array(vals)
-    _quats(a[:, :4], path, lines)
-    order = np.lexsort((np.array(stamps), np.array(seg)))
-    Rcw = quat_wxyz_to_matrix(a[order, :4])
-    R, t = inverse(Rcw, a[order, 4:7])
-    return Trajectory(np.array(stamps)[order], R, t, [names[k] for k in order],
-                      np.array(seg)[order])
+    return _world_to_camera(names, a[:, :4], a[:, 4:7], lines, path)
+
+
+def read_colmap_model(path: str | Path) -> Trajectory:
+    """A COLMAP model's ``images.txt`` / ``images.bin`` (or the folder holding one) ->
+    camera-to-world poses, named, sorted and segmented as :func:`read_colmap_list` does."""
+    rec = colmap_model.read_images(path)
+    return _world_to_camera(rec.names, rec.q, rec.t, rec.lines, colmap_model.model_file(path))
+
+
+# ------------------------------------------------------------------------------------ KITTI
+
+def kitti_times_path(path: str | Path) -> Path | None:
+    """The ``times.txt`` of a KITTI pose file: ``<stem>_times.txt`` or ``times.txt`` beside it
+    (None when neither exists)."""
+    p = Path(path)
+    for c in (p.with_name(f"{p.stem}_times.txt"), p.with_name("times.txt")):
+        if c.is_file():
+            return c
+    return None
+
+
+def read_kitti(path: str | Path, times: str | Path | None = None, rate: float | None = None
+               ) -> Trajectory:
+    """A KITTI pose file (12 numbers per line: ``r11 r12 r13 tx r21 r22 r23 ty r31 r32 r33 tz``,
+    camera-to-world). Timestamps: ``times`` (one per line, seconds), else a ``times.txt``
+    beside the file (:func:`kitti_times_path`), else frame / ``rate`` Hz (default
+    :data:`KITTI_HZ`)."""
+    path = Path(path)
+    rows = _data_lines(path)
+    vals = []
+    for i, f in rows:
+        if len(f) != 12:
+            raise InputError(f"{len(f)} numbers, expected 12 (a row-major 3x4 [R | t])", path, i)
+        vals.append(_floats(f, path, i))
+    T = np.array(vals).reshape(-1, 3, 4)
+    lines = [i for i, _ in rows]
+    R = check_rotations(T[:, :, :3], path, lines)
+    if times is None and rate is None:
+        times = kitti_times_path(path)
+    if times is not None:
+        trows = _data_lines(Path(times))
+        if len(trows) != len(T):
+            raise InputError(f"{len(trows)} times for {len(T)} poses in {path}", times)
+        ts = np.array([_floats(f[:1], Path(times), i)[0] for i, f in trows])
+        _check_times(ts, np.zeros(len(ts), dtype=np.int64), Path(times), [i for i, _ in trows])
+    else:
+        hz = KITTI_HZ if rate is None else float(rate)
+        if not hz > 0:
+            raise InputError(f"frame rate must be > 0, got {rate}", path)
+        ts = np.arange(len(T)) / hz
+    return Trajectory(ts, R, T[:, :, 3])
+
+
+def write_kitti(path: str | Path, traj: Trajectory) -> Path:
+    """Write a KITTI pose file (12 numbers per line, camera-to-world; times not written)."""
+    M = np.concatenate([traj.R, traj.t[:, :, None]], axis=2).reshape(-1, 12)
+    text = "\n".join(" ".join(f"{x:.9e}" for x in row) for row in M) + "\n"
+    return atomic_write(path, lambda f: f.write(text))
 
 
 def write_colmap_list(path: str | Path, traj: Trajectory) -> Path:
@@ -374,7 +457,7 @@ def write_colmap_list(path: str | Path, traj: Trajectory) -> Path:
 
 # ----------------------------------------------------------------------- format detection
 
-FORMATS = ("tum", "npy", "7scenes", "colmap", "euroc")
+FORMATS = ("tum", "npy", "7scenes", "colmap", "colmap-model", "euroc", "kitti")
 
 
 def _is_euroc(path: Path, rows: list[tuple[int, list[str]]]) -> bool:
@@ -389,13 +472,18 @@ def _is_euroc(path: Path, rows: list[tuple[int, list[str]]]) -> bool:
 
 
 def detect_format(path: str | Path) -> str:
-    """Guess the format of ``path``: ``npy`` by suffix (or by its NumPy header), ``7scenes``
-    for a folder or a 4x4 pose file, ``euroc`` for an EuRoC/ASL ``data.csv`` (nanosecond
-    stamps, ``w x y z`` quaternions), ``colmap`` when the first column is a name, else
-    ``tum``."""
+    """Guess the format of ``path``: ``npy`` by suffix (or by its NumPy header),
+    ``colmap-model`` for ``images.bin``, ``images.txt`` or a folder holding one, ``7scenes`` for
+    another folder or a 4x4 pose file, ``euroc`` for an EuRoC/ASL ``data.csv`` (nanosecond
+    stamps, ``w x y z`` quaternions), ``colmap`` when the first column is a name, ``kitti`` for
+    12 numbers per line, else ``tum`` (8 per line)."""
     path = Path(path)
     if path.is_dir():
+        if any((path / n).is_file() for n in colmap_model.MODEL_FILES):
+            return "colmap-model"
         return "7scenes"
+    if path.name in colmap_model.MODEL_FILES:
+        return "colmap-model"
     if not path.exists():
         raise InputError("file not found", path)
     check_regular_file(path)
@@ -414,13 +502,20 @@ def detect_format(path: str | Path) -> str:
         return "colmap"
     if len(rows) == 4 and all(len(f) == 4 for _, f in rows):
         return "7scenes"
+    if all(len(f) == 12 for _, f in rows[:10]):
+        return "kitti"
     return "tum"
 
 
-def read_trajectory(path: str | Path, fmt: str | None = None, project: bool = False
-                    ) -> Trajectory:
-    """Read any supported format (``fmt`` in :data:`FORMATS`, detected when None)."""
+def read_trajectory(path: str | Path, fmt: str | None = None, project: bool = False,
+                    times: str | Path | None = None, rate: float | None = None) -> Trajectory:
+    """Read any supported format (``fmt`` in :data:`FORMATS`, detected when None); ``times``
+    and ``rate``: the timestamps of a KITTI file (see :func:`read_kitti`)."""
     fmt = fmt or detect_format(path)
+    if fmt == "kitti":
+        return read_kitti(path, times, rate)
+    if fmt == "colmap-model":
+        return read_colmap_model(path)
     if fmt == "tum":
         return read_tum(path)
     if fmt == "npy":
