@@ -8,7 +8,7 @@ folder, all in one run (ratios on the same machine state):
    particles) on the local pool and on a local Ray with the same worker count; the Ray start
    (``ray.init``) is timed apart.
 
-    python benchmarks/sweep_speed.py [--data ../shared/data] [--seeds 10] [--skip-ray]
+    python benchmarks/sweep_speed.py [--data ../shared/data] [--seeds 10] [--skip-ray] [--keep DIR]
 """
 from __future__ import annotations
 
@@ -46,14 +46,19 @@ def main() -> None:
     ap.add_argument("--cells", type=int, default=20, help="small cells for the Ray overhead")
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--skip-ray", action="store_true")
+    ap.add_argument("--keep", type=Path, help="keep the sweep folders here (default: a "
+                    "temporary folder, removed)")
     a = ap.parse_args()
+    if a.keep and a.keep.exists() and any(a.keep.iterdir()):
+        raise SystemExit(f"--keep {a.keep}: give a new or empty folder (complete cells would be "
+                         "skipped, and not timed)")
     doc = tomllib.loads(GRID.read_text())
     doc["streams"] = {k: v for k, v in doc["streams"].items()
                       if k == "floor" or k.split("_")[0] in a.scenes}
     doc["axes"] = {"motion.source": ["oracle"], "seed": list(range(a.seeds))}
     grid = parse_grid(doc, str(GRID), {"data": a.data})
     with tempfile.TemporaryDirectory() as tmp:
-        tmp_path = Path(tmp)
+        tmp_path = a.keep or Path(tmp)
         t1 = timed(grid, tmp_path / "w1", "local", 1)
         tw = timed(grid, tmp_path / "wn", "local", a.workers)
         same = (tmp_path / "w1" / "summary.csv").read_text() == \

@@ -191,3 +191,22 @@ def test_ray_engine_gives_the_local_numbers(tmp_path, capsys):
     assert main(["sweep", grid, "--out", str(ray_out), "--engine", "ray", "--workers", "2",
                  "--quiet"]) == 0
     assert rows(local) == rows(ray_out)
+
+
+def crash_or_answer(config, record, out, overwrite, cwd=None, log_level=0):
+    """A worker function that kills its process for the cell named 'crash'."""
+    if record["name"] == "crash":
+        os._exit(3)
+    return {"status": "done", "error": "", "seconds": 0.0}
+
+
+def test_a_dead_worker_fails_its_cell_and_the_others_finish(tmp_path):
+    from hybridloc.app.grid import Cell
+    from hybridloc.app.sweep import _pool_rounds
+    cells = [Cell(n, {}, {}) for n in ("a", "crash", "b", "c")]
+    tasks = [(c, {"config": {}, "record": {"name": c.name}, "out": str(tmp_path / c.name),
+                  "overwrite": False}) for c in cells]
+    got = dict((c.name, r) for c, r in _pool_rounds(tasks, 2, crash_or_answer))
+    assert set(got) == {"a", "crash", "b", "c"}
+    assert got["crash"]["status"] == "failed" and "died" in got["crash"]["error"]
+    assert all(got[n]["status"] == "done" for n in "abc")

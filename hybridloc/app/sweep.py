@@ -26,6 +26,7 @@ import os
 import time
 import traceback
 from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass, field
 from multiprocessing import get_context
 from pathlib import Path
@@ -144,15 +145,7 @@ def _local_runner(workers: int) -> Runner:
         saved = {k: os.environ.get(k) for k in env}
         os.environ.update(env)                      # the spawned workers inherit it
         try:
-            with ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn")) as ex:
-                futures = {ex.submit(run_cell, **kw): cell for cell, kw in tasks}
-                try:
-                    for f in as_completed(futures):
-                        yield futures[f], f.result()
-                except BaseException:
-                    for f in futures:
-                        f.cancel()
-                    raise
+            yield from _pool_rounds(tasks, workers)
         finally:
             for k, v in saved.items():
                 if v is None:
@@ -160,6 +153,36 @@ def _local_runner(workers: int) -> Runner:
                 else:
                     os.environ[k] = v
     return run
+
+
+def _pool_rounds(tasks: Sequence[Task], workers: int, fn: Callable[..., dict] = run_cell
+                 ) -> Iterator[tuple[Cell, dict[str, Any]]]:
+    """Run tasks on a spawned process pool. A worker that dies (a crash in native code, the
+    out-of-memory killer) breaks the pool: the cells it took down are run once more in a new
+    pool, and a cell that breaks a pool twice is reported failed."""
+    tries: dict[str, int] = {}
+    pending = list(tasks)
+    while pending:
+        retry: list[Task] = []
+        with ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn")) as ex:
+            futures = {ex.submit(fn, **kw): (cell, kw) for cell, kw in pending}
+            try:
+                for f in as_completed(futures):
+                    cell, kw = futures[f]
+                    try:
+                        yield cell, f.result()
+                    except BrokenProcessPool:
+                        tries[cell.name] = tries.get(cell.name, 0) + 1
+                        if tries[cell.name] >= 2:
+                            yield cell, {"status": "failed", "error": "its worker process died "
+                                         "twice (a crash or out of memory)", "seconds": 0.0}
+                        else:
+                            retry.append((cell, kw))
+            except BaseException:
+                for f in futures:
+                    f.cancel()
+                raise
+        pending = retry
 
 
 def _ray_runner(workers: int | None, address: str | None) -> Runner:
@@ -216,6 +239,20 @@ def make_runner(engine: str, workers: int | None = None, address: str | None = N
     return _ray_runner(workers, address)
 
 
+def cell_cost(cell: Cell) -> float:
+    """A guess of a cell's run time for scheduling (longest first): the bytes of its input
+    pose files, or the image count of an image folder, times its runs."""
+    inp = cell.config.get("input", {})
+    size = 0.0
+    for k in ("measurements", "fused", "unfused"):
+        p = inp.get(k)
+        if p and Path(p).is_file():
+            size += Path(p).stat().st_size
+    if inp.get("images") and Path(inp["images"]).is_dir():
+        size += 1e4 * sum(1 for _ in Path(inp["images"]).rglob("*.png"))
+    return size * float(cell.config.get("runs", 1))
+
+
 def run_sweep(grid: Grid, out: str | Path, runner: Runner, overwrite: bool = False,
               progress: bool = True, log_level: int = logging.WARNING,
               grid_text: str | None = None) -> SweepResult:
@@ -245,6 +282,7 @@ def run_sweep(grid: Grid, out: str | Path, runner: Runner, overwrite: bool = Fal
         tasks.append((cell, {"config": cell.config, "record": _cell_record(cell),
                              "out": str(folder), "overwrite": state != "missing",
                              "cwd": os.getcwd(), "log_level": log_level}))
+    tasks.sort(key=lambda task: -cell_cost(task[0]))     # longest first: a short tail
     if outcomes:
         log.info("%d of %d cells already complete or refused; running %d",
                  len(outcomes), len(grid.cells), len(tasks))
