@@ -20,7 +20,7 @@ IN_CI = os.environ.get("CI", "").lower() in ("1", "true", "yes")
 #: the demo or a wheel build. ``pytest -m unit`` is the fast subset for development.
 INTEGRATION = {"test_cli", "test_localizer", "test_cnn", "test_datasets", "test_render",
                "test_model_security", "test_readme", "test_vo", "test_bad_inputs",
-               "test_sweep"}
+               "test_sweep", "test_recording", "test_odometry_files"}
 END_TO_END = {"test_examples", "test_packaging"}
 
 

@@ -29,3 +29,19 @@ def test_wheel_imports_subpackages(tmp_path):
     out = subprocess.run([sys.executable, "-c", code], check=True, capture_output=True,
                          text=True, cwd=tmp_path).stdout.split()
     assert out[0].startswith(str(target)) and out[1].startswith(str(target))
+    meta = next(n for n in names if n.endswith(".dist-info/METADATA"))
+    text = zipfile.ZipFile(wheel).read(meta).decode()
+    import hybridloc
+    assert f"Version: {hybridloc.__version__}" in text          # one version, from the package
+    assert "Classifier: License :: OSI Approved :: MIT License" in text
+    assert "Project-URL: " in text
+    assert any(n.endswith("LICENSE") for n in names)
+
+
+def test_version_flag(capsys):
+    import hybridloc
+    from hybridloc.cli.main import main
+    with pytest.raises(SystemExit) as e:
+        main(["--version"])
+    assert e.value.code == 0
+    assert capsys.readouterr().out.strip() == f"hybridloc {hybridloc.__version__}"

@@ -291,6 +291,10 @@ class CNNMeasurements:
         un_p = [(r.R, r.t) if r.ok else None for r in res.unfused]
         fu_p = [(f.R, f.t) if f.R is not None else None for f in res.fused]
         un, un_ok = _trajectory(ts, un_p, names)
+        un_cov = np.array([r.cov if r.ok and r.cov is not None else np.eye(6)
+                           for r in res.unfused])
+        fu_cov = np.array([f.cov if f.R is not None and f.cov is not None else np.eye(6)
+                           for f in res.fused])
         fu, fu_ok = _trajectory(ts, fu_p, names)
         big = np.eye(6)                       # placeholder covariance of frames without one
         z = res.measurements
@@ -311,8 +315,13 @@ class CNNMeasurements:
         odo = None
         if self.odometry:
             odo, info["vo"] = rgbd_odometry(ds, loc.train, self.progress)
+        train_rgb = [str(f.rgb) for f in loc.train.frames]
+        pairs = [(str(f.rgb), train_rgb[int(r)] if 0 <= int(r) < len(train_rgb) else None)
+                 for f, r in zip(ds.frames, res.retrieved)]
         return MeasurementStream(frames, valid, covs, gt, {"cnn_unfused": un, "cnn_fused": fu},
-                                 info, {"cnn_unfused": un_ok, "cnn_fused": fu_ok}, odo)
+                                 info, {"cnn_unfused": un_ok, "cnn_fused": fu_ok}, odo,
+                                 extra_covs={"cnn_unfused": un_cov, "cnn_fused": fu_cov},
+                                 images=pairs)
 
 
 def rgbd_odometry(ds: ImageDataset, train: ImageDataset, progress: bool = False

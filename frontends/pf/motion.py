@@ -210,14 +210,23 @@ class ConstantVelocityMotion:
 @dataclass
 class OdometryMotion:
     """Relative motion between consecutive poses of an odometry trajectory (same frame count as
-    the stream), with covariance ``cov`` in gtsam chart. No input across a segment start."""
+    the stream), with covariance ``cov`` in gtsam chart. No input across a segment start, nor
+    into or out of a frame where ``has`` is False (no odometry there); ``scale`` (per frame,
+    default 1) multiplies ``cov`` for the motions into and out of that frame (interpolated
+    odometry poses carry less information)."""
 
     odometry: Trajectory
     cov: np.ndarray
     name: str = "odometry"
+    has: np.ndarray | None = None
+    scale: np.ndarray | None = None
 
     def motion(self, k, history=()):
         o = self.odometry
         if k < 1 or k >= len(o) or o.segments[k] != o.segments[k - 1]:
             return None
-        return motion_from_poses(o.R[k - 1], o.t[k - 1], o.R[k], o.t[k], self.cov)
+        if self.has is not None and not (self.has[k] and self.has[k - 1]):
+            return None
+        cov = self.cov if self.scale is None else \
+            self.cov * max(float(self.scale[k - 1]), float(self.scale[k]))
+        return motion_from_poses(o.R[k - 1], o.t[k - 1], o.R[k], o.t[k], cov)

@@ -48,9 +48,11 @@ class InputConfig:
     ``measurement_covs``: an ``(N, 6, 6)`` ``.npy`` of per-frame covariances (gtsam chart) of the
     fed file, used instead of the configured measurement noise (default: the sidecar
     ``<stem>_cov.npy`` beside the fed file, when it exists). Formats: auto, tum, npy, 7scenes,
-    colmap, euroc. ``max_time_diff``: seconds for timestamp association; ``max_unmatched``: the
-    largest fraction of measurements (or query images) without ground truth that a run drops
-    with a warning; above it the run is refused (1 accepts any)."""
+    colmap, colmap-model, euroc, kitti; ``times`` (a file of one time per line) and ``rate``
+    (Hz): the timestamps of KITTI pose files, which have none (default: a ``times.txt`` beside
+    the file, else 10 Hz). ``max_time_diff``: seconds for timestamp association;
+    ``max_unmatched``: the largest fraction of measurements (or query images) without ground
+    truth that a run drops with a warning; above it the run is refused (1 accepts any)."""
 
     measurements: str | None = None
     images: str | None = None
@@ -66,6 +68,8 @@ class InputConfig:
     groundtruth_format: str = "auto"
     max_time_diff: float = 0.02
     max_unmatched: float = 0.1
+    times: str | None = None
+    rate: float | None = None
 
 
 @dataclass
@@ -80,7 +84,11 @@ class MotionConfig:
     ``floor_rad`` and ``floor_m``: the smallest standard deviations of the paper's noise on an
     oracle input (what the particle filter samples); ``oracle_factor_std`` (rad and m per
     frame): what the graph's between factors state for an oracle input, which is exact (0: the
-    paper's noise, as the filter; see ``OracleMotion``)."""
+    paper's noise, as the filter; see ``OracleMotion``). For an odometry file:
+    ``odometry_scale`` ``metric`` (its translations are metres) or ``align`` (scale-free: its
+    scale is the Sim(3) fit of its positions to the first ``odometry_align_frames`` absolute
+    measurements); frames between its poses (keyframe-only odometry) are interpolated (see
+    :func:`hybridloc.app.sources.odometry_on_frames`)."""
 
     source: str = "oracle"
     noise_fraction: float = 0.05
@@ -92,6 +100,8 @@ class MotionConfig:
     floor_rad: float = 1e-3
     floor_m: float = 1e-3
     oracle_factor_std: float = 3e-5
+    odometry_scale: str = "metric"
+    odometry_align_frames: int = 30
 
 
 @dataclass

@@ -38,9 +38,12 @@ from hybridloc.app.registry import make_backends, make_frontend
 from hybridloc.app.sources import check_vo_source, make_motion
 from hybridloc.backends.factors import measured_cv_acc
 from hybridloc.errors import ConfigError
-from hybridloc.evaluation import plots
-from hybridloc.evaluation.metrics import frame_errors
+from hybridloc.evaluation import plots, recording
+from hybridloc.evaluation.consistency import DOF, chi2_interval, nees
+from hybridloc.evaluation.metrics import RECALL_THRESHOLDS, frame_errors
+from hybridloc.evaluation.tables import Table
 from hybridloc.events import as_text
+from hybridloc.io.datasets import read_rgb
 from hybridloc.io.files import OutputFolder, atomic_write, write_json, write_text
 from hybridloc.io.trajectory import write_tum
 
@@ -149,35 +152,76 @@ def report_markdown(doc: dict[str, Any], title: str, figures: Sequence[str]) -> 
         return "\n".join(lines) + "\n"
     lines += ["## Table 1 (the paper's layout)", "",
               "Translation error in metres (eq. 10), rotation as chordal distance (eq. 9); "
-              "`_upper` / `_lower`: the largest / smallest value of each statistic over the runs.",
-              "", "| row | min | max | mean | var |", "|---|---|---|---|---|"]
-    for row, v in doc["table1"].items():
-        lines.append(f"| {row} | " + " | ".join(_fmt(v[k]) for k in ("min", "max", "mean", "var"))
-                     + " |")
+              "`_upper` / `_lower`: the largest / smallest value of each statistic over the runs "
+              "(also `table1.csv`, `table1.tex`).", ""]
+    lines += table1_table(doc).markdown()
     lines += ["", "## Per stream, mean over runs", "",
-              "| stream | mean Δt (m) | median Δt (m) | max Δt (m) | mean ΔR (chordal) | "
-              "median ΔR (deg) | ATE RMSE (m) | RPE RMSE (m) |",
-              "|---|---|---|---|---|---|---|---|"]
-    names = list(doc["runs"][0]["streams"]) if doc["runs"] else []
-    for n in names:
-        ss = [r["streams"][n] for r in doc["runs"]]
-        m = lambda f: float(np.mean([f(s) for s in ss]))  # noqa: E731
-        rpe = m(lambda s: s['rpe']['translation']['rmse']) if ss[0]['rpe']['translation'] \
-            else float('nan')
-        lines.append(
-            f"| {n} | {_fmt(m(lambda s: s['translation']['mean']))} | "
-            f"{_fmt(m(lambda s: s['translation']['median']))} | "
-            f"{_fmt(m(lambda s: s['translation']['max']))} | "
-            f"{_fmt(m(lambda s: s['rotation']['mean']))} | "
-            f"{_fmt(m(lambda s: s['rotation_deg']['median']))} | "
-            f"{_fmt(m(lambda s: s['ate']['translation']['rmse']))} | "
-            f"{_fmt(rpe)} |")
+              "Δt in metres, ΔR chordal (and degrees); recall: frames within 5 cm and 5 deg; "
+              "RPE/m: translation RPE over 1 m of path per metre (%); ANEES: the mean NEES of "
+              "the stream's covariances (6 when consistent; its 95% bounds in metrics.json). "
+              "Also `streams.csv`, `streams.tex`.", ""]
+    lines += stream_table(doc).markdown()
     lines += ["", "## Timings (ms per frame)", "", "| stage | ms/frame |", "|---|---|"]
     lines += [f"| {k} | {v:.3f} |" for k, v in doc["timings_ms_per_frame"].items()]
     lines += [""] + _latency_lines(doc)
     lines += ["", "## Figures", ""]
     lines += [f"![{f}]({f})" for f in figures]
     return "\n".join(lines) + "\n"
+
+
+def table1_table(doc: dict[str, Any]) -> Table:
+    """The paper's Table 1 rows of a metrics document."""
+    return Table(["row", "min", "max", "mean", "var"],
+                 [[row, *(v[k] for k in ("min", "max", "mean", "var"))]
+                  for row, v in doc["table1"].items()])
+
+
+def _get(d: dict[str, Any], *keys: str) -> float:
+    for k in keys:
+        if not isinstance(d, dict) or k not in d:
+            return float("nan")
+        d = d[k]
+    return float(d) if isinstance(d, (int, float)) else float("nan")
+
+
+#: Columns of the per-stream table: header -> path into a stream's metrics.json block (and a
+#: scale factor).
+STREAM_COLUMNS: dict[str, tuple[tuple[str, ...], float]] = {
+    "mean Δt (m)": (("translation", "mean"), 1.0),
+    "median Δt (m)": (("translation", "median"), 1.0),
+    "max Δt (m)": (("translation", "max"), 1.0),
+    "mean ΔR (chordal)": (("rotation", "mean"), 1.0),
+    "median ΔR (deg)": (("rotation_deg", "median"), 1.0),
+    "ATE RMSE (m)": (("ate", "translation", "rmse"), 1.0),
+    "RPE RMSE (m)": (("rpe", "translation", "rmse"), 1.0),
+    "RPE/m (%)": (("rpe_per_m", "translation_per_m", "mean"), 100.0),
+    "recall 5cm/5°": (("recall", "5cm_5deg"), 1.0),
+    "ANEES": (("nees", "anees"), 1.0),
+}
+
+
+def stream_table(doc: dict[str, Any]) -> Table:
+    """Per estimate stream, each of :data:`STREAM_COLUMNS` averaged over the runs (nan where a
+    stream lacks it: no covariances, a path shorter than 1 m)."""
+    runs = doc["runs"]
+    names = list(runs[0]["streams"]) if runs else []
+    rows = []
+    for n in names:
+        row: list[Any] = [n]
+        for path, scale in STREAM_COLUMNS.values():
+            v = [_get(r["streams"][n], *path) for r in runs]
+            row.append(scale * float(np.mean(v)))
+        rows.append(row)
+    return Table(["stream", *STREAM_COLUMNS], rows)
+
+
+def write_tables(out: Path, doc: dict[str, Any]) -> None:
+    """``table1.csv``/``.tex`` and ``streams.csv``/``.tex`` of a metrics document."""
+    if not doc.get("groundtruth", True) or not doc["runs"]:
+        return
+    for name, table in (("table1", table1_table(doc)), ("streams", stream_table(doc))):
+        write_text(out / f"{name}.csv", table.csv())
+        write_text(out / f"{name}.tex", table.latex())
 
 
 def _latency_lines(doc: dict[str, Any]) -> list[str]:
@@ -234,7 +278,35 @@ def write_figures(out: Path, all_runs: Sequence[PipelineResult]) -> list[str]:
                    for k in ("translation", "rotation")} for name in r.streams}
     plots.error_distributions(dist, out / "error_distributions.png",
                               title=f"error distributions over {len(all_runs)} run(s)")
-    return ["errors_per_frame.png"] + names + ["trajectory_zoom.png", "error_distributions.png"]
+    names += ["trajectory_zoom.png", "error_distributions.png", "recall.png"]
+    plots.recall_curves(errs, out / "recall.png", RECALL_THRESHOLDS,
+                        title=f"relocalization recall (seed {r.seed})")
+    per_frame_nees = {name: (frames[name], nees(s.evaluated(), s.reference(gt), c))
+                      for name, s in r.streams.items()
+                      if (c := s.evaluated_covs()) is not None}
+    if per_frame_nees:
+        plots.nees_over_time(per_frame_nees, out / "nees.png", chi2_interval(DOF), DOF,
+                             title=f"NEES per frame (seed {r.seed}); dashed: chi-square 95% "
+                                   "bounds of one frame")
+        names.append("nees.png")
+    return ["errors_per_frame.png"] + names
+
+
+def write_rerun(path: str | Path, r: PipelineResult, stream: MeasurementStream) -> Path:
+    """A rerun recording of one run: every stream with its covariances and errors, and for
+    image runs the query image beside its retrieved keyframe."""
+    n = len(stream)
+    streams = {name: (s.evaluated(), s.evaluated_covs(),
+                      np.arange(n) if s.valid is None else np.flatnonzero(s.valid))
+               for name, s in r.streams.items()}
+    errors = None
+    if r.groundtruth is not None:
+        errors = {name: frame_errors(s.evaluated(), s.reference(r.groundtruth))
+                  for name, s in r.streams.items()}
+    images = None
+    if stream.images is not None:
+        images = [(read_rgb(q), read_rgb(k) if k else None) for q, k in stream.images]
+    return recording.write_recording(path, r.groundtruth, streams, errors, images)
 
 
 def run_experiment(cfg: RunConfig, stream: MeasurementStream, out: str | Path,
@@ -242,14 +314,17 @@ def run_experiment(cfg: RunConfig, stream: MeasurementStream, out: str | Path,
                    extra_timings: dict[str, float] | None = None,
                    on_run: Callable[[int, PipelineResult], None] | None = None,
                    inputs: Sequence[str | Path] = (), overwrite: bool = False,
-                   folder: OutputFolder | None = None) -> dict[str, Any]:
+                   folder: OutputFolder | None = None,
+                   rerun: str | Path | None = None) -> dict[str, Any]:
     """Run ``cfg.runs`` seeded repetitions (seeds ``cfg.seed + k``) on ``stream``, writing the
     output folder as runs finish (:class:`~hybridloc.io.files.OutputFolder`: ``out`` must hold
     none of ``inputs``; a non-empty earlier output is replaced only with ``overwrite``, and only
     once the first run is written; a run that fails before leaves nothing). Returns the metrics
     document. A KeyboardInterrupt leaves the finished runs' results (``complete: false``) and
     is raised again. ``folder``: an output folder already staged (the demo writes its generated
-    inputs there first; ``out``, ``inputs`` and ``overwrite`` are then its own)."""
+    inputs there first; ``out``, ``inputs`` and ``overwrite`` are then its own). ``rerun``: also
+    write a rerun recording of the first run to this ``.rrd`` file
+    (:mod:`hybridloc.evaluation.recording`)."""
     cfg = resolve_config(cfg)
     cfg = decide_cv_acc(cfg, stream)
     # every part is built before the folder is written: a bad configuration leaves nothing
@@ -259,7 +334,7 @@ def run_experiment(cfg: RunConfig, stream: MeasurementStream, out: str | Path,
     folder = folder or OutputFolder(out, inputs, overwrite)
     try:
         return _run_into(folder, cfg, stream, frontend, backends, title, progress,
-                         extra_timings, on_run)
+                         extra_timings, on_run, rerun)
     finally:
         folder.abort()                # nothing is left of a run that failed before committing
 
@@ -267,7 +342,8 @@ def run_experiment(cfg: RunConfig, stream: MeasurementStream, out: str | Path,
 def _run_into(folder: OutputFolder, cfg: RunConfig, stream: MeasurementStream, frontend,
               backends: list, title: str, progress: bool,
               extra_timings: dict[str, float] | None,
-              on_run: Callable[[int, PipelineResult], None] | None) -> dict[str, Any]:
+              on_run: Callable[[int, PipelineResult], None] | None,
+              rerun: str | Path | None = None) -> dict[str, Any]:
     out = folder.path
     write_text(out / "config.toml", cfgmod.dumps(cfg))
     if stream.groundtruth is not None:
@@ -291,8 +367,11 @@ def _run_into(folder: OutputFolder, cfg: RunConfig, stream: MeasurementStream, f
             write_run(out, k, r)
             if k == 0:
                 figures = write_figures(out, results)
+                if rerun:
+                    write_rerun(rerun, r, stream)
             doc = metrics_document(results, per_run, cfg.runs, stream, extra_timings)
             write_json(out / "metrics.json", doc)
+            write_tables(out, doc)
             write_text(out / "report.md", report_markdown(doc, title, figures))
             if k == 0:
                 out = folder.commit()        # the first run is written: it replaces any earlier
@@ -308,6 +387,7 @@ def _run_into(folder: OutputFolder, cfg: RunConfig, stream: MeasurementStream, f
         if results and folder.committed:
             doc = metrics_document(results, per_run, cfg.runs, stream, extra_timings)
             write_json(out / "metrics.json", doc)
+            write_tables(out, doc)
             write_text(out / "report.md", report_markdown(doc, title, figures))
         log.warning("interrupted: %d of %d runs finished and written to %s", len(results),
                     cfg.runs, folder.target)

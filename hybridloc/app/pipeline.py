@@ -11,10 +11,13 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Any, Protocol, Sequence, runtime_checkable
 
+import numpy as np
 from tqdm import tqdm
 
 from hybridloc.app.localizer import Frame, Localizer, latency_summary
 from hybridloc.errors import ConfigError
+from hybridloc.evaluation.consistency import anees_summary, nees
+from hybridloc.evaluation.drift import drift_summary
 from hybridloc.evaluation.metrics import ate_rpe_summary, paper_statistics, recall, table1
 from hybridloc.events import Event
 from hybridloc.frontends.pf.filter import PFConfig
@@ -107,13 +110,19 @@ def run_pipeline(stream: MeasurementStream, motion: MotionSource, frontend: Filt
 
 # ------------------------------------------------------------------------------- evaluation
 
-def evaluate_stream(est: Trajectory, gt: Trajectory) -> dict[str, Any]:
+def evaluate_stream(est: Trajectory, gt: Trajectory, covs: np.ndarray | None = None
+                    ) -> dict[str, Any]:
     """The metrics.json block of one stream: translation, rotation (chordal), rotation_deg
-    statistics over frames, ATE and RPE (evo's definitions, no alignment) and the
-    relocalization recall at :data:`~hybridloc.evaluation.metrics.RECALL_THRESHOLDS`."""
+    statistics over frames, ATE and RPE (evo's definitions, no alignment), the relocalization
+    recall at :data:`~hybridloc.evaluation.metrics.RECALL_THRESHOLDS`, drift per metre
+    (``rpe_per_m``: RPE over 1 m of path, each pair's error over its path; ``kitti``: KITTI's
+    segment errors) and, for a stream with covariances, their consistency (``nees``)."""
     out: dict[str, Any] = dict(paper_statistics(est, gt))
     out.update(ate_rpe_summary(est, gt))
     out["recall"] = recall(est, gt)
+    out.update(drift_summary(est, gt))
+    if covs is not None:
+        out["nees"] = anees_summary(nees(est, gt, covs))
     out["n_frames"] = len(est)
     return out
 
@@ -123,7 +132,7 @@ def evaluate(result: PipelineResult) -> dict[str, dict[str, Any]]:
     if result.groundtruth is None:
         raise ConfigError("evaluation needs ground truth")
     gt = result.groundtruth
-    return {name: evaluate_stream(s.evaluated(), s.reference(gt))
+    return {name: evaluate_stream(s.evaluated(), s.reference(gt), s.evaluated_covs())
             for name, s in result.streams.items()}
 
 

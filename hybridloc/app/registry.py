@@ -1,12 +1,18 @@
 """Frontends and backends by name, and the parts a run configuration names.
 
-:data:`FRONTENDS` and :data:`BACKENDS` are the two tables a new frontend or backend is added
-to (its class and one entry); :func:`make_frontend`, :func:`make_backends` and
+:data:`FRONTENDS` and :data:`BACKENDS` are the two built-in tables a new frontend or backend is
+added to (its class and one entry). Other packages register theirs as entry points in the
+groups ``hybridloc.frontends`` and ``hybridloc.backends`` (name -> class, e.g.
+``mysmoother = "mypackage.smoother:MySmoother"``); a plugin whose import fails is left out with
+a warning in the log that names it and the error, and a plugin never replaces a built-in name.
+:func:`make_frontend`, :func:`make_backends` and
 :func:`make_filter_config` build what a :class:`~hybridloc.app.config.RunConfig` asks for, its
 ``auto`` fields already decided (:func:`~hybridloc.app.config.resolve`, once per run).
 """
 from __future__ import annotations
 
+import logging
+from importlib.metadata import entry_points
 from typing import Any
 
 import numpy as np
@@ -25,22 +31,51 @@ FRONTENDS: dict[str, type] = {"pf": ParticleFilterFrontend}
 BACKENDS: dict[str, type] = {"isam2": SlidingWindowISAM2, "batch": BatchSmoother}
 
 
+log = logging.getLogger("hybridloc")
+
+#: Entry point groups of plugins.
+FRONTEND_GROUP = "hybridloc.frontends"
+BACKEND_GROUP = "hybridloc.backends"
+
+
+def plugins(group: str, builtin: dict[str, type]) -> dict[str, type]:
+    """The classes other packages register under an entry point ``group``; one whose import
+    fails, or that names a built-in, is left out and the log says so."""
+    out: dict[str, type] = {}
+    for ep in entry_points(group=group):
+        dist = getattr(ep, "dist", None)
+        where = f"{ep.value}" + (f" (package {dist.name})" if dist is not None else "")
+        if ep.name in builtin:
+            log.warning("%s plugin %r from %s is ignored: the name is built in", group,
+                        ep.name, where)
+            continue
+        try:
+            out[ep.name] = ep.load()
+        except ImportError as e:
+            log.warning("%s plugin %r is hidden: importing %s failed (%s: %s)", group, ep.name,
+                        where, type(e).__name__, e)
+    return out
+
+
 def available_frontends() -> dict[str, type]:
-    """Filter frontends by name (``pf``)."""
-    return dict(FRONTENDS)
+    """Filter frontends by name: the built-in ``pf`` and the plugins of
+    :data:`FRONTEND_GROUP`."""
+    return {**plugins(FRONTEND_GROUP, FRONTENDS), **FRONTENDS}
 
 
 def available_backends() -> dict[str, type]:
-    """Backends by name (``isam2``, ``batch``)."""
-    return dict(BACKENDS)
+    """Backends by name: the built-in ``isam2`` and ``batch`` and the plugins of
+    :data:`BACKEND_GROUP`."""
+    return {**plugins(BACKEND_GROUP, BACKENDS), **BACKENDS}
 
 
 def make_backend(name: str, options: dict[str, Any]):
     """A backend by name, configured from ``options`` (keys its config class does not have are
     ignored, so that one ``[backend]`` table serves every backend)."""
-    if name not in BACKENDS:
-        raise ConfigError(f"unknown backend {name!r}; one of none, {', '.join(sorted(BACKENDS))}")
-    cls: Any = BACKENDS[name]
+    backends = BACKENDS if name in BACKENDS else available_backends()
+    if name not in backends:
+        raise ConfigError(f"unknown backend {name!r}; one of none, {', '.join(sorted(backends))}")
+    cls: Any = backends[name]
     cfg_cls = cls.config_class
     names = set(cfg_cls.__dataclass_fields__)
     return cls(cfg_cls(**{k: v for k, v in options.items() if k in names}))

@@ -16,6 +16,7 @@ import numpy as np
 
 from hybridloc.app.config import InputConfig, MotionConfig, RunConfig
 from hybridloc.errors import ConfigError, InputError
+from hybridloc.evaluation.metrics import umeyama
 from hybridloc.frontends.pf.motion import (
     ConstantVelocityMotion,
     MotionSource,
@@ -24,7 +25,8 @@ from hybridloc.frontends.pf.motion import (
 )
 from hybridloc.frontends.vo.motion import VisualOdometryMotion
 from hybridloc.io.streams import MeasurementStream, check_unmatched
-from hybridloc.io.trajectory import Trajectory, associate, fill_missing, read_trajectory, read_tum
+from hybridloc.io.trajectory import Trajectory, associate, fill_missing, read_trajectory
+from hybridloc.lie.geometry import local_coordinates, retract
 from hybridloc.lie.means import check_covariance
 
 
@@ -79,7 +81,8 @@ class FileMeasurements:
             raise ConfigError(f"feed {c.feed!r} needs --{c.feed} (given: "
                               f"{', '.join('--' + k for k in named)})")
         feed = "measurements" if c.measurements else c.feed
-        trajs = {k: read_trajectory(p, _fmt(c.format)) for k, p in named.items()}
+        trajs = {k: read_trajectory(p, _fmt(c.format), times=c.times, rate=c.rate)
+                 for k, p in named.items()}
         info: dict = {"feed": feed, "files": {k: str(p) for k, p in named.items()}}
         fed = trajs[feed]
         covs = measurement_covariances(c, named[feed], len(fed), info)
@@ -87,7 +90,8 @@ class FileMeasurements:
             info["frames"] = len(fed)
             return MeasurementStream(fed, np.ones(len(fed), bool), covs, None,
                                      {feed: fed}, info)
-        gt = read_trajectory(c.groundtruth, _fmt(c.groundtruth_format))
+        gt = read_trajectory(c.groundtruth, _fmt(c.groundtruth_format), times=c.times,
+                             rate=c.rate)
         frames, valid, gt_al, dropped, idx = align_with_index(fed, gt, c.max_time_diff)
         if covs is not None:
             covs = covs[idx]
@@ -105,7 +109,9 @@ class FileMeasurements:
             if len(other) != len(frames) or not ok.all():
                 raise InputError(f"{named[k]}: its frames do not match those of {named[feed]}")
             extra[k] = other
-        return MeasurementStream(frames, valid, covs, gt_al, extra, info)
+        extra_covs = {} if covs is None else {feed: covs}
+        return MeasurementStream(frames, valid, covs, gt_al, extra, info,
+                                 extra_covs=extra_covs)
 
 
 def sidecar_path(pose_file: str | Path) -> Path:
@@ -205,12 +211,74 @@ def make_motion(cfg: MotionConfig, stream: MeasurementStream) -> MotionSource:
     if not p.exists():
         raise ConfigError(f"motion source {cfg.source!r} is neither oracle, constant-velocity "
                           "nor an existing odometry file")
-    odo = read_tum(p)
-    i, j = associate(stream.frames.timestamps, odo.timestamps, 0.02)
-    if len(i) != len(stream):
-        raise InputError(f"odometry has poses for {len(i)} of {len(stream)} frames "
-                         "(timestamps within 0.02 s)", p)
-    return OdometryMotion(odo.subset(j), cov)
+    odo = read_trajectory(p)
+    at, has, scale = odometry_on_frames(odo, stream.frames, max_diff=0.02)
+    if not has.any():
+        raise InputError(f"odometry has no pose within the stream's time range "
+                         f"({stream.frames.timestamps[0]:.3f}..{stream.frames.timestamps[-1]:.3f} "
+                         "s)", p)
+    if cfg.odometry_scale == "align":
+        s = odometry_scale(at, has, stream, cfg.odometry_align_frames, p)
+        at = Trajectory(at.timestamps, at.R, s * at.t, at.names, at.segments)
+        stream.info["odometry_scale"] = s
+    elif cfg.odometry_scale != "metric":
+        raise ConfigError(f"odometry_scale must be 'metric' or 'align', got "
+                          f"{cfg.odometry_scale!r}")
+    stream.info["odometry_frames"] = {"exact": int((has & (scale == 1)).sum()),
+                                      "interpolated": int((has & (scale > 1)).sum()),
+                                      "without": int((~has).sum())}
+    return OdometryMotion(at, cov, has=has, scale=scale)
+
+
+def odometry_on_frames(odo: Trajectory, frames: Trajectory, max_diff: float = 0.02
+                       ) -> tuple[Trajectory, np.ndarray, np.ndarray]:
+    """An odometry trajectory on the stream's frames: ``(poses, has, scale)``. A frame within
+    ``max_diff`` s of an odometry pose takes it (scale 1); a frame between two odometry poses
+    (keyframe-only odometry) takes the SE(3) geodesic interpolation at its time, and the motions
+    into and out of it the odometry covariance times the number of stream frames in that
+    odometry interval (its motion is known only as the interval's average); a frame outside
+    the odometry's time range has none (``has`` False: the filter predicts without input).
+    Stream segments are kept: no interpolation spans two."""
+    ts = frames.timestamps
+    n = len(ts)
+    R = np.tile(np.eye(3), (n, 1, 1))
+    t = np.zeros((n, 3))
+    has = np.zeros(n, bool)
+    scale = np.ones(n)
+    ot = odo.timestamps
+    j = np.searchsorted(ot, ts)                    # first odometry time >= the frame's
+    for k in range(n):
+        cands = [c for c in (j[k] - 1, j[k]) if 0 <= c < len(ot)]
+        near = min(cands, key=lambda c: abs(ot[c] - ts[k])) if cands else None
+        if near is not None and abs(ot[near] - ts[k]) <= max_diff:
+            R[k], t[k], has[k] = odo.R[near], odo.t[near], True
+            continue
+        a, b = j[k] - 1, j[k]
+        if a < 0 or b >= len(ot) or odo.segments[a] != odo.segments[b]:
+            continue
+        s = (ts[k] - ot[a]) / (ot[b] - ot[a])
+        xi = local_coordinates(odo.R[a], odo.t[a], odo.R[b], odo.t[b])
+        R[k], t[k] = retract(odo.R[a], odo.t[a], s * xi)
+        has[k] = True
+        inside = (ts > ot[a]) & (ts <= ot[b]) & (frames.segments == frames.segments[k])
+        scale[k] = max(1.0, float(inside.sum()))
+    return Trajectory(ts, R, t, frames.names, frames.segments), has, scale
+
+
+def odometry_scale(odo: Trajectory, has: np.ndarray, stream: MeasurementStream, frames: int,
+                   path: Path) -> float:
+    """The scale of a scale-free odometry: the Sim(3) (Umeyama) fit of its positions to the
+    absolute measurements of the first ``frames`` frames that have both."""
+    both = np.flatnonzero(has & stream.valid)[:frames]
+    if len(both) < 3:
+        raise InputError(f"odometry_scale 'align' needs at least 3 frames with both odometry and "
+                         f"a measurement; {len(both)} have both", path)
+    _, _, c = umeyama(odo.t[both], stream.frames.t[both], with_scale=True)
+    spread = np.linalg.norm(odo.t[both] - odo.t[both].mean(0), axis=1).max()
+    if not (np.isfinite(c) and c > 0) or spread == 0:
+        raise InputError(f"the first {len(both)} odometry poses do not move: their scale "
+                         "cannot be aligned (give more odometry_align_frames)", path)
+    return float(c)
 
 
 def load_stream(cfg: RunConfig, device: str = "cpu", progress: bool = True
@@ -241,7 +309,7 @@ def run_inputs(cfg: RunConfig, extra: Iterable[str | Path | None] = ()) -> list[
     more of them (a config file, training data)."""
     i = cfg.input
     paths = [i.measurements, i.fused, i.unfused, i.groundtruth, i.measurement_covs, i.images,
-             i.model, *extra]
+             i.model, i.times, *extra]
     if cfg.motion.source not in ("oracle", "constant-velocity", *VO_SOURCES):
         paths.append(cfg.motion.source)
     for p in (i.measurements, i.fused, i.unfused):

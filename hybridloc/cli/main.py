@@ -15,6 +15,9 @@ from typing import Sequence
 
 import numpy as np
 
+#: Trajectory formats (hybridloc.io.trajectory.FORMATS, listed here so that --help stays light).
+FORMATS = ("tum", "npy", "7scenes", "colmap", "colmap-model", "euroc", "kitti")
+
 
 def _common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--quiet", action="store_true", help="no progress bars, warnings only")
@@ -25,6 +28,8 @@ def _common(p: argparse.ArgumentParser) -> None:
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="hybridloc", description="Monocular camera localization: "
                                  "CNN poses, SE(3) particle filter, iSAM2 smoothing.")
+    from hybridloc import __version__
+    ap.add_argument("--version", action="version", version=f"hybridloc {__version__}")
     sub = ap.add_subparsers(dest="command", required=True)
 
     r = sub.add_parser("run", help="filter and smooth a pose stream, write a report")
@@ -56,13 +61,21 @@ def build_parser() -> argparse.ArgumentParser:
                         "that pose alone (inliers), or the first candidate that localizes "
                         "(first, the fastest)")
     r.add_argument("--device", default="cpu", help="torch device for the CNN (cpu, cuda)")
-    r.add_argument("--format", choices=["auto", "tum", "npy", "7scenes", "colmap", "euroc"],
+    r.add_argument("--format", choices=["auto", *FORMATS],
                    help="format of the measurement files (default: detected)")
     r.add_argument("--groundtruth-format",
-                   choices=["auto", "tum", "npy", "7scenes", "colmap", "euroc"])
+                   choices=["auto", *FORMATS])
+    r.add_argument("--times", help="KITTI pose files: a file of one timestamp (s) per frame "
+                   "(default: times.txt beside the pose file)")
+    r.add_argument("--rate", type=float, help="KITTI pose files without times: frames per "
+                   "second (default 10)")
     r.add_argument("--motion", help="oracle | constant-velocity | vo | vo-rgbd (RGB-D odometry "
                    "of --images frames with depth) | TUM odometry FILE (default: oracle; with "
                    "--images, vo where every frame has depth, else constant-velocity)")
+    r.add_argument("--odometry-scale", choices=["metric", "align"],
+                   help="an odometry file's translations are metres (metric, the default) or "
+                        "scale-free (align: scaled by the Sim(3) fit to the first 30 absolute "
+                        "measurements)")
     r.add_argument("--motion-rot-std", type=float, help="constant-velocity/odometry rotation "
                    "noise, rad per sqrt(s)")
     r.add_argument("--motion-trans-std", type=float, help="constant-velocity/odometry "
@@ -101,16 +114,33 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--seed", type=int, help="first seed S")
     r.add_argument("--out", required=True, help="output folder (new or empty; never one that "
                    "holds an input of the run)")
+    r.add_argument("--rerun", metavar="FILE.rrd", help="also write a rerun recording of the "
+                   "first run (trajectories, covariance ellipsoids, errors, images; pip install "
+                   "-e '.[viz]')")
     r.add_argument("--overwrite", action="store_true", help="replace an earlier hybridloc "
                    "output in --out (whole, once the new run's first result is written)")
     _common(r)
 
-    e = sub.add_parser("evaluate", help="the paper's statistics and ATE/RPE of an estimate")
-    e.add_argument("--estimate", required=True)
+    e = sub.add_parser("evaluate", help="the paper's statistics, ATE/RPE, drift per metre, "
+                       "recall and NEES of one or several estimates")
+    e.add_argument("--estimate", required=True, nargs="+", action="extend",
+                   help="estimate file(s); several give one table (like evo_res)")
     e.add_argument("--groundtruth", required=True)
-    e.add_argument("--format", choices=["auto", "tum", "npy", "7scenes", "colmap", "euroc"])
+    e.add_argument("--format", choices=["auto", *FORMATS], help="format of the estimates")
+    e.add_argument("--groundtruth-format", choices=["auto", *FORMATS])
+    e.add_argument("--times", help="KITTI files: one timestamp (s) per frame")
+    e.add_argument("--rate", type=float, help="KITTI files without times: frames per second")
     e.add_argument("--alignment", choices=["none", "se3", "sim3"], default="none")
+    e.add_argument("--delta", type=int, default=1, help="RPE over this many frames (default 1)")
+    e.add_argument("--delta-m", type=float, default=1.0,
+                   help="RPE per metre over this path length in m (default 1)")
+    e.add_argument("--segments", metavar="M,M,...", help="KITTI-style segment lengths in m "
+                   "(default 0.5,1,2,4,8)")
+    e.add_argument("--covs", nargs="+", action="extend", help="(N, 6, 6) .npy covariances of "
+                   "each estimate (gtsam chart) for NEES (default: the sidecar <stem>_cov.npy)")
     e.add_argument("--json", help="also write the result to this JSON file")
+    e.add_argument("--csv", help="also write the table to this CSV file")
+    e.add_argument("--latex", help="also write the table as a LaTeX tabular to this file")
     e.add_argument("--recall", metavar="M,DEG;M,DEG",
                    help="relocalization recall thresholds, metres and degrees (default "
                         "0.01,1;0.02,2;0.05,5;0.1,5;0.25,2)")

@@ -36,11 +36,13 @@ FLAG_FIELDS: dict[str, tuple[str | None, str]] = {
     "groundtruth": ("input", "groundtruth"), "measurement_covs": ("input", "measurement_covs"),
     "format": ("input", "format"), "groundtruth_format": ("input", "groundtruth_format"),
     "images": ("input", "images"), "model": ("input", "model"),
-    "max_unmatched": ("input", "max_unmatched"),
+    "max_unmatched": ("input", "max_unmatched"), "times": ("input", "times"),
+    "rate": ("input", "rate"),
     "cnn_candidates": ("input", "cnn_candidates"), "cnn_select": ("input", "cnn_select"),
     "motion": ("motion", "source"), "motion_rot_std": ("motion", "rot_std"),
     "motion_trans_std": ("motion", "trans_std"),
     "oracle_factor_std": ("motion", "oracle_factor_std"),
+    "odometry_scale": ("motion", "odometry_scale"),
     "particles": ("filter", "n_particles"), "pf_engine": ("filter", "engine"),
     "pf_device": ("filter", "device"), "pf_dtype": ("filter", "dtype"),
     "lag": ("backend", "lag_frames"), "robust": ("backend", "robust"),
@@ -115,6 +117,17 @@ def cnn_stream(cfg: C.RunConfig, device: str = "cpu", train_data: str | None = N
     return load_stream(cfg, device, progress)
 
 
+def check_rerun(path: str, inputs: list[str]) -> None:
+    """``--rerun FILE.rrd``: the SDK is installed, the file is not an input or a folder."""
+    from hybridloc.evaluation.recording import require_rerun
+    require_rerun()
+    p = Path(path)
+    if p.is_dir():
+        raise InputError("--rerun names a folder; give a .rrd file name", path)
+    if any(p.resolve() == Path(i).resolve() for i in inputs):
+        raise InputError("--rerun names an input of the run", path)
+
+
 def command(args) -> int:
     cfg = config_from_args(args)
     for p in (cfg.input.measurements, cfg.input.fused, cfg.input.unfused, cfg.input.groundtruth,
@@ -123,10 +136,12 @@ def command(args) -> int:
             raise InputError("file not found", p)
     inputs = run_inputs(cfg, [args.train_data, args.config])
     OutputFolder.check(args.out, inputs, args.overwrite)      # before any work
+    if args.rerun:
+        check_rerun(args.rerun, inputs)
     stream, extra = cnn_stream(cfg, args.device, args.train_data, not args.quiet)
     doc = run_experiment(cfg, stream, args.out, title=f"hybridloc run: {Path(args.out).name}",
                          progress=not args.quiet, extra_timings=extra, inputs=inputs,
-                         overwrite=args.overwrite)
+                         overwrite=args.overwrite, rerun=args.rerun)
     if not args.quiet:
         print(summary(doc, args.out))
     return 0

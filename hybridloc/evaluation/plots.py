@@ -245,3 +245,52 @@ def sweep_axis(panels: Mapping[str, Mapping[str, Sequence[Sequence[float]]]],
         fig.suptitle(title)
     fig.tight_layout()
     return save(fig, path)
+
+
+def recall_curves(errors: Mapping[str, Mapping[str, np.ndarray]], path: str | Path,
+                  thresholds: Sequence[tuple[float, float]] = (), title: str = "") -> Path:
+    """Relocalization recall over thresholds: per stream, the fraction of frames with a
+    translation error at most x (left, m, log axis) and a rotation error at most x (right,
+    degrees); ``thresholds`` (m, deg) pairs are marked on the left at their combined recall.
+    ``errors[stream]`` has ``translation`` (m) and ``rotation_deg`` per frame."""
+    fig, (a, b) = plt.subplots(1, 2, figsize=(11, 4))
+    for i, (name, e) in enumerate(errors.items()):
+        c = _color(name, i)
+        for ax, key in ((a, "translation"), (b, "rotation_deg")):
+            x = np.sort(np.asarray(e[key]))
+            ax.step(x, np.arange(1, len(x) + 1) / max(1, len(x)), where="post", color=c,
+                    label=name)
+        for m, deg in thresholds:
+            r = float(np.mean((e["translation"] <= m) & (e["rotation_deg"] <= deg)))
+            a.plot([m], [r], "o", color=c, ms=4)
+    a.set_xscale("log")
+    b.set_xscale("log")
+    a.set_xlabel("translation threshold (m); dots: recall at (m, deg) pairs")
+    b.set_xlabel("rotation threshold (deg)")
+    a.set_ylabel("fraction of frames")
+    for ax in (a, b):
+        ax.set_ylim(0, 1.02)
+        ax.grid(True, which="both", alpha=0.3)
+    a.legend(fontsize=8)
+    if title:
+        fig.suptitle(title)
+    return save(fig, path)
+
+
+def nees_over_time(nees: Mapping[str, tuple[np.ndarray, np.ndarray]], path: str | Path,
+                   bounds: tuple[float, float], dof: int = 6, title: str = "") -> Path:
+    """NEES per frame of each stream (``nees[stream] = (frame indices, values)``, log axis),
+    with the consistent value ``dof`` and the per-frame chi-square ``bounds``."""
+    fig, ax = plt.subplots(figsize=(11, 4))
+    for i, (name, (k, e)) in enumerate(nees.items()):
+        ax.plot(k, e, lw=0.8, color=_color(name, i), label=f"{name} (ANEES {np.mean(e):.2f})")
+    ax.axhline(dof, color="k", lw=1, label=f"{dof} (consistent)")
+    for bnd in bounds:
+        ax.axhline(bnd, color="k", lw=0.8, ls="--")
+    ax.set_yscale("log")
+    ax.set_xlabel("frame")
+    ax.set_ylabel("NEES")
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend(fontsize=8, ncol=2)
+    ax.set_title(title or "NEES per frame; dashed: the chi-square 95% bounds of one frame")
+    return save(fig, path)

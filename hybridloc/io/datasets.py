@@ -109,6 +109,14 @@ class ImageDataset:
 
 # ------------------------------------------------------------------------------- TUM RGB-D
 
+def read_rgb(path: str | Path) -> np.ndarray:
+    """A colour image file as uint8 (H, W, 3) RGB."""
+    img = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    if img is None:
+        raise InputError("cannot read the image (missing, empty or not an image)", path)
+    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+
+
 def _list_file(path: Path) -> list[tuple[int, float, str]]:
     if not path.exists():
         raise InputError("file not found", path)

@@ -39,6 +39,12 @@ class EstimateStream:
         """The ground truth of the frames :meth:`evaluated` returns."""
         return gt if self.valid is None else gt.subset(self.valid)
 
+    def evaluated_covs(self) -> np.ndarray | None:
+        """The covariances of the frames :meth:`evaluated` returns (None without any)."""
+        if self.covs is None:
+            return None
+        return self.covs if self.valid is None else self.covs[np.asarray(self.valid)]
+
 
 @dataclass
 class MeasurementStream:
@@ -63,13 +69,17 @@ class MeasurementStream:
     extra_valid: dict[str, np.ndarray] = field(default_factory=dict)
     #: per frame the visual odometry from the previous frame (image sources with depth), or None
     odometry: list[Any] | None = None
+    extra_covs: dict[str, np.ndarray] = field(default_factory=dict)
+    #: image runs: per frame the query image's path and the retrieved keyframe's (or None)
+    images: list[tuple[str, str | None]] | None = None
 
     def __len__(self) -> int:
         return len(self.frames)
 
     def extra_streams(self) -> dict[str, EstimateStream]:
         """The ``extra`` streams as estimate streams over the frames they cover."""
-        return {name: EstimateStream(tr, None, self.extra_valid.get(name, self.valid))
+        return {name: EstimateStream(tr, self.extra_covs.get(name),
+                                     self.extra_valid.get(name, self.valid))
                 for name, tr in self.extra.items()}
 
 
