@@ -25,20 +25,7 @@ from hybridloc.app.config import InputConfig, MotionConfig
 from hybridloc.app.sources import FileMeasurements, make_motion
 from hybridloc.backends.batch import BatchConfig, BatchSmoother
 from hybridloc.backends.factors import MAX_STIFFNESS, GraphInput, measured_cv_acc
-from hybridloc.evaluation.metrics import frame_errors
-
-
-def running_mean_error(s) -> np.ndarray:
-    """Causal reference: per frame, the norm of the mean world-frame translation error of the
-    valid frames from its sequence's start to it (what a rigid chain estimated causally from
-    the raw translations would make of them)."""
-    e = np.where(s.valid[:, None], s.frames.t - s.groundtruth.t, 0.0)
-    out = np.zeros(len(e))
-    for seg in np.unique(s.groundtruth.segments):
-        i = np.flatnonzero(s.groundtruth.segments == seg)
-        n = np.maximum(np.cumsum(s.valid[i]), 1)[:, None]
-        out[i] = np.linalg.norm(np.cumsum(e[i], 0) / n, axis=1)
-    return out
+from hybridloc.evaluation.metrics import frame_errors, running_mean_error
 
 
 def error_autocorrelation(s, lags=(1, 10, 30, 100), gross: float = 0.5) -> tuple[float, list]:
@@ -94,7 +81,7 @@ def main() -> None:
                 g = GraphInput(s.frames, prior, [oracle.motion(k) for k in range(len(s))], s.valid)
                 b = BatchSmoother(cfg).run(g).streams["batch"].trajectory
                 row(label, frame_errors(b, s.groundtruth)["translation"])
-            row("causal mean", running_mean_error(s))
+            row("causal mean", running_mean_error(s.frames, s.valid, s.groundtruth))
             white, ac = error_autocorrelation(s)
             print(f"{'':<20}error: white part {white:.4f} m, autocorrelation at 1/10/30/100 "
                   f"frames {' '.join(f'{x:.2f}' for x in ac)}")

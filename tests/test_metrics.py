@@ -139,3 +139,21 @@ def test_relocalization_recall_counts_frames_within_both_thresholds():
         parse_recall_thresholds("5cm")
     with pytest.raises(InputError, match="must be > 0"):
         parse_recall_thresholds("0,5")
+
+
+def test_running_mean_reference_closed_form():
+    """Errors alternating +d, -d along x: the running mean is d/(k+1) at even k, 0 at odd k;
+    a new sequence starts anew, and frames without a measurement add nothing."""
+    from hybridloc.evaluation.metrics import running_mean_error
+    n, d = 8, 0.02
+    k = np.arange(n)
+    seg = np.array([0] * 4 + [1] * 4)
+    gt = Trajectory(k * 0.1, np.tile(np.eye(3), (n, 1, 1)), np.zeros((n, 3)), segments=seg)
+    j = k % 4
+    est = Trajectory(gt.timestamps, gt.R, np.c_[d * (-1.0) ** j, 0 * k, 0 * k], segments=seg)
+    valid = np.ones(n, bool)
+    want = np.where(j % 2 == 0, d / (j + 1), 0.0)
+    np.testing.assert_allclose(running_mean_error(est, valid, gt), want, atol=1e-15)
+    valid[1] = False                                   # frame 1 missing: 0, 2 and 3 remain
+    got = running_mean_error(est, valid, gt)
+    np.testing.assert_allclose(got[:4], [d, d, d, d / 3], atol=1e-15)

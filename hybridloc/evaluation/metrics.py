@@ -248,3 +248,19 @@ def ate_rpe_summary(est: Trajectory, ref: Trajectory, alignment: Alignment = "no
 def _segment_masks(traj: Trajectory) -> Iterable[np.ndarray]:
     for s in np.unique(traj.segments):
         yield traj.segments == s
+
+
+def running_mean_error(frames: Trajectory, valid: np.ndarray, gt: Trajectory) -> np.ndarray:
+    """The simplest causal reference of a smoother with exact motion: per frame, the norm of the
+    mean world-frame translation error of the valid frames from its sequence's start to it
+    (what a rigid ground-truth chain estimated causally from the raw translations makes of
+    them). ``frames`` and ``gt`` are associated; ``valid`` marks the frames with a
+    measurement."""
+    valid = np.asarray(valid, dtype=bool)
+    e = np.where(valid[:, None], frames.t - gt.t, 0.0)
+    out = np.zeros(len(e))
+    for seg in np.unique(gt.segments):
+        i = np.flatnonzero(gt.segments == seg)
+        n = np.maximum(np.cumsum(valid[i]), 1)[:, None]
+        out[i] = np.linalg.norm(np.cumsum(e[i], 0) / n, axis=1)
+    return out
