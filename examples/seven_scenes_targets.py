@@ -50,8 +50,9 @@ def main() -> None:
         max_r = max(float(r["translation_max_ratio"]) for r in rs)
         c_mean = max(float(r["translation_mean"]) for r in rs)
         c_max = max(float(r["translation_max"]) for r in rs)
-        ok = {"mean <= raw/2": mean_r <= 0.5, "worst <= raw/3": max_r <= 1 / 3,
-              "mean <= reference": c_mean <= ref.mean(), "worst <= reference": c_max <= ref.max()}
+        ok = {"mean <= raw/2": bool(mean_r <= 0.5), "worst <= raw/3": bool(max_r <= 1 / 3),
+              "mean <= reference": bool(c_mean <= ref.mean()),
+              "worst <= reference": bool(c_max <= ref.max())}
         held += all(ok.values())
         report[name] = {"seeds": len(rs), "mean_ratio": mean_r, "max_ratio": max_r,
                         "causal_mean": c_mean, "causal_max": c_max,
