@@ -82,3 +82,46 @@ def test_online_localization(tmp_path):
     assert s["frames_localized"] + s["dropped"] == s["frames_offered"] and s["frames_localized"] > 0
     assert {"cnn", "filter", "isam2", "total"} <= set(s["latency_ms"])
     assert "frames offered" in out and "p95 ms" in out
+
+
+def _summary(path, rows) -> None:
+    import csv
+    cols = ["cell", "stream", "backend.robust", "motion.source", "estimate", "runs",
+            "translation_mean", "translation_max", "translation_mean_ratio",
+            "translation_max_ratio"]
+    with open(path / "summary.csv", "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=cols)
+        w.writeheader()
+        for r in rows:
+            w.writerow({c: r.get(c, "") for c in cols})
+
+
+def test_leave_one_scene_out_chooses_on_the_other_scenes(tmp_path):
+    """Kernel 'a' is best on chess and fire, 'b' on heads: held-out heads gets 'a' (chosen on
+    chess and fire), held-out chess gets 'b' (on fire and heads: a 0.3+0.5 > b 0.4+0.2)."""
+    vals = {"chess": {"a": 0.1, "b": 0.9}, "fire": {"a": 0.3, "b": 0.4},
+            "heads": {"a": 0.5, "b": 0.2}}
+    rows = [{"cell": f"{s}_{k}", "stream": f"{s}_x", "backend.robust": k,
+             "estimate": "isam2_causal", "translation_mean_ratio": v}
+            for s, kv in vals.items() for k, v in kv.items()]
+    _summary(tmp_path, rows)
+    run("examples/leave_one_scene_out.py", str(tmp_path), "--axis", "backend.robust")
+    rep = json.loads((tmp_path / "loso_backend_robust.json").read_text())
+    assert rep["heads"]["chosen"] == "a" and rep["heads"]["best_in_hindsight"] == "b"
+    assert rep["chess"]["chosen"] == "b" and rep["chess"]["held_out"] == 0.9
+    assert rep["fire"]["chosen"] == "a" and rep["fire"]["chosen_on"] == ["chess", "heads"]
+
+
+def test_seven_scenes_targets_against_the_running_mean(tmp_path):
+    rows = [{"cell": f"c{k}", "stream": "heads_dsac_rgb", "motion.source": "oracle",
+             "estimate": "isam2_causal", "translation_mean": m, "translation_max": 0.01,
+             "translation_mean_ratio": r, "translation_max_ratio": 0.2}
+            for k, (m, r) in enumerate([(0.004, 0.33), (0.006, 0.49)])]
+    _summary(tmp_path, rows)
+    out = run("examples/seven_scenes_targets.py", str(tmp_path), "--data", str(shared()))
+    rep = json.loads((tmp_path / "targets_7scenes.json").read_text())["heads_dsac_rgb"]
+    assert rep["seeds"] == 2 and rep["mean_ratio"] == 0.49 and rep["causal_mean"] == 0.006
+    assert rep["targets"]["mean <= raw/2"] and rep["targets"]["worst <= raw/3"]
+    assert rep["targets"]["mean <= reference"] == (0.006 <= rep["reference_mean"])
+    assert 0.002 < rep["reference_mean"] < rep["raw_mean"]      # averaging helps, not perfect
+    assert "heads_dsac_rgb" in out
