@@ -147,6 +147,30 @@ def test_evaluate_command(floor_dir, tmp_path, capsys):
     assert "ATE" in capsys.readouterr().out
 
 
+def test_evaluate_several_estimates_equals_the_run(floor_dir, tmp_path, capsys):
+    """evaluate over a run's TUM files (and their sidecar covariances) gives the run's own
+    metrics.json figures, one CSV row per estimate."""
+    import csv
+    out = tmp_path / "run"
+    assert main(["run", "--fused", str(floor_dir / "fused.npy"), "--groundtruth",
+                 str(floor_dir / "groundtruth.npy"), "--backend", "isam2", "--out", str(out),
+                 "--quiet"]) == 0
+    doc = json.loads((out / "metrics.json").read_text())["runs"][0]["streams"]
+    names = ["pf", "isam2_causal"]
+    assert main(["evaluate", "--estimate", *[str(out / "run_000" / f"{n}.txt") for n in names],
+                 "--groundtruth", str(out / "groundtruth.txt"), "--csv", str(tmp_path / "e.csv"),
+                 "--json", str(tmp_path / "e.json")]) == 0
+    rows = list(csv.DictReader(open(tmp_path / "e.csv")))
+    assert [r["estimate"] for r in rows] == names
+    res = json.loads((tmp_path / "e.json").read_text())["estimates"]
+    for r, n in zip(rows, names):
+        assert r["frames"] == str(doc[n]["n_frames"])
+        assert float(r["mean Δt (m)"]) == pytest.approx(doc[n]["translation"]["mean"], rel=1e-6)
+        assert float(r["ANEES"]) == pytest.approx(doc[n]["nees"]["anees"], rel=1e-3)
+        assert res[n]["covariances"].endswith(f"{n}_cov.npy")
+    assert "| pf | 50 |" in capsys.readouterr().out
+
+
 def test_demo_fast(tmp_path):
     out = tmp_path / "d"
     assert main(["demo", "--out", str(out), "--frames", "60", "--runs", "1", "--quiet",

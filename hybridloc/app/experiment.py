@@ -41,7 +41,7 @@ from hybridloc.errors import ConfigError
 from hybridloc.evaluation import plots, recording
 from hybridloc.evaluation.consistency import DOF, chi2_interval, nees
 from hybridloc.evaluation.metrics import RECALL_THRESHOLDS, frame_errors
-from hybridloc.evaluation.tables import Table
+from hybridloc.evaluation.tables import Column, Table, metric_table
 from hybridloc.events import as_text
 from hybridloc.io.datasets import read_rgb
 from hybridloc.io.files import OutputFolder, atomic_write, write_json, write_text
@@ -132,10 +132,6 @@ def metrics_document(results: Sequence[PipelineResult], per_run: Sequence[dict],
             "info": stream.info}
 
 
-def _fmt(x: float) -> str:
-    return f"{x:.4f}" if abs(x) < 1000 else f"{x:.1f}"
-
-
 def report_markdown(doc: dict[str, Any], title: str, figures: Sequence[str]) -> str:
     lines = [f"# {title}", ""]
     if not doc["complete"]:
@@ -176,17 +172,9 @@ def table1_table(doc: dict[str, Any]) -> Table:
                   for row, v in doc["table1"].items()])
 
 
-def _get(d: dict[str, Any], *keys: str) -> float:
-    for k in keys:
-        if not isinstance(d, dict) or k not in d:
-            return float("nan")
-        d = d[k]
-    return float(d) if isinstance(d, (int, float)) else float("nan")
-
-
 #: Columns of the per-stream table: header -> path into a stream's metrics.json block (and a
 #: scale factor).
-STREAM_COLUMNS: dict[str, tuple[tuple[str, ...], float]] = {
+STREAM_COLUMNS: dict[str, Column] = {
     "mean Δt (m)": (("translation", "mean"), 1.0),
     "median Δt (m)": (("translation", "median"), 1.0),
     "max Δt (m)": (("translation", "max"), 1.0),
@@ -205,14 +193,8 @@ def stream_table(doc: dict[str, Any]) -> Table:
     stream lacks it: no covariances, a path shorter than 1 m)."""
     runs = doc["runs"]
     names = list(runs[0]["streams"]) if runs else []
-    rows = []
-    for n in names:
-        row: list[Any] = [n]
-        for path, scale in STREAM_COLUMNS.values():
-            v = [_get(r["streams"][n], *path) for r in runs]
-            row.append(scale * float(np.mean(v)))
-        rows.append(row)
-    return Table(["stream", *STREAM_COLUMNS], rows)
+    return metric_table("stream", {n: [r["streams"][n] for r in runs] for n in names},
+                        STREAM_COLUMNS)
 
 
 def write_tables(out: Path, doc: dict[str, Any]) -> None:

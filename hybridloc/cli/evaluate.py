@@ -7,7 +7,8 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from hybridloc.app.sources import align_with_index, sidecar_path
+from hybridloc.app.config import InputConfig
+from hybridloc.app.sources import align_with_index, measurement_covariances
 from hybridloc.errors import InputError
 from hybridloc.evaluation.consistency import anees_summary, nees
 from hybridloc.evaluation.drift import SEGMENT_LENGTHS, drift_summary
@@ -20,19 +21,9 @@ from hybridloc.evaluation.metrics import (
     parse_recall_thresholds,
     recall,
 )
-from hybridloc.evaluation.tables import Table
+from hybridloc.evaluation.tables import Column, Table, metric_table
 from hybridloc.io.files import write_json, write_text
-from hybridloc.io.trajectory import load_npy_array, read_trajectory
-
-
-def _covs(path: str | Path | None, n: int) -> np.ndarray | None:
-    if path is None:
-        return None
-    a = load_npy_array(Path(path))
-    if a.shape != (n, 6, 6):
-        raise InputError(f"covariances of shape {a.shape} for an estimate of {n} poses; "
-                         f"expected ({n}, 6, 6)", path)
-    return a
+from hybridloc.io.trajectory import read_trajectory
 
 
 def evaluate_files(estimate: str, groundtruth: str, fmt: str | None = None,
@@ -48,9 +39,8 @@ def evaluate_files(estimate: str, groundtruth: str, fmt: str | None = None,
     auto = lambda f: None if f in (None, "auto") else f  # noqa: E731
     est = read_trajectory(estimate, auto(fmt), times=times, rate=rate)
     gt = read_trajectory(groundtruth, auto(gt_format), times=times, rate=rate)
-    if covs is None and sidecar_path(estimate).is_file():
-        covs = str(sidecar_path(estimate))
-    P = _covs(covs, len(est))
+    info: dict[str, Any] = {}
+    P = measurement_covariances(InputConfig(measurement_covs=covs), estimate, len(est), info)
     frames, valid, gt_al, dropped, idx = align_with_index(est, gt, 0.02)
     frames, gt_al = frames.subset(valid), gt_al.subset(valid)
     if len(frames) < 2:
@@ -63,27 +53,29 @@ def evaluate_files(estimate: str, groundtruth: str, fmt: str | None = None,
     out.update(drift_summary(align(frames, gt_al, alignment), gt_al, delta_m, lengths))
     if P is not None:
         out["nees"] = anees_summary(nees(frames, gt_al, P[np.asarray(idx)[valid]]))
-        out["covariances"] = str(covs)
+        out["covariances"] = info["measurement_covs"]
     return out
+
+
+#: The columns of the table of several estimates (like ``evo_res``).
+EVALUATE_COLUMNS: dict[str, Column] = {
+    "frames": (("n_frames",), 1.0),
+    "mean Δt (m)": (("translation", "mean"), 1.0),
+    "median Δt (m)": (("translation", "median"), 1.0),
+    "max Δt (m)": (("translation", "max"), 1.0),
+    "mean ΔR (deg)": (("rotation_deg", "mean"), 1.0),
+    "ATE RMSE (m)": (("ate", "translation", "rmse"), 1.0),
+    "RPE RMSE (m)": (("rpe", "translation", "rmse"), 1.0),
+    "RPE RMSE (deg)": (("rpe", "rotation_deg", "rmse"), 1.0),
+    "RPE/m (%)": (("rpe_per_m", "translation_per_m", "mean"), 100.0),
+    "deg/m": (("rpe_per_m", "rotation_deg_per_m", "mean"), 1.0),
+    "ANEES": (("nees", "anees"), 1.0),
+}
 
 
 def results_table(results: Sequence[dict[str, Any]], names: Sequence[str]) -> Table:
     """One row per estimate (like ``evo_res``)."""
-    cols = ["estimate", "frames", "mean Δt (m)", "median Δt (m)", "max Δt (m)",
-            "mean ΔR (deg)", "ATE RMSE (m)", "RPE RMSE (m)", "RPE RMSE (deg)", "RPE/m (%)",
-            "deg/m", "ANEES"]
-    rows = []
-    for n, r in zip(names, results):
-        rpe, pm = r["rpe"], r["rpe_per_m"]
-        rows.append([n, r["n_frames"], r["translation"]["mean"], r["translation"]["median"],
-                     r["translation"]["max"], r["rotation_deg"]["mean"],
-                     r["ate"]["translation"]["rmse"],
-                     rpe["translation"].get("rmse", float("nan")),
-                     rpe["rotation_deg"].get("rmse", float("nan")),
-                     100 * pm["translation_per_m"].get("mean", float("nan")),
-                     pm["rotation_deg_per_m"].get("mean", float("nan")),
-                     r.get("nees", {}).get("anees", float("nan"))])
-    return Table(cols, rows)
+    return metric_table("estimate", {n: [r] for n, r in zip(names, results)}, EVALUATE_COLUMNS)
 
 
 def _names(paths: Sequence[str]) -> list[str]:

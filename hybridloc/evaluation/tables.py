@@ -6,7 +6,9 @@ import csv
 import io
 import math
 from dataclasses import dataclass
-from typing import Any, Sequence
+from typing import Any, Mapping, Sequence
+
+import numpy as np
 
 
 def _num(v: Any, digits: int = 4) -> str:
@@ -60,3 +62,32 @@ class Table:
                   for r in self.rows]
         lines += ["\\bottomrule", "\\end{tabular}"]
         return "\n".join(lines) + "\n"
+
+
+#: A column of a metric table: the path of keys into a metrics.json stream block, and a scale.
+Column = tuple[tuple[str, ...], float]
+
+
+def metric_value(block: Mapping[str, Any], path: Sequence[str]) -> float:
+    """The number at ``path`` in a metrics block (nan where it is missing or empty)."""
+    d: Any = block
+    for k in path:
+        if not isinstance(d, Mapping) or k not in d:
+            return float("nan")
+        d = d[k]
+    return float(d) if isinstance(d, (int, float)) else float("nan")
+
+
+def metric_table(label: str, blocks: Mapping[str, Sequence[Mapping[str, Any]]],
+                 columns: Mapping[str, Column]) -> Table:
+    """One row per name of ``blocks`` (its metrics blocks, one per run), each column the mean
+    over the runs of its value times its scale; a column whose values are whole numbers stays
+    an integer."""
+    rows = []
+    for name, runs in blocks.items():
+        row: list[Any] = [name]
+        for path, scale in columns.values():
+            v = scale * float(np.mean([metric_value(b, path) for b in runs]))
+            row.append(int(v) if path == ("n_frames",) and v.is_integer() else v)
+        rows.append(row)
+    return Table([label, *columns], rows)
