@@ -267,12 +267,14 @@ def run_sweep(grid: Grid, out: str | Path, runner: Runner, overwrite: bool = Fal
     if grid_text is not None:
         write_text(out / "grid.toml", grid_text)
     outcomes: dict[str, CellOutcome] = {}
+    rows: dict[str, list[dict[str, Any]]] = {}        # of the finished cells, read once each
     tasks: list[Task] = []
     for cell in grid.cells:
         folder = cell_folder(out, cell)
         state = cell_state(folder, cell)
         if state == "complete":
             outcomes[cell.name] = CellOutcome(cell.name, "skipped")
+            rows[cell.name] = read_cell_rows(cell, folder)
             continue
         if state == "other" and not overwrite:
             outcomes[cell.name] = CellOutcome(
@@ -296,14 +298,16 @@ def run_sweep(grid: Grid, out: str | Path, runner: Runner, overwrite: bool = Fal
                                               res["seconds"])
             if res["status"] == "failed":
                 log.warning("cell %s failed: %s", cell.name, res["error"])
-            write_summary(grid, out, outcomes)
+            else:
+                rows[cell.name] = read_cell_rows(cell, cell_folder(out, cell))
+            write_summary(grid, out, outcomes, rows)
             if bar is not None:
                 bar.update(1)
                 bar.set_postfix(failed=sum(o.status == "failed" for o in outcomes.values()))
     finally:
         if bar is not None:
             bar.close()
-        result = write_summary(grid, out, outcomes, figures=True)
+        result = write_summary(grid, out, outcomes, rows, figures=True)
     return result
 
 
@@ -350,14 +354,9 @@ def cell_rows(cell: Cell, doc: dict[str, Any]) -> list[dict[str, Any]]:
     return rows
 
 
-def collect_rows(grid: Grid, out: Path) -> list[dict[str, Any]]:
-    rows: list[dict[str, Any]] = []
-    for cell in grid.cells:
-        folder = cell_folder(out, cell)
-        if cell_state(folder, cell) != "complete":
-            continue
-        rows += cell_rows(cell, json.loads((folder / "metrics.json").read_text()))
-    return rows
+def read_cell_rows(cell: Cell, folder: Path) -> list[dict[str, Any]]:
+    """The summary rows of a finished cell folder."""
+    return cell_rows(cell, json.loads((folder / "metrics.json").read_text()))
 
 
 def _csv_text(rows: Sequence[dict[str, Any]], columns: Sequence[str]) -> str:
@@ -427,8 +426,11 @@ def axis_figures(grid: Grid, rows: Sequence[dict[str, Any]], out: Path) -> list[
 
 
 def write_summary(grid: Grid, out: Path, outcomes: dict[str, CellOutcome],
+                  cell_rows_by_name: dict[str, list[dict[str, Any]]],
                   figures: bool = False) -> SweepResult:
-    rows = collect_rows(grid, out)
+    """Rewrite summary.csv, summary.md (and with ``figures`` the axis figures) from the rows of
+    the finished cells, in the grid's order."""
+    rows = [r for c in grid.cells for r in cell_rows_by_name.get(c.name, [])]
     columns = ["cell", *grid.axes, "estimate", "runs", *METRIC_FIELDS]
     write_text(out / "summary.csv", _csv_text(rows, columns))
     names = axis_figures(grid, rows, out) if figures else \
