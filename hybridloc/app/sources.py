@@ -239,29 +239,30 @@ def odometry_on_frames(odo: Trajectory, frames: Trajectory, max_diff: float = 0.
     odometry interval (its motion is known only as the interval's average); a frame outside
     the odometry's time range has none (``has`` False: the filter predicts without input).
     Stream segments are kept: no interpolation spans two."""
-    ts = frames.timestamps
-    n = len(ts)
+    ts, seg = frames.timestamps, frames.segments
+    n, ot, m = len(ts), odo.timestamps, len(odo)
     R = np.tile(np.eye(3), (n, 1, 1))
     t = np.zeros((n, 3))
-    has = np.zeros(n, bool)
     scale = np.ones(n)
-    ot = odo.timestamps
     j = np.searchsorted(ot, ts)                    # first odometry time >= the frame's
-    for k in range(n):
-        cands = [c for c in (j[k] - 1, j[k]) if 0 <= c < len(ot)]
-        near = min(cands, key=lambda c: abs(ot[c] - ts[k])) if cands else None
-        if near is not None and abs(ot[near] - ts[k]) <= max_diff:
-            R[k], t[k], has[k] = odo.R[near], odo.t[near], True
-            continue
-        a, b = j[k] - 1, j[k]
-        if a < 0 or b >= len(ot) or odo.segments[a] != odo.segments[b]:
-            continue
-        s = (ts[k] - ot[a]) / (ot[b] - ot[a])
-        xi = local_coordinates(odo.R[a], odo.t[a], odo.R[b], odo.t[b])
-        R[k], t[k] = retract(odo.R[a], odo.t[a], s * xi)
-        has[k] = True
-        inside = (ts > ot[a]) & (ts <= ot[b]) & (frames.segments == frames.segments[k])
-        scale[k] = max(1.0, float(inside.sum()))
+    lo, hi = np.clip(j - 1, 0, m - 1), np.clip(j, 0, m - 1)
+    near = np.where(np.abs(ot[lo] - ts) <= np.abs(ot[hi] - ts), lo, hi)
+    exact = np.abs(ot[near] - ts) <= max_diff
+    R[exact], t[exact] = odo.R[near[exact]], odo.t[near[exact]]
+    inner = ~exact & (j >= 1) & (j < m)
+    inner[inner] = odo.segments[j[inner] - 1] == odo.segments[j[inner]]
+    a, b = j[inner] - 1, j[inner]
+    s = (ts[inner] - ot[a]) / (ot[b] - ot[a])
+    xi = local_coordinates(odo.R[a], odo.t[a], odo.R[b], odo.t[b])
+    R[inner], t[inner] = retract(odo.R[a], odo.t[a], s[:, None] * xi)
+    count = np.zeros(len(a))                       # stream frames in (ot[a], ot[b]], same segment
+    for sg in np.unique(seg[inner]):
+        sel = seg[inner] == sg
+        ts_seg = np.sort(ts[seg == sg])
+        count[sel] = (np.searchsorted(ts_seg, ot[b[sel]], "right")
+                      - np.searchsorted(ts_seg, ot[a[sel]], "right"))
+    scale[inner] = np.maximum(1.0, count)
+    has = exact | inner
     return Trajectory(ts, R, t, frames.names, frames.segments), has, scale
 
 
