@@ -21,13 +21,19 @@ from hybridloc.frontends.cnn.descriptor import (
 )
 from hybridloc.frontends.cnn.fusion import MotionFusion, fuse_information
 from hybridloc.frontends.cnn.locator import (
+    Features,
     GeometricLocator,
     LocatorConfig,
     projection_matrices,
+    pyramid_levels,
     reprojection,
     triangulate,
 )
 from hybridloc.frontends.cnn.retrieval import Database, similar_poses
+from hybridloc.frontends.cnn.source import CNNConfig, CNNLocalizer
+from hybridloc.frontends.cnn.training import TrainConfig
+from hybridloc.frontends.cnn.training import train as train_net
+from hybridloc.io.camera import Camera
 from hybridloc.io.datasets import read_tum_rgbd
 from hybridloc.io.trajectory import Trajectory
 from hybridloc.lie import geometry as G
@@ -125,8 +131,9 @@ def test_locator_recovers_rendered_pose_with_exact_keyframes(rendered):
     train, query, _ = rendered
     P, Q = train.poses(), query.poses()
     loc = GeometricLocator(P, train.gray, train.camera, LocatorConfig())
-    good = 0
-    for k in range(0, len(query), 8):
+    good = tried = 0
+    for k in range(0, len(query), 2):
+        tried += 1
         d = np.linalg.norm(P.t - Q.t[k], axis=1) + np.degrees(
             G.rotation_angle(np.swapaxes(P.R, 1, 2) @ Q.R[k])) / 40
         res = loc.locate(query.gray(k), int(np.argmin(d)))
@@ -135,7 +142,8 @@ def test_locator_recovers_rendered_pose_with_exact_keyframes(rendered):
             er = np.degrees(G.rotation_angle(res.R.T @ Q.R[k]))
             good += et < 0.02 and er < 1.0
             assert np.all(np.linalg.eigvalsh(res.cov) > 0) and res.cov.shape == (6, 6)
-    assert good >= 4, good
+    # 15-18 of 20 on seeds 1-3, whether USAC or FM_RANSAC, AP3P or iterative PnP samples
+    assert good >= 0.7 * tried, (good, tried)
 
 
 def test_failing_locator_says_so(rendered):
@@ -201,17 +209,26 @@ class _Scripted:
         return self.results[r]
 
 
-def _localizer(select, results):
+def _localizer(select, results, pool=None):
     from hybridloc.frontends.cnn.source import CNNConfig, CNNLocalizer
     loc = object.__new__(CNNLocalizer)
     loc.config, loc.locator = CNNConfig(select=select), _Scripted(results)
+    loc._pool = pool
     return loc
 
 
-def test_candidate_rules_first_inliers_fuse():
+@pytest.mark.parametrize("threads", [1, 2])
+def test_candidate_rules_first_inliers_fuse(threads):
     """``first`` stops at the first pose; ``inliers`` keeps the best supported one; ``fuse``
     averages the candidates that agree with it (inverse-variance weights, closed form with equal
-    rotations) and leaves out the one that does not, keeping the anchor's covariance."""
+    rotations) and leaves out the one that does not, keeping the anchor's covariance. The same
+    with the candidates located by two threads."""
+    from concurrent.futures import ThreadPoolExecutor
+    pool = ThreadPoolExecutor(2) if threads == 2 else None
+
+    def make(select, results):
+        return _localizer(select, results, pool)
+
     from hybridloc.frontends.cnn.locator import LocatorResult
     I = np.eye(3)
     P1 = np.diag([1e-12] * 3 + [1e-4] * 3)
@@ -222,19 +239,98 @@ def test_candidate_rules_first_inliers_fuse():
                13: LocatorResult(True, I, np.array([2.0, 0, 0]), P1, n_inliers=40)}
     cands = [10, 11, 12, 13]
     secs = {s: 0.0 for s in ("matching", "triangulation", "refinement")}
-    loc = _localizer("first", results)
+    loc = make("first", results)
     res, r = loc._locate(None, None, cands, secs)
     assert r == 11 and res is results[11] and loc.locator.calls == [10, 11]
-    res, r = _localizer("inliers", results)._locate(None, None, cands, secs)
+    res, r = make("inliers", results)._locate(None, None, cands, secs)
     assert r == 12 and res is results[12]
-    res, r = _localizer("fuse", results)._locate(None, None, cands, secs)
+    res, r = make("fuse", results)._locate(None, None, cands, secs)
     w1, w2 = 1 / 1e-4, 1 / 4e-4
     assert r == 12 and res.agreeing == 2
     assert res.t[0] == pytest.approx(0.01 * w1 / (w1 + w2), abs=1e-9)
     assert np.allclose(res.cov, P1) and np.allclose(res.R, I)
     failed = {10: LocatorResult(False, reason="first"), 11: LocatorResult(False, reason="second")}
-    res, r = _localizer("fuse", failed)._locate(None, None, [10, 11], secs)
+    res, r = make("fuse", failed)._locate(None, None, [10, 11], secs)
     assert not res.ok and res.reason == "first" and r == 10
+
+
+def test_pyramid_features_are_in_full_image_pixels():
+    """Blobs at known sub-pixel centres of a 640x480 image, SIFT on its 320x240 pyrDown level:
+    the keypoints come back within a tenth of a pixel of the centres in full-image pixels (a
+    mapping off by half a pixel or by the factor fails, and so does OpenCV's legacy upscale,
+    0.25 px off at the full image and 0.5 px at its half)."""
+    assert [pyramid_levels(w, 320) for w in (320, 321, 640, 641, 1280)] == [0, 1, 1, 2, 2]
+    rng = np.random.default_rng(0)
+    ys, xs = np.mgrid[0:480, 0:640].astype(float)
+    centres = np.stack([rng.uniform(40, 600, 40), rng.uniform(40, 440, 40)], 1)
+    centres = centres[np.linalg.norm(centres[:, None] - centres[None], axis=-1).min(
+        1, initial=1e9, where=~np.eye(40, dtype=bool)) > 40]
+    img = np.full((480, 640), 40.0)
+    for cx, cy in centres:
+        img += 180 * np.exp(-((xs - cx) ** 2 + (ys - cy) ** 2) / (2 * 6.0 ** 2))
+    gray = np.clip(img, 0, 255).astype(np.uint8)
+    cam = Camera(640, 480, 500.0, 500.0, 320.0, 240.0)
+    loc = GeometricLocator(Trajectory(np.zeros(1), np.eye(3)[None], np.zeros((1, 3))),
+                           lambda i: gray, cam, LocatorConfig(feature_width=320))
+    assert loc.levels == 1
+    f = loc.extract(gray)
+    d = np.linalg.norm(f.pts[:, None] - centres[None], axis=-1)
+    near = d.min(0)
+    assert (near < 1.0).mean() > 0.8                     # most blobs found
+    assert np.median(near[near < 1.0]) < 0.1, np.median(near[near < 1.0])
+
+
+def test_fundamental_inliers_usac_and_classic(rng):
+    """Two views of random points (1 px noise in both) and 30% wrong matches: the USAC
+    configuration (plain RANSAC, Sampson threshold) and OpenCV's FM_RANSAC both keep the true
+    matches and reject the wrong ones."""
+    cam = Camera(640, 480, 500.0, 500.0, 320.0, 240.0)
+    X = rng.uniform([-2, -1.5, 4], [2, 1.5, 8], size=(200, 3))
+    R = G.so3_exp(np.array([[0.0, 0.0, 0.0], [0.02, -0.1, 0.01]]))
+    t = np.array([[0.0, 0, 0], [0.3, 0.02, 0.05]])
+    uv, _ = reprojection(projection_matrices(R, t, cam.K), X)
+    uv = uv + rng.normal(scale=0.5, size=uv.shape)
+    wrong = rng.random(len(X)) < 0.3
+    uv[wrong, 1] = rng.uniform([0, 0], [640, 480], size=(wrong.sum(), 2))
+    q, k = Features(uv[:, 0], np.zeros((len(X), 128))), Features(uv[:, 1], np.zeros((len(X), 128)))
+    idx = np.arange(len(X))
+    for fundamental in ("usac", "ransac"):
+        loc = GeometricLocator(Trajectory(np.zeros(1), np.eye(3)[None], np.zeros((1, 3))),
+                               lambda i: None, cam, LocatorConfig(fundamental=fundamental,
+                                                                 ransac_px=2.0))
+        qi, ki = loc._fit_f(q, k, idx, idx)
+        assert np.array_equal(qi, ki)
+        kept = np.zeros(len(X), bool)
+        kept[qi] = True
+        assert kept[~wrong].mean() > 0.85, (fundamental, kept[~wrong].mean())
+        assert kept[wrong].mean() < 0.1, (fundamental, kept[wrong].mean())
+
+
+def test_threaded_candidates_equal_one_thread(rendered, tmp_path):
+    """Locating a frame's candidates on two threads gives the same poses and covariances as
+    one thread (OpenCV's RANSAC seeds each call; the database features are shared)."""
+    train, query, syn = rendered
+    model = tmp_path / "model"
+    train_net(syn / "train", model, NetConfig(input_size=(60, 80), width=0.125),
+              TrainConfig(epochs=1, pairs_per_epoch=64), resume=False, progress=False)
+    sub = query.subset(range(0, len(query), 4))
+    out = []
+    for workers in (1, 2):
+        res = CNNLocalizer(model, CNNConfig(workers=workers)).localize(sub)
+        out.append(res)
+        assert res.total_ms > 0
+    a, b = out
+    assert [r.ok for r in a.unfused] == [r.ok for r in b.unfused] and any(r.ok for r in a.unfused)
+    for ra, rb in zip(a.unfused, b.unfused):
+        if ra.ok:
+            assert np.array_equal(ra.t, rb.t) and np.array_equal(ra.cov, rb.cov)
+    assert np.array_equal(a.retrieved, b.retrieved)
+    with pytest.raises(ConfigError, match="workers"):
+        CNNLocalizer(model, CNNConfig(workers=-1))
+    with pytest.raises(ConfigError, match="fundamental"):
+        LocatorConfig(fundamental="lmeds")
+    with pytest.raises(ConfigError, match="feature_width"):
+        LocatorConfig(feature_width=4)
 
 
 def test_information_fusion_by_hand():
@@ -319,6 +415,10 @@ def test_train_and_run_images_cli(rendered, tmp_path):
     assert 'preset = "cnn"' in toml and 'cnn_select = "first"' in toml
     assert "cnn_candidates = 2" in toml
     assert 'cnn_select = "fuse"' in (out / "config.toml").read_text()
+    assert "cnn_feature_width = 320" in (out / "config.toml").read_text()
+    assert main(["run", "--images", str(syn / "query"), "--model", str(model), "--backend",
+                 "none", "--cnn-feature-width", "8", "--out", str(tmp_path / "bad"),
+                 "--quiet"]) == 2
     assert main(["run", "--images", str(syn / "query"), "--model", str(model), "--backend",
                  "none", "--cnn-candidates", "0", "--out", str(tmp_path / "bad"), "--quiet"]) == 2
     # another network configuration in the same model folder is refused

@@ -3,7 +3,10 @@
 
 1. Keyframes: about 7 training frames around the retrieved one whose poses score well on a
    baseline of about 0.1 m and a small viewing-angle difference.
-2. SIFT (OpenCV) matches query-keyframe with a ratio test, outliers removed by a fundamental
+2. SIFT (OpenCV) on the image halved by ``cv2.pyrDown`` until it is at most ``feature_width``
+   pixels wide (OpenCV's SIFT doubles its input, so on a 640x480 camera image the full
+   resolution adds only the finest, least repeatable scales; keypoints are mapped back to the
+   full image's pixels), matches query-keyframe with a ratio test, outliers removed by a fundamental
    matrix (RANSAC); a keyframe with too few matches is dropped; fewer than 3 keyframes: failure.
    A candidate whose retrieved frame itself has too few ratio-test matches is dropped before
    its other keyframes are matched (``require_retrieved``).
@@ -20,6 +23,7 @@ Poses are camera-to-world, camera frame as TUM/gtsam (x right, y down, z forward
 """
 from __future__ import annotations
 
+import threading
 import time
 from collections import OrderedDict
 from dataclasses import dataclass, field
@@ -29,6 +33,7 @@ import cv2
 import gtsam
 import numpy as np
 
+from hybridloc.errors import ConfigError
 from hybridloc.io.camera import Camera
 from hybridloc.io.trajectory import Trajectory
 from hybridloc.lie.geometry import from_pose3, inverse, rotation_angle, to_pose3
@@ -36,8 +41,19 @@ from hybridloc.lie.geometry import from_pose3, inverse, rotation_angle, to_pose3
 STAGES = ("matching", "triangulation", "refinement")
 
 
+#: ``LocatorConfig.pnp_minimal``: the solver of PnP RANSAC's samples (and of its final fit).
+PNP_MINIMAL = {"ap3p": cv2.SOLVEPNP_AP3P, "iterative": cv2.SOLVEPNP_ITERATIVE}
+FUNDAMENTAL = ("usac", "ransac")
+
+
 @dataclass(frozen=True)
 class LocatorConfig:
+    """Settings of :class:`GeometricLocator`. ``feature_width``: SIFT runs on the image halved
+    until it is at most this wide (keypoints in full-image pixels). The pixel thresholds
+    (``ransac_px``, ``pnp_px``, ``max_reprojection``, ``huber_px``) are in full-image pixels:
+    the same whatever level the features come from (measured on TUM fr1/rpy and a rendered
+    640x480 room: thresholds scaled with the level were faster and less accurate)."""
+
     n_keyframes: int = 7
     baseline: float = 0.1
     max_keyframe_dist: float = 1.0
@@ -54,6 +70,47 @@ class LocatorConfig:
     huber_px: float = 1.0
     refine: str = "gtsam"
     require_retrieved: bool = True
+    feature_width: int = 320
+    fundamental: str = "usac"
+    pnp_minimal: str = "ap3p"
+
+    def __post_init__(self) -> None:
+        if self.feature_width < 16:
+            raise ConfigError(f"feature_width must be at least 16 pixels, got "
+                              f"{self.feature_width}")
+        if self.fundamental not in FUNDAMENTAL:
+            raise ConfigError(f"fundamental must be one of {', '.join(FUNDAMENTAL)}, got "
+                              f"{self.fundamental!r}")
+        if self.pnp_minimal not in PNP_MINIMAL:
+            raise ConfigError(f"pnp_minimal must be one of {', '.join(PNP_MINIMAL)}, got "
+                              f"{self.pnp_minimal!r}")
+
+
+def usac_fundamental_params(cfg: "LocatorConfig") -> "cv2.UsacParams":
+    """OpenCV USAC settings that make it plain RANSAC (uniform samples, inlier count, no local
+    optimisation or polishing) with ``FM_RANSAC``'s threshold: that bounds the larger of the
+    two point-to-epipolar-line distances, USAC bounds the Sampson distance, which is about that
+    over sqrt(2) when both points carry the error."""
+    p = cv2.UsacParams()
+    p.threshold = cfg.ransac_px / np.sqrt(2.0)
+    p.confidence = 0.999
+    p.maxIterations = cfg.ransac_iters
+    p.loMethod = cv2.LOCAL_OPTIM_NULL
+    p.score = cv2.SCORE_METHOD_RANSAC
+    p.sampler = cv2.SAMPLING_UNIFORM
+    p.final_polisher = cv2.NONE_POLISHER
+    p.isParallel = False
+    return p
+
+
+def pyramid_levels(width: int, feature_width: int) -> int:
+    """How many times an image ``width`` pixels wide is halved (``cv2.pyrDown``) before its SIFT
+    features are extracted: the fewest that leave it at most ``feature_width`` wide."""
+    levels = 0
+    while width > feature_width:
+        width = (width + 1) // 2
+        levels += 1
+    return levels
 
 
 @dataclass
@@ -82,12 +139,19 @@ class LocatorResult:
     agreeing: int = 1
 
 
-def extract(gray: np.ndarray, camera: Camera, sift) -> Features:
-    """SIFT keypoints (undistorted when the camera has distortion) and descriptors."""
-    kp, desc = sift.detectAndCompute(gray, None)
+def extract(gray: np.ndarray, camera: Camera, sift, levels: int = 0) -> Features:
+    """SIFT keypoints and descriptors of ``gray`` halved ``levels`` times (``cv2.pyrDown``);
+    keypoints in pixels of the full image (``pyrDown``'s pixel ``x`` is centred on the full
+    image's ``2x``), undistorted when the camera has distortion."""
+    img = gray
+    for _ in range(levels):
+        img = cv2.pyrDown(img)
+    kp, desc = sift.detectAndCompute(img, None)
     if desc is None or not kp:
         return Features(np.zeros((0, 2)), np.zeros((0, 128), np.float32))
     pts = np.array([k.pt for k in kp], dtype=np.float64)
+    if levels:
+        pts *= float(2 ** levels)
     if any(camera.dist):
         pts = cv2.undistortPoints(pts[:, None], camera.K, np.array(camera.dist),
                                   P=camera.K)[:, 0].astype(np.float64)
@@ -172,19 +236,31 @@ class GeometricLocator:
     def __init__(self, poses: Trajectory, image: Callable[[int], np.ndarray], camera: Camera,
                  config: LocatorConfig = LocatorConfig(), cache: int = 2048) -> None:
         self.poses, self.image, self.camera, self.cfg = poses, image, camera, config
-        self.sift = cv2.SIFT_create(nfeatures=config.n_features)  # type: ignore[attr-defined]
+        # precise upscale: OpenCV's legacy doubling shifts every keypoint by a quarter pixel of
+        # the extraction image (half a pixel of a 640x480 image matched at 320x240)
+        self.sift = cv2.SIFT_create(nfeatures=config.n_features,  # type: ignore[attr-defined]
+                                    enable_precise_upscale=True)
+        self.levels = pyramid_levels(camera.width, config.feature_width)
+        self._usac = usac_fundamental_params(config)
         self._cache: OrderedDict[int, Features] = OrderedDict()
         self._cache_size = cache
+        self._lock = threading.Lock()
+
+    def extract(self, gray: np.ndarray) -> Features:
+        """SIFT features of a full-resolution grey image, at the extraction level."""
+        return extract(gray, self.camera, self.sift, self.levels)
 
     def features(self, i: int) -> Features:
-        """Features of training frame i (cached)."""
-        if i in self._cache:
-            self._cache.move_to_end(i)
-            return self._cache[i]
-        f = extract(self.image(i), self.camera, self.sift)
-        self._cache[i] = f
-        if len(self._cache) > self._cache_size:
-            self._cache.popitem(last=False)
+        """Features of training frame i (cached; safe to call from several threads)."""
+        with self._lock:
+            if i in self._cache:
+                self._cache.move_to_end(i)
+                return self._cache[i]
+        f = self.extract(self.image(i))
+        with self._lock:
+            self._cache[i] = f
+            if len(self._cache) > self._cache_size:
+                self._cache.popitem(last=False)
         return f
 
     def precompute(self, n: int, progress: bool = False) -> float:
@@ -209,9 +285,19 @@ class GeometricLocator:
 
     def _fit_f(self, q: Features, k: Features, qi: np.ndarray, ki: np.ndarray
                ) -> tuple[np.ndarray, np.ndarray]:
-        """The matches among ``qi, ki`` that fit one fundamental matrix (RANSAC)."""
-        _, mask = cv2.findFundamentalMat(q.pts[qi], k.pts[ki], cv2.FM_RANSAC,
-                                         self.cfg.ransac_px, 0.999, self.cfg.ransac_iters)
+        """The matches among ``qi, ki`` that fit one fundamental matrix (``fundamental``: OpenCV's
+        USAC framework as plain RANSAC, or the classic ``FM_RANSAC``)."""
+        a, b = q.pts[qi], k.pts[ki]
+        mask = None
+        if self.cfg.fundamental == "usac":
+            try:
+                _, mask = cv2.findFundamentalMat(a, b, self._usac)
+            except cv2.error:
+                # OpenCV 5.1's USAC asserts on some degenerate samples: the classic one decides
+                mask = None
+        if mask is None:
+            _, mask = cv2.findFundamentalMat(a, b, cv2.FM_RANSAC, self.cfg.ransac_px, 0.999,
+                                             self.cfg.ransac_iters)
         if mask is None:
             return np.zeros(0, int), np.zeros(0, int)
         ok = mask.ravel().astype(bool)
@@ -223,7 +309,7 @@ class GeometricLocator:
         cfg, cam = self.cfg, self.camera
         secs = {s: 0.0 for s in STAGES}
         t0 = time.perf_counter()
-        q = query if query is not None else extract(gray, cam, self.sift)
+        q = query if query is not None else self.extract(gray)
         kfs = select_keyframes(self.poses, retrieved, cfg)
         # the fundamental matrix cannot leave more inliers than there are ratio-test matches:
         # keyframes below min_matches are out before RANSAC, and so is the whole candidate
@@ -294,7 +380,7 @@ class GeometricLocator:
         ok, rvec, tvec, inl = cv2.solvePnPRansac(
             X, uv, cam.K, None, rvec.copy(), tw.reshape(3, 1).copy(), useExtrinsicGuess=True,
             iterationsCount=200, reprojectionError=cfg.pnp_px, confidence=0.999,
-            flags=cv2.SOLVEPNP_ITERATIVE)
+            flags=PNP_MINIMAL[cfg.pnp_minimal])
         if not ok or inl is None or len(inl) < cfg.min_points:
             return LocatorResult(False, reason="PnP RANSAC found too few inliers")
         inl = inl.ravel()
@@ -310,8 +396,9 @@ class GeometricLocator:
         return LocatorResult(True, R, t, cov, n_inliers=len(inl))
 
     def _gtsam(self, X, uv, tri_err, R, t, optimize: bool):
-        """Huber (1 px) projection factors on the pose and points held by triangulation priors;
-        optimized with LM when ``optimize``; returns the pose and its marginal covariance."""
+        """Huber (``huber_px``) projection factors on the pose and points held by triangulation
+        priors; optimized with LM when ``optimize``; returns the pose and its marginal
+        covariance."""
         cam = self.camera
         K = gtsam.Cal3_S2(cam.fx, cam.fy, 0.0, cam.cx, cam.cy)
         huber = gtsam.noiseModel.Robust.Create(

@@ -8,8 +8,11 @@ of them (``feed``) with the per-frame covariances. Timings per stage are in ``in
 """
 from __future__ import annotations
 
+import functools
 import logging
+import os
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
@@ -20,7 +23,7 @@ from tqdm import tqdm
 from hybridloc.defaults import CHI2_6DOF_95
 from hybridloc.errors import ConfigError, InputError
 from hybridloc.frontends.cnn.fusion import MotionFusion, fuse_information
-from hybridloc.frontends.cnn.locator import GeometricLocator, LocatorConfig, LocatorResult, extract
+from hybridloc.frontends.cnn.locator import GeometricLocator, LocatorConfig, LocatorResult
 from hybridloc.frontends.cnn.retrieval import similar_poses
 from hybridloc.frontends.cnn.training import frame_range, load_model
 from hybridloc.frontends.vo.rgbd import calibrated_odometry
@@ -49,7 +52,9 @@ class CNNConfig:
     most inliers; ``first`` the first candidate that succeeds (the fastest);
     ``feed``: ``fused`` or ``unfused`` (the stream the filter gets; with ``fused``, see
     :func:`filter_measurements`); ``rot_std``/``trans_std``: the
-    fusion's constant-velocity process noise per frame (rad, m)."""
+    fusion's constant-velocity process noise per frame (rad, m); ``workers``: threads that
+    locate the candidates of one frame side by side with ``fuse`` and ``inliers`` (0: one per
+    core; OpenCV and numpy release the GIL; the same results as one thread)."""
 
     candidates: int = 5
     select: str = "fuse"
@@ -58,6 +63,7 @@ class CNNConfig:
     rot_std: float = 0.05
     trans_std: float = 0.05
     locator: LocatorConfig = field(default_factory=LocatorConfig)
+    workers: int = 0
 
 
 @dataclass
@@ -65,7 +71,8 @@ class CNNFrame:
     """One query image through the CNN frontend: the locator's result (``unfused``), the
     fusion's (``fused``), the filter's measurement ``(R, t, cov)`` or None (of the ``feed``: the
     fused stream as :func:`filter_measurement` says, or the locator's pose), the first retrieval
-    candidate (``nearest``), the one the pose came from (``retrieved``), ms per stage."""
+    candidate (``nearest``), the one the pose came from (``retrieved``), ms per stage (summed
+    over the candidates' threads) and ``total_ms``, the frame's wall time."""
 
     unfused: LocatorResult
     fused: object
@@ -73,13 +80,15 @@ class CNNFrame:
     nearest: int
     retrieved: int
     ms: dict[str, float]
+    total_ms: float = 0.0
 
 
 @dataclass
 class CNNResult:
     """Per query frame: unfused and fused poses with covariances, flags, the nearest database
     frame (``nearest``) and the candidate the unfused pose came from (``retrieved``);
-    ``seconds``: ms per frame of each stage; ``setup_seconds``: the one-time SIFT extraction of
+    ``seconds``: ms per frame of each stage (work, summed over threads); ``total_ms``: wall ms
+    per frame; ``setup_seconds``: the one-time SIFT extraction of
     the database frames (the map), which the per-frame figures leave out; ``measurements``: what
     the filter gets of each frame (:attr:`CNNFrame.measurement`)."""
 
@@ -90,6 +99,7 @@ class CNNResult:
     seconds: dict[str, float]
     setup_seconds: float = 0.0
     measurements: list = field(default_factory=list)
+    total_ms: float = 0.0
 
 
 def check_images(ds: ImageDataset, model_camera, where: str) -> None:
@@ -114,6 +124,10 @@ class CNNLocalizer:
             raise ConfigError(f"select must be one of {', '.join(SELECT)}, got {config.select!r}")
         if config.candidates < 1:
             raise ConfigError(f"candidates must be at least 1, got {config.candidates}")
+        if config.workers < 0:
+            raise ConfigError(f"workers must be >= 0 (0: one per core), got {config.workers}")
+        workers = min(config.workers or os.cpu_count() or 1, config.candidates)
+        self._pool = ThreadPoolExecutor(workers, "hybridloc-locate") if workers > 1 else None
         train = read_tum_rgbd(self.model.data)
         by_name = {f.name: i for i, f in enumerate(train.frames)}
         missing = [n for n in self.model.names if n not in by_name]
@@ -148,14 +162,17 @@ class CNNLocalizer:
         assert self.fusion is not None
         secs = {s: 0.0 for s in CNN_STAGES}
         t0 = time.perf_counter()
-        desc = self.model.describe_images([rgb])[0]
+        # one torch thread: the network is small at its input size, and torch's OpenMP threads
+        # otherwise wait for cores that OpenCV's and OpenBLAS's pools still hold from the
+        # matching of the frame before (on 2 cores, 24-33 ms against 5-8 ms per frame)
+        desc = self.model.describe_images([rgb], threads=1)[0]
         t1 = time.perf_counter()
         secs["descriptor"] = t1 - t0
         cands = self.model.database.candidates(desc, k=c.candidates)
         secs["retrieval"] = time.perf_counter() - t1
         gray = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)
         t1 = time.perf_counter()
-        q = extract(gray, self.train.camera, self.locator.sift)
+        q = self.locator.extract(gray)
         secs["matching"] += time.perf_counter() - t1
         res, retrieved = self._locate(gray, q, cands, secs)
         t2 = time.perf_counter()
@@ -166,7 +183,7 @@ class CNNLocalizer:
         else:
             z = (res.R, res.t, res.cov) if res.ok else None
         return CNNFrame(res, fused, z, int(cands[0]), int(retrieved),
-                        {k: v * 1e3 for k, v in secs.items()})
+                        {k: v * 1e3 for k, v in secs.items()}, (time.perf_counter() - t0) * 1e3)
 
     def localize(self, ds: ImageDataset, progress: bool = False) -> CNNResult:
         """:meth:`measure` over every frame of a query folder."""
@@ -184,7 +201,8 @@ class CNNLocalizer:
         return CNNResult([f.unfused for f in frames], [f.fused for f in frames],
                          np.array([f.nearest for f in frames], dtype=np.int64),
                          np.array([f.retrieved for f in frames], dtype=np.int64), ms, setup,
-                         [f.measurement for f in frames])
+                         [f.measurement for f in frames],
+                         float(np.mean([f.total_ms for f in frames])) if frames else 0.0)
 
     def _locate(self, gray: np.ndarray, q, cands: list[int], secs: dict[str, float]):
         """The locator's result for one query from its retrieval candidates (``select``) and
@@ -193,13 +211,21 @@ class CNNLocalizer:
         the one that the query image supports best."""
         c = self.config
         results = []
-        for r in cands:
-            res = self.locator.locate(gray, r, q)
+        if self._pool is not None and c.select != "first" and len(cands) > 1:
+            # one BLAS thread per worker: OpenBLAS's own threads, idle-spinning between the
+            # ratio tests' products, take the cores from the other worker (no gain at all
+            # from two workers on 2 cores without this)
+            with _blas_limit():
+                results = list(zip(cands, self._pool.map(
+                    lambda r: self.locator.locate(gray, r, q), cands)))
+        else:
+            for r in cands:
+                results.append((r, self.locator.locate(gray, r, q)))
+                if results[-1][1].ok and c.select == "first":
+                    break
+        for _, res in results:
             for s in ("matching", "triangulation", "refinement"):
                 secs[s] += res.seconds.get(s, 0.0)
-            results.append((r, res))
-            if res.ok and c.select == "first":
-                break
         ok = [(r, res) for r, res in results if res.ok]
         if not ok:
             return results[0][1], results[0][0]
@@ -209,6 +235,17 @@ class CNNLocalizer:
             best = _fuse_agreeing(best, [res for _, res in ok if res is not best], c.agree_gate)
             secs["refinement"] += time.perf_counter() - t0
         return best, r
+
+
+@functools.lru_cache(maxsize=1)
+def _blas_controller():
+    from threadpoolctl import ThreadpoolController
+    return ThreadpoolController()
+
+
+def _blas_limit():
+    """A context in which numpy's BLAS uses one thread (threadpoolctl)."""
+    return _blas_controller().limit(limits=1, user_api="blas")
 
 
 def _fuse_agreeing(anchor: LocatorResult, others: list[LocatorResult], gate: float
@@ -309,7 +346,7 @@ class CNNMeasurements:
                 "fusion_flags": {k: flags.count(k) for k in sorted(set(flags))},
                 "filter_measurements": int(valid.sum()),
                 "failure_reasons": sorted({r.reason for r in res.unfused if not r.ok}),
-                "cnn_ms_per_frame": res.seconds,
+                "cnn_ms_per_frame": res.seconds, "cnn_wall_ms_per_frame": res.total_ms,
                 "cnn_database_features_s": res.setup_seconds,
                 "retrieval_recall_at_1": None if gt is None else _recall(loc, res, gt)}
         odo = None

@@ -257,8 +257,18 @@ class Model:
     names: list[str]
     device: str = "cpu"
 
-    def describe_images(self, images: list[np.ndarray]) -> np.ndarray:
-        return describe(self.net, preprocess(images, self.config.input_size), self.device)
+    def describe_images(self, images: list[np.ndarray], threads: int | None = None
+                        ) -> np.ndarray:
+        """Descriptors (N, dim) of RGB uint8 images; ``threads``: torch's CPU threads for this
+        call (None: torch's setting), restored after."""
+        if threads is None or self.device != "cpu":
+            return describe(self.net, preprocess(images, self.config.input_size), self.device)
+        before = torch.get_num_threads()
+        torch.set_num_threads(threads)
+        try:
+            return describe(self.net, preprocess(images, self.config.input_size), self.device)
+        finally:
+            torch.set_num_threads(before)
 
 
 def load_model(folder: str | Path, device: str = "cpu", data: str | Path | None = None) -> Model:

@@ -45,6 +45,8 @@ class InputConfig:
     folder with ground truth) through the CNN of ``model`` (``cnn_fused`` or ``cnn_unfused``);
     ``cnn_candidates`` and ``cnn_select``: the retrieval candidates per query image and how the
     unfused pose comes from them (:class:`hybridloc.frontends.cnn.source.CNNConfig`);
+    ``cnn_feature_width``: SIFT runs on the query and database images halved until they are at
+    most this many pixels wide (:class:`hybridloc.frontends.cnn.locator.LocatorConfig`);
     ``measurement_covs``: an ``(N, 6, 6)`` ``.npy`` of per-frame covariances (gtsam chart) of the
     fed file, used instead of the configured measurement noise (default: the sidecar
     ``<stem>_cov.npy`` beside the fed file, when it exists). Formats: auto, tum, npy, 7scenes,
@@ -62,6 +64,7 @@ class InputConfig:
     feed: str = "fused"
     cnn_candidates: int = 5
     cnn_select: str = "fuse"
+    cnn_feature_width: int = 320
     groundtruth: str | None = None
     measurement_covs: str | None = None
     format: str = "auto"
@@ -288,6 +291,7 @@ def _check_ranges(cfg: "RunConfig") -> None:
          _non_negative(m.oracle_factor_std), ">= 0"),
         ("input", "feed", i.feed, i.feed in ("fused", "unfused"), "fused or unfused"),
         ("input", "cnn_candidates", i.cnn_candidates, i.cnn_candidates >= 1, ">= 1"),
+        ("input", "cnn_feature_width", i.cnn_feature_width, i.cnn_feature_width >= 16, ">= 16"),
         ("input", "max_time_diff", i.max_time_diff, _positive(i.max_time_diff), "> 0"),
         ("input", "max_unmatched", i.max_unmatched,
          _non_negative(i.max_unmatched) and i.max_unmatched <= 1, "in [0, 1]"),

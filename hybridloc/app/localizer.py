@@ -30,7 +30,7 @@ import numpy as np
 
 from hybridloc.app.config import RunConfig, resolve
 from hybridloc.app.registry import make_backends, make_filter_config
-from hybridloc.app.sources import VO_SOURCES, check_vo_source, motion_source
+from hybridloc.app.sources import VO_SOURCES, check_vo_source, cnn_settings, motion_source
 from hybridloc.backends.factors import GraphInput
 from hybridloc.backends.isam2 import FrameEstimate
 from hybridloc.errors import ConfigError, InputError
@@ -227,10 +227,8 @@ class Localizer:
         cnn = None
         model = model or cfg.input.model
         if model:
-            from hybridloc.frontends.cnn.source import CNNConfig, CNNLocalizer
-            feed = cfg.input.feed if cfg.input.feed in ("fused", "unfused") else "fused"
-            cnn = CNNLocalizer(model, CNNConfig(feed=feed, candidates=cfg.input.cnn_candidates,
-                                                select=cfg.input.cnn_select), device)
+            from hybridloc.frontends.cnn.source import CNNLocalizer
+            cnn = CNNLocalizer(model, cnn_settings(cfg.input), device)
         odometry = None
         if motion is None and cfg.motion.source in VO_SOURCES:
             check_vo_source(cfg.motion.source)

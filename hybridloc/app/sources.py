@@ -17,6 +17,7 @@ import numpy as np
 from hybridloc.app.config import InputConfig, MotionConfig, RunConfig
 from hybridloc.errors import ConfigError, InputError
 from hybridloc.evaluation.metrics import umeyama
+from hybridloc.frontends.cnn.locator import LocatorConfig
 from hybridloc.frontends.pf.motion import (
     ConstantVelocityMotion,
     MotionSource,
@@ -282,6 +283,15 @@ def odometry_scale(odo: Trajectory, has: np.ndarray, stream: MeasurementStream, 
     return float(c)
 
 
+def cnn_settings(c: InputConfig):
+    """The CNN frontend's settings (:class:`~hybridloc.frontends.cnn.source.CNNConfig`) from a
+    run configuration's ``input`` section (``feed``, ``cnn_*``)."""
+    from hybridloc.frontends.cnn.source import CNNConfig
+    return CNNConfig(feed=c.feed if c.feed in ("fused", "unfused") else "fused",
+                     candidates=c.cnn_candidates, select=c.cnn_select,
+                     locator=LocatorConfig(feature_width=c.cnn_feature_width))
+
+
 def load_stream(cfg: RunConfig, device: str = "cpu", progress: bool = True
                 ) -> tuple[MeasurementStream, dict[str, float] | None]:
     """The measurement stream a run configuration names: its pose files, or its ``images``
@@ -289,13 +299,12 @@ def load_stream(cfg: RunConfig, device: str = "cpu", progress: bool = True
     stream and the per-frame timings of the image frontends (None for pose files)."""
     if not cfg.input.images:
         return FileMeasurements(cfg.input).load(), None
-    from hybridloc.frontends.cnn.source import CNNConfig, CNNMeasurements
+    from hybridloc.frontends.cnn.source import CNNMeasurements
     if not cfg.input.model:
         raise ConfigError("--images needs --model (a folder of 'hybridloc train')")
     if not Path(cfg.input.images).is_dir():
         raise InputError("folder not found", cfg.input.images)
-    feed = cfg.input.feed if cfg.input.feed in ("fused", "unfused") else "fused"
-    cnn = CNNConfig(feed=feed, candidates=cfg.input.cnn_candidates, select=cfg.input.cnn_select)
+    cnn = cnn_settings(cfg.input)
     stream = CNNMeasurements(cfg.input.images, cfg.input.model, cnn, device, progress,
                              max_unmatched=cfg.input.max_unmatched,
                              odometry=cfg.motion.source.startswith("vo")).load()

@@ -63,8 +63,9 @@ def poses_only_stream(out: Path, frames: int, seed: int) -> MeasurementStream:
 
 
 def image_stream(out: Path, frames: int, seed: int, progress: bool, cfg: C.RunConfig):
+    from hybridloc.app.sources import cnn_settings
     from hybridloc.frontends.cnn.descriptor import NetConfig
-    from hybridloc.frontends.cnn.source import CNNConfig, CNNMeasurements
+    from hybridloc.frontends.cnn.source import CNNMeasurements
     from hybridloc.frontends.cnn.training import TrainConfig, train
     from hybridloc.simulation.synth import SynthConfig, synthesize
     t0 = time.perf_counter()
@@ -76,7 +77,7 @@ def image_stream(out: Path, frames: int, seed: int, progress: bool, cfg: C.RunCo
                  progress=progress)["history"]
     t2 = time.perf_counter()
     log.info("trained in %.1f s: validation recall@1 %.2f", t2 - t1, hist[-1]["val_recall_at_1"])
-    cnn = CNNConfig(candidates=cfg.input.cnn_candidates, select=cfg.input.cnn_select)
+    cnn = cnn_settings(cfg.input)
     stream = CNNMeasurements(out / "data" / "query", out / "model", cnn,
                              progress=progress, odometry=True).load()
     log.info("localized %d query frames in %.1f s", len(stream), time.perf_counter() - t2)

@@ -60,6 +60,9 @@ def build_parser() -> argparse.ArgumentParser:
                         "PnP inliers with the agreeing candidates fused in (fuse, the default), "
                         "that pose alone (inliers), or the first candidate that localizes "
                         "(first, the fastest)")
+    r.add_argument("--cnn-feature-width", type=int, help="with --images: SIFT runs on the "
+                   "images halved until they are at most this wide (default 320: 640x480 "
+                   "images are matched at 320x240; give their width for full resolution)")
     r.add_argument("--device", default="cpu", help="torch device for the CNN (cpu, cuda)")
     r.add_argument("--format", choices=["auto", *FORMATS],
                    help="format of the measurement files (default: detected)")

@@ -39,6 +39,7 @@ FLAG_FIELDS: dict[str, tuple[str | None, str]] = {
     "max_unmatched": ("input", "max_unmatched"), "times": ("input", "times"),
     "rate": ("input", "rate"),
     "cnn_candidates": ("input", "cnn_candidates"), "cnn_select": ("input", "cnn_select"),
+    "cnn_feature_width": ("input", "cnn_feature_width"),
     "motion": ("motion", "source"), "motion_rot_std": ("motion", "rot_std"),
     "motion_trans_std": ("motion", "trans_std"),
     "oracle_factor_std": ("motion", "oracle_factor_std"),
