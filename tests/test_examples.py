@@ -63,7 +63,7 @@ def test_benchmarks_run(tmp_path):
     assert "ratio" in run("benchmarks/backend_cost.py", "--lengths", "200", "--windows", "10",
                           "--repeats", "1")
     assert "frames/s" in run("benchmarks/synth_speed.py", "--frames", "10")
-    assert "total ms" in run("benchmarks/cnn_stages.py", "--frames", "10", "--out",
+    assert "wall / frame" in run("benchmarks/cnn_stages.py", "--frames", "10", "--out",
                              str(tmp_path))
     out = run("benchmarks/localizer_latency.py", "--data",
               str(shared("7scenes_relocalizer_estimates")), "--frames", "40", "--lag", "10")

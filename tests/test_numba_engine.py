@@ -161,7 +161,7 @@ def floor_run(floor_dir, cfg, seed, motion="oracle"):
     ("cnn", {"n_particles": 2000}, "constant-velocity"),
 ])
 def test_seeded_runs_equal_the_numpy_engine(floor_dir, name, extra, motion):
-    a = floor_run(floor_dir, preset(name, **extra), 11, motion)
+    a = floor_run(floor_dir, preset(name, engine="numpy", **extra), 11, motion)
     b = floor_run(floor_dir, preset(name, engine="numba", **extra), 11, motion)
     np.testing.assert_allclose(b.trajectory.t, a.trajectory.t, atol=1e-9)
     np.testing.assert_allclose(b.trajectory.R, a.trajectory.R, atol=1e-9)
@@ -189,3 +189,42 @@ def test_bad_numba_settings(monkeypatch):
     lazy = replace(preset("paper"), engine="numba")          # no check until the filter is made
     with pytest.raises(ConfigError, match="needs numba"):
         ParticleFilter(lazy)
+
+
+def test_auto_engine_is_numba_where_installed(monkeypatch, floor_dir):
+    """``auto`` (the default) runs numba here, so a default filter gives the numpy engine's
+    numbers; without numba it is numpy."""
+    assert preset("paper").engine == "auto"
+    assert O.resolve_engine("auto") == "numba" and O.resolve_engine("torch") == "torch"
+    pf = ParticleFilter(preset("default"))
+    assert pf.config.engine == "numba" and isinstance(pf.ops, O.NumbaOps)
+    a = floor_run(floor_dir, preset("default", engine="numpy"), 3, "oracle")
+    b = floor_run(floor_dir, preset("default"), 3, "oracle")
+    np.testing.assert_allclose(b.trajectory.t, a.trajectory.t, atol=1e-9)
+    monkeypatch.setattr(O.importlib.util, "find_spec", lambda name: None)
+    assert O.resolve_engine("auto") == "numpy"
+    assert ParticleFilter(preset("default")).config.engine == "numpy"
+
+
+def test_kernel_compilation_is_announced_and_cached(monkeypatch, caplog):
+    """A warm-up that takes longer than a second is announced before it ends and its count
+    reported after; the kernels' second warm-up in a process compiles nothing (and numba keeps
+    the machine code on disk: ``cache=True``)."""
+    import logging
+    import time as _time
+
+    ops = O.ops_for("numba")
+    seconds, compiled, loaded = K.warm_up()
+    assert compiled == 0 and loaded == len(K._dispatchers())
+    assert all(d.stats.cache_path for d in K._dispatchers())
+    monkeypatch.setattr(ops.k, "warm_up", lambda: (_time.sleep(1.3), (1.3, 3, 23))[1])
+    with caplog.at_level(logging.INFO, logger="hybridloc"):
+        ops.warm_up()
+    text = caplog.text
+    assert "compiling its kernels" in text and "compiled 3 kernels in 1.3 s" in text
+    assert text.index("compiling its kernels") < text.index("compiled 3 kernels")
+    caplog.clear()
+    monkeypatch.setattr(ops.k, "warm_up", lambda: (0.2, 0, 26))
+    with caplog.at_level(logging.INFO, logger="hybridloc"):
+        ops.warm_up()
+    assert caplog.text == ""

@@ -137,10 +137,12 @@ def test_torch_paper_preset_lands_in_the_papers_band(floor_dir, dtype):
 
 
 def test_bad_engine_settings():
-    with pytest.raises(ConfigError, match="numpy engine runs float64"):
+    with pytest.raises(ConfigError, match="auto engine runs float64"):
         preset("paper", dtype="float32")
+    with pytest.raises(ConfigError, match="numpy engine runs float64"):
+        preset("paper", engine="numpy", dtype="float32")
     with pytest.raises(ConfigError, match="numpy engine"):
-        preset("paper", device="cuda")
+        preset("paper", engine="numpy", device="cuda")
     with pytest.raises(ConfigError, match="engine must be"):
         preset("paper", engine="jax")
     with pytest.raises(ConfigError, match="unknown torch device|only cpu and cuda"):

@@ -18,8 +18,9 @@ from hybridloc.io.trajectory import ORTHONORMAL_TOL
 from hybridloc.lie.means import check_covariance
 
 MAX_PARTICLES = 10 ** 7
-#: The particle filter's array engines (PFConfig.engine).
-ENGINES = ("numpy", "numba", "torch")
+#: The particle filter's array engines (PFConfig.engine); ``auto`` is numba where it is
+#: installed, else numpy (:func:`resolve_engine`).
+ENGINES = ("auto", "numpy", "numba", "torch")
 
 
 @dataclass(frozen=True)
@@ -69,7 +70,8 @@ class PFConfig:
     an outlier cannot pull the particles to itself; only such frames feed augmented MCL's
     likelihood averages.
     ``engine``: where the particles live (the array engine; "backend" names the graph
-    smoothers): ``numpy`` (float64, CPU), ``numba`` (numpy float64
+    smoothers): ``auto`` (the default: ``numba`` where numba is installed, else ``numpy``),
+    ``numpy`` (float64, CPU), ``numba`` (numpy float64
     arrays, the hot stages as fused parallel kernels, :mod:`.numba_kernels`; needs the ``fast``
     extra) or ``torch`` on ``device`` (``cpu``, ``cuda``, ``cuda:N``) in ``dtype`` (``float64``
     or ``float32``); every option runs on all, estimates come back as numpy float64 either way.
@@ -108,7 +110,7 @@ class PFConfig:
     progressive_ess: float = 0.0
     progressive_stages: int = 4
     proposal: Literal["prior", "optimal"] = "prior"
-    engine: Literal["numpy", "numba", "torch"] = "numpy"
+    engine: Literal["auto", "numpy", "numba", "torch"] = "auto"
     device: str = "cpu"
     dtype: Literal["float64", "float32"] = "float64"
 
@@ -140,7 +142,7 @@ class PFConfig:
             raise ConfigError("proposal 'optimal' needs motion_model 'body' and a relative "
                               f"likelihood (got {self.motion_model!r}, {self.likelihood!r})")
         if self.engine not in ENGINES:
-            raise ConfigError(f"engine must be 'numpy', 'numba' or 'torch', got "
+            raise ConfigError(f"engine must be one of {', '.join(ENGINES)}, got "
                               f"{self.engine!r}")
         if self.engine != "torch" and (self.device != "cpu" or self.dtype != "float64"):
             raise ConfigError(f"the {self.engine} engine runs float64 on the cpu (device "

@@ -17,7 +17,7 @@ mean: what ``gtsam.PriorFactorPose3`` expects.
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any, Sequence
 
 import numpy as np
@@ -34,7 +34,7 @@ from hybridloc.frontends.pf.config import (
     check_measurement,
     preset,
 )
-from hybridloc.frontends.pf.engines.ops import ops_for
+from hybridloc.frontends.pf.engines.ops import ops_for, resolve_engine
 from hybridloc.frontends.pf.engines.torch_device import TorchRandom
 from hybridloc.frontends.pf.motion import MotionInput, MotionSource
 from hybridloc.frontends.pf.updates import update_information
@@ -151,7 +151,10 @@ class ParticleFilter:
 
     def __init__(self, config: PFConfig | None = None, seed: int | None = 0,
                  rng: np.random.Generator | None = None, report_updates: bool = False) -> None:
-        self.config = c = (config or PFConfig()).validate()
+        c = (config or PFConfig()).validate()
+        if c.engine == "auto":
+            c = replace(c, engine=resolve_engine(c.engine))
+        self.config = c
         self.report_updates = report_updates
         if c.engine == "torch":
             if rng is not None:

@@ -21,6 +21,7 @@ Poses are camera-to-world ``(R (3,3), t (3,))``; covariances 6x6 in gtsam's
 from __future__ import annotations
 
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Protocol, Sequence, runtime_checkable
@@ -213,6 +214,7 @@ class Localizer:
         self._last_segment: int | None = None
         self._finished = False
         self.offline_seconds: dict[str, float] = {}
+        self._vo_thread = ThreadPoolExecutor(1, "hybridloc-vo")
 
     @classmethod
     def from_config(cls, cfg: RunConfig, *, seed: int | None = None,
@@ -277,14 +279,18 @@ class Localizer:
         self._last_segment = frame.segment
         out: dict[str, list[PoseEstimate]] = {}
         lat: dict[str, float] = {}
-        t0 = time.perf_counter()
-        meas, cov = self._measure(k, frame, out)
-        if frame.image is not None:
-            lat["cnn"] = (time.perf_counter() - t0) * 1e3
-        if self.odometry is not None:
+        # the odometry of this frame runs beside the CNN (both only read the image; OpenCV
+        # releases the GIL), so a frame costs about the longer of the two, not their sum
+        vo = None if self.odometry is None else \
+            self._vo_thread.submit(self._timed_odometry, k, frame, new_segment)
+        try:
             t0 = time.perf_counter()
-            self._odometry(k, frame, new_segment)
-            lat["vo"] = (time.perf_counter() - t0) * 1e3
+            meas, cov = self._measure(k, frame, out)
+            if frame.image is not None:
+                lat["cnn"] = (time.perf_counter() - t0) * 1e3
+        finally:
+            if vo is not None:
+                lat["vo"] = vo.result()
         t0 = time.perf_counter()
         done = self.tracker.step(k, meas, cov, new_segment)
         lat["filter"] = (time.perf_counter() - t0) * 1e3
@@ -306,6 +312,11 @@ class Localizer:
         lat["total"] = (time.perf_counter() - t_start) * 1e3
         self.latency.append(lat)
         return StepResult(k, out, lat, self.primary)
+
+    def _timed_odometry(self, k: int, f: Frame, new_segment: bool) -> float:
+        t0 = time.perf_counter()
+        self._odometry(k, f, new_segment)
+        return (time.perf_counter() - t0) * 1e3
 
     def _odometry(self, k: int, f: Frame, new_segment: bool) -> None:
         """RGB-D odometry from the previous frame into this one, for the motion source."""
@@ -340,6 +351,7 @@ class Localizer:
     def finish(self, progress: bool = False) -> dict[str, list[PoseEstimate]]:
         """End of the stream: the frames still in each smoothing window become final
         (returned, per lagged stream), then the offline backends run over the whole stream."""
+        self._vo_thread.shutdown(wait=True)
         self._finished = True
         self.tracker.finish()
         out: dict[str, list[PoseEstimate]] = {}

@@ -91,10 +91,11 @@ def build_parser() -> argparse.ArgumentParser:
                    "'default', 'cnn' with --images)")
     r.add_argument("--particles", type=int, help="number of particles")
     r.add_argument("--pf-backend", help=argparse.SUPPRESS)      # renamed: --pf-engine
-    r.add_argument("--pf-engine", choices=["numpy", "numba", "torch"],
-                   help="particle filter array engine: numpy (default), numba (fused parallel "
-                        "kernels, same results as numpy; pip install 'hybridloc[fast]'), torch "
-                        "(see --pf-device, --pf-dtype)")
+    r.add_argument("--pf-engine", choices=["auto", "numpy", "numba", "torch"],
+                   help="particle filter array engine: auto (default: numba where it is "
+                        "installed, else numpy), numpy, numba (fused parallel kernels, the same "
+                        "results as numpy; pip install 'hybridloc[fast]'), torch (see "
+                        "--pf-device, --pf-dtype)")
     r.add_argument("--pf-device", help="run the particle filter in torch on this device (cpu, "
                    "cuda, cuda:N); default: numpy on the cpu")
     r.add_argument("--pf-dtype", choices=["float64", "float32"],

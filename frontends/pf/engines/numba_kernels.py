@@ -19,6 +19,7 @@ parallel region costs tens of microseconds to start).
 from __future__ import annotations
 
 import math
+import time
 import types
 
 import numpy as np
@@ -453,3 +454,55 @@ chart_moments_k = _Kernel(_chart_moments)
 paper_moments_k = _Kernel(_paper_moments)
 inverse_cdf_sorted = njit(**_jit)(_inverse_cdf_sorted)
 standard_normal_fill = njit(**_jit)(_standard_normal_fill)
+
+
+def _dispatchers() -> list:
+    return [d for k in globals().values() if isinstance(k, _Kernel)
+            for d in (k.serial, k.parallel)] + [inverse_cdf_sorted, standard_normal_fill]
+
+
+def warm_up() -> tuple[float, int, int]:
+    """Compile (or load from numba's on-disk cache) every kernel, serial and parallel, for the
+    float64 C-contiguous arrays the engine passes; returns ``(seconds, compiled, loaded)``."""
+    t0 = time.perf_counter()
+    before = {id(d): sum(d.stats.cache_misses.values()) for d in _dispatchers()}
+    n = 4
+    R = np.tile(np.eye(3), (n, 1, 1))
+    t = np.zeros((n, 3))
+    Ro, to = np.empty_like(R), np.empty_like(t)
+    noise, W, w = np.zeros((n, 6)), np.eye(6), np.full(n, 1.0 / n)
+    I3, z3, z6 = np.eye(3), np.zeros(3), np.zeros(6)
+    rv, m2, out6 = np.empty((n, 3)), np.empty(n), np.empty((n, 6))
+    for k in (paper_motion_k, body_motion_k, retract_rows_k, local_rows_k, relative_residual_k,
+              relative_m2_k, paper_twist_m2_k, so3_log_rows_k, se3_log_rows_k, so3_exp_rows_k,
+              chart_moments_k, paper_moments_k):
+        for f in (k.serial, k.parallel):
+            if k is paper_motion_k:
+                f(R, t, z6, np.full(6, 1e-3), noise, Ro, to)
+            elif k is body_motion_k:
+                f(R, t, I3, z3, W, noise, Ro, to)
+            elif k is retract_rows_k:
+                f(R, t, noise, Ro, to)
+            elif k is local_rows_k:
+                f(I3, z3, R, t, out6)
+            elif k is relative_residual_k:
+                f(R, t, I3, z3, W, out6, m2)
+            elif k is relative_m2_k:
+                f(R, t, I3, z3, W, m2)
+            elif k is paper_twist_m2_k:
+                f(R, t, z6, W, rv, m2)
+            elif k is so3_log_rows_k:
+                f(R, rv)
+            elif k is se3_log_rows_k:
+                f(R, t, out6)
+            elif k is so3_exp_rows_k:
+                f(rv, R.copy())
+            elif k is chart_moments_k:
+                f(I3, z3, R, t, w, np.empty(6), np.zeros((6, 6)))
+            else:
+                f(t, rv, w, np.empty(6), np.empty((6, 6)))
+    inverse_cdf_sorted(np.cumsum(w), (np.arange(n) + 0.5) / n, np.empty(n, dtype=np.int64))
+    standard_normal_fill(np.random.default_rng(0), np.empty(n))
+    ds = _dispatchers()
+    compiled = sum(sum(d.stats.cache_misses.values()) - before[id(d)] for d in ds)
+    return time.perf_counter() - t0, compiled, len(ds) - compiled

@@ -14,7 +14,10 @@ Every method keeps the signature of the function it replaces; conventions are th
 from __future__ import annotations
 
 import importlib
+import importlib.util
+import logging
 import sys
+import threading
 
 import numpy as np
 
@@ -24,6 +27,8 @@ from hybridloc.frontends.pf.motion import apply_body_motion, apply_paper_motion,
 from hybridloc.frontends.pf.resampling import RESAMPLERS, systematic
 from hybridloc.lie.geometry import local_coordinates, retract, so3_log
 from hybridloc.lie.means import karcher_mean, paper_mean_cov, paper_mean_pose, sample_cov_in_chart
+
+log = logging.getLogger("hybridloc")
 
 
 class ArrayOps:
@@ -120,6 +125,24 @@ class NumbaOps:
         self.k = _kernels()
         self.pool = BufferPool()
         self.empty = self.pool.empty
+        self.warm_up()
+
+    def warm_up(self) -> None:
+        """Compile or load every kernel now, announcing a compilation (the first run after
+        installing or upgrading: about 30 s on 2 cores; numba caches the machine code on disk,
+        so later processes load it in well under a second, silently)."""
+        announce = threading.Timer(1.0, log.info, (
+            "particle filter engine numba: compiling its kernels (once after installing or "
+            "upgrading, about 30 s on 2 cores; cached for later runs) ...",))
+        announce.daemon = True
+        announce.start()
+        try:
+            seconds, compiled, loaded = self.k.warm_up()
+        finally:
+            announce.cancel()
+        if compiled:
+            log.info("particle filter engine numba: compiled %d kernels in %.1f s (%d loaded "
+                     "from the cache)", compiled, seconds, loaded)
 
     # random numbers: numpy's stream, filled by numba (faster than numpy's own loop)
     def normal(self, rng: np.random.Generator, shape: tuple[int, ...]) -> np.ndarray:
@@ -252,9 +275,23 @@ class NumbaOps:
 _NUMBA: NumbaOps | None = None
 
 
+def numba_installed() -> bool:
+    """Whether numba can be imported (the ``fast`` extra)."""
+    return importlib.util.find_spec("numba") is not None
+
+
+def resolve_engine(engine: str) -> str:
+    """The engine that runs: ``auto`` is ``numba`` where numba is installed (the same numbers
+    as numpy, to rounding, several times faster), else ``numpy``; any other name as it is."""
+    if engine != "auto":
+        return engine
+    return "numba" if numba_installed() else "numpy"
+
+
 def ops_for(engine: str):
-    """The operations of an engine name (``numpy``, ``torch`` or ``numba``)."""
+    """The operations of an engine name (``auto``, ``numpy``, ``torch`` or ``numba``)."""
     global _NUMBA
+    engine = resolve_engine(engine)
     if engine != "numba":
         return ArrayOps
     if _NUMBA is None:
