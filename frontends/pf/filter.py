@@ -40,7 +40,7 @@ from hybridloc.frontends.pf.motion import MotionInput, MotionSource
 from hybridloc.frontends.pf.updates import update_information
 from hybridloc.frontends.pf.weights import Weights
 from hybridloc.io.trajectory import Trajectory
-from hybridloc.lie.arrays import amax, amin, copy, like_of, namespace, to_numpy
+from hybridloc.lie.arrays import copy, like_of, namespace, to_numpy
 from hybridloc.lie.geometry import (
     compose,
     compose_with_covariance,
@@ -399,11 +399,7 @@ class ParticleFilter:
         k = self.config.roughening
         if k > 0:
             # Gordon et al.: jitter of std K * (spread per tangent axis) * N^(-1/6), in the chart
-            Rm, tm = self.R[0], self.t[0]
-            xi = self.ops.local_coordinates(Rm, tm, self.R, self.t)
-            spread = amax(xi, 0) - amin(xi, 0)
-            jitter = self.ops.normal(self.rng, xi.shape) * (k * spread * self.n ** (-1 / 6))
-            self.R, self.t = self.ops.retract(self.R, self.t, jitter)
+            self.R, self.t = self.ops.roughen(self.R, self.t, k, self.rng)
 
     def _check_recovery(self, measurement, cov, motion: MotionInput | None) -> bool:
         """Count consecutive measurements outside the gate around the last estimate, predicted

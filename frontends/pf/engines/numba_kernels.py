@@ -401,6 +401,65 @@ def _paper_moments(t, rv, w, mean, cov):
     _unpack2(q.sum(0), cov)
 
 
+def _chart_mean(Rm, tm, R, t, w, m1):
+    """The first moment alone of :func:`_chart_moments` (the same sums, the same bits): a
+    Karcher iteration's step."""
+    n = len(t)
+    p = np.zeros((CHUNKS, 6))
+    for ch in prange(CHUNKS):
+        acc = np.zeros(6)
+        for i in range(ch * n // CHUNKS, (ch + 1) * n // CHUNKS):
+            e = _local(Rm, tm, R[i], t[i])
+            wi = w[i]
+            for j in range(6):
+                acc[j] += wi * e[j]
+        p[ch] = acc
+    m1[:] = p.sum(0)
+
+
+def _local_rows_range(Rm, tm, R, t, out, lo, hi):
+    """:func:`_local_rows` and the smallest and largest value of each of the 6 columns."""
+    n = len(t)
+    plo = np.full((CHUNKS, 6), np.inf)
+    phi = np.full((CHUNKS, 6), -np.inf)
+    for ch in prange(CHUNKS):
+        a = np.full(6, np.inf)
+        b = np.full(6, -np.inf)
+        for i in range(ch * n // CHUNKS, (ch + 1) * n // CHUNKS):
+            e = _local(Rm, tm, R[i], t[i])
+            for j in range(6):
+                out[i, j] = e[j]
+                a[j] = min(a[j], e[j])
+                b[j] = max(b[j], e[j])
+        plo[ch] = a
+        phi[ch] = b
+    for j in range(6):
+        lo[j] = plo[:, j].min()
+        hi[j] = phi[:, j].max()
+
+
+def _retract_scaled_rows(R, t, noise, scale, Ro, to):
+    """``(Ro, to)[i] = x_i Exp(noise_i * scale)`` (per-axis scale): roughening's jitter."""
+    n = len(t)
+    for ch in prange(CHUNKS):
+        for i in range(ch * n // CHUNKS, (ch + 1) * n // CHUNKS):
+            _retract_into(_rows9(R[i]), t[i], noise[i, 0] * scale[0], noise[i, 1] * scale[1],
+                          noise[i, 2] * scale[2], noise[i, 3] * scale[3],
+                          noise[i, 4] * scale[4], noise[i, 5] * scale[5], Ro[i], to[i])
+
+
+def _gather(R, t, idx, Ro, to):
+    """``Ro[i], to[i] = R[idx[i]], t[idx[i]]`` (resampling's copy)."""
+    n = len(idx)
+    for ch in prange(CHUNKS):
+        for i in range(ch * n // CHUNKS, (ch + 1) * n // CHUNKS):
+            k = idx[i]
+            for a in range(3):
+                to[i, a] = t[k, a]
+                for b in range(3):
+                    Ro[i, a, b] = R[k, a, b]
+
+
 def _standard_normal_fill(rng, out):
     """``out[:] = rng.standard_normal(len(out))``: numpy's ziggurat on the generator's own bit
     generator (the same numbers numpy draws, and the generator's state advances alike)."""
@@ -451,6 +510,10 @@ so3_log_rows_k = _Kernel(_so3_log_rows)
 se3_log_rows_k = _Kernel(_se3_log_rows)
 so3_exp_rows_k = _Kernel(_so3_exp_rows)
 chart_moments_k = _Kernel(_chart_moments)
+chart_mean_k = _Kernel(_chart_mean)
+local_rows_range_k = _Kernel(_local_rows_range)
+retract_scaled_rows_k = _Kernel(_retract_scaled_rows)
+gather_k = _Kernel(_gather)
 paper_moments_k = _Kernel(_paper_moments)
 inverse_cdf_sorted = njit(**_jit)(_inverse_cdf_sorted)
 standard_normal_fill = njit(**_jit)(_standard_normal_fill)
@@ -475,7 +538,8 @@ def warm_up() -> tuple[float, int, int]:
     rv, m2, out6 = np.empty((n, 3)), np.empty(n), np.empty((n, 6))
     for k in (paper_motion_k, body_motion_k, retract_rows_k, local_rows_k, relative_residual_k,
               relative_m2_k, paper_twist_m2_k, so3_log_rows_k, se3_log_rows_k, so3_exp_rows_k,
-              chart_moments_k, paper_moments_k):
+              chart_moments_k, paper_moments_k, chart_mean_k, local_rows_range_k,
+              retract_scaled_rows_k, gather_k):
         for f in (k.serial, k.parallel):
             if k is paper_motion_k:
                 f(R, t, z6, np.full(6, 1e-3), noise, Ro, to)
@@ -499,6 +563,14 @@ def warm_up() -> tuple[float, int, int]:
                 f(rv, R.copy())
             elif k is chart_moments_k:
                 f(I3, z3, R, t, w, np.empty(6), np.zeros((6, 6)))
+            elif k is chart_mean_k:
+                f(I3, z3, R, t, w, np.empty(6))
+            elif k is local_rows_range_k:
+                f(I3, z3, R, t, out6, np.empty(6), np.empty(6))
+            elif k is retract_scaled_rows_k:
+                f(R, t, noise, np.ones(6), Ro, to)
+            elif k is gather_k:
+                f(R, t, np.zeros(n, dtype=np.int64), Ro, to)
             else:
                 f(t, rv, w, np.empty(6), np.empty((6, 6)))
     inverse_cdf_sorted(np.cumsum(w), (np.arange(n) + 0.5) / n, np.empty(n, dtype=np.int64))

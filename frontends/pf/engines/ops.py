@@ -25,6 +25,7 @@ from hybridloc.errors import ConfigError
 from hybridloc.frontends.pf.likelihood import LIKELIHOODS, mahalanobis2, whitening
 from hybridloc.frontends.pf.motion import apply_body_motion, apply_paper_motion, paper_noise_std
 from hybridloc.frontends.pf.resampling import RESAMPLERS, systematic
+from hybridloc.lie.arrays import amax, amin
 from hybridloc.lie.geometry import local_coordinates, retract, so3_log
 from hybridloc.lie.means import karcher_mean, paper_mean_cov, paper_mean_pose, sample_cov_in_chart
 
@@ -69,6 +70,16 @@ class ArrayOps:
     def take(R, t, idx):
         """The particles at ``idx``."""
         return R[idx], t[idx]
+
+    @staticmethod
+    def roughen(R, t, k: float, rng):
+        """Gordon et al.'s roughening: each particle moved by ``Exp(xi)``, ``xi`` normal with
+        std ``k * (range per tangent axis) * N^(-1/6)``, the range of ``Log(x_0^-1 x_i)``."""
+        n = len(t)
+        xi = local_coordinates(R[0], t[0], R, t)
+        spread = amax(xi, 0) - amin(xi, 0)
+        jitter = ArrayOps.normal(rng, xi.shape) * (k * spread * n ** (-1 / 6))
+        return retract(R, t, jitter)
 
 
 def _kernels():
@@ -230,7 +241,9 @@ class NumbaOps:
         return m1, m2
 
     def karcher_mean(self, R, t, weights=None, init=None, iterations=20, tol=1e-12):
-        """:func:`hybridloc.lie.means.karcher_mean`, one fused pass per iteration."""
+        """:func:`hybridloc.lie.means.karcher_mean`, one fused pass per iteration; the second
+        moments only in the pass at the final mean (the step that led there is known before
+        the pass: below ``tol``, or the last iteration)."""
         n = len(t)
         w = _normalized(n, weights)
         if init is None:
@@ -238,14 +251,33 @@ class NumbaOps:
             Rm, tm = R[k], t[k]
         else:
             Rm, tm = init
-        step, P = self._moments(Rm, tm, R, t, w)
-        for _ in range(iterations):
+        if iterations <= 0:
+            return Rm, tm, self._moments(Rm, tm, R, t, w)[1]
+        step = self._mean(Rm, tm, R, t, w)
+        for it in range(iterations):
             Rm, tm = retract(Rm, tm, step)
             last = step
-            step, P = self._moments(Rm, tm, R, t, w)
-            if float(last @ last) < tol * tol:
-                break
-        return Rm, tm, P
+            if float(last @ last) < tol * tol or it == iterations - 1:
+                return Rm, tm, self._moments(Rm, tm, R, t, w)[1]
+            step = self._mean(Rm, tm, R, t, w)
+        raise AssertionError("unreachable")
+
+    def _mean(self, Rm, tm, R, t, w):
+        """The first moment of ``Log(m^-1 x_i)`` (a Karcher step)."""
+        m1 = np.empty(6)
+        self.k.chart_mean_k(len(t), _c(Rm), _c(tm), R, t, w, m1)
+        return m1
+
+    def roughen(self, R, t, k: float, rng):
+        """:meth:`ArrayOps.roughen` in two fused passes (local coordinates with their range;
+        the scaled jitter with the retraction)."""
+        n = len(t)
+        xi, lo, hi = self.empty((n, 6)), np.empty(6), np.empty(6)
+        self.k.local_rows_range_k(n, _c(R[0]), _c(t[0]), R, t, xi, lo, hi)
+        noise = self.normal(rng, (n, 6))
+        Ro, to = self.empty((n, 3, 3)), self.empty((n, 3))
+        self.k.retract_scaled_rows_k(n, R, t, noise, _c(k * (hi - lo) * n ** (-1 / 6)), Ro, to)
+        return Ro, to
 
     def sample_cov_in_chart(self, R_mu, t_mu, R, t, weights=None):
         n = len(t)
@@ -255,8 +287,7 @@ class NumbaOps:
     def take(self, R, t, idx):
         n = len(idx)
         Ro, to = self.empty((n, 3, 3)), self.empty((n, 3))
-        np.take(R, idx, axis=0, out=Ro)
-        np.take(t, idx, axis=0, out=to)
+        self.k.gather_k(n, R, t, np.ascontiguousarray(idx, dtype=np.int64), Ro, to)
         return Ro, to
 
     def resampler(self, name: str):
