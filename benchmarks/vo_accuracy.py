@@ -83,20 +83,24 @@ def main() -> None:
     ap.add_argument("folders", nargs="+", type=Path)
     ap.add_argument("--frames", type=int, default=100)
     ap.add_argument("--split", type=float, default=0.6)
+    ap.add_argument("--feature-width", type=int, default=VOConfig().feature_width,
+                    help="SIFT on the image halved until at most this wide (default: "
+                         "VOConfig's)")
     a = ap.parse_args()
+    fw = {"feature_width": a.feature_width}
     print(f"{'folder':<22}{'estimator':<20}{'pairs':>6}{'fails':>6}{'t med mm':>9}{'t p90':>8}"
           f"{'R med deg':>10}{'R p90':>7}{'NEES':>7}{'NEES med':>9}{'ms/frame':>9}")
     for folder in a.folders:
         train, query = split(folder, a.split)
-        cal = calibrate_floor(train)
+        cal = calibrate_floor(train, VOConfig(**fw))
         print(f"{folder.name}: floor learned on {cal.pairs} training pairs: "
               f"{cal.floor_rad:.4f} rad, {cal.floor_m * 1e3:.2f} mm, scale {cal.cov_scale:.2f} "
               f"(training NEES "
               f"{cal.nees_fit:.1f} -> {cal.nees_calibrated:.1f})")
         floor = {"floor_rad": cal.floor_rad, "floor_m": cal.floor_m,
-                 "cov_scale": cal.cov_scale}
+                 "cov_scale": cal.cov_scale, **fw}
         for name, cfg, dense_only in (("features", VOConfig(dense=False, **floor), False),
-                                      ("dense (cv2.Odometry)", VOConfig(), True),
+                                      ("dense (cv2.Odometry)", VOConfig(**fw), True),
                                       ("features + dense", VOConfig(**floor), False)):
             r = run(query, a.frames, cfg, dense_only)
             label = f"{folder.name[:12]} {r['size']}"

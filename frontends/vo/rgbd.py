@@ -24,6 +24,7 @@ training frames (:func:`calibrate_floor`).
 from __future__ import annotations
 
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, replace
 
 import cv2
@@ -31,6 +32,7 @@ import numpy as np
 
 from hybridloc.defaults import CHI2_6DOF_95
 from hybridloc.errors import InputError
+from hybridloc.frontends.cnn.locator import pyramid_levels
 from hybridloc.io.camera import Camera
 from hybridloc.lie.geometry import between, local_coordinates, retract
 
@@ -49,7 +51,8 @@ class VOConfig:
     what the fit cannot see (calibration, depth-to-colour registration, rolling shutter);
     ``cov_scale``: the factor on the fit's covariance where it is conservative (exact rendered
     depth against the depth-noise model); both learned on posed frames by
-    :func:`calibrate_floor`."""
+    :func:`calibrate_floor`; ``feature_width``: SIFT runs on the image halved until it is at most
+    this wide (keypoints in full-image pixels; see the CNN locator's ``feature_width``)."""
 
     n_features: int = 1000
     ratio: float = 0.8
@@ -62,6 +65,7 @@ class VOConfig:
     floor_rad: float = 0.0
     floor_m: float = 0.0
     cov_scale: float = 1.0
+    feature_width: int = 1 << 16
 
 
 @dataclass
@@ -143,7 +147,11 @@ class RGBDOdometry:
         self.cfg = config
         self.K = camera.K.astype(np.float64)
         self.dist = np.array(camera.dist, dtype=np.float64) if any(camera.dist) else None
-        self.sift = cv2.SIFT_create(nfeatures=config.n_features)  # type: ignore[attr-defined]
+        # precise upscale: the legacy one shifts keypoints by a quarter pixel (of the level)
+        self.sift = cv2.SIFT_create(nfeatures=config.n_features,  # type: ignore[attr-defined]
+                                    enable_precise_upscale=True)
+        self.levels = pyramid_levels(camera.width, config.feature_width)
+        self._thread = ThreadPoolExecutor(1, "hybridloc-dense-vo") if config.dense else None
         self.dense = None
         if config.dense:
             st = cv2.OdometrySettings()
@@ -171,18 +179,25 @@ class RGBDOdometry:
         t0 = time.perf_counter()
         depth = np.where((depth >= self.cfg.min_depth) & (depth <= self.cfg.max_depth),
                          depth, 0).astype(np.float32)
-        kp, desc = self.sift.detectAndCompute(gray, None)
-        prev, self._prev = self._prev, (gray, depth, kp, desc)
+        prev = self._prev
+        # the dense search needs only the two images: it runs on its own thread meanwhile
+        dense = None if prev is None or self._thread is None else \
+            self._thread.submit(self._dense, prev[0], prev[1], gray, depth)
+        img = gray
+        for _ in range(self.levels):
+            img = cv2.pyrDown(img)
+        kp, desc = self.sift.detectAndCompute(img, None)
+        px = np.array([k.pt for k in kp], dtype=np.float64).reshape(-1, 2) * 2.0 ** self.levels
+        self._prev = (gray, depth, px, desc)
         if prev is None:
             return None
-        res = self._estimate(prev, (gray, depth, kp, desc))
+        res = self._estimate(prev, (gray, depth, px, desc), dense)
         res.ms = (time.perf_counter() - t0) * 1e3
         return res
 
-    def _points(self, kp, depth: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Undistorted pixels of keypoints and their back-projected 3D points (NaN without
-        depth)."""
-        px = np.array([k.pt for k in kp], dtype=np.float64).reshape(-1, 2)
+    def _points(self, px: np.ndarray, depth: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Undistorted pixels of keypoints (full-image pixels ``px``) and their back-projected
+        3D points (NaN without depth)."""
         uv = cv2.undistortPoints(px[:, None], self.K, self.dist, P=self.K)[:, 0] \
             if self.dist is not None and len(px) else px
         h, w = depth.shape
@@ -193,7 +208,14 @@ class RGBDOdometry:
         X[z <= 0] = np.nan
         return uv, X
 
-    def _estimate(self, a: tuple, b: tuple) -> VOResult:
+    def _estimate(self, a: tuple, b: tuple, dense_job=None) -> VOResult:
+        try:
+            return self._estimate_features(a, b, dense_job)
+        finally:
+            if dense_job is not None:
+                dense_job.cancel() or dense_job.result()   # never leave it running
+
+    def _estimate_features(self, a: tuple, b: tuple, dense_job) -> VOResult:
         g0, d0, k0, de0 = a
         g1, d1, k1, de1 = b
         c = self.cfg
@@ -205,8 +227,8 @@ class RGBDOdometry:
         good = [m[0] for m in pairs if len(m) == 2 and m[0].distance < c.ratio * m[1].distance]
         if len(good) < c.min_inliers:
             return failed_result(f"{len(good)} ratio-test matches (< {c.min_inliers})")
-        _, X0 = self._points([k0[m.queryIdx] for m in good], d0)
-        uv1, _ = self._points([k1[m.trainIdx] for m in good], d1)
+        _, X0 = self._points(k0[[m.queryIdx for m in good]], d0)
+        uv1, _ = self._points(k1[[m.trainIdx for m in good]], d1)
         ok = np.isfinite(X0).all(1)
         if ok.sum() < c.min_inliers:
             return failed_result(f"{int(ok.sum())} matches with depth (< {c.min_inliers})")
@@ -231,8 +253,8 @@ class RGBDOdometry:
                                  "matrix is singular)")
         cov = c.cov_scale * fit + np.diag([c.floor_rad ** 2] * 3 + [c.floor_m ** 2] * 3)
         res = VOResult(True, R, t, cov, "features", len(idx))
-        if self.dense is not None:
-            dense = self._dense(g0, d0, g1, d1)
+        if dense_job is not None:
+            dense = dense_job.result()
             if dense is not None:
                 Rd, td = dense
                 e = local_coordinates(R, t, Rd, td)
