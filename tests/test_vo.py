@@ -85,6 +85,31 @@ def test_rendered_odometry_against_exact_ground_truth(rendered):
     assert 1.0 < np.mean(nees) < 12.0
 
 
+def test_dense_search_on_its_thread_gives_what_it_gives_inline(rendered):
+    """The dense search runs beside the features: a pair's pose is cv2.Odometry's own result
+    for that pair (called here directly, on this thread) where the pair is ``dense``, and the
+    features' fit otherwise; the features' fit equals a features-only odometry's."""
+    ds = read_tum_rgbd(rendered / "query")
+    vo, feats = RGBDOdometry(ds.camera), RGBDOdometry(ds.camera, VOConfig(dense=False))
+    ref = RGBDOdometry(ds.camera)
+    methods = []
+    prev = None
+    for k in range(12):
+        g, d = ds.gray(k), ds.depth(k)
+        dd = np.where((d >= 0.1) & (d <= 8.0), d, 0).astype(np.float32)
+        r, f = vo.step(g, d), feats.step(g, d)
+        if r is not None:
+            methods.append(r.method)
+            if r.method == "dense":
+                Rd, td = ref._dense(*prev, g, dd)
+                assert np.array_equal(r.R, Rd) and np.array_equal(r.t, td)
+            else:
+                assert np.array_equal(r.R, f.R) and np.array_equal(r.t, f.t)
+            assert np.array_equal(r.cov, f.cov)
+        prev = (g, dd)
+    assert "dense" in methods
+
+
 def test_calibration_brings_the_training_nees_to_six(rendered):
     """A conservative fit is scaled down (no floor), an overconfident one gets a floor (scale
     1); measured again with what was learned, the training pairs' mean NEES is about 6."""

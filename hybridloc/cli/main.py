@@ -97,7 +97,7 @@ def build_parser() -> argparse.ArgumentParser:
                         "results as numpy; pip install 'hybridloc[fast]'), torch (see "
                         "--pf-device, --pf-dtype)")
     r.add_argument("--pf-device", help="run the particle filter in torch on this device (cpu, "
-                   "cuda, cuda:N); default: numpy on the cpu")
+                   "cuda, cuda:N); default: the cpu (--pf-engine auto)")
     r.add_argument("--pf-dtype", choices=["float64", "float32"],
                    help="torch particle filter precision (default float64); implies torch")
     r.add_argument("--backend", help="none | isam2 | batch, or several comma-separated")
