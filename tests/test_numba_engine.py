@@ -105,9 +105,11 @@ def test_moment_kernels_equal_numpy(n, rng):
     # a cloud around a pose, as the filter's: Karcher mean and chart covariance
     Rc, tc = G.retract(R[7], t[7], rng.normal(scale=0.2, size=(n, 6)))
     Rc = np.ascontiguousarray(Rc)
-    for a, b in zip(ops.karcher_mean(Rc, tc, w, iterations=10, tol=1e-10),
-                    means.karcher_mean(Rc, tc, w, iterations=10, tol=1e-10)):
-        np.testing.assert_allclose(a, b, atol=1e-12)
+    # converged (tol), stopped by the iteration cap (1, 2), and no iteration at all
+    for iterations in (10, 2, 1, 0):
+        for a, b in zip(ops.karcher_mean(Rc, tc, w, iterations=iterations, tol=1e-10),
+                        means.karcher_mean(Rc, tc, w, iterations=iterations, tol=1e-10)):
+            np.testing.assert_allclose(a, b, atol=1e-12)
     np.testing.assert_allclose(ops.sample_cov_in_chart(R[3], t[3], Rc, tc, w),
                                means.sample_cov_in_chart(R[3], t[3], Rc, tc, w), atol=1e-12)
     Rp, tp = ops.paper_mean_pose(pm)

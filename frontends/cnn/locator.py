@@ -78,12 +78,10 @@ class LocatorConfig:
         if self.feature_width < 16:
             raise ConfigError(f"feature_width must be at least 16 pixels, got "
                               f"{self.feature_width}")
-        if self.fundamental not in FUNDAMENTAL:
-            raise ConfigError(f"fundamental must be one of {', '.join(FUNDAMENTAL)}, got "
-                              f"{self.fundamental!r}")
-        if self.pnp_minimal not in PNP_MINIMAL:
-            raise ConfigError(f"pnp_minimal must be one of {', '.join(PNP_MINIMAL)}, got "
-                              f"{self.pnp_minimal!r}")
+        for name, allowed in (("fundamental", FUNDAMENTAL), ("pnp_minimal", PNP_MINIMAL)):
+            if getattr(self, name) not in allowed:
+                raise ConfigError(f"{name} must be one of {', '.join(allowed)}, got "
+                                  f"{getattr(self, name)!r}")
 
 
 def usac_fundamental_params(cfg: "LocatorConfig") -> "cv2.UsacParams":

@@ -342,9 +342,10 @@ def _so3_log_rows(R, out):
 
 # -------------------------------------------------------------------------------- reductions
 
-def _chart_moments(Rm, tm, R, t, w, m1, m2):
-    """Weighted first (``m1``, (6,)) and second (``m2``, (6, 6)) moments of ``Log(m^-1 x_i)``;
-    ``w`` normalized."""
+def _chart_moments(Rm, tm, R, t, w, m1, m2, second):
+    """Weighted first (``m1``, (6,)) and, where ``second``, second (``m2``, (6, 6)) moments of
+    ``Log(m^-1 x_i)``; ``w`` normalized. The first moment alone is a Karcher iteration's step
+    (the same sums either way, so the same bits)."""
     n = len(t)
     p = np.zeros((CHUNKS, 27))
     for ch in prange(CHUNKS):
@@ -354,11 +355,13 @@ def _chart_moments(Rm, tm, R, t, w, m1, m2):
             wi = w[i]
             for j in range(6):
                 acc[21 + j] += wi * e[j]
-            _accumulate2(acc, wi, e)
+            if second:
+                _accumulate2(acc, wi, e)
         p[ch] = acc
     s = p.sum(0)
     m1[:] = s[21:]
-    _unpack2(s, m2)
+    if second:
+        _unpack2(s, m2)
 
 
 def _paper_moments(t, rv, w, mean, cov):
@@ -399,22 +402,6 @@ def _paper_moments(t, rv, w, mean, cov):
                                      c - two_pi * math.floor(c / two_pi) - math.pi))
         q[ch] = acc
     _unpack2(q.sum(0), cov)
-
-
-def _chart_mean(Rm, tm, R, t, w, m1):
-    """The first moment alone of :func:`_chart_moments` (the same sums, the same bits): a
-    Karcher iteration's step."""
-    n = len(t)
-    p = np.zeros((CHUNKS, 6))
-    for ch in prange(CHUNKS):
-        acc = np.zeros(6)
-        for i in range(ch * n // CHUNKS, (ch + 1) * n // CHUNKS):
-            e = _local(Rm, tm, R[i], t[i])
-            wi = w[i]
-            for j in range(6):
-                acc[j] += wi * e[j]
-        p[ch] = acc
-    m1[:] = p.sum(0)
 
 
 def _local_rows_range(Rm, tm, R, t, out, lo, hi):
@@ -510,7 +497,6 @@ so3_log_rows_k = _Kernel(_so3_log_rows)
 se3_log_rows_k = _Kernel(_se3_log_rows)
 so3_exp_rows_k = _Kernel(_so3_exp_rows)
 chart_moments_k = _Kernel(_chart_moments)
-chart_mean_k = _Kernel(_chart_mean)
 local_rows_range_k = _Kernel(_local_rows_range)
 retract_scaled_rows_k = _Kernel(_retract_scaled_rows)
 gather_k = _Kernel(_gather)
@@ -538,7 +524,7 @@ def warm_up() -> tuple[float, int, int]:
     rv, m2, out6 = np.empty((n, 3)), np.empty(n), np.empty((n, 6))
     for k in (paper_motion_k, body_motion_k, retract_rows_k, local_rows_k, relative_residual_k,
               relative_m2_k, paper_twist_m2_k, so3_log_rows_k, se3_log_rows_k, so3_exp_rows_k,
-              chart_moments_k, paper_moments_k, chart_mean_k, local_rows_range_k,
+              chart_moments_k, paper_moments_k, local_rows_range_k,
               retract_scaled_rows_k, gather_k):
         for f in (k.serial, k.parallel):
             if k is paper_motion_k:
@@ -562,9 +548,7 @@ def warm_up() -> tuple[float, int, int]:
             elif k is so3_exp_rows_k:
                 f(rv, R.copy())
             elif k is chart_moments_k:
-                f(I3, z3, R, t, w, np.empty(6), np.zeros((6, 6)))
-            elif k is chart_mean_k:
-                f(I3, z3, R, t, w, np.empty(6))
+                f(I3, z3, R, t, w, np.empty(6), np.zeros((6, 6)), True)
             elif k is local_rows_range_k:
                 f(I3, z3, R, t, out6, np.empty(6), np.empty(6))
             elif k is retract_scaled_rows_k:

@@ -237,7 +237,7 @@ class NumbaOps:
     def _moments(self, Rm, tm, R, t, w):
         """First and second moments of ``Log(m^-1 x_i)`` under normalized weights ``w``."""
         m1, m2 = np.empty(6), np.zeros((6, 6))
-        self.k.chart_moments_k(len(t), _c(Rm), _c(tm), R, t, w, m1, m2)
+        self.k.chart_moments_k(len(t), _c(Rm), _c(tm), R, t, w, m1, m2, True)
         return m1, m2
 
     def karcher_mean(self, R, t, weights=None, init=None, iterations=20, tol=1e-12):
@@ -265,7 +265,7 @@ class NumbaOps:
     def _mean(self, Rm, tm, R, t, w):
         """The first moment of ``Log(m^-1 x_i)`` (a Karcher step)."""
         m1 = np.empty(6)
-        self.k.chart_mean_k(len(t), _c(Rm), _c(tm), R, t, w, m1)
+        self.k.chart_moments_k(len(t), _c(Rm), _c(tm), R, t, w, m1, np.zeros((6, 6)), False)
         return m1
 
     def roughen(self, R, t, k: float, rng):
