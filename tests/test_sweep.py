@@ -200,6 +200,28 @@ def crash_or_answer(config, record, out, overwrite, cwd=None, log_level=0):
     return {"status": "done", "error": "", "seconds": 0.0}
 
 
+def slow_or_crash(config, record, out, overwrite, cwd=None, log_level=0):
+    """Crashes for 'crash' after the others have started; the others take a moment."""
+    import time
+    time.sleep(0.5 if record["name"] != "crash" else 0.2)
+    if record["name"] == "crash":
+        os._exit(3)
+    return {"status": "done", "error": "", "seconds": 0.5}
+
+
+def test_cells_in_flight_when_a_worker_dies_finish_on_their_retry(tmp_path):
+    """The crash breaks the pool while other cells run: each is retried alone, so the crashing
+    cell cannot take them down a second time (a shared retry pool did, now and then)."""
+    from hybridloc.app.grid import Cell
+    from hybridloc.app.sweep import _pool_rounds
+    names = ["crash"] + [f"c{i}" for i in range(5)]
+    tasks = [(Cell(n, {}, {}), {"config": {}, "record": {"name": n},
+                                "out": str(tmp_path / n), "overwrite": False}) for n in names]
+    got = dict((c.name, r) for c, r in _pool_rounds(tasks, 2, slow_or_crash))
+    assert set(got) == set(names) and got["crash"]["status"] == "failed"
+    assert all(got[n]["status"] == "done" for n in names[1:]), got
+
+
 def test_a_dead_worker_fails_its_cell_and_the_others_finish(tmp_path):
     from hybridloc.app.grid import Cell
     from hybridloc.app.sweep import _pool_rounds

@@ -158,31 +158,38 @@ def _local_runner(workers: int) -> Runner:
 def _pool_rounds(tasks: Sequence[Task], workers: int, fn: Callable[..., dict] = run_cell
                  ) -> Iterator[tuple[Cell, dict[str, Any]]]:
     """Run tasks on a spawned process pool. A worker that dies (a crash in native code, the
-    out-of-memory killer) breaks the pool: the cells it took down are run once more in a new
-    pool, and a cell that breaks a pool twice is reported failed."""
-    tries: dict[str, int] = {}
-    pending = list(tasks)
-    while pending:
-        retry: list[Task] = []
-        with ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn")) as ex:
-            futures = {ex.submit(fn, **kw): (cell, kw) for cell, kw in pending}
-            try:
-                for f in as_completed(futures):
-                    cell, kw = futures[f]
-                    try:
-                        yield cell, f.result()
-                    except BrokenProcessPool:
-                        tries[cell.name] = tries.get(cell.name, 0) + 1
-                        if tries[cell.name] >= 2:
-                            yield cell, {"status": "failed", "error": "its worker process died "
-                                         "twice (a crash or out of memory)", "seconds": 0.0}
-                        else:
-                            retry.append((cell, kw))
-            except BaseException:
-                for f in futures:
-                    f.cancel()
-                raise
-        pending = retry
+    out-of-memory killer) breaks the pool and every cell it had not finished; those are run
+    once more, each alone in a one-worker pool (so that a crashing cell takes down only itself,
+    and one that ran out of memory beside others gets the machine), and a cell that breaks its
+    own pool is reported failed."""
+    retry: list[Task] = []
+    yield from _pool_round(tasks, workers, fn, retry.append)
+    for task in retry:
+        yield from _pool_round([task], 1, fn, lambda t: None, failed_twice=True)
+
+
+def _pool_round(tasks: Sequence[Task], workers: int, fn: Callable[..., dict],
+                broken: Callable[[Task], None], failed_twice: bool = False
+                ) -> Iterator[tuple[Cell, dict[str, Any]]]:
+    """One pool over ``tasks``: each finished cell's result; a cell of a broken pool goes to
+    ``broken``, or is reported failed when ``failed_twice``."""
+    with ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn")) as ex:
+        futures = {ex.submit(fn, **kw): (cell, kw) for cell, kw in tasks}
+        try:
+            for f in as_completed(futures):
+                cell, kw = futures[f]
+                try:
+                    yield cell, f.result()
+                except BrokenProcessPool:
+                    if failed_twice:
+                        yield cell, {"status": "failed", "error": "its worker process died "
+                                     "twice (a crash or out of memory)", "seconds": 0.0}
+                    else:
+                        broken((cell, kw))
+        except BaseException:
+            for f in futures:
+                f.cancel()
+            raise
 
 
 def _ray_runner(workers: int | None, address: str | None) -> Runner:
