@@ -213,7 +213,8 @@ class RGBDOdometry:
             return self._estimate_features(a, b, dense_job)
         finally:
             if dense_job is not None:
-                dense_job.cancel() or dense_job.result()   # never leave it running
+                # never leave it running: cancelled if not started, else waited for
+                dense_job.cancel() or dense_job.result()
 
     def _estimate_features(self, a: tuple, b: tuple, dense_job) -> VOResult:
         g0, d0, k0, de0 = a
