@@ -137,19 +137,25 @@ class LocatorResult:
     agreeing: int = 1
 
 
-def extract(gray: np.ndarray, camera: Camera, sift, levels: int = 0) -> Features:
-    """SIFT keypoints and descriptors of ``gray`` halved ``levels`` times (``cv2.pyrDown``);
-    keypoints in pixels of the full image (``pyrDown``'s pixel ``x`` is centred on the full
-    image's ``2x``), undistorted when the camera has distortion."""
+def sift_keypoints(gray: np.ndarray, sift, levels: int = 0
+                   ) -> tuple[np.ndarray, np.ndarray | None]:
+    """SIFT of ``gray`` halved ``levels`` times (``cv2.pyrDown``): keypoints ``(N, 2)`` in
+    pixels of the full image as it is (``pyrDown``'s pixel ``x`` is centred on the full image's
+    ``2x``; not undistorted) and descriptors ``(N, 128)`` (None without keypoints)."""
     img = gray
     for _ in range(levels):
         img = cv2.pyrDown(img)
     kp, desc = sift.detectAndCompute(img, None)
-    if desc is None or not kp:
+    pts = np.array([k.pt for k in kp], dtype=np.float64).reshape(-1, 2) * float(2 ** levels)
+    return pts, desc
+
+
+def extract(gray: np.ndarray, camera: Camera, sift, levels: int = 0) -> Features:
+    """:func:`sift_keypoints` as :class:`Features`, the keypoints undistorted when the camera
+    has distortion."""
+    pts, desc = sift_keypoints(gray, sift, levels)
+    if desc is None or not len(pts):
         return Features(np.zeros((0, 2)), np.zeros((0, 128), np.float32))
-    pts = np.array([k.pt for k in kp], dtype=np.float64)
-    if levels:
-        pts *= float(2 ** levels)
     if any(camera.dist):
         pts = cv2.undistortPoints(pts[:, None], camera.K, np.array(camera.dist),
                                   P=camera.K)[:, 0].astype(np.float64)

@@ -261,12 +261,13 @@ class Model:
                         ) -> np.ndarray:
         """Descriptors (N, dim) of RGB uint8 images; ``threads``: torch's CPU threads for this
         call (None: torch's setting), restored after."""
+        x = preprocess(images, self.config.input_size)
         if threads is None or self.device != "cpu":
-            return describe(self.net, preprocess(images, self.config.input_size), self.device)
+            return describe(self.net, x, self.device)
         before = torch.get_num_threads()
         torch.set_num_threads(threads)
         try:
-            return describe(self.net, preprocess(images, self.config.input_size), self.device)
+            return describe(self.net, x, self.device)
         finally:
             torch.set_num_threads(before)
 

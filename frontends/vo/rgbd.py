@@ -32,7 +32,7 @@ import numpy as np
 
 from hybridloc.defaults import CHI2_6DOF_95
 from hybridloc.errors import InputError
-from hybridloc.frontends.cnn.locator import pyramid_levels
+from hybridloc.frontends.cnn.locator import pyramid_levels, sift_keypoints
 from hybridloc.io.camera import Camera
 from hybridloc.lie.geometry import between, local_coordinates, retract
 
@@ -183,11 +183,7 @@ class RGBDOdometry:
         # the dense search needs only the two images: it runs on its own thread meanwhile
         dense = None if prev is None or self._thread is None else \
             self._thread.submit(self._dense, prev[0], prev[1], gray, depth)
-        img = gray
-        for _ in range(self.levels):
-            img = cv2.pyrDown(img)
-        kp, desc = self.sift.detectAndCompute(img, None)
-        px = np.array([k.pt for k in kp], dtype=np.float64).reshape(-1, 2) * 2.0 ** self.levels
+        px, desc = sift_keypoints(gray, self.sift, self.levels)
         self._prev = (gray, depth, px, desc)
         if prev is None:
             return None

@@ -251,16 +251,14 @@ class NumbaOps:
             Rm, tm = R[k], t[k]
         else:
             Rm, tm = init
-        if iterations <= 0:
-            return Rm, tm, self._moments(Rm, tm, R, t, w)[1]
-        step = self._mean(Rm, tm, R, t, w)
-        for it in range(iterations):
-            Rm, tm = retract(Rm, tm, step)
-            last = step
-            if float(last @ last) < tol * tol or it == iterations - 1:
-                return Rm, tm, self._moments(Rm, tm, R, t, w)[1]
+        if iterations > 0:
             step = self._mean(Rm, tm, R, t, w)
-        raise AssertionError("unreachable")
+            for it in range(iterations):
+                Rm, tm = retract(Rm, tm, step)
+                if float(step @ step) < tol * tol or it == iterations - 1:
+                    break
+                step = self._mean(Rm, tm, R, t, w)
+        return Rm, tm, self._moments(Rm, tm, R, t, w)[1]
 
     def _mean(self, Rm, tm, R, t, w):
         """The first moment of ``Log(m^-1 x_i)`` (a Karcher step)."""
