@@ -128,7 +128,8 @@ def frame_factors(g: GraphInput, k: int, robust: str = "none",
     """The factors that frame k adds, and whether a motion factor links it to frame k-1.
 
     ``motion_factors``: ``between`` (a ``BetweenFactorPose3`` from the motion input and its
-    ``between_cov``),
+    ``between_cov``; for a scale-free input, its ``essential`` as an
+    :func:`essential_constraint`: rotation and translation direction),
     ``constant-velocity`` (a :func:`constant_velocity_factor` on frames k-2, k-1, k instead, with
     ``cv_acc = (rad, m)`` per s^1.5: the standard deviation of the velocity change is
     ``cv_acc * sqrt(dt)``) or ``both``."""
@@ -146,7 +147,16 @@ def frame_factors(g: GraphInput, k: int, robust: str = "none",
     seg = g.priors.segments
     new_segment = k == 0 or seg[k] != seg[k - 1]
     linked = False
-    if motion_factors != "constant-velocity" and m is not None and not new_segment:
+    essential = getattr(m, "essential", None)
+    if motion_factors != "constant-velocity" and essential is not None and not new_segment:
+        # scale-free (monocular) motion: rotation and translation direction only
+        Re, d, C5 = essential
+        noise = gtsam.noiseModel.Gaussian.Covariance(
+            stiffness_limited(check_covariance(C5, "motion covariance", k, dim=5), g, k))
+        E = gtsam.EssentialMatrix(gtsam.Rot3(Re), gtsam.Unit3(np.asarray(d, dtype=np.float64)))
+        factors.append(essential_constraint(X(k - 1), X(k), E, noise))
+        linked = True
+    elif motion_factors != "constant-velocity" and m is not None and not new_segment:
         cov = check_covariance(m.between_cov, "motion covariance", k)
         noise = gtsam.noiseModel.Gaussian.Covariance(stiffness_limited(cov, g, k))
         factors.append(gtsam.BetweenFactorPose3(X(k - 1), X(k), to_pose3(m.R, m.t), noise))
@@ -199,6 +209,40 @@ def indeterminate_hint(e: Exception) -> str:
 
 
 MOTION_FACTORS = ("between", "constant-velocity", "both")
+
+
+def essential_constraint(key1: int, key2: int, measured: "gtsam.EssentialMatrix", noise
+                         ) -> "gtsam.CustomFactor":
+    """A scale-free relative-motion factor between two ``Pose3`` s: the error
+    ``measured.localCoordinates(E(x1^-1 x2))`` (5-D, gtsam's ``EssentialMatrix`` chart:
+    rotation, then translation direction), what ``gtsam.EssentialMatrixConstraint`` states.
+
+    Written as a custom factor because gtsam 4.3's ``EssentialMatrixConstraint`` leaves the
+    Jacobian of ``localCoordinates`` out (takes it as the identity): where the two directions'
+    ``Unit3`` bases differ its direction rows are rotated (measured against central
+    differences; its optimizer then cannot decrease the error). Here it is the product of
+    that Jacobian (central differences in the 5-D chart), ``FromPose3``'s and ``between``'s."""
+    keys = [key1, key2]
+
+    def error(this, values, H):
+        x1, x2 = values.atPose3(keys[0]), values.atPose3(keys[1])
+        P = x1.between(x2)
+        Hf = np.zeros((5, 6), order="F")
+        hE = gtsam.EssentialMatrix.FromPose3(P, Hf)
+        e = np.asarray(measured.localCoordinates(hE))
+        if H is not None:
+            D = np.empty((5, 5))
+            h = 1e-7
+            for i in range(5):
+                step = np.zeros(5)
+                step[i] = h
+                D[:, i] = (measured.localCoordinates(hE.retract(step))
+                           - measured.localCoordinates(hE.retract(-step))) / (2 * h)
+            J = D @ Hf
+            H[0] = -J @ P.inverse().AdjointMap()        # right perturbations of x1, x2
+            H[1] = J
+        return e
+    return gtsam.CustomFactor(noise, keys, error)
 
 
 def _velocity_terms(xa: "gtsam.Pose3", xb: "gtsam.Pose3", dt: float):

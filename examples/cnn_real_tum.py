@@ -1,10 +1,12 @@
 """The CNN frontend on real images: TUM RGB-D fr1/rpy (every third frame, 10 Hz). Trains on the
 first 60% of the frames, localizes the rest, then filters (PF; constant-velocity, RGB-D
-odometry and oracle motion, side by side) and smooths (iSAM2); prints retrieval recall@1, the
-locator's failure rate and the median/mean errors of every stream, and writes one report
-folder per motion.
+odometry, monocular odometry and oracle motion, side by side) and smooths (iSAM2); prints
+retrieval recall@1, the locator's failure rate and the median/mean errors of every stream, and
+writes one report folder per motion.
 
     python examples/cnn_real_tum.py ../shared/data/tum_fr1_rpy_10hz --out out/tum_rpy
+
+``--model DIR`` takes a model this script trained before (``OUT/model``) instead of training.
 """
 from __future__ import annotations
 
@@ -26,12 +28,14 @@ def main() -> None:
     ap.add_argument("--train-fraction", type=float, default=0.6)
     ap.add_argument("--epochs", type=int, default=6)
     ap.add_argument("--runs", type=int, default=3)
+    ap.add_argument("--model", type=Path, help="a model trained before on the same first part")
     a = ap.parse_args()
-    model = a.out / "model"
-    hist = train(a.data, model, NetConfig(), TrainConfig(epochs=a.epochs), resume=False,
-                 fraction=(0.0, a.train_fraction))["history"]
+    model = a.model or a.out / "model"
+    hist = None if a.model else \
+        train(a.data, model, NetConfig(), TrainConfig(epochs=a.epochs), resume=False,
+              fraction=(0.0, a.train_fraction))["history"]
     stream = CNNMeasurements(a.data, model, CNNConfig(), progress=True,
-                             fraction=(a.train_fraction, 1.0), odometry=True).load()
+                             fraction=(a.train_fraction, 1.0), odometry=("rgbd", "mono")).load()
     info = stream.info
     summary = {"train_history": hist, "frames": info["frames"],
                "retrieval_recall_at_1": info["retrieval_recall_at_1"],
@@ -40,8 +44,9 @@ def main() -> None:
                "cnn_ms_per_frame": info["cnn_ms_per_frame"], "motions": {}}
     extra = {f"cnn_{k}": v for k, v in info["cnn_ms_per_frame"].items()}
     summary["vo"] = info["vo"]
+    summary["vo_mono"] = info["vo_mono"]
     extra["vo"] = info["vo"]["ms_per_frame"]
-    for motion in ("constant-velocity", "vo-rgbd", "oracle"):
+    for motion in ("constant-velocity", "vo-rgbd", "vo-mono", "oracle"):
         cfg = RunConfig(InputConfig(images=str(a.data), model=str(model)),
                         MotionConfig(motion, rot_std=0.3, trans_std=0.2), FilterConfig("cnn", {}),
                         BackendConfig(["isam2"], lag_frames=10), a.runs, 0)

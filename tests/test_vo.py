@@ -236,8 +236,6 @@ def test_vo_motion_through_the_cli(rendered, model, tmp_path):
         np.diff(gt.t, axis=0), axis=1).sum()          # under 10% of the path length
     assert main(["run", "--measurements", str(rendered / "query" / "groundtruth.txt"),
                  "--motion", "vo", "--out", str(tmp_path / "bad"), "--quiet"]) == 2
-    assert main(["run", "--images", str(rendered / "query"), "--model", str(model), "--motion",
-                 "vo-mono", "--out", str(tmp_path / "bad2"), "--quiet"]) == 2
 
 
 def test_a_missing_depth_frame_is_named(rendered, model, tmp_path, capsys):

@@ -26,6 +26,7 @@ from hybridloc.frontends.cnn.fusion import MotionFusion, fuse_information
 from hybridloc.frontends.cnn.locator import GeometricLocator, LocatorConfig, LocatorResult
 from hybridloc.frontends.cnn.retrieval import similar_poses
 from hybridloc.frontends.cnn.training import frame_range, load_model
+from hybridloc.frontends.vo.mono import calibrated_mono
 from hybridloc.frontends.vo.rgbd import calibrated_odometry
 from hybridloc.io.datasets import ImageDataset, read_tum_rgbd
 from hybridloc.io.streams import MeasurementStream, check_unmatched
@@ -310,7 +311,10 @@ class CNNMeasurements:
     progress: bool = False
     fraction: tuple[float, float] | None = None
     max_unmatched: float = 0.1
-    odometry: bool = False
+    #: visual odometry over the query frames: None (none), ``rgbd`` (True), ``mono``, or
+    #: ``auto`` (RGB-D where every frame has depth, monocular where none has), or several of
+    #: them (a tuple: the stream's ``odometries``, its ``odometry`` the first)
+    odometry: bool | str | tuple[str, ...] | None = None
 
     def load(self) -> MeasurementStream:
         ds = read_tum_rgbd(self.images)
@@ -350,15 +354,65 @@ class CNNMeasurements:
                 "cnn_database_features_s": res.setup_seconds,
                 "retrieval_recall_at_1": None if gt is None else _recall(loc, res, gt)}
         odo = None
-        if self.odometry:
-            odo, info["vo"] = rgbd_odometry(ds, loc.train, self.progress)
+        asked = self.odometry if isinstance(self.odometry, tuple) else (self.odometry,)
+        odometries: dict[str, list] = {}
+        for kind in (odometry_kind(ds, a) for a in asked):
+            if kind is None or kind in odometries:
+                continue
+            run = rgbd_odometry if kind == "rgbd" else mono_odometry
+            odometries[kind], info[f"vo_{kind}"] = run(ds, loc.train, self.progress)
+            if odo is None:
+                odo, info["vo"] = odometries[kind], info[f"vo_{kind}"]
         train_rgb = [str(f.rgb) for f in loc.train.frames]
         pairs = [(str(f.rgb), train_rgb[int(r)] if 0 <= int(r) < len(train_rgb) else None)
                  for f, r in zip(ds.frames, res.retrieved)]
         return MeasurementStream(frames, valid, covs, gt, {"cnn_unfused": un, "cnn_fused": fu},
                                  info, {"cnn_unfused": un_ok, "cnn_fused": fu_ok}, odo,
                                  extra_covs={"cnn_unfused": un_cov, "cnn_fused": fu_cov},
-                                 images=pairs)
+                                 images=pairs, odometries=odometries)
+
+
+def odometry_kind(ds: ImageDataset, asked: bool | str | None) -> str | None:
+    """The odometry to run on ``ds``: None, ``rgbd`` or ``mono``; ``auto`` takes RGB-D where
+    every frame has depth and monocular where none has (where only some have, RGB-D, whose
+    error names the first frame without)."""
+    if asked in (None, False, ""):
+        return None
+    if asked is True:
+        return "rgbd"
+    if asked == "auto":
+        return "mono" if all(f.depth is None for f in ds.frames) else "rgbd"
+    if asked not in ("rgbd", "mono"):
+        raise ValueError(f"odometry must be None, 'rgbd', 'mono' or 'auto', got {asked!r}")
+    return str(asked)
+
+
+def mono_odometry(ds: ImageDataset, train: ImageDataset, progress: bool = False
+                  ) -> tuple[list, dict]:
+    """Monocular odometry over the query frames (``MonoOdometry``: rotation and translation
+    direction; a new segment starts anew), its covariance learned on the model's training
+    frames (``calibrate_mono``). Returns the per-frame results and what to record."""
+    t0 = time.perf_counter()
+    vo, cal = calibrated_mono(train, ds.camera)
+    out: list = []
+    it = range(len(ds))
+    if progress:
+        it = tqdm(it, desc="monocular odometry", unit="frame", leave=False, delay=1.0)
+    for k in it:
+        if k > 0 and ds.frames[k].segment != ds.frames[k - 1].segment:
+            vo.reset()
+        out.append(vo.step(ds.gray(k)))
+    done = [r for r in out if r is not None]
+    failures = [i for i, r in enumerate(out) if r is not None and not r.ok]
+    info = {"kind": "mono", "cov_scale": cal.cov_scale, "floor_rad": cal.floor_rad,
+            "floor_dir": cal.floor_dir, "calibration_pairs": cal.pairs,
+            "calibration_nees": cal.nees_calibrated, "failures": len(failures),
+            "failure_reasons": sorted({out[i].reason for i in failures}),
+            "methods": {m: sum(r.method == m for r in done) for m in ("essential", "rotation",
+                                                                      "failed")},
+            "ms_per_frame": float(np.mean([r.ms for r in done])) if done else 0.0,
+            "setup_seconds": time.perf_counter() - t0}
+    return out, info
 
 
 def rgbd_odometry(ds: ImageDataset, train: ImageDataset, progress: bool = False
@@ -383,7 +437,8 @@ def rgbd_odometry(ds: ImageDataset, train: ImageDataset, progress: bool = False
         out.append(vo.step(ds.gray(k), ds.depth(k)))
     done = [r for r in out if r is not None]
     failures = [i for i, r in enumerate(out) if r is not None and not r.ok]
-    info = {"floor_rad": cal.floor_rad, "floor_m": cal.floor_m, "cov_scale": cal.cov_scale,
+    info = {"kind": "rgbd", "floor_rad": cal.floor_rad, "floor_m": cal.floor_m,
+            "cov_scale": cal.cov_scale,
             "calibration_pairs": cal.pairs,
             "calibration_nees": cal.nees_calibrated, "failures": len(failures),
             "failure_reasons": sorted({out[i].reason for i in failures}),

@@ -42,13 +42,19 @@ class MotionInput:
 
     ``cov`` is what the particle filter's motion model samples. ``factor_cov`` (gtsam chart), when
     given, is what a graph's between factor states instead: the input's own accuracy, where the
-    filter's diffusion is a modelling choice (the oracle, see :class:`OracleMotion`)."""
+    filter's diffusion is a modelling choice (the oracle, see :class:`OracleMotion`).
+
+    ``essential``: for a scale-free motion (monocular odometry) ``(R, d, cov5)``: the rotation,
+    the unit translation direction (camera k-1's frame) and their 5x5 covariance in gtsam's
+    ``EssentialMatrix`` chart; a graph then states a ``gtsam.EssentialMatrixConstraint``
+    instead of a between factor, so that the absolute priors fix the scale."""
 
     R: np.ndarray
     t: np.ndarray
     paper: np.ndarray
     cov: np.ndarray
     factor_cov: np.ndarray | None = None
+    essential: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
 
     @property
     def between_cov(self) -> np.ndarray:

@@ -71,8 +71,13 @@ class VOConfig:
 @dataclass
 class VOResult:
     """One relative motion ``(R, t)`` = ``x_{k-1}^-1 x_k`` with ``cov`` (gtsam chart), the
-    estimator that gave it (``dense``, ``features`` or ``failed``), the PnP inliers, why it
-    failed, and the ms it took."""
+    estimator that gave it (``dense``, ``features`` or ``failed``; monocular: ``essential`` or
+    ``rotation``), its inliers, why it failed, and the ms it took.
+
+    Monocular results are scale-free: for ``essential``, ``t`` is the unit translation
+    direction and ``essential_cov`` (5x5, gtsam's ``EssentialMatrix`` chart: rotation, then
+    direction) its covariance; for ``rotation`` only ``R`` is observed (``t`` zero, the
+    translation block of ``cov`` wide). See :mod:`hybridloc.frontends.vo.mono`."""
 
     ok: bool
     R: np.ndarray
@@ -82,6 +87,12 @@ class VOResult:
     inliers: int = 0
     reason: str = ""
     ms: float = 0.0
+    essential_cov: np.ndarray | None = None
+
+    @property
+    def scale_free(self) -> bool:
+        """Whether the translation's length is unobserved (monocular odometry)."""
+        return self.ok and self.method in ("essential", "rotation")
 
 
 def failed_result(reason: str, ms: float = 0.0) -> VOResult:

@@ -159,12 +159,18 @@ def resolve_backend(backend: BackendConfig, motion_source: str) -> BackendConfig
     between factors hold a chain (nearly) rigid (``MotionConfig.oracle_factor_std``), so one
     frame the filter got wrong would pull all of it: Huber on the priors there too. Visual
     odometry (``vo``, ``vo-rgbd``) is a measured motion with its own millimetre-level
-    covariance: between factors, posterior priors and Huber, as the oracle."""
+    covariance: between factors, posterior priors and Huber, as the oracle. Monocular odometry
+    (``vo-mono``) measures the rotation and the direction of travel, not the speed, which its
+    filter input takes from the filter's own estimates as a constant-velocity source does: both
+    motion factors (the measured rotation and direction, and the zero-acceleration model for
+    the rest), update priors and Huber."""
     cv = motion_source == "constant-velocity"
     tight = motion_source == "oracle" or motion_source.startswith("vo")
-    auto = {"motion_factors": "constant-velocity" if cv else "between",
-            "priors": "update" if cv else "posterior",
-            "robust": "huber" if cv or tight else "none"}
+    auto: dict[str, str] = {"motion_factors": "constant-velocity" if cv else "between",
+                            "priors": "update" if cv else "posterior",
+                            "robust": "huber" if cv or tight else "none"}
+    if motion_source == "vo-mono":
+        auto = {"motion_factors": "both", "priors": "update", "robust": "huber"}
     chosen: dict[str, Any] = {k: v for k, v in auto.items() if getattr(backend, k) == "auto"}
     return replace(backend, **chosen)
 

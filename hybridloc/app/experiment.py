@@ -72,7 +72,8 @@ def prepare_config(cfg: RunConfig) -> RunConfig:
     if cfg.motion.source.startswith("vo"):
         check_vo_source(cfg.motion.source)
         if not cfg.input.images:
-            raise ConfigError(f"--motion {cfg.motion.source} needs --images (frames with depth)")
+            raise ConfigError(f"--motion {cfg.motion.source} needs --images (image frames; "
+                              "vo-rgbd also their depth)")
     if cfg.backend.priors not in PRIORS:
         raise ConfigError(f"backend priors must be one of {PRIORS}, got {cfg.backend.priors!r}")
     return cfg

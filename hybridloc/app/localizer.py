@@ -31,13 +31,14 @@ import numpy as np
 
 from hybridloc.app.config import RunConfig, resolve
 from hybridloc.app.registry import make_backends, make_filter_config
-from hybridloc.app.sources import VO_SOURCES, check_vo_source, cnn_settings, motion_source
+from hybridloc.app.sources import VO_SOURCES, cnn_settings, motion_source, vo_kind
 from hybridloc.backends.factors import GraphInput
 from hybridloc.backends.isam2 import FrameEstimate
 from hybridloc.errors import ConfigError, InputError
 from hybridloc.events import Event
 from hybridloc.frontends.pf.filter import FilterEstimate, FilterTracker, ParticleFilter, PFConfig
 from hybridloc.frontends.pf.motion import ConstantVelocityMotion, MotionInput, MotionSource
+from hybridloc.frontends.vo.mono import MonoOdometry, calibrated_mono
 from hybridloc.frontends.vo.motion import VisualOdometryMotion
 from hybridloc.frontends.vo.rgbd import RGBDOdometry, calibrated_odometry
 from hybridloc.io.streams import EstimateStream
@@ -180,7 +181,7 @@ class Localizer:
 
     def __init__(self, filter_config: PFConfig, motion: MotionSource,
                  backends: Sequence[object] = (), priors: str = "posterior", seed: int = 0,
-                 cnn=None, odometry: RGBDOdometry | None = None) -> None:
+                 cnn=None, odometry: "RGBDOdometry | MonoOdometry | None" = None) -> None:
         if priors not in PRIORS:
             raise ConfigError(f"priors must be one of {PRIORS}, got {priors!r}")
         self.seed = seed
@@ -231,14 +232,19 @@ class Localizer:
         if model:
             from hybridloc.frontends.cnn.source import CNNLocalizer
             cnn = CNNLocalizer(model, cnn_settings(cfg.input), device)
-        odometry = None
+        odometry: RGBDOdometry | MonoOdometry | None = None
         if motion is None and cfg.motion.source in VO_SOURCES:
-            check_vo_source(cfg.motion.source)
+            kind = vo_kind(cfg.motion.source)
             if cnn is None:
-                raise ConfigError(f"--motion {cfg.motion.source} needs image frames with depth "
-                                  "and a model folder (its training frames calibrate the "
-                                  "odometry's covariance)")
-            odometry, _ = calibrated_odometry(cnn.train, cnn.train.camera)
+                raise ConfigError(f"--motion {cfg.motion.source} needs image frames and a model "
+                                  "folder (its training frames calibrate the odometry's "
+                                  "covariance)")
+            if kind == "auto":            # live frames are not known ahead: the map's decide
+                kind = "rgbd" if all(f.depth is not None for f in cnn.train.frames) else "mono"
+            if kind == "mono":
+                odometry, _ = calibrated_mono(cnn.train, cnn.train.camera)
+            else:
+                odometry, _ = calibrated_odometry(cnn.train, cnn.train.camera)
             cv = motion_source(replace(cfg.motion, source="constant-velocity"), frame_interval)
             assert isinstance(cv, ConstantVelocityMotion)
             motion = VisualOdometryMotion([], cv)
@@ -319,17 +325,21 @@ class Localizer:
         return (time.perf_counter() - t0) * 1e3
 
     def _odometry(self, k: int, f: Frame, new_segment: bool) -> None:
-        """RGB-D odometry from the previous frame into this one, for the motion source."""
+        """Visual odometry from the previous frame into this one, for the motion source
+        (RGB-D: the image and its depth; monocular: the image)."""
         assert self.odometry is not None and isinstance(self.motion, VisualOdometryMotion)
-        if f.image is None or f.depth is None:
-            raise InputError("RGB-D odometry needs an image and its depth in every frame",
-                             frame=k)
+        mono = isinstance(self.odometry, MonoOdometry)
+        if f.image is None or (f.depth is None and not mono):
+            raise InputError("RGB-D odometry needs an image and its depth in every frame"
+                             if not mono else "monocular odometry needs an image in every "
+                             "frame", frame=k)
         if new_segment:
             self.odometry.reset()
         gray = cv2.cvtColor(f.image, cv2.COLOR_RGB2GRAY)
         results = self.motion.results
         assert isinstance(results, list)
-        results.append(self.odometry.step(gray, np.asarray(f.depth, dtype=np.float32)))
+        depth = None if mono else np.asarray(f.depth, dtype=np.float32)
+        results.append(self.odometry.step(gray, depth))  # type: ignore[arg-type]
 
     def _prior(self, j: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         e = self.filter_estimates[j]

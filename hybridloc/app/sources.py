@@ -175,16 +175,23 @@ def motion_source(cfg: MotionConfig, frame_interval: float,
                       "a live localizer takes oracle or constant-velocity")
 
 
-#: Visual odometry sources: ``vo`` (RGB-D where the frames have depth), ``vo-rgbd``,
-#: ``vo-mono`` (monocular: not implemented yet).
+#: Visual odometry sources: ``vo`` (RGB-D where every frame has depth, monocular where none
+#: has), ``vo-rgbd`` and ``vo-mono`` (forced; monocular odometry is scale-free).
 VO_SOURCES = ("vo", "vo-rgbd", "vo-mono")
 
 
+def vo_kind(source: str) -> str:
+    """The odometry a ``--motion`` visual odometry source asks for: ``auto`` (``vo``),
+    ``rgbd`` or ``mono``."""
+    kinds = {"vo": "auto", "vo-rgbd": "rgbd", "vo-mono": "mono"}
+    if source not in kinds:
+        raise ConfigError(f"{source!r} is not a visual odometry source ({', '.join(kinds)})")
+    return kinds[source]
+
+
 def check_vo_source(source: str) -> None:
-    """Refuse what is not implemented yet, in one line."""
-    if source == "vo-mono":
-        raise ConfigError("--motion vo-mono (monocular odometry, scale-free factors) is not "
-                          "implemented yet; vo-rgbd needs depth")
+    """Refuse a name that is not a visual odometry source, in one line."""
+    vo_kind(source)
 
 
 def frame_interval(stream: MeasurementStream) -> float:
@@ -201,12 +208,15 @@ def make_motion(cfg: MotionConfig, stream: MeasurementStream) -> MotionSource:
     if cfg.source in ("oracle", "constant-velocity"):
         return motion_source(cfg, dt, stream.groundtruth)
     if cfg.source in VO_SOURCES:
-        check_vo_source(cfg.source)
-        if stream.odometry is None:
-            raise ConfigError(f"--motion {cfg.source} needs image frames with depth (--images "
-                              "on a TUM RGB-D folder with depth.txt)")
+        kind = vo_kind(cfg.source)
+        results = stream.odometry if kind == "auto" else stream.odometries.get(kind)
+        if results is None:
+            raise ConfigError(f"--motion {cfg.source} needs image frames (--images on a TUM "
+                              "RGB-D folder; vo-rgbd also needs depth.txt)" +
+                              (f"; this stream has {', '.join(stream.odometries)} odometry"
+                               if stream.odometries else ""))
         cv = ConstantVelocityMotion(motion_cov(cfg, dt), window=cfg.cv_window)
-        return VisualOdometryMotion(stream.odometry, cv)
+        return VisualOdometryMotion(results, cv)
     cov = motion_cov(cfg, dt)
     p = Path(cfg.source)
     if not p.exists():
@@ -307,7 +317,8 @@ def load_stream(cfg: RunConfig, device: str = "cpu", progress: bool = True
     cnn = cnn_settings(cfg.input)
     stream = CNNMeasurements(cfg.input.images, cfg.input.model, cnn, device, progress,
                              max_unmatched=cfg.input.max_unmatched,
-                             odometry=cfg.motion.source.startswith("vo")).load()
+                             odometry=vo_kind(cfg.motion.source)
+                             if cfg.motion.source in VO_SOURCES else None).load()
     extra = {f"cnn_{k}": v for k, v in stream.info["cnn_ms_per_frame"].items()}
     if "vo" in stream.info:
         extra["vo"] = stream.info["vo"]["ms_per_frame"]

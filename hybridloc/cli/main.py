@@ -73,8 +73,10 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--rate", type=float, help="KITTI pose files without times: frames per "
                    "second (default 10)")
     r.add_argument("--motion", help="oracle | constant-velocity | vo | vo-rgbd (RGB-D odometry "
-                   "of --images frames with depth) | TUM odometry FILE (default: oracle; with "
-                   "--images, vo where every frame has depth, else constant-velocity)")
+                   "of --images frames with depth) | vo-mono (monocular odometry: rotation and "
+                   "direction, scale-free; vo takes it where no frame has depth) | TUM odometry "
+                   "FILE (default: oracle; with --images, vo where every frame has depth, else "
+                   "constant-velocity)")
     r.add_argument("--odometry-scale", choices=["metric", "align"],
                    help="an odometry file's translations are metres (metric, the default) or "
                         "scale-free (align: scaled by the Sim(3) fit to the first 30 absolute "

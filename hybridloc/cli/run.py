@@ -68,6 +68,19 @@ def default_image_motion(folder: str) -> str:
     return "vo" if all(f.depth is not None for f in ds.frames) else "constant-velocity"
 
 
+def image_vo_source(folder: str, source: str) -> str:
+    """``--motion vo`` on a folder where no frame has depth is monocular odometry: ``vo-mono``,
+    so that config.toml records what ran (and its graph is the monocular one); any other
+    source is kept."""
+    if source != "vo":
+        return source
+    try:
+        ds = read_tum_rgbd(folder)
+    except InputError:
+        return source                        # the run itself reports what is wrong with it
+    return "vo-mono" if all(f.depth is None for f in ds.frames) else source
+
+
 def config_from_args(args) -> C.RunConfig:
     """The run configuration: ``--config`` (or the defaults), then every flag given, through
     :data:`FLAG_FIELDS` and :data:`PARSED_FLAGS`; resolved and checked once, before any work."""
@@ -102,6 +115,8 @@ def config_from_args(args) -> C.RunConfig:
         # measured better than constant velocity, docs/RESULTS.md section 6), else constant
         # velocity; never the oracle by default (it reads ground truth)
         sections["motion"]["source"] = default_image_motion(args.images)
+    if args.images and sections["motion"].get("source") == "vo":
+        sections["motion"]["source"] = image_vo_source(args.images, "vo")
     cfg = replace(cfg, input=replace(cfg.input, **inp),
                   motion=replace(cfg.motion, **sections["motion"]),
                   filter=C.FilterConfig(preset, filt),

@@ -57,7 +57,9 @@ class MeasurementStream:
     aligned to the frames (``unfused``/``fused`` or ``measurements``), each evaluated on the
     frames of ``extra_valid[name]`` (default: ``valid``); ``info``: what loading found (dropped
     frames and the like); ``odometry``: per frame the relative motion an image source measured
-    (``VOResult`` of :mod:`hybridloc.frontends.vo.rgbd`), for ``--motion vo``.
+    (``VOResult`` of :mod:`hybridloc.frontends.vo.rgbd`), for ``--motion vo``; ``odometries``:
+    the same by kind (``rgbd``, ``mono``) where a source ran more than one, for ``vo-rgbd`` and
+    ``vo-mono``.
     """
 
     frames: Trajectory
@@ -72,6 +74,8 @@ class MeasurementStream:
     extra_covs: dict[str, np.ndarray] = field(default_factory=dict)
     #: image runs: per frame the query image's path and the retrieved keyframe's (or None)
     images: list[tuple[str, str | None]] | None = None
+    #: the visual odometry by kind (``rgbd``, ``mono``); ``odometry`` is the first asked for
+    odometries: dict[str, list[Any]] = field(default_factory=dict)
 
     def __len__(self) -> int:
         return len(self.frames)

@@ -23,13 +23,15 @@ from hybridloc.lie.arrays import as_array, as_arrays, full, like_of, namespace
 from hybridloc.lie.geometry import Array, local_coordinates, retract, so3_exp, so3_log, wrap_angle
 
 
-def check_covariance(cov: ArrayLike, what: str = "covariance", frame: int | None = None
-                     ) -> Array:
-    """``cov`` as a finite, symmetric (to 1e-9 relative), positive-definite 6x6 matrix, or
-    :class:`~hybridloc.errors.InputError` naming ``what`` and the frame."""
+def check_covariance(cov: ArrayLike, what: str = "covariance", frame: int | None = None,
+                     dim: int = 6) -> Array:
+    """``cov`` as a finite, symmetric (to 1e-9 relative), positive-definite ``dim`` x ``dim``
+    matrix (6: a pose; 5: an essential matrix), or :class:`~hybridloc.errors.InputError`
+    naming ``what`` and the frame."""
     cov = np.asarray(cov, dtype=np.float64)
-    if cov.shape != (6, 6) or not np.isfinite(cov).all():
-        raise InputError(f"{what} must be a finite 6x6 matrix, got shape {cov.shape}", frame=frame)
+    if cov.shape != (dim, dim) or not np.isfinite(cov).all():
+        raise InputError(f"{what} must be a finite {dim}x{dim} matrix, got shape {cov.shape}",
+                         frame=frame)
     if np.abs(cov - cov.T).max() > 1e-9 * max(1.0, np.abs(cov).max()):
         raise InputError(f"{what} is not symmetric", frame=frame)
     try:
