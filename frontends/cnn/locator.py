@@ -196,12 +196,16 @@ def ratio_test_matches(q: np.ndarray, ks: list[np.ndarray], ratio: float
     return out
 
 
-def select_keyframes(poses: Trajectory, r: int, cfg: LocatorConfig) -> list[int]:
+def select_keyframes(poses: Trajectory, r: int, cfg: LocatorConfig,
+                     exclude: np.ndarray | None = None) -> list[int]:
     """Training frames around frame r: within the distance and angle limits, ranked by
-    ``|d - baseline| / baseline + angle / max_angle`` (the retrieved frame itself included)."""
+    ``|d - baseline| / baseline + angle / max_angle`` (the retrieved frame itself included);
+    none that ``exclude`` masks."""
     d = np.linalg.norm(poses.t - poses.t[r], axis=1)
     ang = np.degrees(rotation_angle(np.swapaxes(poses.R, 1, 2) @ poses.R[r]))
     ok = (d < cfg.max_keyframe_dist) & (ang < cfg.max_keyframe_deg)
+    if exclude is not None:
+        ok &= ~exclude
     score = np.abs(d - cfg.baseline) / cfg.baseline + ang / cfg.max_keyframe_deg
     score[r] = -1.0
     idx = np.flatnonzero(ok)
@@ -307,14 +311,15 @@ class GeometricLocator:
         ok = mask.ravel().astype(bool)
         return qi[ok], ki[ok]
 
-    def locate(self, gray: np.ndarray, retrieved: int, query: Features | None = None
-               ) -> LocatorResult:
-        """The query's pose from the keyframes around training frame ``retrieved``."""
+    def locate(self, gray: np.ndarray, retrieved: int, query: Features | None = None,
+               exclude: np.ndarray | None = None) -> LocatorResult:
+        """The query's pose from the keyframes around training frame ``retrieved`` (none that
+        ``exclude`` masks)."""
         cfg, cam = self.cfg, self.camera
         secs = {s: 0.0 for s in STAGES}
         t0 = time.perf_counter()
         q = query if query is not None else self.extract(gray)
-        kfs = select_keyframes(self.poses, retrieved, cfg)
+        kfs = select_keyframes(self.poses, retrieved, cfg, exclude)
         # the fundamental matrix cannot leave more inliers than there are ratio-test matches:
         # keyframes below min_matches are out before RANSAC, and so is the whole candidate
         # when fewer than min_keyframes remain (a wrong place costs the ratio tests only)

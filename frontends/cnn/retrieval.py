@@ -45,10 +45,13 @@ class Database:
         return np.argmin(self.distances(q), axis=1)
 
     def candidates(self, q: np.ndarray, k: int = 5, min_deg: float = 40.0,
-                   min_dist: float = 1.6) -> list[int]:
+                   min_dist: float = 1.6, exclude: np.ndarray | None = None) -> list[int]:
         """Up to ``k`` database frames in order of descriptor distance, each differing from every
-        one kept before by at least ``min_deg`` degrees or ``min_dist`` m (diverse places)."""
+        one kept before by at least ``min_deg`` degrees or ``min_dist`` m (diverse places);
+        ``exclude``: a mask of database frames never to return (held-out frames)."""
         order = np.argsort(self.distances(q)[0])
+        if exclude is not None:
+            order = order[~exclude[order]]
         kept: list[int] = []
         P = self.poses
         for i in order:

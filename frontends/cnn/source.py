@@ -22,6 +22,7 @@ from tqdm import tqdm
 
 from hybridloc.defaults import CHI2_6DOF_95
 from hybridloc.errors import ConfigError, InputError
+from hybridloc.frontends.cnn.calibration import NO_FLOOR, LocatorCalibration, calibrate_locator
 from hybridloc.frontends.cnn.fusion import MotionFusion, fuse_information
 from hybridloc.frontends.cnn.locator import GeometricLocator, LocatorConfig, LocatorResult
 from hybridloc.frontends.cnn.retrieval import similar_poses
@@ -38,6 +39,8 @@ log = logging.getLogger("hybridloc")
 CNN_STAGES = ("descriptor", "retrieval", "matching", "triangulation", "refinement", "fusion")
 #: Fusion flags of frames whose fused pose is the constant-velocity prediction alone.
 PREDICTED = ("outlier", "failed")
+#: How the locator's covariance is calibrated on held-out training frames (:class:`CNNConfig`)
+COV_CALIBRATIONS = ("scale", "floor", "none")
 #: Rules for choosing among the retrieval candidates (:class:`CNNConfig`).
 SELECT = ("fuse", "inliers", "first")
 
@@ -55,7 +58,12 @@ class CNNConfig:
     :func:`filter_measurements`); ``rot_std``/``trans_std``: the
     fusion's constant-velocity process noise per frame (rad, m); ``workers``: threads that
     locate the candidates of one frame side by side with ``fuse`` and ``inliers`` (0: one per
-    core; OpenCV and numpy release the GIL; the same results as one thread)."""
+    core; OpenCV and numpy release the GIL; the same results as one thread);
+    ``cov_calibration``: ``none`` (the locator's fit alone, the default), ``floor`` (a floor
+    per rotation and translation axis is added to every unfused covariance) or ``scale`` (the
+    fit's covariance is scaled), learned on ``cov_calibration_frames`` held-out training frames,
+    each without the map's frames within ``cov_calibration_window_s`` s of it
+    (:mod:`hybridloc.frontends.cnn.calibration`; docs/RESULTS.md measures both)."""
 
     candidates: int = 5
     select: str = "fuse"
@@ -65,6 +73,9 @@ class CNNConfig:
     trans_std: float = 0.05
     locator: LocatorConfig = field(default_factory=LocatorConfig)
     workers: int = 0
+    cov_calibration: str = "none"
+    cov_calibration_frames: int = 40
+    cov_calibration_window_s: float = 1.0
 
 
 @dataclass
@@ -139,15 +150,38 @@ class CNNLocalizer:
         self.locator = GeometricLocator(self.model.database.poses, self.train.gray,
                                         self.train.camera, config.locator)
         self.fusion: MotionFusion | None = None
+        if config.cov_calibration not in COV_CALIBRATIONS:
+            raise ConfigError(f"cov_calibration must be one of {', '.join(COV_CALIBRATIONS)}, "
+                              f"got {config.cov_calibration!r}")
+        self.calibration: LocatorCalibration | None = None
 
     def begin(self, progress: bool = False) -> float:
-        """Prepare for a query sequence: the database frames' SIFT features (the map's
-        one-time cost; returns its seconds) and a fresh fusion. Called by :meth:`localize`;
-        a streaming caller calls it once before the first :meth:`measure`."""
+        """Prepare for a query sequence: the database frames' SIFT features and the
+        covariance floor learned on held-out training frames (the map's one-time cost; returns
+        its seconds) and a fresh fusion. Called by :meth:`localize`; a streaming caller calls
+        it once before the first :meth:`measure`."""
         c = self.config
-        setup = self.locator.precompute(len(self.train), progress)
+        t0 = time.perf_counter()
+        self.locator.precompute(len(self.train), progress)
+        if self.calibration is None:
+            self.calibration = NO_FLOOR if c.cov_calibration == "none" else \
+                calibrate_locator(self, c.cov_calibration_frames, c.cov_calibration_window_s,
+                                  c.cov_calibration)
         self.fusion = MotionFusion(np.diag([c.rot_std ** 2] * 3 + [c.trans_std ** 2] * 3))
-        return setup
+        return time.perf_counter() - t0
+
+    def locate_raw(self, rgb: np.ndarray, exclude: np.ndarray | None = None) -> LocatorResult:
+        """The locator's pose of one image with the fit's own covariance (no floor, no fusion),
+        never using the database frames ``exclude`` masks: the calibration's held-out
+        localization."""
+        desc = self.model.describe_images([rgb], threads=1)[0]
+        cands = self.model.database.candidates(desc, k=self.config.candidates, exclude=exclude)
+        if not cands:
+            return LocatorResult(False, reason="no retrieval candidate left")
+        gray = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)
+        res, _ = self._locate(gray, self.locator.extract(gray), cands,
+                              {s: 0.0 for s in CNN_STAGES}, exclude)
+        return res
 
     def measure(self, rgb: np.ndarray) -> CNNFrame:
         """One query image (uint8 RGB, the training images' size): descriptor, retrieval,
@@ -176,6 +210,9 @@ class CNNLocalizer:
         q = self.locator.extract(gray)
         secs["matching"] += time.perf_counter() - t1
         res, retrieved = self._locate(gray, q, cands, secs)
+        if res.ok and res.cov is not None and self.calibration is not None and \
+                self.calibration is not NO_FLOOR:
+            res = replace(res, cov=self.calibration.apply(res.cov))
         t2 = time.perf_counter()
         fused = self.fusion.step((res.R, res.t, res.cov) if res and res.ok else None)
         secs["fusion"] = time.perf_counter() - t2
@@ -205,7 +242,8 @@ class CNNLocalizer:
                          [f.measurement for f in frames],
                          float(np.mean([f.total_ms for f in frames])) if frames else 0.0)
 
-    def _locate(self, gray: np.ndarray, q, cands: list[int], secs: dict[str, float]):
+    def _locate(self, gray: np.ndarray, q, cands: list[int], secs: dict[str, float],
+                exclude: np.ndarray | None = None):
         """The locator's result for one query from its retrieval candidates (``select``) and
         the candidate it came from. A wrong place can still give a pose (weak matches on
         similar texture, few triangulated points); the candidate with the most PnP inliers is
@@ -218,10 +256,10 @@ class CNNLocalizer:
             # from two workers on 2 cores without this)
             with _blas_limit():
                 results = list(zip(cands, self._pool.map(
-                    lambda r: self.locator.locate(gray, r, q), cands)))
+                    lambda r: self.locator.locate(gray, r, q, exclude), cands)))
         else:
             for r in cands:
-                results.append((r, self.locator.locate(gray, r, q)))
+                results.append((r, self.locator.locate(gray, r, q, exclude)))
                 if results[-1][1].ok and c.select == "first":
                     break
         for _, res in results:
@@ -352,6 +390,8 @@ class CNNMeasurements:
                 "failure_reasons": sorted({r.reason for r in res.unfused if not r.ok}),
                 "cnn_ms_per_frame": res.seconds, "cnn_wall_ms_per_frame": res.total_ms,
                 "cnn_database_features_s": res.setup_seconds,
+                "cnn_cov_calibration": None if loc.calibration in (None, NO_FLOOR)
+                else loc.calibration.as_dict(),
                 "retrieval_recall_at_1": None if gt is None else _recall(loc, res, gt)}
         odo = None
         asked = self.odometry if isinstance(self.odometry, tuple) else (self.odometry,)

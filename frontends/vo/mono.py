@@ -92,22 +92,39 @@ def _bearings(n: np.ndarray) -> np.ndarray:
     return b / np.linalg.norm(b, axis=1, keepdims=True)
 
 
+def robust_sigma(r: np.ndarray) -> float:
+    """The residuals' standard deviation from their median absolute value (1.4826 MAD about
+    zero), robust to the few wrong matches a threshold lets through."""
+    return float(1.4826 * np.median(np.abs(r))) if len(r) else 0.0
+
+
 def rotation_fit(na: np.ndarray, nb: np.ndarray, focal: float
                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The rotation ``R`` (camera k in k-1) that best maps the bearings of frame k's normalized
-    points ``nb`` onto frame k-1's ``na`` (Kabsch), its 3x3 covariance (body chart): the
-    residual angles' variance (at least :data:`MIN_PIXEL_SIGMA` px over ``focal``) times
-    ``(sum_i [b_i]x^T [b_i]x)^-1``, and each point's residual as a geometric error in pixels
-    (the transfer error over sqrt 2: the correction shared by the two images)."""
-    ba, bb = _bearings(na), _bearings(nb)
-    U, _, Vt = np.linalg.svd(ba.T @ bb)
-    S = np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))])
-    R = U @ S @ Vt                               # ba ~ R bb
-    rb = bb                                      # body-frame perturbation acts on frame k's rays
-    res = np.linalg.norm(np.cross(ba @ R, bb), axis=1)      # sin of the residual angle
+    points ``nb`` onto frame k-1's ``na`` (Kabsch, on the matches within 3 robust sigma of its
+    own fit: a translation's parallax or a wrong match the essential matrix allowed is not a
+    rotation's), its 3x3 covariance (body chart): the residual angles' variance (at least
+    :data:`MIN_PIXEL_SIGMA` px over ``focal``) times ``(sum_i [b_i]x^T [b_i]x)^-1``, and every
+    match's residual as a geometric error in pixels (the transfer error over sqrt 2: the
+    correction shared by the two images; all of them, as the model comparison needs)."""
+    ba_all, bb_all = _bearings(na), _bearings(nb)
+    keep = np.ones(len(na), bool)
+    for _ in range(3):
+        ba, bb = ba_all[keep], bb_all[keep]
+        U, _, Vt = np.linalg.svd(ba.T @ bb)
+        S = np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))])
+        R = U @ S @ Vt                               # ba ~ R bb
+        res_all = np.linalg.norm(np.cross(ba_all @ R, bb_all), axis=1)   # sin of the angle
+        new = res_all < 3.0 * robust_sigma(res_all[keep])
+        if new.sum() < 3 or np.array_equal(new, keep):
+            break
+        keep = new
+    bb = bb_all[keep]
+    res_all = np.linalg.norm(np.cross(ba_all @ R, bb_all), axis=1)
+    res = res_all[keep]
     s2 = max(float((res ** 2).sum()) / max(1, 2 * len(res) - 3), (MIN_PIXEL_SIGMA / focal) ** 2)
-    info = (len(rb) * np.eye(3) - rb.T @ rb)     # sum of (I - b b^T)
-    return R, s2 * np.linalg.inv(info), focal * res / np.sqrt(2.0)
+    info = (len(bb) * np.eye(3) - bb.T @ bb)     # sum of (I - b b^T)
+    return R, s2 * np.linalg.inv(info), focal * res_all / np.sqrt(2.0)
 
 
 #: Levenberg-Marquardt iterations of the Sampson refinement at most (it converges in 3-6).
@@ -216,10 +233,11 @@ class MonoOdometry:
         if fit is not None:
             # RANSAC's threshold truncates the residuals (at 1 sigma of 1 px noise it drops a
             # third of the good matches and the variance reads 0.3 of the truth): the inliers
-            # are chosen again among all matches, within 3 sigma of the refined fit
+            # are chosen again among all matches, within 3 sigma (robust: 1.4826 MAD) of the
+            # refined fit
             va, vb = np.c_[all_a, np.ones(len(all_a))], np.c_[all_b, np.ones(len(all_b))]
             for _ in range(2):
-                sigma = np.sqrt(max(float(np.mean(fit[3] ** 2)), MIN_PIXEL_SIGMA ** 2))
+                sigma = robust_sigma(fit[3])
                 r_all = sampson_distances(va, vb, essential_matrix(fit[0], fit[1]).matrix(),
                                           self.focal)
                 keep = np.abs(r_all) < 3.0 * sigma
@@ -233,7 +251,10 @@ class MonoOdometry:
         if fit is not None:
             R, d, cov5, sampson = fit
             cov5 = cov5 + widen
-            sigma2 = max(float(np.mean(sampson ** 2)), MIN_PIXEL_SIGMA ** 2)
+            # the model choice weighs the residuals by the noise the fit shows (robust), not by
+            # the covariance's floor: a rotation that explains a translation's flow to half a
+            # pixel is 3 sigma off on rendered frames, and must lose there
+            sigma2 = max(robust_sigma(sampson), 1e-3) ** 2
             if gric(sampson ** 2 / sigma2, 3, 5) < gric(rot_res ** 2 / sigma2, 2, 3):
                 # a translation shows: the essential fit's rotation, and its direction where
                 # that is known well enough

@@ -47,6 +47,9 @@ class InputConfig:
     unfused pose comes from them (:class:`hybridloc.frontends.cnn.source.CNNConfig`);
     ``cnn_feature_width``: SIFT runs on the query and database images halved until they are at
     most this many pixels wide (:class:`hybridloc.frontends.cnn.locator.LocatorConfig`);
+    ``cnn_cov_calibration``: ``none``, ``floor`` or ``scale``: the unfused covariance as the
+    locator's fit gives it, or calibrated on held-out training frames
+    (:mod:`hybridloc.frontends.cnn.calibration`);
     ``measurement_covs``: an ``(N, 6, 6)`` ``.npy`` of per-frame covariances (gtsam chart) of the
     fed file, used instead of the configured measurement noise (default: the sidecar
     ``<stem>_cov.npy`` beside the fed file, when it exists). Formats: auto, tum, npy, 7scenes,
@@ -65,6 +68,7 @@ class InputConfig:
     cnn_candidates: int = 5
     cnn_select: str = "fuse"
     cnn_feature_width: int = 320
+    cnn_cov_calibration: str = "none"
     groundtruth: str | None = None
     measurement_covs: str | None = None
     format: str = "auto"
@@ -298,6 +302,8 @@ def _check_ranges(cfg: "RunConfig") -> None:
         ("input", "feed", i.feed, i.feed in ("fused", "unfused"), "fused or unfused"),
         ("input", "cnn_candidates", i.cnn_candidates, i.cnn_candidates >= 1, ">= 1"),
         ("input", "cnn_feature_width", i.cnn_feature_width, i.cnn_feature_width >= 16, ">= 16"),
+        ("input", "cnn_cov_calibration", i.cnn_cov_calibration,
+         i.cnn_cov_calibration in ("none", "floor", "scale"), "none, floor or scale"),
         ("input", "max_time_diff", i.max_time_diff, _positive(i.max_time_diff), "> 0"),
         ("input", "max_unmatched", i.max_unmatched,
          _non_negative(i.max_unmatched) and i.max_unmatched <= 1, "in [0, 1]"),

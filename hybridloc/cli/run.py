@@ -40,6 +40,7 @@ FLAG_FIELDS: dict[str, tuple[str | None, str]] = {
     "rate": ("input", "rate"),
     "cnn_candidates": ("input", "cnn_candidates"), "cnn_select": ("input", "cnn_select"),
     "cnn_feature_width": ("input", "cnn_feature_width"),
+    "cnn_cov_calibration": ("input", "cnn_cov_calibration"),
     "motion": ("motion", "source"), "motion_rot_std": ("motion", "rot_std"),
     "motion_trans_std": ("motion", "trans_std"),
     "oracle_factor_std": ("motion", "oracle_factor_std"),

@@ -1,0 +1,155 @@
+"""The locator's covariance, calibrated on the model's own training frames.
+
+The locator's covariance (gtsam's marginal of the pose over projection factors, the points held
+by their triangulation errors) treats every point's error as independent: it shrinks with the
+number of points. The errors it cannot see do not: the keyframes' own pose errors, the camera
+calibration, rolling shutter and blur move all the triangulated points of one query together.
+On the real TUM frames the unfused stream's ANEES was 2800 (6 is consistent); on rendered
+rooms, with exact keyframe poses, 4.5-12.
+
+:func:`calibrate_locator` learns what to add: it localizes held-out training frames (evenly
+spaced, each against the map without the training frames within ``window_s`` seconds of it, so
+that neither its own image nor its neighbours' are retrieval candidates or keyframes; a query
+of another pass has no such twin in the map either), compares each pose with the frame's ground
+truth, and adds a floor per rotation and per translation axis (its shape the robust variance of
+the errors less the fit's median variance, as the odometry's calibration) scaled so that the
+*median* NEES of the held-out poses is chi-square's median for 6 degrees of freedom (5.35): a
+few wrong places (a pose tens of centimetres off with a confident covariance) must not widen
+every good pose; the filter's and the graph's robust steps are there for them. Where the fit is
+already consistent or conservative nothing is added: the floor only widens. The query frames'
+ground truth is never read.
+
+Conventions: poses camera-to-world; errors and covariances in gtsam's ``[rotation,
+translation]`` chart at the estimate (``x_true = x Exp(xi)``).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from hybridloc.lie.geometry import local_coordinates
+
+#: chi-square's median for 6 degrees of freedom: what the median NEES of consistent poses is
+CHI2_6DOF_MEDIAN = 5.348120627447116
+
+
+@dataclass(frozen=True)
+class LocatorCalibration:
+    """The floor (standard deviation per rotation axis, rad, and per translation axis, m) added
+    to every unfused covariance, the held-out frames it was learned on and how many of them the
+    locator localized, and their median and mean NEES before and after."""
+
+    floor_rad: float
+    floor_m: float
+    scale: float
+    frames: int
+    localized: int
+    median_nees_fit: float
+    median_nees: float
+    mean_nees_fit: float
+    mean_nees: float
+
+    @property
+    def cov(self) -> np.ndarray:
+        """The floor as a 6x6 covariance (gtsam chart)."""
+        return np.diag([self.floor_rad ** 2] * 3 + [self.floor_m ** 2] * 3)
+
+    def apply(self, cov: np.ndarray) -> np.ndarray:
+        """A fit's covariance, calibrated: ``scale * cov + floor``."""
+        return self.scale * cov + self.cov
+
+    def as_dict(self) -> dict:
+        """What a run records (NaN, where nothing was measured, as None)."""
+        out = {}
+        for k in ("floor_rad", "floor_m", "scale", "frames", "localized", "median_nees_fit",
+                  "median_nees", "mean_nees_fit", "mean_nees"):
+            v = getattr(self, k)
+            out[k] = None if isinstance(v, float) and not np.isfinite(v) else v
+        return out
+
+
+#: No calibration: the fit's covariance as it is.
+NO_FLOOR = LocatorCalibration(0.0, 0.0, 1.0, 0, 0, float("nan"), float("nan"), float("nan"),
+                              float("nan"))
+
+
+def _robust_var(x: np.ndarray) -> float:
+    return float(np.mean((1.4826 * np.median(np.abs(x - np.median(x, 0)), 0)) ** 2))
+
+
+def floor_from_errors(errs: np.ndarray, covs: np.ndarray) -> tuple[float, float]:
+    """The floor ``(rad, m)`` that brings the median NEES of the errors ``errs`` (N, 6) under
+    ``covs + floor`` (N, 6, 6) to :data:`CHI2_6DOF_MEDIAN` (0, 0 where it is there already)."""
+    def nees(add: np.ndarray) -> np.ndarray:
+        return np.array([e @ np.linalg.solve(c + add, e) for e, c in zip(errs, covs)])
+    if np.median(nees(np.zeros((6, 6)))) <= CHI2_6DOF_MEDIAN:
+        return 0.0, 0.0
+    v = np.array([np.diag(c) for c in covs])
+    rot = max(0.0, _robust_var(errs[:, :3]) - float(np.median(v[:, :3])))
+    trans = max(0.0, _robust_var(errs[:, 3:]) - float(np.median(v[:, 3:])))
+    if not (rot or trans):
+        rot, trans = float(np.median(v[:, :3])), float(np.median(v[:, 3:]))
+    shape = np.diag([rot] * 3 + [trans] * 3)
+    lo, hi = 0.0, 1.0
+    while np.median(nees(hi * shape)) > CHI2_6DOF_MEDIAN and hi < 1e8:
+        hi *= 4.0
+    for _ in range(50):
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if np.median(nees(mid * shape)) > CHI2_6DOF_MEDIAN else (lo, mid)
+    return float(np.sqrt(hi * rot)), float(np.sqrt(hi * trans))
+
+
+def held_out_frames(timestamps: np.ndarray, segments: np.ndarray, n: int, window_s: float
+                    ) -> list[tuple[int, np.ndarray]]:
+    """Up to ``n`` evenly spaced training frames, each with the mask of the frames a held-out
+    localization of it may not use (its own segment within ``window_s`` s of it)."""
+    m = len(timestamps)
+    picks = np.unique(np.linspace(0, m - 1, min(n, m)).round().astype(int))
+    out = []
+    for j in picks:
+        mask = (segments == segments[j]) & (np.abs(timestamps - timestamps[j]) <= window_s)
+        mask[j] = True
+        out.append((int(j), mask))
+    return out
+
+
+def scale_from_errors(errs: np.ndarray, covs: np.ndarray) -> float:
+    """The factor on ``covs`` that brings the median NEES of ``errs`` to
+    :data:`CHI2_6DOF_MEDIAN` (1 where it is there already: it only widens)."""
+    med = float(np.median([e @ np.linalg.solve(c, e) for e, c in zip(errs, covs)]))
+    return max(1.0, med / CHI2_6DOF_MEDIAN)
+
+
+def calibrate_locator(loc, frames: int = 40, window_s: float = 1.0, mode: str = "scale"
+                      ) -> LocatorCalibration:
+    """Learn the floor of a :class:`~hybridloc.frontends.cnn.source.CNNLocalizer` on its
+    training frames (see the module's text): ``frames`` held-out frames, each localized
+    without the map's frames within ``window_s`` s of it."""
+    train = loc.train
+    ts = np.array([f.timestamp for f in train.frames], dtype=np.float64)
+    seg = np.array([f.segment for f in train.frames])
+    gt = loc.model.database.poses
+    errs, covs = [], []
+    picks = held_out_frames(ts, seg, frames, window_s)
+    for j, mask in picks:
+        res = loc.locate_raw(train.image(j), exclude=mask)
+        if not res.ok or res.cov is None:
+            continue
+        errs.append(local_coordinates(res.R, res.t, gt.R[j], gt.t[j]))
+        covs.append(res.cov)
+    if len(errs) < 5:
+        return LocatorCalibration(0.0, 0.0, 1.0, len(picks), len(errs), float("nan"),
+                                  float("nan"), float("nan"), float("nan"))
+    E, C = np.array(errs), np.array(covs)
+    fr, fm, sc = 0.0, 0.0, 1.0
+    if mode == "floor":
+        fr, fm = floor_from_errors(E, C)
+    else:
+        sc = scale_from_errors(E, C)
+    cal = LocatorCalibration(fr, fm, sc, len(picks), len(errs), 0.0, 0.0, 0.0, 0.0)
+    before = np.array([e @ np.linalg.solve(c, e) for e, c in zip(E, C)])
+    after = np.array([e @ np.linalg.solve(cal.apply(c), e) for e, c in zip(E, C)])
+    return LocatorCalibration(fr, fm, sc, len(picks), len(errs), float(np.median(before)),
+                              float(np.median(after)), float(before.mean()),
+                              float(after.mean()))
