@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+from pathlib import Path
 
 import gtsam
 import numpy as np
@@ -250,6 +251,13 @@ def test_vo_mono_through_the_cli(rendered, model, tmp_path):
         read_tum_rgbd(rendered / "query")) - 1
     text = (out / "config.toml").read_text()
     assert 'source = "vo-mono"' in text and 'motion_factors = "both"' in text
+    import subprocess
+    import sys
+    script = Path(__file__).resolve().parents[1] / "examples" / "odometry_targets.py"
+    table = subprocess.run([sys.executable, str(script), str(out)], capture_output=True,
+                           text=True, check=True).stdout
+    row = next(ln for ln in table.splitlines() if "| vo-mono |" in ln)
+    assert row.count("|") == 9 and row.endswith("| - |")
 
 
 def test_vo_on_a_folder_without_depth_is_monocular(rendered, model, tmp_path):

@@ -264,7 +264,7 @@ class MonoOdometry:
                 cov[:3, :3] = cov5[:3, :3]
                 cov[3:, 3:] = FAILED_SIGMAS[1] ** 2 * np.eye(3)
                 if np.sqrt(np.linalg.eigvalsh(cov5[3:, 3:])[-1]) <= c.max_direction_std:
-                    self._last_dir = d
+                    self._last_dir = R.T @ d    # camera k's frame: the next direction's
                     return VOResult(True, R, d, cov, "essential", n, essential_cov=cov5)
                 return VOResult(True, R, np.zeros(3), cov, "rotation", n,
                                 reason="translation direction too uncertain")
@@ -422,8 +422,8 @@ def calibrate_mono(ds, config: MonoConfig = MonoConfig(), max_pairs: int = 150
     """Learn the covariance of :class:`MonoOdometry` on posed frames (a training folder), as
     the RGB-D odometry's :func:`~hybridloc.frontends.vo.rgbd.calibrate_floor`: where the fit's
     own covariance is overconfident, a floor is added per rotation and per direction axis, its
-    shape the robust variance (1.4826 MAD, squared) of the errors less the fit's median
-    variance, its size found by bisection so that the NEES summed over the pairs equals their
+    shape the robust variance (1.4826 MAD, squared) of the errors on those axes, its size
+    found by bisection so that the NEES summed over the pairs equals their
     degrees of freedom (5 for an essential fit, 3 for rotation only; outliers count: the mean
     is what a graph pays for); where it is conservative, the fit's covariance is scaled down
     instead. Pairs whose true translation is under 1 mm are left out of the essential pairs
@@ -455,15 +455,12 @@ def calibrate_mono(ds, config: MonoConfig = MonoConfig(), max_pairs: int = 150
 
     def robust_var(x: np.ndarray) -> float:
         return float(np.mean((1.4826 * np.median(np.abs(x - np.median(x, 0)), 0)) ** 2))
-    rot_e = np.array([e[:3] for e in errs])
-    rot_v = np.array([np.diag(C)[:3] for C in covs])
-    ess = [i for i, e in enumerate(errs) if len(e) == 5]
-    dir_extra = 0.0
-    if ess:
-        dir_e = np.array([errs[i][3:] for i in ess])
-        dir_v = np.array([np.diag(covs[i])[3:] for i in ess])
-        dir_extra = max(0.0, robust_var(dir_e) - float(np.median(dir_v)))
-    rot_extra = max(0.0, robust_var(rot_e) - float(np.median(rot_v)))
+    # the floor's shape: the errors' robust variance per rotation and per direction axis
+    # (both kept: a shape without one of them cannot bring that axis's NEES down, and the
+    # other would grow without bound instead)
+    rot_extra = robust_var(np.array([e[:3] for e in errs]))
+    ess = [e[3:] for e in errs if len(e) == 5]
+    dir_extra = robust_var(np.array(ess)) if ess else 0.0
 
     def total(s: float, scale: float = 1.0) -> float:
         out = 0.0
