@@ -85,7 +85,11 @@ def run_opencv(ds, frames: int, min_baseline: float) -> dict:
     for k in range(len(ds)):
         img = cv2.cvtColor(ds.gray(k), cv2.COLOR_GRAY2BGR)
         t0 = time.perf_counter()
-        ok = vo.processFrame(img)
+        try:
+            ok = vo.processFrame(img)
+        except cv2.error:                    # measured: solvePoly's assertion on a rendered room
+            vo.reset()
+            ok = False
         ms.append((time.perf_counter() - t0) * 1e3)
         T = vo.getLastPose() if ok else None
         if T is None or np.asarray(T).size != 16:
@@ -132,12 +136,13 @@ def main() -> None:
         rows = {"mono (hybridloc)": run(ds, a.frames, calibrated, a.min_baseline)}
         if a.opencv:
             rows["cv2.slam.VisualOdometry"] = run_opencv(ds, a.frames, a.min_baseline)
+        label = f"{f.parent.name}/{f.name}" if f.name == "data" else f.name
         for name, s in rows.items():
-            print(f"| {f.name} | {name} | {s['pairs']} | {s['failed']} | {s['rotation_only']} "
+            print(f"| {label} | {name} | {s['pairs']} | {s['failed']} | {s['rotation_only']} "
                   f"| {s['rot_med_deg']:.3f} / {s['rot_p90_deg']:.3f} | {s['dir_med_deg']:.1f} / "
                   f"{s['dir_p90_deg']:.1f} ({s['dir_pairs']}) | {s['nees6']:.2f} | "
                   f"{s['ms']:.1f} |")
-        print(f"<!-- {f.name}: calibration cov_scale {cal.cov_scale:.3g}, floor "
+        print(f"<!-- {label}: calibration cov_scale {cal.cov_scale:.3g}, floor "
               f"{np.degrees(cal.floor_rad):.3f} deg rotation, {np.degrees(cal.floor_dir):.2f} deg "
               f"direction, from {cal.pairs} pairs ({cal.rotation_pairs} rotation only); NEES "
               f"{cal.nees_fit:.1f} -> {cal.nees_calibrated:.1f} -->")
