@@ -25,6 +25,7 @@ from hybridloc.app.localizer import latency_summary
 from hybridloc.evaluation.metrics import frame_errors
 from hybridloc.frontends.cnn.descriptor import NetConfig
 from hybridloc.frontends.cnn.training import TrainConfig, frame_range, train
+from hybridloc.frontends.vo.rgbd import RGBDOdometry
 from hybridloc.io.datasets import read_tum_rgbd
 from hybridloc.io.files import write_json
 from hybridloc.io.trajectory import Trajectory
@@ -44,7 +45,8 @@ def replay(loc: Localizer, ds, speed: float = 1.0, drop: bool = True) -> dict:
             continue
         if now < arrival:
             time.sleep(arrival - now)
-        depth = ds.depth(i) if loc.odometry is not None else None
+        # RGB-D odometry reads the frame's depth; monocular odometry and none do not
+        depth = ds.depth(i) if isinstance(loc.odometry, RGBDOdometry) else None
         r = loc.step(Frame(float(ts[i]), image=ds.image(i), depth=depth, name=ds.frames[i].name))
         if r.pose is not None:
             done.append(i)
