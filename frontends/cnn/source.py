@@ -427,6 +427,26 @@ def odometry_kind(ds: ImageDataset, asked: bool | str | None) -> str | None:
     return str(asked)
 
 
+def _odometry_over(ds: ImageDataset, vo, step, methods: tuple[str, ...], desc: str,
+                   progress: bool) -> tuple[list, dict]:
+    """``step(k)`` (the odometry of frame k) over every query frame, ``vo`` reset where a new
+    segment starts; the results and what every odometry records (failures, methods, ms)."""
+    out: list = []
+    it = range(len(ds))
+    if progress:
+        it = tqdm(it, desc=desc, unit="frame", leave=False, delay=1.0)
+    for k in it:
+        if k > 0 and ds.frames[k].segment != ds.frames[k - 1].segment:
+            vo.reset()
+        out.append(step(k))
+    done = [r for r in out if r is not None]
+    failures = [i for i, r in enumerate(out) if r is not None and not r.ok]
+    return out, {"failures": len(failures),
+                 "failure_reasons": sorted({out[i].reason for i in failures}),
+                 "methods": {m: sum(r.method == m for r in done) for m in methods},
+                 "ms_per_frame": float(np.mean([r.ms for r in done])) if done else 0.0}
+
+
 def mono_odometry(ds: ImageDataset, train: ImageDataset, progress: bool = False
                   ) -> tuple[list, dict]:
     """Monocular odometry over the query frames (``MonoOdometry``: rotation and translation
@@ -434,23 +454,11 @@ def mono_odometry(ds: ImageDataset, train: ImageDataset, progress: bool = False
     frames (``calibrate_mono``). Returns the per-frame results and what to record."""
     t0 = time.perf_counter()
     vo, cal = calibrated_mono(train, ds.camera)
-    out: list = []
-    it = range(len(ds))
-    if progress:
-        it = tqdm(it, desc="monocular odometry", unit="frame", leave=False, delay=1.0)
-    for k in it:
-        if k > 0 and ds.frames[k].segment != ds.frames[k - 1].segment:
-            vo.reset()
-        out.append(vo.step(ds.gray(k)))
-    done = [r for r in out if r is not None]
-    failures = [i for i, r in enumerate(out) if r is not None and not r.ok]
+    out, run = _odometry_over(ds, vo, lambda k: vo.step(ds.gray(k)),
+                              ("essential", "rotation", "failed"), "monocular odometry", progress)
     info = {"kind": "mono", "cov_scale": cal.cov_scale, "floor_rad": cal.floor_rad,
             "floor_dir": cal.floor_dir, "calibration_pairs": cal.pairs,
-            "calibration_nees": cal.nees_calibrated, "failures": len(failures),
-            "failure_reasons": sorted({out[i].reason for i in failures}),
-            "methods": {m: sum(r.method == m for r in done) for m in ("essential", "rotation",
-                                                                      "failed")},
-            "ms_per_frame": float(np.mean([r.ms for r in done])) if done else 0.0,
+            "calibration_nees": cal.nees_calibrated, **run,
             "setup_seconds": time.perf_counter() - t0}
     return out, info
 
@@ -467,24 +475,11 @@ def rgbd_odometry(ds: ImageDataset, train: ImageDataset, progress: bool = False
                          f"({ds.frames[missing].name}) has none in depth.txt", ds.root)
     t0 = time.perf_counter()
     vo, cal = calibrated_odometry(train, ds.camera)
-    out: list = []
-    it = range(len(ds))
-    if progress:
-        it = tqdm(it, desc="RGB-D odometry", unit="frame", leave=False, delay=1.0)
-    for k in it:
-        if k > 0 and ds.frames[k].segment != ds.frames[k - 1].segment:
-            vo.reset()
-        out.append(vo.step(ds.gray(k), ds.depth(k)))
-    done = [r for r in out if r is not None]
-    failures = [i for i, r in enumerate(out) if r is not None and not r.ok]
+    out, run = _odometry_over(ds, vo, lambda k: vo.step(ds.gray(k), ds.depth(k)),
+                              ("dense", "features", "failed"), "RGB-D odometry", progress)
     info = {"kind": "rgbd", "floor_rad": cal.floor_rad, "floor_m": cal.floor_m,
-            "cov_scale": cal.cov_scale,
-            "calibration_pairs": cal.pairs,
-            "calibration_nees": cal.nees_calibrated, "failures": len(failures),
-            "failure_reasons": sorted({out[i].reason for i in failures}),
-            "methods": {m: sum(r.method == m for r in done) for m in ("dense", "features",
-                                                                      "failed")},
-            "ms_per_frame": float(np.mean([r.ms for r in done])) if done else 0.0,
+            "cov_scale": cal.cov_scale, "calibration_pairs": cal.pairs,
+            "calibration_nees": cal.nees_calibrated, **run,
             "setup_seconds": time.perf_counter() - t0}
     return out, info
 
