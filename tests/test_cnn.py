@@ -204,7 +204,7 @@ class _Scripted:
     def __init__(self, results):
         self.results, self.calls = results, []
 
-    def locate(self, gray, r, q):
+    def locate(self, gray, r, q, exclude=None):
         self.calls.append(r)
         return self.results[r]
 
