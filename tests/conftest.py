@@ -20,8 +20,44 @@ IN_CI = os.environ.get("CI", "").lower() in ("1", "true", "yes")
 #: the demo or a wheel build. ``pytest -m unit`` is the fast subset for development.
 INTEGRATION = {"test_cli", "test_localizer", "test_cnn", "test_datasets", "test_render",
                "test_model_security", "test_readme", "test_vo", "test_bad_inputs",
-               "test_sweep", "test_recording", "test_odometry_files"}
+               "test_sweep", "test_recording", "test_odometry_files", "test_vo_mono",
+               "test_cnn_calibration"}
 END_TO_END = {"test_examples", "test_packaging"}
+
+
+def live_and_offline_image_run(query: Path, model: Path, motion: str, odometry, depth: bool,
+                               seed: int = 2):
+    """An image run two ways: offline (``CNNMeasurements`` with ``odometry``, then
+    ``run_pipeline``) and live (``Localizer.from_config`` stepped frame by frame, with each
+    frame's depth when ``depth``). Returns ``(cfg, offline, live streams, step results,
+    dataset, timestamps)``; the CNN preset with 500 particles, iSAM2 with a 5-frame window."""
+    from hybridloc import Frame, Localizer
+    from hybridloc.app.config import (
+        BackendConfig,
+        FilterConfig,
+        InputConfig,
+        MotionConfig,
+        RunConfig,
+        resolve,
+    )
+    from hybridloc.app.pipeline import run_pipeline
+    from hybridloc.app.registry import make_backends, make_frontend
+    from hybridloc.app.sources import make_motion
+    from hybridloc.frontends.cnn.source import CNNMeasurements
+    from hybridloc.io.datasets import read_tum_rgbd
+    cfg = resolve(RunConfig(InputConfig(images=str(query), model=str(model)),
+                            MotionConfig(motion), FilterConfig("cnn", {"n_particles": 500}),
+                            BackendConfig(["isam2"], lag_frames=5)))
+    stream = CNNMeasurements(query, model, odometry=odometry).load()
+    offline = run_pipeline(stream, make_motion(cfg.motion, stream), make_frontend(cfg),
+                           make_backends(cfg), seed=seed, priors=cfg.backend.priors)
+    ds = read_tum_rgbd(query)
+    ts = np.array([f.timestamp for f in ds.frames])
+    loc = Localizer.from_config(cfg, seed=seed, frame_interval=float(np.median(np.diff(ts))))
+    steps = [loc.step(Frame(ts[k], image=ds.image(k), depth=ds.depth(k) if depth else None))
+             for k in range(len(ds))]
+    loc.finish()
+    return cfg, offline, loc.streams(), steps, ds, ts
 
 
 def shared(*parts: str) -> Path:

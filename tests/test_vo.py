@@ -8,6 +8,7 @@ import json
 import cv2
 import numpy as np
 import pytest
+from conftest import live_and_offline_image_run
 
 from hybridloc.cli.main import main
 from hybridloc.errors import InputError
@@ -183,32 +184,9 @@ def test_live_localizer_with_odometry_equals_the_offline_run(rendered, model):
     """Image and depth frames stepped through Localizer (CNN, RGB-D odometry, filter, iSAM2)
     give the offline run's streams to the last digit (CNN and odometry per frame in both)."""
     from hybridloc import Frame, Localizer
-    from hybridloc.app.config import (
-        BackendConfig,
-        FilterConfig,
-        InputConfig,
-        MotionConfig,
-        RunConfig,
-        resolve,
-    )
-    from hybridloc.app.pipeline import run_pipeline
-    from hybridloc.app.registry import make_backends, make_frontend
-    from hybridloc.app.sources import make_motion
-    from hybridloc.frontends.cnn.source import CNNMeasurements
-    cfg = resolve(RunConfig(InputConfig(images=str(rendered / "query"), model=str(model)),
-                            MotionConfig("vo"), FilterConfig("cnn", {"n_particles": 500}),
-                            BackendConfig(["isam2"], lag_frames=5)))
-    stream = CNNMeasurements(rendered / "query", model, odometry=True).load()
-    offline = run_pipeline(stream, make_motion(cfg.motion, stream), make_frontend(cfg),
-                           make_backends(cfg), seed=2, priors=cfg.backend.priors)
-    ds = read_tum_rgbd(rendered / "query")
-    ts = np.array([f.timestamp for f in ds.frames])
-    loc = Localizer.from_config(cfg, seed=2, frame_interval=float(np.median(np.diff(ts))))
-    for k in range(len(ds)):
-        r = loc.step(Frame(ts[k], image=ds.image(k), depth=ds.depth(k)))
-        assert "vo" in r.latency_ms
-    loc.finish()
-    live = loc.streams()
+    cfg, offline, live, steps, ds, ts = live_and_offline_image_run(
+        rendered / "query", model, "vo", True, depth=True)
+    assert all("vo" in r.latency_ms for r in steps)
     for name in ("pf", "isam2_causal", "isam2_lagged"):
         assert np.array_equal(live[name].trajectory.t, offline.streams[name].trajectory.t), name
         assert np.array_equal(live[name].covs, offline.streams[name].covs), name

@@ -12,6 +12,7 @@ from pathlib import Path
 import gtsam
 import numpy as np
 import pytest
+from conftest import live_and_offline_image_run
 
 from hybridloc.backends.factors import GraphInput, frame_factors
 from hybridloc.cli.main import main
@@ -277,32 +278,10 @@ def test_vo_on_a_folder_without_depth_is_monocular(rendered, model, tmp_path):
 
 
 def test_live_localizer_with_mono_odometry_equals_the_offline_run(rendered, model):
-    from hybridloc import Frame, Localizer
-    from hybridloc.app.config import (
-        BackendConfig,
-        FilterConfig,
-        InputConfig,
-        MotionConfig,
-        RunConfig,
-        resolve,
-    )
-    from hybridloc.app.pipeline import run_pipeline
-    from hybridloc.app.registry import make_backends, make_frontend
-    from hybridloc.app.sources import make_motion
-    from hybridloc.frontends.cnn.source import CNNMeasurements
-    cfg = resolve(RunConfig(InputConfig(images=str(rendered / "query"), model=str(model)),
-                            MotionConfig("vo-mono"), FilterConfig("cnn", {"n_particles": 500}),
-                            BackendConfig(["isam2"], lag_frames=5)))
-    stream = CNNMeasurements(rendered / "query", model, odometry="mono").load()
-    offline = run_pipeline(stream, make_motion(cfg.motion, stream), make_frontend(cfg),
-                           make_backends(cfg), seed=2, priors=cfg.backend.priors)
-    ds = read_tum_rgbd(rendered / "query")
-    ts = np.array([f.timestamp for f in ds.frames])
-    loc = Localizer.from_config(cfg, seed=2, frame_interval=float(np.median(np.diff(ts))))
-    for k in range(len(ds)):
-        loc.step(Frame(ts[k], image=ds.image(k)))             # no depth
-    loc.finish()
-    live = loc.streams()
+    """Image frames without depth stepped through Localizer (CNN, monocular odometry, filter,
+    iSAM2) give the offline run's streams to the last digit."""
+    _, offline, live, _, _, _ = live_and_offline_image_run(rendered / "query", model,
+                                                          "vo-mono", "mono", depth=False)
     for name in ("pf", "isam2_causal", "isam2_lagged"):
         assert np.array_equal(live[name].trajectory.t, offline.streams[name].trajectory.t), name
 
