@@ -20,8 +20,9 @@ from hybridloc.errors import BackendError, ConfigError, InputError
 from hybridloc.events import Event, EventKind
 from hybridloc.io.streams import EstimateStream
 from hybridloc.io.trajectory import Trajectory
-from hybridloc.lie.geometry import between, se3_log, to_pose3
+from hybridloc.lie.geometry import between, se3_log, to_essential, to_pose3
 from hybridloc.lie.means import check_covariance
+from hybridloc.numerics import robust_std
 
 ROBUST_KERNELS = ("none", "huber", "cauchy", "tukey", "geman-mcclure", "dcs", "welsch")
 
@@ -153,8 +154,7 @@ def frame_factors(g: GraphInput, k: int, robust: str = "none",
         Re, d, C5 = essential
         noise = gtsam.noiseModel.Gaussian.Covariance(
             stiffness_limited(check_covariance(C5, "motion covariance", k, dim=5), g, k))
-        E = gtsam.EssentialMatrix(gtsam.Rot3(Re), gtsam.Unit3(np.asarray(d, dtype=np.float64)))
-        factors.append(essential_constraint(X(k - 1), X(k), E, noise))
+        factors.append(essential_constraint(X(k - 1), X(k), to_essential(Re, d), noise))
         linked = True
     elif motion_factors != "constant-velocity" and m is not None and not new_segment:
         cov = check_covariance(m.between_cov, "motion covariance", k)
@@ -298,7 +298,7 @@ def measured_cv_acc(traj: Trajectory, valid: np.ndarray | None = None, min_tripl
     v0 = se3_log(*between(traj.R[k - 1], traj.t[k - 1], traj.R[k], traj.t[k])) / dt0[:, None]
     v1 = se3_log(*between(traj.R[k], traj.t[k], traj.R[k + 1], traj.t[k + 1])) / dt1[:, None]
     a = (v1 - v0) / np.sqrt(0.5 * (dt0 + dt1))[:, None]
-    sd = 1.4826 * np.median(np.abs(a - np.median(a, 0)), 0)
+    sd = robust_std(a)
     return float(np.sqrt(np.mean(sd[:3] ** 2))), float(np.sqrt(np.mean(sd[3:] ** 2)))
 
 

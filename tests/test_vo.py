@@ -234,9 +234,9 @@ def test_a_missing_depth_frame_is_named(rendered, model, tmp_path, capsys):
 def test_image_runs_default_to_odometry_where_there_is_depth(rendered, tmp_path):
     import shutil
 
-    from hybridloc.cli.run import default_image_motion
-    assert default_image_motion(str(rendered / "query")) == "vo"
+    from hybridloc.cli.run import image_motion
+    assert image_motion(str(rendered / "query")) == "vo"
     q = tmp_path / "q"
     shutil.copytree(rendered / "query", q)
     (q / "depth.txt").unlink()
-    assert default_image_motion(str(q)) == "constant-velocity"
+    assert image_motion(str(q)) == "constant-velocity"

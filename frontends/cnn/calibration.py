@@ -29,6 +29,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from hybridloc.lie.geometry import local_coordinates
+from hybridloc.numerics import bisect_decreasing, robust_std
 
 #: chi-square's median for 6 degrees of freedom: what the median NEES of consistent poses is
 CHI2_6DOF_MEDIAN = 5.348120627447116
@@ -70,12 +71,12 @@ class LocatorCalibration:
 
 
 #: No calibration: the fit's covariance as it is.
-NO_FLOOR = LocatorCalibration(0.0, 0.0, 1.0, 0, 0, float("nan"), float("nan"), float("nan"),
+NO_CALIBRATION = LocatorCalibration(0.0, 0.0, 1.0, 0, 0, float("nan"), float("nan"), float("nan"),
                               float("nan"))
 
 
 def _robust_var(x: np.ndarray) -> float:
-    return float(np.mean((1.4826 * np.median(np.abs(x - np.median(x, 0)), 0)) ** 2))
+    return float(np.mean(robust_std(x) ** 2))
 
 
 def floor_from_errors(errs: np.ndarray, covs: np.ndarray) -> tuple[float, float]:
@@ -91,12 +92,8 @@ def floor_from_errors(errs: np.ndarray, covs: np.ndarray) -> tuple[float, float]
     if not (rot or trans):
         rot, trans = float(np.median(v[:, :3])), float(np.median(v[:, 3:]))
     shape = np.diag([rot] * 3 + [trans] * 3)
-    lo, hi = 0.0, 1.0
-    while np.median(nees(hi * shape)) > CHI2_6DOF_MEDIAN and hi < 1e8:
-        hi *= 4.0
-    for _ in range(50):
-        mid = 0.5 * (lo + hi)
-        lo, hi = (mid, hi) if np.median(nees(mid * shape)) > CHI2_6DOF_MEDIAN else (lo, mid)
+    hi = bisect_decreasing(lambda s: float(np.median(nees(s * shape))), CHI2_6DOF_MEDIAN,
+                           cap=1e8)
     return float(np.sqrt(hi * rot)), float(np.sqrt(hi * trans))
 
 

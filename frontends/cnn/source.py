@@ -22,7 +22,11 @@ from tqdm import tqdm
 
 from hybridloc.defaults import CHI2_6DOF_95
 from hybridloc.errors import ConfigError, InputError
-from hybridloc.frontends.cnn.calibration import NO_FLOOR, LocatorCalibration, calibrate_locator
+from hybridloc.frontends.cnn.calibration import (
+    NO_CALIBRATION,
+    LocatorCalibration,
+    calibrate_locator,
+)
 from hybridloc.frontends.cnn.fusion import MotionFusion, fuse_information
 from hybridloc.frontends.cnn.locator import GeometricLocator, LocatorConfig, LocatorResult
 from hybridloc.frontends.cnn.retrieval import similar_poses
@@ -164,7 +168,7 @@ class CNNLocalizer:
         t0 = time.perf_counter()
         self.locator.precompute(len(self.train), progress)
         if self.calibration is None:
-            self.calibration = NO_FLOOR if c.cov_calibration == "none" else \
+            self.calibration = NO_CALIBRATION if c.cov_calibration == "none" else \
                 calibrate_locator(self, c.cov_calibration_frames, c.cov_calibration_window_s,
                                   c.cov_calibration)
         self.fusion = MotionFusion(np.diag([c.rot_std ** 2] * 3 + [c.trans_std ** 2] * 3))
@@ -211,7 +215,7 @@ class CNNLocalizer:
         secs["matching"] += time.perf_counter() - t1
         res, retrieved = self._locate(gray, q, cands, secs)
         if res.ok and res.cov is not None and self.calibration is not None and \
-                self.calibration is not NO_FLOOR:
+                self.calibration is not NO_CALIBRATION:
             res = replace(res, cov=self.calibration.apply(res.cov))
         t2 = time.perf_counter()
         fused = self.fusion.step((res.R, res.t, res.cov) if res and res.ok else None)
@@ -390,7 +394,7 @@ class CNNMeasurements:
                 "failure_reasons": sorted({r.reason for r in res.unfused if not r.ok}),
                 "cnn_ms_per_frame": res.seconds, "cnn_wall_ms_per_frame": res.total_ms,
                 "cnn_database_features_s": res.setup_seconds,
-                "cnn_cov_calibration": None if loc.calibration in (None, NO_FLOOR)
+                "cnn_cov_calibration": None if loc.calibration in (None, NO_CALIBRATION)
                 else loc.calibration.as_dict(),
                 "retrieval_recall_at_1": None if gt is None else _recall(loc, res, gt)}
         odo = None

@@ -13,8 +13,9 @@ covariance, widened where the matches allow two poses, gives its uncertainty.
 Conventions: the relative pose is ``U = x_{k-1}^-1 x_k`` (camera k in camera k-1's frame,
 camera-to-world poses); ``R`` its rotation, ``t`` the unit direction of its translation (in
 camera k-1's frame). ``essential_cov`` is 5x5 in gtsam's ``EssentialMatrix`` chart:
-``[rotation (3, body, R Exp(w)), direction (2, the Unit3 tangent basis of t)]``, what a
-``gtsam.EssentialMatrixConstraint`` between the two poses states.
+``[rotation (3, body, R Exp(w)), direction (2, the Unit3 tangent basis of t)]``, what the
+graph's scale-free factor between the two poses states
+(:func:`hybridloc.backends.factors.essential_constraint`).
 
 Where the translation is too small to show (a camera turning on the spot, two identical
 frames), the direction is not observed: the result is rotation only (``method="rotation"``),
@@ -34,7 +35,8 @@ from hybridloc.errors import InputError
 from hybridloc.frontends.cnn.locator import pyramid_levels, sift_keypoints
 from hybridloc.frontends.vo.rgbd import FAILED_SIGMAS, MIN_PIXEL_SIGMA, VOResult, failed_result
 from hybridloc.io.camera import Camera
-from hybridloc.lie.geometry import between, so3_log
+from hybridloc.lie.geometry import between, so3_log, to_essential
+from hybridloc.numerics import bisect_decreasing, robust_std
 
 
 @dataclass(frozen=True)
@@ -65,18 +67,11 @@ class MonoConfig:
     feature_width: int = 320
 
 
-def essential_matrix(R: np.ndarray, d: np.ndarray) -> "gtsam.EssentialMatrix":
-    """gtsam's essential matrix of the relative pose with rotation ``R`` and translation
-    direction ``d`` (camera k in camera k-1): ``E = [d]x R``, ``p_{k-1}^T E p_k = 0``."""
-    return gtsam.EssentialMatrix(gtsam.Rot3(np.asarray(R, dtype=np.float64)),
-                                 gtsam.Unit3(np.asarray(d, dtype=np.float64)))
-
-
 def essential_error(R: np.ndarray, d: np.ndarray, R_true: np.ndarray, t_true: np.ndarray
                     ) -> np.ndarray:
     """The 5-D error ``localCoordinates`` of the true relative motion's essential matrix at the
     estimate ``(R, d)`` (what :attr:`VOResult.essential_cov` describes)."""
-    return np.asarray(essential_matrix(R, d).localCoordinates(essential_matrix(R_true, t_true)))
+    return np.asarray(to_essential(R, d).localCoordinates(to_essential(R_true, t_true)))
 
 
 def sampson_distances(va: np.ndarray, vb: np.ndarray, M: np.ndarray, focal: float
@@ -240,7 +235,7 @@ class MonoOdometry:
             va, vb = np.c_[all_a, np.ones(len(all_a))], np.c_[all_b, np.ones(len(all_b))]
             for _ in range(2):
                 sigma = robust_sigma(fit[3])
-                r_all = sampson_distances(va, vb, essential_matrix(fit[0], fit[1]).matrix(),
+                r_all = sampson_distances(va, vb, to_essential(fit[0], fit[1]).matrix(),
                                           self.focal)
                 keep = np.abs(r_all) < 3.0 * sigma
                 refit = None if keep.sum() < c.min_inliers else \
@@ -305,10 +300,10 @@ class MonoOdometry:
         else:
             last = self._last_dir
             best = max(near, key=lambda f: float(f[1] @ last))
-        E = essential_matrix(best[0], best[1])
+        E = to_essential(best[0], best[1])
         widen = np.zeros((5, 5))
         for f in near:
-            D = np.asarray(E.localCoordinates(essential_matrix(f[0], f[1])))
+            D = np.asarray(E.localCoordinates(to_essential(f[0], f[1])))
             widen += np.outer(D, D)
         return best, widen
 
@@ -366,7 +361,7 @@ class MonoOdometry:
                 cols.append(f * (dnum / den - 0.5 * num * dden2 / den ** 3))
             return np.stack(cols, axis=1)
 
-        E = essential_matrix(R, d)
+        E = to_essential(R, d)
         r = residuals(E)
         cost, lam = float(r @ r), 1e-3
         for _ in range(REFINE_ITERATIONS):
@@ -469,7 +464,7 @@ def calibrate_mono(ds, config: MonoConfig = MonoConfig(), max_pairs: int = 150
     n_rot = sum(len(e) == 3 for e in errs)
 
     def robust_var(x: np.ndarray) -> float:
-        return float(np.mean((1.4826 * np.median(np.abs(x - np.median(x, 0)), 0)) ** 2))
+        return float(np.mean(robust_std(x) ** 2))
     # the floor's shape: the errors' robust variance per rotation and per direction axis
     # (both kept: a shape without one of them cannot bring that axis's NEES down, and the
     # other would grow without bound instead)
@@ -477,21 +472,16 @@ def calibrate_mono(ds, config: MonoConfig = MonoConfig(), max_pairs: int = 150
     ess = [e[3:] for e in errs if len(e) == 5]
     dir_extra = robust_var(np.array(ess)) if ess else 0.0
 
-    def total(s: float, scale: float = 1.0) -> float:
+    def total(s: float) -> float:
         out = 0.0
         for e, C in zip(errs, covs):
             f = np.diag(([rot_extra] * 3 + [dir_extra] * 2)[:len(e)])
-            out += float(e @ np.linalg.solve(scale * C + s * f, e))
+            out += float(e @ np.linalg.solve(C + s * f, e))
         return out
     fit = total(0.0)
     if fit < dof or not (rot_extra or dir_extra):
         return MonoCalibration(fit / dof, 0.0, 0.0, len(errs), n_rot, 6 * fit / dof, 6.0)
-    lo, hi = 0.0, 1.0
-    while total(hi) > dof and hi < 1e6:
-        hi *= 4.0
-    for _ in range(50):
-        mid = 0.5 * (lo + hi)
-        lo, hi = (mid, hi) if total(mid) > dof else (lo, mid)
+    hi = bisect_decreasing(total, dof)
     return MonoCalibration(1.0, float(np.sqrt(hi * rot_extra)), float(np.sqrt(hi * dir_extra)),
                            len(errs), n_rot, 6 * fit / dof, 6 * total(hi) / dof)
 

@@ -66,10 +66,9 @@ class VisualOdometryMotion:
             self.scaled[k] = (R, t)
             # the graph gets what was measured: rotation and direction (essential), or the
             # rotation alone (a between factor whose translation says nothing)
-            factor_cov = cov.copy()
-            factor_cov[3:, :] = factor_cov[:, 3:] = 0.0
-            factor_cov[3:, 3:] = UNOBSERVED_SIGMA ** 2 * np.eye(3)
+            factor_cov = np.zeros((6, 6))
             factor_cov[:3, :3] = cov[:3, :3]
+            factor_cov[3:, 3:] = UNOBSERVED_SIGMA ** 2 * np.eye(3)
         else:
             R, t, cov, essential = r.R, r.t, r.cov, None
         Rb, tb = compose(Ra, ta, R, t)

@@ -35,6 +35,7 @@ from hybridloc.errors import InputError
 from hybridloc.frontends.cnn.locator import pyramid_levels, sift_keypoints
 from hybridloc.io.camera import Camera
 from hybridloc.lie.geometry import between, local_coordinates, retract
+from hybridloc.numerics import bisect_decreasing, robust_std
 
 #: Wide motion covariance (rad, m per frame) of a frame whose odometry failed: a motion input
 #: that says how little is known, never a confident wrong one.
@@ -330,7 +331,7 @@ def calibrate_floor(ds, config: VOConfig = VOConfig(), max_pairs: int = 150
         raise InputError(f"only {len(errs)} frame pairs gave odometry; the covariance "
                          "calibration needs at least 10", ds.root)
     e, v = np.array(errs), np.array(fit_var)
-    robust = (1.4826 * np.median(np.abs(e - np.median(e, 0)), 0)) ** 2
+    robust = robust_std(e) ** 2
     extra = np.maximum(0.0, robust - np.median(v, 0))
     shape = np.diag([extra[:3].mean()] * 3 + [extra[3:].mean()] * 3)
 
@@ -345,13 +346,7 @@ def calibrate_floor(ds, config: VOConfig = VOConfig(), max_pairs: int = 150
         # fit's own covariance, so the pairs and poses are the same: exact)
         return FloorCalibration(0.0, 0.0, fit / NEES_TARGET, len(errs), fit, NEES_TARGET)
     if shape.any():
-        lo, hi = 0.0, 1.0
-        while nees(hi * shape) > NEES_TARGET and hi < 1e6:
-            hi *= 4.0
-        for _ in range(50):
-            mid = 0.5 * (lo + hi)
-            lo, hi = (mid, hi) if nees(mid * shape) > NEES_TARGET else (lo, mid)
-        scale = hi
+        scale = bisect_decreasing(lambda s: nees(s * shape), NEES_TARGET)
     floor = scale * shape
     return FloorCalibration(float(np.sqrt(floor[0, 0])), float(np.sqrt(floor[3, 3])), 1.0,
                             len(errs), fit, nees(floor))

@@ -35,7 +35,7 @@ from hybridloc.app.pipeline import (
     table1_over_runs,
 )
 from hybridloc.app.registry import make_backends, make_frontend
-from hybridloc.app.sources import check_vo_source, make_motion
+from hybridloc.app.sources import make_motion, vo_kind
 from hybridloc.backends.factors import measured_cv_acc
 from hybridloc.errors import ConfigError
 from hybridloc.evaluation import plots, recording
@@ -70,7 +70,7 @@ def prepare_config(cfg: RunConfig) -> RunConfig:
     make_frontend(cfg)
     make_backends(cfg)
     if cfg.motion.source.startswith("vo"):
-        check_vo_source(cfg.motion.source)
+        vo_kind(cfg.motion.source)              # refuses a name that is no odometry
         if not cfg.input.images:
             raise ConfigError(f"--motion {cfg.motion.source} needs --images (image frames; "
                               "vo-rgbd also their depth)")

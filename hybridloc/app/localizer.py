@@ -240,7 +240,8 @@ class Localizer:
                                   "folder (its training frames calibrate the odometry's "
                                   "covariance)")
             if kind == "auto":            # live frames are not known ahead: the map's decide
-                kind = "rgbd" if all(f.depth is not None for f in cnn.train.frames) else "mono"
+                from hybridloc.frontends.cnn.source import odometry_kind
+                kind = odometry_kind(cnn.train, "auto")
             if kind == "mono":
                 odometry, _ = calibrated_mono(cnn.train, cnn.train.camera)
             else:

@@ -175,23 +175,20 @@ def motion_source(cfg: MotionConfig, frame_interval: float,
                       "a live localizer takes oracle or constant-velocity")
 
 
-#: Visual odometry sources: ``vo`` (RGB-D where every frame has depth, monocular where none
-#: has), ``vo-rgbd`` and ``vo-mono`` (forced; monocular odometry is scale-free).
-VO_SOURCES = ("vo", "vo-rgbd", "vo-mono")
+#: Visual odometry sources and the odometry each asks for: ``vo`` (``auto``: RGB-D where
+#: every frame has depth, monocular where none has), ``vo-rgbd`` and ``vo-mono`` (forced;
+#: monocular odometry is scale-free).
+VO_KINDS = {"vo": "auto", "vo-rgbd": "rgbd", "vo-mono": "mono"}
+VO_SOURCES = tuple(VO_KINDS)
 
 
 def vo_kind(source: str) -> str:
-    """The odometry a ``--motion`` visual odometry source asks for: ``auto`` (``vo``),
-    ``rgbd`` or ``mono``."""
-    kinds = {"vo": "auto", "vo-rgbd": "rgbd", "vo-mono": "mono"}
-    if source not in kinds:
-        raise ConfigError(f"{source!r} is not a visual odometry source ({', '.join(kinds)})")
-    return kinds[source]
-
-
-def check_vo_source(source: str) -> None:
-    """Refuse a name that is not a visual odometry source, in one line."""
-    vo_kind(source)
+    """The odometry a ``--motion`` visual odometry source asks for (:data:`VO_KINDS`), or
+    :class:`ConfigError` in one line for a name that is none."""
+    if source not in VO_KINDS:
+        raise ConfigError(f"{source!r} is not a visual odometry source "
+                          f"({', '.join(VO_KINDS)})")
+    return VO_KINDS[source]
 
 
 def frame_interval(stream: MeasurementStream) -> float:

@@ -59,27 +59,22 @@ PARSED_FLAGS = {
 }
 
 
-def default_image_motion(folder: str) -> str:
-    """``vo`` when every frame of the TUM RGB-D folder has a depth image, else
-    ``constant-velocity``."""
-    try:
-        ds = read_tum_rgbd(folder)
-    except InputError:
-        return "constant-velocity"          # the run itself reports what is wrong with it
-    return "vo" if all(f.depth is not None for f in ds.frames) else "constant-velocity"
-
-
-def image_vo_source(folder: str, source: str) -> str:
-    """``--motion vo`` on a folder where no frame has depth is monocular odometry: ``vo-mono``,
-    so that config.toml records what ran (and its graph is the monocular one); any other
-    source is kept."""
-    if source != "vo":
+def image_motion(folder: str, source: str | None = None) -> str:
+    """The motion source of an ``--images`` run on a TUM RGB-D folder. None (not given):
+    ``vo`` when every frame has a depth image, else ``constant-velocity``. ``vo`` on a folder
+    where no frame has depth is monocular odometry: ``vo-mono``, so that config.toml records
+    what ran (and its graph is the monocular one). Any other source is kept, and so is every
+    source where the folder cannot be read (the run itself reports what is wrong with it)."""
+    if source not in (None, "vo"):
         return source
     try:
         ds = read_tum_rgbd(folder)
     except InputError:
-        return source                        # the run itself reports what is wrong with it
-    return "vo-mono" if all(f.depth is None for f in ds.frames) else source
+        return source or "constant-velocity"
+    depth = [f.depth is not None for f in ds.frames]
+    if source is None:
+        return "vo" if all(depth) else "constant-velocity"
+    return "vo-mono" if not any(depth) else source
 
 
 def config_from_args(args) -> C.RunConfig:
@@ -115,9 +110,9 @@ def config_from_args(args) -> C.RunConfig:
         # image runs measure their own motion: RGB-D odometry where every frame has depth (it
         # measured better than constant velocity, docs/RESULTS.md section 6), else constant
         # velocity; never the oracle by default (it reads ground truth)
-        sections["motion"]["source"] = default_image_motion(args.images)
-    if args.images and sections["motion"].get("source") == "vo":
-        sections["motion"]["source"] = image_vo_source(args.images, "vo")
+        sections["motion"]["source"] = image_motion(args.images)
+    elif args.images and sections["motion"].get("source") == "vo":
+        sections["motion"]["source"] = image_motion(args.images, "vo")
     cfg = replace(cfg, input=replace(cfg.input, **inp),
                   motion=replace(cfg.motion, **sections["motion"]),
                   filter=C.FilterConfig(preset, filt),

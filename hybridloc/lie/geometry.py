@@ -414,6 +414,13 @@ def to_pose3(R: ArrayLike, t: ArrayLike):
     return gtsam.Pose3(gtsam.Rot3(_f64(R)), gtsam.Point3(*_f64(t)))
 
 
+def to_essential(R: ArrayLike, d: ArrayLike):
+    """One ``gtsam.EssentialMatrix`` of a relative pose's rotation ``R`` and translation
+    direction ``d`` (camera b in camera a): ``E = [d]x R``, ``p_a^T E p_b = 0``."""
+    import gtsam
+    return gtsam.EssentialMatrix(gtsam.Rot3(_f64(R)), gtsam.Unit3(_f64(d)))
+
+
 def from_pose3(p) -> tuple[Array, Array]:
     """``(R, t)`` of one ``gtsam.Pose3``."""
     return np.array(p.rotation().matrix()), np.array(p.translation())
