@@ -6,7 +6,11 @@ writes one report folder per motion.
 
     python examples/cnn_real_tum.py ../shared/data/tum_fr1_rpy_10hz --out out/tum_rpy
 
-``--model DIR`` takes a model this script trained before (``OUT/model``) instead of training.
+``--model DIR`` takes a model this script trained before (``OUT/model``) instead of training;
+``--cnn-cov-calibration floor|scale`` calibrates the CNN's covariance on held-out training
+frames, ``--priors posterior|update`` overrides the graph's priors (default: each motion's
+own). The last lines give, per motion, the range over the runs of the causal and lagged median
+translation over the unfused median.
 """
 from __future__ import annotations
 
@@ -29,12 +33,15 @@ def main() -> None:
     ap.add_argument("--epochs", type=int, default=6)
     ap.add_argument("--runs", type=int, default=3)
     ap.add_argument("--model", type=Path, help="a model trained before on the same first part")
+    ap.add_argument("--cnn-cov-calibration", default="none", choices=["none", "floor", "scale"])
+    ap.add_argument("--priors", default="auto", choices=["auto", "posterior", "update"])
     a = ap.parse_args()
     model = a.model or a.out / "model"
     hist = None if a.model else \
         train(a.data, model, NetConfig(), TrainConfig(epochs=a.epochs), resume=False,
               fraction=(0.0, a.train_fraction))["history"]
-    stream = CNNMeasurements(a.data, model, CNNConfig(), progress=True,
+    stream = CNNMeasurements(a.data, model, CNNConfig(cov_calibration=a.cnn_cov_calibration),
+                             progress=True,
                              fraction=(a.train_fraction, 1.0), odometry=("rgbd", "mono")).load()
     info = stream.info
     summary = {"train_history": hist, "frames": info["frames"],
@@ -49,12 +56,17 @@ def main() -> None:
     for motion in ("constant-velocity", "vo-rgbd", "vo-mono", "oracle"):
         cfg = RunConfig(InputConfig(images=str(a.data), model=str(model)),
                         MotionConfig(motion, rot_std=0.3, trans_std=0.2), FilterConfig("cnn", {}),
-                        BackendConfig(["isam2"], lag_frames=10), a.runs, 0)
+                        BackendConfig(["isam2"], lag_frames=10, priors=a.priors), a.runs, 0)
         doc = run_experiment(cfg, stream, a.out / motion, title=f"TUM fr1/rpy, CNN, {motion}",
                              extra_timings=extra)
         summary["motions"][motion] = {
             n: {q: s[q] for q in ("translation", "rotation_deg")}
             for n, s in doc["runs"][0]["streams"].items()}
+        ratios = [{n: r["streams"][n]["translation"]["median"]
+                   / r["streams"]["cnn_unfused"]["translation"]["median"]
+                   for n in ("isam2_causal", "isam2_lagged")} for r in doc["runs"]]
+        summary["motions"][motion]["ratio_ranges"] = {
+            n: [min(x[n] for x in ratios), max(x[n] for x in ratios)] for n in ratios[0]}
     write_json(a.out / "summary.json", summary)
     print(f"\nTUM fr1/rpy: {info['frames']} query frames; recall@1 "
           f"{info['retrieval_recall_at_1']:.3f}; locator failure rate "
@@ -62,8 +74,17 @@ def main() -> None:
     for motion, streams in summary["motions"].items():
         print(f"  {motion}:")
         for n, s in streams.items():
+            if n == "ratio_ranges":
+                continue
             print(f"    {n:<15} median {s['translation']['median']:.4f} m "
                   f"{s['rotation_deg']['median']:.2f} deg   mean {s['translation']['mean']:.4f} m")
+
+    print(f"over {a.runs} runs, median over the unfused median (cnn covariance "
+          f"{a.cnn_cov_calibration}, priors {a.priors}):")
+    for motion, streams in summary["motions"].items():
+        rr = streams["ratio_ranges"]
+        print(f"  {motion:<18} causal {rr['isam2_causal'][0]:.3f}-{rr['isam2_causal'][1]:.3f}"
+              f"  lagged {rr['isam2_lagged'][0]:.3f}-{rr['isam2_lagged'][1]:.3f}")
 
 
 if __name__ == "__main__":
