@@ -6,6 +6,7 @@ import csv
 import importlib.util
 import json
 import os
+from pathlib import Path
 
 import pytest
 from conftest import IN_CI, shared
@@ -232,3 +233,49 @@ def test_a_dead_worker_fails_its_cell_and_the_others_finish(tmp_path):
     assert set(got) == {"a", "crash", "b", "c"}
     assert got["crash"]["status"] == "failed" and "died" in got["crash"]["error"]
     assert all(got[n]["status"] == "done" for n in "abc")
+
+
+def sleep_long(config, record, out, overwrite, cwd=None, log_level=0):
+    import time
+    time.sleep(120)
+    return {"status": "done", "seconds": 120.0}
+
+
+def test_workers_end_when_their_sweep_is_killed(tmp_path):
+    """SIGKILL of the sweep (no handler can run) must not leave its pool workers running their
+    cells for minutes: each worker watches the process that started it."""
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    import psutil
+    script = f"""
+import sys
+sys.path.insert(0, {str(Path(__file__).parent)!r})
+from test_sweep import sleep_long
+from hybridloc.app.grid import Cell
+from hybridloc.app.sweep import _pool_rounds
+tasks = [(Cell(n, {{}}, {{}}), {{"config": {{}}, "record": {{}}, "out": n, "overwrite": False}})
+         for n in ("a", "b")]
+for _ in _pool_rounds(tasks, 2, sleep_long):
+    pass
+"""
+    p = subprocess.Popen([sys.executable, "-c", script], cwd=tmp_path)
+    try:
+        proc = psutil.Process(p.pid)
+        deadline = time.time() + 60
+        workers: list = []
+        while time.time() < deadline and len(workers) < 2:
+            workers = [c for c in proc.children(recursive=True)
+                       if "spawn_main" in " ".join(c.cmdline())]
+            time.sleep(0.2)
+        assert len(workers) >= 2, "the pool did not start"
+        time.sleep(1.0)
+        os.kill(p.pid, signal.SIGKILL)
+        p.wait(10)
+        gone, alive = psutil.wait_procs(workers, timeout=15)
+        assert not alive, f"workers still running after their sweep died: {alive}"
+    finally:
+        if p.poll() is None:
+            p.kill()

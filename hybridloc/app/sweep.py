@@ -168,12 +168,31 @@ def _pool_rounds(tasks: Sequence[Task], workers: int, fn: Callable[..., dict] = 
         yield from _pool_round([task], 1, fn, lambda t: None, failed_twice=True)
 
 
+#: How often (s) a pool worker checks that the sweep that started it is still alive.
+PARENT_POLL = 1.0
+
+
+def _exit_with_parent(parent: int) -> None:
+    """A pool worker's initializer: a daemon thread ends the worker once its sweep process is
+    gone (killed by a signal it could not handle, SIGKILL included), instead of leaving it to
+    run its cell to the end and write into a sweep folder nobody reads."""
+    import threading
+
+    def watch() -> None:
+        while os.getppid() == parent:
+            time.sleep(PARENT_POLL)
+        os._exit(1)
+
+    threading.Thread(target=watch, daemon=True, name="hybridloc-parent-watch").start()
+
+
 def _pool_round(tasks: Sequence[Task], workers: int, fn: Callable[..., dict],
                 broken: Callable[[Task], None], failed_twice: bool = False
                 ) -> Iterator[tuple[Cell, dict[str, Any]]]:
     """One pool over ``tasks``: each finished cell's result; a cell of a broken pool goes to
     ``broken``, or is reported failed when ``failed_twice``."""
-    with ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn")) as ex:
+    with ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn"),
+                             initializer=_exit_with_parent, initargs=(os.getpid(),)) as ex:
         futures = {ex.submit(fn, **kw): (cell, kw) for cell, kw in tasks}
         try:
             for f in as_completed(futures):
