@@ -327,13 +327,33 @@ def frame_graph(g, k: int, previous, robust: str, threshold: float, motion_facto
     return factors, guess, events
 
 
+#: A prior further than this (squared Mahalanobis distance under its own covariance: 100
+#: standard deviations) from the previous estimate moved by the motion is a gross failure: the
+#: frame's initial value is then that prediction, so that the robust kernel weighs the failure
+#: from a sane linearization point instead of linearizing the chain at it (a raw measurement
+#: 150 m off made gtsam's system indeterminate).
+GROSS_GUESS = 1e4
+
+
 def initial_guess(g: GraphInput, k: int, previous) -> "gtsam.Pose3":
-    """Frame k's initial value: its prior, else the previous estimate moved by the motion."""
-    if g.valid[k]:
-        return to_pose3(g.priors.R[k], g.priors.t[k])
+    """Frame k's initial value: its prior (unless a gross failure, :data:`GROSS_GUESS`), else
+    the previous estimate moved by the motion."""
     m = g.motions[k]
-    if previous is not None and m is not None:
-        return previous.compose(to_pose3(m.R, m.t))
+    pred = previous.compose(to_pose3(m.R, m.t)) if previous is not None and m is not None \
+        else None
+    if g.valid[k]:
+        z = to_pose3(g.priors.R[k], g.priors.t[k])
+        if pred is not None:
+            d = pred.localCoordinates(z)
+            try:
+                far = float(d @ np.linalg.solve(g.prior_covs[k], d)) > GROSS_GUESS
+            except np.linalg.LinAlgError:
+                far = False
+            if far:
+                return pred
+        return z
+    if pred is not None:
+        return pred
     return previous if previous is not None else gtsam.Pose3()
 
 

@@ -121,7 +121,8 @@ def main() -> None:
                     help="as, dsac_rgb, dsac_rgbd, hloc, r2d2_rgb, r2d2_rgbd")
     ap.add_argument("--motions", nargs="+", default=["oracle", "constant-velocity"])
     ap.add_argument("--preset", default="default", help="particle filter preset")
-    ap.add_argument("--priors", default="auto", choices=["auto", "posterior", "update"])
+    ap.add_argument("--priors", default="auto",
+                    choices=["auto", "posterior", "update", "measurement"])
     ap.add_argument("--motion-factors", default="auto",
                     choices=["auto", "between", "constant-velocity", "both"])
     ap.add_argument("--robust", default="auto", help="robust kernel on the priors")

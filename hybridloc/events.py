@@ -23,6 +23,7 @@ class EventKind(str, Enum):
     NO_MOTION = "no-motion"              # no motion input into a frame that has a predecessor
     BEFORE_FIRST = "before-first-measurement"   # took the segment's first estimate
     REANCHORED = "re-anchored"           # a smoother's frame had no prior and no motion factor
+    PRIOR_GATED = "prior-gated"          # a raw measurement the filter's estimate ruled out
 
 
 @dataclass(frozen=True)

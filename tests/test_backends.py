@@ -183,6 +183,37 @@ def test_robust_kernel_downweights_outlier_prior(rng, kernel):
     assert np.linalg.norm(r.streams["isam2_lagged"].trajectory.t[15] - gt.t[15]) < 0.3 * e_plain
 
 
+def test_a_gross_prior_on_a_tight_chain_is_weighed_from_the_prediction(rng, monkeypatch):
+    """A raw measurement 150 m off (the floor stream's frame 33) on an exact oracle chain:
+    iSAM2 linearized at the measurement goes astray or finds its system indeterminate; the
+    initial value is the chain's prediction instead (GROSS_GUESS), and the robust kernel leaves
+    the frame where the chain puts it, as the batch optimum does."""
+    from hybridloc.backends import factors
+    from hybridloc.backends.batch import BatchConfig
+    from hybridloc.frontends.pf.motion import OracleMotion
+    gt, g = chain(rng, 40)
+    oracle = OracleMotion(gt, factor_std=3e-5)
+    cov = np.diag([0.01 ** 2] * 6)
+    z = Trajectory(gt.timestamps, *G.retract(gt.R, gt.t, rng.normal(scale=0.01, size=(40, 6))))
+    z.t[20] += [-75.0, 120.0, -56.0]
+    g = GraphInput(z, np.tile(cov, (40, 1, 1)), [oracle.motion(k) for k in range(40)])
+    batch = BatchSmoother(BatchConfig(robust="huber", covariances=False)).run(g).streams[
+        "batch"].trajectory
+    assert np.linalg.norm(batch.t[20] - gt.t[20]) < 0.05
+
+    def causal():
+        return SlidingWindowISAM2(ISAM2Config(lag_frames=10, robust="huber")).run(
+            g).streams["isam2_causal"].trajectory
+
+    assert np.linalg.norm(causal().t[20] - gt.t[20]) < 0.05
+    monkeypatch.setattr(factors, "GROSS_GUESS", np.inf)        # linearized at the failure
+    try:
+        bad = np.linalg.norm(causal().t[20] - gt.t[20])
+    except BackendError:
+        bad = np.inf
+    assert bad > 1.0
+
+
 def test_bad_input(rng):
     gt, g = chain(rng, 10)
     covs = g.prior_covs.copy()
@@ -285,9 +316,10 @@ def test_auto_backend_follows_the_motion_source():
     from hybridloc.app.config import BackendConfig, resolve_backend
     cv = resolve_backend(BackendConfig(), "constant-velocity")
     assert (cv.motion_factors, cv.priors, cv.robust) == ("constant-velocity", "update", "huber")
-    for source, robust in (("oracle", "huber"), ("odometry.txt", "none")):
+    for source, priors, robust in (("oracle", "measurement", "huber"),
+                                   ("odometry.txt", "posterior", "none")):
         b = resolve_backend(BackendConfig(), source)
-        assert (b.motion_factors, b.priors, b.robust) == ("between", "posterior", robust)
+        assert (b.motion_factors, b.priors, b.robust) == ("between", priors, robust)
     kept = resolve_backend(BackendConfig(priors="posterior", robust="cauchy"), "constant-velocity")
     assert (kept.motion_factors, kept.priors, kept.robust) == \
         ("constant-velocity", "posterior", "cauchy")

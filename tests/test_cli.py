@@ -12,9 +12,9 @@ import pytest
 
 from hybridloc.app import config as config_mod
 from hybridloc.app.config import BackendConfig, FilterConfig, InputConfig, MotionConfig, RunConfig
-from hybridloc.app.experiment import resolve_config
+from hybridloc.app.experiment import decide_prior_noise, resolve_config
 from hybridloc.app.pipeline import evaluate, run_pipeline
-from hybridloc.app.registry import make_backends, make_frontend
+from hybridloc.app.registry import make_backends, make_frontend, prior_model
 from hybridloc.app.sources import FileMeasurements, make_motion
 from hybridloc.cli.main import main
 from hybridloc.io.trajectory import read_tum
@@ -69,8 +69,10 @@ def test_run_on_floor_matches_library_api(floor_dir, tmp_path, capsys):
                     BackendConfig(["isam2", "batch"]))
     cfg = resolve_config(cfg)
     stream = FileMeasurements(cfg.input).load()
+    cfg = decide_prior_noise(cfg, stream)             # oracle: measurement priors, measured
     r = run_pipeline(stream, make_motion(cfg.motion, stream), make_frontend(cfg),
-                     make_backends(cfg), seed=4)
+                     make_backends(cfg), seed=4, priors=cfg.backend.priors,
+                     prior_model=prior_model(cfg.backend))
     ev = evaluate(r)
     for name in names:
         assert doc["runs"][1]["streams"][name]["translation"]["mean"] == \
@@ -294,7 +296,7 @@ def test_numba_filter_through_the_cli_gives_the_numpy_run(floor_dir, tmp_path):
 
 @pytest.mark.parametrize("motion,flags,expect", [
     ("constant-velocity", [], ("constant-velocity", "update", "huber")),
-    ("oracle", [], ("between", "posterior", "huber")),
+    ("oracle", [], ("between", "measurement", "huber")),
     ("constant-velocity", ["--motion-factors", "between", "--priors", "posterior"],
      ("between", "posterior", "huber")),
 ])
@@ -402,3 +404,41 @@ def test_old_pf_backend_flag_names_the_new_one(tmp_path, capsys):
     assert main(["run", "--fused", "x.npy", "--pf-backend", "numba", "--out",
                  str(tmp_path / "x")]) == 2
     assert "--pf-backend is now --pf-engine" in capsys.readouterr().err
+
+
+def test_measurement_priors_are_measured_recorded_and_replayed_live(floor_dir, tmp_path,
+                                                                    capsys):
+    """``--priors measurement``: the error model is measured before the run and recorded in
+    config.toml (as ``config``); the graph takes the raw measurements the filter does not rule
+    out; a live localizer made from the recorded config gives the offline run's causal stream
+    frame by frame; a motion the model cannot be measured against is refused before anything
+    is written."""
+    from hybridloc.app.localizer import Localizer
+    from hybridloc.app.pipeline import stream_frame
+    base = ["run", "--fused", str(floor_dir / "fused.npy"), "--groundtruth",
+            str(floor_dir / "groundtruth.npy"), "--particles", "200", "--backend", "isam2",
+            "--priors", "measurement", "--quiet"]
+    outs = [tmp_path / "s0"]
+    assert main([*base, "--motion", "oracle", "--out", str(outs[0])]) == 0
+    cfg = config_mod.load(outs[0] / "config.toml")
+    b = cfg.backend
+    assert (b.priors, b.prior_noise_source) == ("measurement", "config")
+    assert len(b.prior_calibration) == 36 and b.prior_inflation >= 1.0
+    assert np.allclose(np.reshape(b.prior_calibration, (6, 6)),
+                       np.reshape(b.prior_calibration, (6, 6)).T)
+    # the filter rules out the floor's 150 m failure (frame 33): no prior there
+    doc = json.loads((outs[0] / "metrics.json").read_text())
+    assert doc["events"]["0"]["priors"]["33"] == ["prior-gated"]
+    causal = [read_tum(o / "run_000" / "isam2_causal.txt") for o in outs]
+    gt = np.load(floor_dir / "groundtruth.npy")
+    assert np.linalg.norm(causal[0].t[33] - gt[33, :3, 3]) < 0.1
+    # live, from the recorded configuration
+    stream = FileMeasurements(cfg.input).load()
+    loc = Localizer.from_config(cfg, groundtruth=stream.groundtruth)
+    live = np.array([loc.step(stream_frame(stream, k)).pose.t for k in range(len(stream))])
+    assert np.allclose(live, causal[0].t, atol=1e-6)         # the TUM file's 7 decimals
+    # constant velocity takes its input from the filter: nothing to measure the model against
+    bad = tmp_path / "cv"
+    assert main([*base, "--motion", "constant-velocity", "--out", str(bad)]) == 2
+    assert "--motion constant-velocity is not" in capsys.readouterr().err
+    assert not bad.exists()

@@ -144,6 +144,20 @@ class FilterResult:
 
 
 
+def measurement_covariance(config: PFConfig, cov: np.ndarray | None = None) -> np.ndarray:
+    """The covariance a filter of ``config`` weighs a measurement with, in gtsam's chart
+    ``[rotation, translation]``: a per-frame ``cov`` plus ``measurement_cov_floor^2``, else the
+    configured ``measurement_cov`` (the ``paper-twist`` likelihood's ``[v, omega]`` order
+    reordered; it takes no per-frame covariance)."""
+    if config.likelihood == "paper-twist":
+        order = [3, 4, 5, 0, 1, 2]
+        return config.cov_matrix()[np.ix_(order, order)]
+    if cov is not None:
+        f = config.measurement_cov_floor
+        return cov + f * f * np.eye(6) if f > 0 else cov
+    return config.cov_matrix()
+
+
 class ParticleFilter:
     """SE(3) SIR particle filter. ``seed`` (or ``rng``, a ``numpy.random.Generator`` for the
     numpy engine) makes every run reproducible. ``report_updates``: fill
@@ -260,11 +274,15 @@ class ParticleFilter:
             self.R, self.t = self.ops.apply_body_motion(self.R, self.t, motion.R, motion.t,
                                                         motion.cov, self.rng)
 
+    def measurement_cov(self, cov: np.ndarray | None = None) -> np.ndarray:
+        """:func:`measurement_covariance` of this filter's configuration."""
+        return measurement_covariance(self.config, cov)
+
     def _measurement_cov(self, cov: np.ndarray | None) -> np.ndarray:
-        if cov is not None and self.config.likelihood != "paper-twist":
-            f = self.config.measurement_cov_floor
-            return cov + f * f * np.eye(6) if f > 0 else cov
-        return self.config.cov_matrix()
+        """The likelihood's covariance (the paper's ``[v, omega]`` order for ``paper-twist``)."""
+        if self.config.likelihood == "paper-twist":
+            return self.config.cov_matrix()
+        return measurement_covariance(self.config, cov)
 
     def update(self, R_z: np.ndarray, t_z: np.ndarray, cov: np.ndarray | None = None
                ) -> tuple[float, list[Event]]:

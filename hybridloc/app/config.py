@@ -123,9 +123,15 @@ class FilterConfig:
 class BackendConfig:
     """``names``: backends to run on the filter's output (empty or ``["none"]``: none).
     ``priors``: what each frame's prior factor holds: ``posterior`` (the filter's mean and
-    covariance) or ``update`` (what the frame's measurement update added to the filter's
+    covariance), ``update`` (what the frame's measurement update added to the filter's
     prediction, as an equivalent pose measurement: the motion factors carry the motion, so the
-    prediction is not counted twice; see ``hybridloc.frontends.pf.filter``).
+    prediction is not counted twice; see ``hybridloc.frontends.pf.filter``) or
+    ``measurement`` (the frame's raw measurement, with covariance ``prior_inflation * L W
+    L^T``: ``L L^T`` the measurement's covariance, W ``prior_calibration``, 36 values row-major
+    or None for the identity; see :mod:`hybridloc.backends.measurement_noise`).
+    ``prior_noise_source``: ``measurements`` (W and the inflation measured from the stream
+    against its motion chain before the run; config.toml then records the values, as
+    ``config``) or ``config`` (the two fields as given).
     ``motion_factors``: ``between`` (a ``BetweenFactorPose3`` per motion input),
     ``constant-velocity`` (zero-acceleration factors over three frames, velocity change
     ``cv_acc_rot`` rad/s and ``cv_acc_trans`` m/s per sqrt(s)) or ``both``. ``cv_acc_source``:
@@ -135,9 +141,9 @@ class BackendConfig:
 
     ``auto`` (the default of ``priors``, ``robust`` and ``motion_factors``; see
     :func:`resolve_backend`): with a constant-velocity motion source the constant-velocity
-    graph (zero-acceleration factors, update priors, Huber on the priors); with oracle or
-    odometry motion the graph of issue 4 (between factors, posterior priors, no robust
-    kernel). A value given explicitly is kept."""
+    graph (zero-acceleration factors, update priors, Huber on the priors); with odometry
+    motion the graph of issue 4 (between factors, posterior priors) with Huber; with the
+    oracle between factors, measurement priors and Huber. A value given explicitly is kept."""
 
     names: list[str] = field(default_factory=lambda: ["isam2"])
     lag_frames: int | None = 30
@@ -149,6 +155,9 @@ class BackendConfig:
     cv_acc_rot: float = CV_ACC_ROT
     cv_acc_trans: float = CV_ACC_TRANS
     cv_acc_source: str = "config"
+    prior_noise_source: str = "measurements"
+    prior_calibration: list[float] | None = None
+    prior_inflation: float = 1.0
 
 
 def resolve_backend(backend: BackendConfig, motion_source: str) -> BackendConfig:
@@ -161,7 +170,12 @@ def resolve_backend(backend: BackendConfig, motion_source: str) -> BackendConfig
     a frame the filter got wrong (Huber). Oracle and odometry inputs are measurements of the
     motion: between factors and the filter's posterior, as issue 4 specifies. The oracle's
     between factors hold a chain (nearly) rigid (``MotionConfig.oracle_factor_std``), so one
-    frame the filter got wrong would pull all of it: Huber on the priors there too. Visual
+    frame the filter got wrong would pull all of it: Huber on the priors there too. With the
+    oracle the priors are the raw measurements (``measurement``), their error size and
+    correlation measured against the chain (:mod:`hybridloc.backends.measurement_noise`):
+    chosen by leave-one-scene-out on the 16 shared 7-Scenes streams over the filter's
+    posterior and its updates (docs/RESULTS.md section 7), and the only priors whose
+    covariances the chain does not make over-confident. Visual
     odometry (``vo``, ``vo-rgbd``) is a measured motion with its own millimetre-level
     covariance: between factors, posterior priors and Huber, as the oracle. Monocular odometry
     (``vo-mono``) measures the rotation and the direction of travel, not the speed, which its
@@ -171,7 +185,8 @@ def resolve_backend(backend: BackendConfig, motion_source: str) -> BackendConfig
     cv = motion_source == "constant-velocity"
     tight = motion_source == "oracle" or motion_source.startswith("vo")
     auto: dict[str, str] = {"motion_factors": "constant-velocity" if cv else "between",
-                            "priors": "update" if cv else "posterior",
+                            "priors": "update" if cv else
+                            "measurement" if motion_source == "oracle" else "posterior",
                             "robust": "huber" if cv or tight else "none"}
     if motion_source == "vo-mono":
         auto = {"motion_factors": "both", "priors": "update", "robust": "huber"}
@@ -311,6 +326,12 @@ def _check_ranges(cfg: "RunConfig") -> None:
          "> 0"),
         ("backend", "cv_acc_rot", b.cv_acc_rot, _positive(b.cv_acc_rot), "> 0"),
         ("backend", "cv_acc_trans", b.cv_acc_trans, _positive(b.cv_acc_trans), "> 0"),
+        ("backend", "prior_noise_source", b.prior_noise_source,
+         b.prior_noise_source in ("measurements", "config"), "measurements or config"),
+        ("backend", "prior_inflation", b.prior_inflation,
+         math.isfinite(b.prior_inflation) and b.prior_inflation >= 1, ">= 1"),
+        ("backend", "prior_calibration", b.prior_calibration,
+         b.prior_calibration is None or len(b.prior_calibration) == 36, "36 values (6x6)"),
     ]
     for section, key, value, ok, want in rules:
         if not ok:

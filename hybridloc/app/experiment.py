@@ -34,15 +34,18 @@ from hybridloc.app.pipeline import (
     run_pipeline,
     table1_over_runs,
 )
-from hybridloc.app.registry import make_backends, make_frontend
+from hybridloc.app.registry import make_backends, make_frontend, prior_model
 from hybridloc.app.sources import make_motion, vo_kind
 from hybridloc.backends.factors import measured_cv_acc
+from hybridloc.backends.measurement_noise import estimate_measurement_noise
 from hybridloc.errors import ConfigError
 from hybridloc.evaluation import plots, recording
 from hybridloc.evaluation.consistency import DOF, chi2_interval, nees
 from hybridloc.evaluation.metrics import RECALL_THRESHOLDS, frame_errors
 from hybridloc.evaluation.tables import Column, Table, metric_table
 from hybridloc.events import as_text
+from hybridloc.frontends.pf.filter import measurement_covariance
+from hybridloc.frontends.vo.motion import VisualOdometryMotion
 from hybridloc.io.datasets import read_rgb
 from hybridloc.io.files import OutputFolder, atomic_write, write_json, write_text
 from hybridloc.io.trajectory import write_tum
@@ -93,6 +96,50 @@ def decide_cv_acc(cfg: RunConfig, stream: MeasurementStream) -> RunConfig:
     log.info("accelerations measured from the stream: %.4g rad/s and %.4g m/s per sqrt(s)",
              rot, trans)
     return replace(cfg, backend=replace(b, cv_acc_rot=rot, cv_acc_trans=trans))
+
+
+def motion_known_ahead(source: str, motion) -> bool:
+    """Whether a motion source's inputs are known before the run, without the filter's
+    history: oracle, an odometry file, metric visual odometry (computed over the stream's
+    images first). Constant velocity and monocular odometry take their speed from the filter's
+    own estimates."""
+    if source == "oracle" or Path(source).is_file():
+        return True
+    return isinstance(motion, VisualOdometryMotion) and not any(
+        r is not None and r.scale_free for r in motion.results)
+
+
+def decide_prior_noise(cfg: RunConfig, stream: MeasurementStream) -> RunConfig:
+    """``cfg`` with ``prior_calibration``/``prior_inflation`` measured from the stream against
+    its motion chain (:func:`~hybridloc.backends.measurement_noise.estimate_measurement_noise`)
+    when ``priors = "measurement"`` and ``prior_noise_source = "measurements"``; recorded as
+    ``config`` so that a rerun (or a live localizer given the config) uses the same values.
+    Otherwise unchanged."""
+    b = cfg.backend
+    if b.priors != "measurement" or b.prior_noise_source == "config":
+        return cfg
+    motion = make_motion(cfg.motion, stream)
+    if not motion_known_ahead(cfg.motion.source, motion):
+        raise ConfigError(f"measurement priors' noise is measured against a motion known before "
+                          f"the run (oracle, an odometry file, metric visual odometry); --motion "
+                          f"{cfg.motion.source} is not: give prior_noise_source = 'config' with "
+                          "prior_calibration and prior_inflation (from an earlier run's "
+                          "config.toml)")
+    pf = make_frontend(cfg).config
+    base = np.array([measurement_covariance(pf, None if stream.covs is None or
+                                            not stream.valid[k] else stream.covs[k])
+                     for k in range(len(stream))])
+    est = estimate_measurement_noise(stream.frames, stream.valid, base,
+                                     [motion.motion(k) for k in range(len(stream))])
+    W, tau = est.priors.calibration, est.priors.inflation
+    stream.info["prior_noise"] = {"inflation": tau, "window": est.window,
+                                  "frames": est.n_frames}
+    log.info("measurement priors: inflation %.1f (autocorrelation summed over %d frames), "
+             "calibration sd %s", tau, est.window,
+             " ".join(f"{x:.3g}" for x in np.sqrt(np.diag(W))))
+    return replace(cfg, backend=replace(b, prior_noise_source="config",
+                                        prior_calibration=[float(x) for x in W.ravel()],
+                                        prior_inflation=float(tau)))
 
 
 def _save_npy(array: np.ndarray, f) -> None:
@@ -310,6 +357,7 @@ def run_experiment(cfg: RunConfig, stream: MeasurementStream, out: str | Path,
     (:mod:`hybridloc.evaluation.recording`)."""
     cfg = resolve_config(cfg)
     cfg = decide_cv_acc(cfg, stream)
+    cfg = decide_prior_noise(cfg, stream)
     # every part is built before the folder is written: a bad configuration leaves nothing
     frontend = make_frontend(cfg)
     backends = make_backends(cfg)
@@ -344,7 +392,7 @@ def _run_into(folder: OutputFolder, cfg: RunConfig, stream: MeasurementStream, f
             seed = cfg.seed + k
             motion = make_motion(cfg.motion, stream)
             r = run_pipeline(stream, motion, frontend, backends, seed, progress=progress,
-                             priors=cfg.backend.priors)
+                             priors=cfg.backend.priors, prior_model=prior_model(cfg.backend))
             results.append(r)
             per_run.append(evaluate(r) if r.groundtruth is not None else {})
             write_run(out, k, r)

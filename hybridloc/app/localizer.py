@@ -20,6 +20,7 @@ Poses are camera-to-world ``(R (3,3), t (3,))``; covariances 6x6 in gtsam's
 """
 from __future__ import annotations
 
+import logging
 import time
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, replace
@@ -30,12 +31,14 @@ import cv2
 import numpy as np
 
 from hybridloc.app.config import RunConfig, resolve
-from hybridloc.app.registry import make_backends, make_filter_config
+from hybridloc.app.registry import make_backends, make_filter_config, prior_model
 from hybridloc.app.sources import VO_SOURCES, cnn_settings, motion_source, vo_kind
 from hybridloc.backends.factors import GraphInput
 from hybridloc.backends.isam2 import FrameEstimate
+from hybridloc.backends.measurement_noise import MeasurementPriors
+from hybridloc.defaults import CHI2_6DOF_999
 from hybridloc.errors import ConfigError, InputError
-from hybridloc.events import Event
+from hybridloc.events import Event, EventKind
 from hybridloc.frontends.pf.filter import FilterEstimate, FilterTracker, ParticleFilter, PFConfig
 from hybridloc.frontends.pf.motion import ConstantVelocityMotion, MotionInput, MotionSource
 from hybridloc.frontends.vo.mono import MonoOdometry, calibrated_mono
@@ -43,9 +46,18 @@ from hybridloc.frontends.vo.motion import VisualOdometryMotion
 from hybridloc.frontends.vo.rgbd import RGBDOdometry, calibrated_odometry
 from hybridloc.io.streams import EstimateStream
 from hybridloc.io.trajectory import Trajectory, fill_missing
+from hybridloc.lie.geometry import local_coordinates
 
-#: The priors a smoother can take from the filter (see ``BackendConfig.priors``).
-PRIORS = ("posterior", "update")
+log = logging.getLogger("hybridloc")
+
+#: The gate of a raw measurement against the filter's estimate (measurement priors): the 0.999
+#: quantile of chi-square with 6 dof. The filter (a robust likelihood, recovery) is the
+#: outlier detector; the graph averages what it lets through.
+PRIOR_GATE = CHI2_6DOF_999
+
+#: The priors a smoother can take (see ``BackendConfig.priors``): the filter's posterior, its
+#: measurement update, or the raw measurement (with a :class:`MeasurementPriors` model).
+PRIORS = ("posterior", "update", "measurement")
 
 
 @dataclass(frozen=True)
@@ -176,16 +188,21 @@ class Localizer:
 
     ``filter_config``: the particle filter's; ``motion``: the motion source (its ``history``
     is the filter's estimates of the segment); ``backends``: streaming smoothers (``isam2``) and
-    offline ones (``batch``, run by :meth:`finish`); ``priors``: ``posterior`` or ``update``;
-    ``cnn``: a :class:`~hybridloc.frontends.cnn.source.CNNLocalizer` for image frames."""
+    offline ones (``batch``, run by :meth:`finish`); ``priors``: ``posterior``, ``update`` or
+    ``measurement`` (each frame's measurement with ``prior_model``'s covariance, see
+    :mod:`hybridloc.backends.measurement_noise`; identity calibration when None); ``cnn``: a
+    :class:`~hybridloc.frontends.cnn.source.CNNLocalizer` for image frames."""
 
     def __init__(self, filter_config: PFConfig, motion: MotionSource,
                  backends: Sequence[object] = (), priors: str = "posterior", seed: int = 0,
-                 cnn=None, odometry: "RGBDOdometry | MonoOdometry | None" = None) -> None:
+                 cnn=None, odometry: "RGBDOdometry | MonoOdometry | None" = None,
+                 prior_model: MeasurementPriors | None = None) -> None:
         if priors not in PRIORS:
             raise ConfigError(f"priors must be one of {PRIORS}, got {priors!r}")
         self.seed = seed
         self.priors = priors
+        self.prior_model = prior_model or MeasurementPriors(np.eye(6))
+        self._measurements: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
         self.pf = ParticleFilter(filter_config, seed=seed, report_updates=priors == "update")
         self.tracker = FilterTracker(self.pf, motion)
         self.motion = motion
@@ -251,8 +268,14 @@ class Localizer:
             motion = VisualOdometryMotion([], cv)
         if motion is None:
             motion = motion_source(cfg.motion, frame_interval, groundtruth)
-        return cls(make_filter_config(cfg), motion, make_backends(cfg), cfg.backend.priors,
-                   cfg.seed if seed is None else seed, cnn, odometry)
+        b = cfg.backend
+        if b.priors == "measurement" and b.prior_noise_source == "measurements":
+            log.warning("measurement priors without a measured error model (a live stream "
+                        "cannot be measured ahead): the graph states the filter's measurement "
+                        "covariance, as if the errors were independent; an offline run's "
+                        "config.toml holds the measured prior_calibration and prior_inflation")
+        return cls(make_filter_config(cfg), motion, make_backends(cfg), b.priors,
+                   cfg.seed if seed is None else seed, cnn, odometry, prior_model(b))
 
     # ------------------------------------------------------------------------------ stepping
 
@@ -298,6 +321,10 @@ class Localizer:
         finally:
             if vo is not None:
                 lat["vo"] = vo.result()
+        if meas is not None and self.priors == "measurement":
+            frame_cov = self.prior_model.frame_cov(self.pf.measurement_cov(cov))
+            self._measurements[k] = (meas[0], meas[1],
+                                     self.prior_model.inflation * frame_cov, frame_cov)
         t0 = time.perf_counter()
         done = self.tracker.step(k, meas, cov, new_segment)
         lat["filter"] = (time.perf_counter() - t0) * 1e3
@@ -342,16 +369,35 @@ class Localizer:
         depth = None if mono else np.asarray(f.depth, dtype=np.float32)
         results.append(self.odometry.step(gray, depth))  # type: ignore[arg-type]
 
-    def _prior(self, j: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def _prior(self, j: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, bool]:
+        """Frame j's prior ``(R, t, cov, valid)``. Measurement priors: the raw measurement,
+        unless the filter rules it out (squared Mahalanobis distance from the filter's estimate
+        under the filter's covariance plus the frame's error covariance beyond
+        :data:`PRIOR_GATE`: event ``prior-gated``); a frame without one has no prior (valid
+        False: the filter's estimate only fills the slot)."""
         e = self.filter_estimates[j]
+        if self.priors == "measurement":
+            z = self._measurements.get(j)
+            if z is None:
+                return e.R, e.t, e.cov, False
+            R, t, prior_cov, frame_cov = z
+            d = local_coordinates(e.R, e.t, R, t)
+            try:
+                m2 = float(d @ np.linalg.solve(e.cov + frame_cov, d))
+            except np.linalg.LinAlgError:
+                m2 = np.inf
+            if not m2 <= PRIOR_GATE:
+                self.events.setdefault("priors", {})[j] = [Event(EventKind.PRIOR_GATED)]
+                return e.R, e.t, e.cov, False
+            return R, t, prior_cov, True
         if self.priors == "update" and e.update is not None:
-            return e.update
-        return e.R, e.t, e.cov
+            return (*e.update, True)
+        return e.R, e.t, e.cov, True
 
     def _smooth(self, b: StreamingBackend, j: int, out: dict[str, list[PoseEstimate]]) -> None:
-        R, t, cov = self._prior(j)
+        R, t, cov, valid = self._prior(j)
         rec = self.recorder
-        s = b.add(R, t, cov, True, self.motions[j], rec.timestamps[j], rec.segments[j])
+        s = b.add(R, t, cov, valid, self.motions[j], rec.timestamps[j], rec.segments[j])
         name = b.backend_name
         out.setdefault(f"{name}_causal", []).append(_pose_estimate(s.causal))
         if s.finalized:
@@ -414,7 +460,7 @@ class Localizer:
         priors = Trajectory(tr.timestamps, np.array([p[0] for p in pri]),
                             np.array([p[1] for p in pri]), tr.names, tr.segments)
         return GraphInput(priors, np.array([p[2] for p in pri]),
-                          [self.motions[j] for j in range(n)])
+                          [self.motions[j] for j in range(n)], np.array([p[3] for p in pri]))
 
     def streams(self) -> dict[str, EstimateStream]:
         """Every stream so far as :class:`EstimateStream` over all frames (the CNN streams only

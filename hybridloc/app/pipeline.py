@@ -15,6 +15,7 @@ import numpy as np
 from tqdm import tqdm
 
 from hybridloc.app.localizer import Frame, Localizer, latency_summary
+from hybridloc.backends.measurement_noise import MeasurementPriors
 from hybridloc.errors import ConfigError
 from hybridloc.evaluation.consistency import anees_summary, nees
 from hybridloc.evaluation.drift import drift_summary
@@ -71,14 +72,16 @@ def stream_frame(stream: MeasurementStream, k: int) -> Frame:
 
 def run_pipeline(stream: MeasurementStream, motion: MotionSource, frontend: FilterFrontend,
                  backends: Sequence = (), seed: int = 0, progress: bool = False,
-                 priors: str = "posterior") -> PipelineResult:
+                 priors: str = "posterior", prior_model: MeasurementPriors | None = None
+                 ) -> PipelineResult:
     """Step a :class:`~hybridloc.app.localizer.Localizer` (``frontend``'s filter, ``motion``,
     ``backends``) over every frame of ``stream``, then finish it: the offline run is the online
     localizer, frame by frame.
 
-    ``priors``: ``posterior`` (the filter's estimates and covariances) or ``update`` (its
+    ``priors``: ``posterior`` (the filter's estimates and covariances), ``update`` (its
     measurement updates as equivalent measurements; a frontend made with
-    ``report_updates=True``).
+    ``report_updates=True``) or ``measurement`` (the raw measurements, with ``prior_model``'s
+    covariances).
 
     Streams: the measurement streams (``measurements`` or ``unfused``/``fused``, only on frames
     that have one), the filter's (``pf``), and each backend's.
@@ -86,7 +89,7 @@ def run_pipeline(stream: MeasurementStream, motion: MotionSource, frontend: Filt
     if priors == "update" and not frontend.report_updates:
         raise ConfigError(f"priors 'update' need a frontend that reports its updates; "
                           f"{frontend.frontend_name!r} does not (report_updates=False)")
-    loc = Localizer(frontend.config, motion, backends, priors, seed)
+    loc = Localizer(frontend.config, motion, backends, priors, seed, prior_model=prior_model)
     it = range(len(stream))
     if progress:
         it = tqdm(it, desc="localizer", unit="frame", leave=False, delay=1.0)

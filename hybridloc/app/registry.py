@@ -17,9 +17,10 @@ from typing import Any
 
 import numpy as np
 
-from hybridloc.app.config import RunConfig, is_resolved
+from hybridloc.app.config import BackendConfig, RunConfig, is_resolved
 from hybridloc.backends.batch import BatchSmoother
 from hybridloc.backends.isam2 import SlidingWindowISAM2
+from hybridloc.backends.measurement_noise import MeasurementPriors
 from hybridloc.errors import ConfigError
 from hybridloc.frontends.pf.filter import ParticleFilterFrontend, PFConfig, preset
 
@@ -101,6 +102,12 @@ def make_frontend(cfg: RunConfig) -> ParticleFilterFrontend:
     _require_resolved(cfg)
     return ParticleFilterFrontend(make_filter_config(cfg),
                                   report_updates=cfg.backend.priors == "update")
+
+
+def prior_model(backend: BackendConfig) -> MeasurementPriors:
+    """The measurement priors' error model of a ``[backend]`` table (``prior_calibration``,
+    ``prior_inflation``; used when ``priors = "measurement"``)."""
+    return MeasurementPriors.from_config(backend.prior_calibration, backend.prior_inflation)
 
 
 def make_backends(cfg: RunConfig) -> list:

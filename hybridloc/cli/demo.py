@@ -92,14 +92,17 @@ def motions_side_by_side(cfg: C.RunConfig, stream: MeasurementStream, out: Path,
                          doc: dict) -> None:
     """The first seed again with each motion of :data:`SIDE_BY_SIDE` (the same CNN stream and
     odometry), as a table at the end of the report and ``motion_comparison`` in metrics.json."""
+    from hybridloc.app.experiment import decide_prior_noise
     from hybridloc.app.pipeline import evaluate, run_pipeline
-    from hybridloc.app.registry import make_backends, make_frontend
+    from hybridloc.app.registry import make_backends, make_frontend, prior_model
     from hybridloc.app.sources import make_motion
     rows = {}
     for m in SIDE_BY_SIDE:
         c = C.resolve(replace(cfg, motion=replace(cfg.motion, source=m)))
+        c = decide_prior_noise(c, stream)
         r = run_pipeline(stream, make_motion(c.motion, stream), make_frontend(c),
-                         make_backends(c), cfg.seed, priors=c.backend.priors)
+                         make_backends(c), cfg.seed, priors=c.backend.priors,
+                         prior_model=prior_model(c.backend))
         ev = evaluate(r)
         rows[m] = {s: {q: ev[s]["translation"][q] for q in ("mean", "median", "max")}
                    for s in ("cnn_unfused", "pf", "isam2_causal", "isam2_lagged") if s in ev}

@@ -116,9 +116,11 @@ def build_parser() -> argparse.ArgumentParser:
                    help="velocity change of the zero-acceleration factors, rad/s and m/s per "
                         "sqrt(s) (default 0.3,0.15), or 'measured': from the measurement "
                         "stream's own velocity changes (recorded in config.toml)")
-    r.add_argument("--priors", choices=["auto", "posterior", "update"],
-                   help="backend priors: the filter's estimates (posterior) or its measurement "
-                        "updates (update: no double counting of the motion)")
+    r.add_argument("--priors", choices=["auto", "posterior", "update", "measurement"],
+                   help="backend priors: the filter's estimates (posterior), its measurement "
+                        "updates (update: no double counting of the motion) or the raw "
+                        "measurements (measurement: their error size and correlation measured "
+                        "against the motion chain)")
     r.add_argument("--robust", help="robust kernel on the priors: none, huber, cauchy, ...")
     r.add_argument("--runs", type=int, help="repetitions, seeds S..S+K-1")
     r.add_argument("--seed", type=int, help="first seed S")

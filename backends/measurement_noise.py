@@ -1,0 +1,170 @@
+"""The raw measurements as the graph's priors, with an error model that holds for a
+relocalizer (``priors = "measurement"``).
+
+A relocalizer's errors are neither white nor of a known size: neighbouring frames share most
+of their error (autocorrelation 0.5-0.75 at 10 frames on the 7-Scenes streams), and the size
+and the rotation-translation coupling differ by scene and method. Taken as independent, N
+measurements tied by an exact motion chain would state a variance N times too small. The
+model here keeps the estimate of a chain a weighted mean of its measurements and makes its
+stated covariance honest:
+
+* ``calibration`` W (6x6): the covariance of the errors whitened by each frame's measurement
+  covariance ``B_k`` (the stream's per-frame covariance, or the filter's ``measurement_cov``);
+* ``inflation`` tau: the errors' integrated autocorrelation time in frames, ``1 + 2 sum_l
+  rho(l)`` (Sokal's automatic window), so that N correlated frames count as N / tau
+  independent ones (the variance of the mean of a stationary sequence, for N >> tau).
+
+Frame k's prior covariance is ``tau L_k W L_k^T`` (``B_k = L_k L_k^T``; gtsam chart
+``[rotation, translation]`` in the body frame).
+
+:func:`estimate_measurement_noise` measures W and tau from a stream before the run, against
+the chain its motion inputs make (a robust batch fit of the raw measurements tied by the
+motion's between factors): no ground truth. It needs the motion inputs ahead of the run
+(oracle motion; odometry read from a file); a run records the values in its ``config.toml``,
+so a live localizer or a rerun takes them from there.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Sequence
+
+import numpy as np
+
+from hybridloc.backends.batch import BatchConfig, BatchSmoother
+from hybridloc.backends.factors import GraphInput
+from hybridloc.defaults import CHI2_6DOF_999
+from hybridloc.errors import ConfigError, InputError
+from hybridloc.io.trajectory import Trajectory
+from hybridloc.lie.geometry import local_coordinates
+from hybridloc.numerics import robust_std
+
+#: Sokal's window: the autocorrelation is summed up to the first lag l >= SOKAL_WINDOW * tau(l)
+#: (5 is the usual choice: the truncation bias is then below e^-5 for an exponential decay).
+SOKAL_WINDOW = 5.0
+#: The longest lag summed (frames): a sequence's own length bounds what can be measured.
+MAX_LAG = 500
+#: The fewest measured frames an estimate is made of.
+MIN_FRAMES = 30
+#: The chain fit's robust kernel and threshold (whitened): a redescending kernel, so that gross
+#: failures do not bend the chain the residuals are measured against.
+FIT_ROBUST = ("cauchy", 2.0)
+
+
+@dataclass(frozen=True)
+class MeasurementPriors:
+    """Frame k's prior is its measurement with covariance ``inflation * L_k W L_k^T``
+    (``calibration`` W 6x6, ``B_k = L_k L_k^T`` the frame's measurement covariance)."""
+
+    calibration: np.ndarray
+    inflation: float = 1.0
+
+    def __post_init__(self) -> None:
+        W = np.asarray(self.calibration, dtype=np.float64).reshape(6, 6)
+        if not np.isfinite(W).all() or not np.allclose(W, W.T, atol=1e-9 * np.abs(W).max()):
+            raise ConfigError("prior_calibration must be a finite symmetric 6x6 matrix")
+        try:
+            np.linalg.cholesky(W)
+        except np.linalg.LinAlgError:
+            raise ConfigError("prior_calibration must be positive definite") from None
+        if not (np.isfinite(self.inflation) and self.inflation >= 1.0):
+            raise ConfigError(f"prior_inflation must be >= 1, got {self.inflation}")
+        object.__setattr__(self, "calibration", W)
+
+    @classmethod
+    def from_config(cls, calibration: Sequence[float] | None, inflation: float
+                    ) -> "MeasurementPriors":
+        """From ``BackendConfig.prior_calibration`` (36 values, row-major; None: identity) and
+        ``prior_inflation``."""
+        W = np.eye(6) if calibration is None else np.asarray(calibration, dtype=np.float64)
+        if W.size != 36:
+            raise ConfigError(f"prior_calibration needs 36 values (6x6), got {W.size}")
+        return cls(W.reshape(6, 6), float(inflation))
+
+    def frame_cov(self, base: np.ndarray) -> np.ndarray:
+        """The error covariance of one frame whose measurement covariance is ``base`` (6x6):
+        ``L W L^T``, without the inflation (what one frame's error is, for a gate)."""
+        L = np.linalg.cholesky(0.5 * (base + base.T))
+        C = L @ self.calibration @ L.T
+        return 0.5 * (C + C.T)
+
+    def cov(self, base: np.ndarray) -> np.ndarray:
+        """The prior covariance of a frame whose measurement covariance is ``base`` (6x6):
+        ``inflation * L W L^T``."""
+        return self.inflation * self.frame_cov(base)
+
+
+@dataclass(frozen=True)
+class NoiseEstimate:
+    """What :func:`estimate_measurement_noise` measured: the priors, the frames it used
+    (inliers of the whitened residuals) and the lag its autocorrelation sum stopped at."""
+
+    priors: MeasurementPriors
+    n_frames: int
+    window: int
+
+
+def robust_covariance(x: np.ndarray, gate: float = CHI2_6DOF_999, iterations: int = 5
+                      ) -> tuple[np.ndarray, np.ndarray]:
+    """A covariance of the rows of ``x`` (N, D) about zero that gross rows do not inflate:
+    start from the robust per-column standard deviations, then repeatedly the sample
+    covariance of the rows inside the squared Mahalanobis ``gate`` (the 0.999 quantile of
+    chi-square 6: a Gaussian sample loses 0.1% of its rows and under 1% of its variance).
+    Returns the covariance and the inlier mask."""
+    x = np.asarray(x, dtype=np.float64)
+    C = np.diag(np.maximum(robust_std(x), 1e-12) ** 2)
+    ok = np.ones(len(x), dtype=bool)
+    for _ in range(iterations):
+        m2 = np.einsum("ni,ij,nj->n", x, np.linalg.inv(C), x)
+        ok = m2 < gate
+        if ok.sum() <= x.shape[1]:
+            break
+        C = x[ok].T @ x[ok] / ok.sum()
+    return 0.5 * (C + C.T), ok
+
+
+def integrated_autocorrelation(u: np.ndarray, segments: np.ndarray, ok: np.ndarray,
+                               window: float = SOKAL_WINDOW, max_lag: int = MAX_LAG
+                               ) -> tuple[float, int]:
+    """``tau = 1 + 2 sum_l rho(l)`` of the rows of ``u`` (N, D, whitened: unit covariance),
+    ``rho(l)`` the mean of ``u_k . u_{k+l} / D`` over pairs in one segment with both rows in
+    ``ok``; the sum stops at the first ``l >= window * tau`` (Sokal), or where fewer than 10
+    pairs are left. Returns ``(tau, last lag)``, tau at least 1."""
+    seg = np.asarray(segments)
+    var = float(np.mean(np.sum(u[ok] ** 2, 1)))
+    tau, lag = 1.0, 0
+    for lag in range(1, min(max_lag, len(u) - 1) + 1):
+        p = (seg[lag:] == seg[:-lag]) & ok[lag:] & ok[:-lag]
+        if p.sum() < 10:
+            break
+        tau += 2.0 * float(np.mean(np.sum(u[lag:][p] * u[:-lag][p], 1))) / var
+        if lag >= window * tau:
+            break
+    return max(tau, 1.0), lag
+
+
+def estimate_measurement_noise(frames: Trajectory, valid: np.ndarray, base_covs: np.ndarray,
+                               motions: Sequence) -> NoiseEstimate:
+    """W and tau (see the module) of a stream's measurements (``frames`` where ``valid``, each
+    with its measurement covariance ``base_covs[k]``), against the chain of its ``motions``
+    (frame k's relative pose input, or None: see :class:`GraphInput`).
+
+    The chain: a batch fit of the measurements tied by the motions' between factors, Cauchy on
+    the priors. The residuals ``Log(x_k^-1 z_k)`` are whitened by ``B_k``; W is their robust
+    covariance, tau the integrated autocorrelation of the residuals whitened by W as well.
+    The residuals are measured against a fit to the same measurements, so both are slightly
+    low on short sequences (the fit follows part of each sequence's mean error)."""
+    valid = np.asarray(valid, dtype=bool)
+    if valid.sum() < MIN_FRAMES:
+        raise InputError(f"the measurement noise needs at least {MIN_FRAMES} measured frames, "
+                         f"the stream has {int(valid.sum())}")
+    g = GraphInput(frames, base_covs, motions, valid)
+    robust, thr = FIT_ROBUST
+    fit = BatchSmoother(BatchConfig(robust=robust, robust_threshold=thr, covariances=False)
+                        ).run(g).streams["batch"].trajectory
+    r = local_coordinates(fit.R[valid], fit.t[valid], frames.R[valid], frames.t[valid])
+    L = np.linalg.cholesky(0.5 * (base_covs[valid] + np.swapaxes(base_covs[valid], 1, 2)))
+    w = np.linalg.solve(L, r[..., None])[..., 0]
+    W, ok = robust_covariance(w)
+    u = np.linalg.solve(np.linalg.cholesky(W), w.T).T
+    tau, lag = integrated_autocorrelation(u, frames.segments[valid], ok)
+    return NoiseEstimate(MeasurementPriors(W, tau), int(ok.sum()), lag)

@@ -1,0 +1,140 @@
+"""Measurement priors: the error model of a relocalizer stream (size, coupling, correlation
+length) measured against its motion chain, and the consistency it gives the graph.
+
+References: the integrated autocorrelation time of an AR(1) sequence, ``(1 + rho) / (1 - rho)``
+(closed form); the covariance the errors were drawn with; NEES against chi-square 6."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from hybridloc.backends.factors import GraphInput
+from hybridloc.backends.isam2 import ISAM2Config, SlidingWindowISAM2
+from hybridloc.backends.measurement_noise import (
+    MeasurementPriors,
+    estimate_measurement_noise,
+    integrated_autocorrelation,
+    robust_covariance,
+)
+from hybridloc.errors import ConfigError, InputError
+from hybridloc.evaluation.consistency import nees
+from hybridloc.frontends.pf.motion import OracleMotion
+from hybridloc.io.trajectory import Trajectory
+from hybridloc.lie.geometry import retract
+from hybridloc.simulation.poses import handheld_path
+
+#: The error covariance of the synthetic relocalizer (gtsam chart [rotation, translation]):
+#: 10 mrad and 20 mm, rotation about x coupled with translation along y (0.8), as a camera's
+#: pose error is when it turns about a point in the scene.
+SD = np.array([0.01, 0.01, 0.01, 0.02, 0.02, 0.02])
+CORR = np.eye(6)
+CORR[0, 4] = CORR[4, 0] = 0.8
+SIGMA = CORR * np.outer(SD, SD)
+
+
+def ar1(n: int, rho: float, cov: np.ndarray, seed: int) -> np.ndarray:
+    """A stationary 6-D AR(1) sequence with covariance ``cov`` and lag-1 correlation rho."""
+    rng = np.random.default_rng(seed)
+    L = np.linalg.cholesky(cov)
+    e = np.zeros((n, 6))
+    e[0] = L @ rng.normal(size=6)
+    for k in range(1, n):
+        e[k] = rho * e[k - 1] + np.sqrt(1 - rho ** 2) * (L @ rng.normal(size=6))
+    return e
+
+
+def relocalizer_stream(n: int, rho: float, seed: int = 0, gross: int = 0):
+    """Ground truth, measurements ``x_k Exp(e_k)`` with AR(1) errors (``gross`` frames 1 m /
+    1 rad off instead) and the exact oracle chain."""
+    gt = handheld_path(n, hz=30.0, seed=seed)
+    e = ar1(n, rho, SIGMA, seed + 1)
+    if gross:
+        idx = np.random.default_rng(seed + 2).choice(n, gross, replace=False)
+        e[idx] = 1.0
+    R, t = retract(gt.R, gt.t, e)
+    meas = Trajectory(gt.timestamps, R, t)
+    oracle = OracleMotion(gt, factor_std=3e-5)
+    return gt, meas, [oracle.motion(k) for k in range(n)]
+
+
+@pytest.mark.parametrize("rho", [0.0, 0.8, 0.95])
+def test_integrated_autocorrelation_of_ar1_is_its_closed_form(rho):
+    u = ar1(20000, rho, np.eye(6), seed=3)
+    tau, _ = integrated_autocorrelation(u, np.zeros(len(u), int), np.ones(len(u), bool))
+    assert tau == pytest.approx((1 + rho) / (1 - rho), rel=0.15)
+
+
+def test_autocorrelation_does_not_pair_frames_of_two_segments():
+    # two halves, each constant: within a segment every pair correlates fully, across none
+    u = np.repeat(np.array([[1.0] * 6, [-1.0] * 6]), 200, axis=0)
+    seg = np.repeat([0, 1], 200)
+    tau_seg, _ = integrated_autocorrelation(u, seg, np.ones(400, bool), max_lag=50)
+    assert tau_seg == pytest.approx(1 + 2 * 50, rel=1e-9)      # all 50 lags at rho = 1
+    tau_one, _ = integrated_autocorrelation(u, np.zeros(400, int), np.ones(400, bool),
+                                            max_lag=50)
+    assert tau_one < tau_seg                                    # the sign change is counted
+
+
+def test_robust_covariance_ignores_gross_rows():
+    rng = np.random.default_rng(4)
+    x = rng.multivariate_normal(np.zeros(6), SIGMA, size=5000)
+    x[:250] = rng.normal(scale=1.0, size=(250, 6))              # 5% gross rows, 50x larger
+    C, ok = robust_covariance(x)
+    assert not ok[:250].any() and ok[250:].mean() > 0.99
+    assert np.abs(C - SIGMA).max() < 0.1 * np.abs(SIGMA).max()
+
+
+def test_estimate_recovers_the_error_model_without_ground_truth():
+    rho = 0.8
+    gt, meas, motions = relocalizer_stream(4000, rho, gross=40)
+    base = np.tile(np.diag([0.03 ** 2] * 6), (len(gt), 1, 1))
+    est = estimate_measurement_noise(meas, np.ones(len(gt), bool), base, motions)
+    S = 0.03 ** 2 * est.priors.calibration                      # L W L^T with L = 0.03 I
+    assert np.abs(S - SIGMA).max() < 0.15 * np.abs(SIGMA).max()
+    assert S[0, 4] / np.sqrt(S[0, 0] * S[4, 4]) == pytest.approx(0.8, abs=0.08)
+    assert est.priors.inflation == pytest.approx((1 + rho) / (1 - rho), rel=0.3)
+    assert est.n_frames <= len(gt) - 40                          # the gross frames left out
+
+
+def test_inflated_priors_make_the_causal_graph_consistent():
+    """With the measured model the causal stream's ANEES lies inside 3-12 (6 is consistent);
+    the same priors taken as independent (inflation 1) are over-confident by about tau."""
+    gt, meas, motions = relocalizer_stream(2500, 0.8, seed=5)
+    base = np.tile(np.diag([0.03 ** 2] * 6), (len(gt), 1, 1))
+    model = estimate_measurement_noise(meas, np.ones(len(gt), bool), base, motions).priors
+    anees = {}
+    for name, m in (("measured", model), ("white", MeasurementPriors(model.calibration, 1.0))):
+        g = GraphInput(meas, np.array([m.cov(b) for b in base]), motions)
+        s = SlidingWindowISAM2(ISAM2Config(lag_frames=10, robust="huber")).run(g).streams[
+            "isam2_causal"]
+        anees[name] = float(np.mean(nees(s.trajectory, gt, s.covs)))
+    assert 3.0 <= anees["measured"] <= 12.0
+    assert anees["white"] > 3 * anees["measured"]
+
+
+def test_prior_covariance_is_the_scaled_calibration_in_the_frame_metric():
+    rng = np.random.default_rng(6)
+    A = rng.normal(size=(6, 6))
+    W = A @ A.T + 6 * np.eye(6)
+    B = np.diag(rng.uniform(0.01, 0.1, 6) ** 2)
+    m = MeasurementPriors(W, 7.0)
+    L = np.linalg.cholesky(B)
+    assert np.allclose(m.cov(B), 7.0 * L @ W @ L.T)
+    assert np.allclose(MeasurementPriors.from_config(None, 2.0).cov(B), 2.0 * B)
+
+
+@pytest.mark.parametrize("cal, inflation, match", [
+    (-np.eye(6), 1.0, "positive definite"),
+    (np.eye(6), 0.5, "prior_inflation"),
+    (np.triu(np.ones((6, 6))), 1.0, "symmetric"),
+])
+def test_bad_error_models_are_refused(cal, inflation, match):
+    with pytest.raises(ConfigError, match=match):
+        MeasurementPriors(cal, inflation)
+
+
+def test_too_short_a_stream_is_refused():
+    gt, meas, motions = relocalizer_stream(20, 0.5)
+    with pytest.raises(InputError, match="at least 30 measured frames"):
+        estimate_measurement_noise(meas, np.ones(20, bool),
+                                   np.tile(np.eye(6), (20, 1, 1)), motions)
