@@ -202,7 +202,9 @@ class Localizer:
         self.seed = seed
         self.priors = priors
         self.prior_model = prior_model or MeasurementPriors(np.eye(6))
-        self._measurements: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
+        #: frame -> (R, t, prior covariance, one frame's error covariance) of its measurement
+        self._measurements: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray,
+                                            np.ndarray]] = {}
         self.pf = ParticleFilter(filter_config, seed=seed, report_updates=priors == "update")
         self.tracker = FilterTracker(self.pf, motion)
         self.motion = motion
