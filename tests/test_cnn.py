@@ -443,3 +443,22 @@ def test_bad_images_and_models(rendered, tmp_path):
     with pytest.raises(ConfigError):
         from hybridloc.frontends.cnn.source import CNNConfig
         CNNMeasurements(syn / "query", model, CNNConfig(feed="both")).load()
+
+
+def test_a_model_folder_moves_with_its_training_data(rendered, tmp_path):
+    """The model records its training images relative to itself: the demo trains into a
+    staging folder it renames at the end, and an absolute path named the staging folder (a
+    rerun from the demo's config.toml then found no training images)."""
+    import shutil
+
+    from hybridloc.frontends.cnn.training import load_model
+    _, _, syn = rendered
+    staged = tmp_path / ".staging"
+    shutil.copytree(syn / "train", staged / "data" / "train")
+    train_net(staged / "data" / "train", staged / "model",
+              cfg=TrainConfig(epochs=1, pairs_per_epoch=32, seed=0), progress=False)
+    final = tmp_path / "final"
+    staged.rename(final)
+    m = load_model(final / "model")
+    assert m.data.resolve() == (final / "data" / "train").resolve() and m.data.is_dir()
+    assert load_model(final / "model", data=syn / "train").data == syn / "train"

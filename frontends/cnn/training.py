@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import logging
 import math
+import os
 import time
 import zipfile
 from dataclasses import asdict, dataclass
@@ -117,12 +118,25 @@ def recall_at_1(db_desc: np.ndarray, db_poses: Trajectory, q_desc: np.ndarray,
     return float(ok.mean())
 
 
+def data_reference(data: Path, folder: Path) -> str:
+    """Where a model folder records its training images: relative to the model folder, so
+    that the two move together (the demo writes both into a staging folder it renames at the
+    end; an absolute path would name the staging folder)."""
+    return os.path.relpath(data.resolve(), folder.resolve())
+
+
+def resolve_data(reference: str, folder: Path) -> Path:
+    """The training images a model folder names (relative to it; absolute in older ones)."""
+    ref = Path(reference)
+    return ref if ref.is_absolute() else folder / ref
+
+
 def _save_checkpoint(path: Path, net, opt, epoch: int, net_cfg: NetConfig, cfg: TrainConfig,
                      data: Path, history: list) -> None:
     """Tensors in ``checkpoint.pt`` (network and optimizer state, nothing else), metadata in
     ``checkpoint.json``: a model folder is data, and loading it never runs code."""
     meta = {"format": MODEL_FORMAT, "net": net_cfg.to_dict(), "train": asdict(cfg),
-            "data": str(data.resolve()), "epoch": epoch, "history": history}
+            "data": data_reference(data, path.parent), "epoch": epoch, "history": history}
     state = {"state_dict": net.state_dict(), "optimizer": opt.state_dict()}
     atomic_write(path, lambda f: torch.save(state, f), binary=True)
     write_json(path.with_suffix(".json"), meta)
@@ -241,7 +255,7 @@ def train(data: str | Path, out: str | Path, net_cfg: NetConfig = NetConfig(),
         f, descriptors=desc, timestamps=poses.timestamps, R=poses.R, t=poses.t,
         names=np.array(poses.names)), binary=True)
     write_json(out / "model.json", {"format": MODEL_FORMAT, "net": net_cfg.to_dict(),
-                                    "train": asdict(cfg), "data": str(data.resolve()),
+                                    "train": asdict(cfg), "data": data_reference(data, out),
                                     "history": history})
     return {"history": history, "frames": n}
 
@@ -305,4 +319,5 @@ def load_model(folder: str | Path, device: str = "cpu", data: str | Path | None 
     if desc.ndim != 2 or desc.shape[1] != cfg.dim:
         raise InputError(f"database descriptors of shape {desc.shape}, the network makes "
                          f"{cfg.dim} per image", db_p)
-    return Model(net, cfg, Database(desc, poses), Path(data or meta["data"]), names, device)
+    return Model(net, cfg, Database(desc, poses),
+                 Path(data) if data else resolve_data(meta["data"], folder), names, device)
