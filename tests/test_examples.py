@@ -36,6 +36,11 @@ def test_compare_and_bound(tmp_path):
     out = run("examples/smoothing_bound.py", "--data", str(data / "7scenes_relocalizer_estimates"),
               "--scenes", "heads")
     assert "heads_dsac_rgb" in out
+    out = run("examples/prior_noise_check.py", "--data",
+              str(data / "7scenes_relocalizer_estimates"), "--scenes", "heads", "--methods",
+              "dsac_rgb")
+    row = out.splitlines()[1].split()
+    assert row[0] == "heads_dsac_rgb" and float(row[1]) >= 1 and float(row[2]) >= 1
 
 
 @pytest.mark.slow
