@@ -317,6 +317,7 @@ def test_auto_backend_follows_the_motion_source():
     cv = resolve_backend(BackendConfig(), "constant-velocity")
     assert (cv.motion_factors, cv.priors, cv.robust) == ("constant-velocity", "update", "huber")
     for source, priors, robust in (("oracle", "measurement", "huber"),
+                                   ("vo-rgbd", "measurement", "huber"),
                                    ("odometry.txt", "posterior", "none")):
         b = resolve_backend(BackendConfig(), source)
         assert (b.motion_factors, b.priors, b.robust) == ("between", priors, robust)

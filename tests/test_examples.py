@@ -73,6 +73,9 @@ def test_benchmarks_run(tmp_path):
     out = run("benchmarks/localizer_latency.py", "--data",
               str(shared("7scenes_relocalizer_estimates")), "--frames", "40", "--lag", "10")
     assert out.count(" total ") == 4 and "p95 ms" in out
+    out = run("benchmarks/measurement_noise.py", "--data",
+              str(shared("7scenes_relocalizer_estimates")), "--scenes", "heads")
+    assert out.splitlines()[1].split()[0] == "heads_dsac_rgb"
     syn = tmp_path / "syn"
     assert main_synth(syn)
     out = run("benchmarks/vo_accuracy.py", str(syn), "--frames", "12")

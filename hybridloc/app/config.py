@@ -142,8 +142,9 @@ class BackendConfig:
     ``auto`` (the default of ``priors``, ``robust`` and ``motion_factors``; see
     :func:`resolve_backend`): with a constant-velocity motion source the constant-velocity
     graph (zero-acceleration factors, update priors, Huber on the priors); with odometry
-    motion the graph of issue 4 (between factors, posterior priors) with Huber; with the
-    oracle between factors, measurement priors and Huber. A value given explicitly is kept."""
+    file motion the graph of issue 4 (between factors, posterior priors); with the oracle and
+    metric visual odometry between factors, measurement priors and Huber. A value given
+    explicitly is kept."""
 
     names: list[str] = field(default_factory=lambda: ["isam2"])
     lag_frames: int | None = 30
@@ -158,6 +159,12 @@ class BackendConfig:
     prior_noise_source: str = "measurements"
     prior_calibration: list[float] | None = None
     prior_inflation: float = 1.0
+
+
+#: Motion sources whose graph takes measurement priors by default (``auto``): chosen over the
+#: filter's posteriors by leave-one-scene-out on the 16 shared 7-Scenes streams (oracle) and
+#: leave-one-room-out on the rendered rooms (RGB-D odometry), docs/RESULTS.md sections 7 and 6c.
+MEASUREMENT_PRIOR_SOURCES = ("oracle", "vo", "vo-rgbd")
 
 
 def resolve_backend(backend: BackendConfig, motion_source: str) -> BackendConfig:
@@ -175,9 +182,10 @@ def resolve_backend(backend: BackendConfig, motion_source: str) -> BackendConfig
     correlation measured against the chain (:mod:`hybridloc.backends.measurement_noise`):
     chosen by leave-one-scene-out on the 16 shared 7-Scenes streams over the filter's
     posterior and its updates (docs/RESULTS.md section 7), and the only priors whose
-    covariances the chain does not make over-confident. Visual
-    odometry (``vo``, ``vo-rgbd``) is a measured motion with its own millimetre-level
-    covariance: between factors, posterior priors and Huber, as the oracle. Monocular odometry
+    covariances the chain does not make over-confident. Metric visual odometry (``vo``,
+    ``vo-rgbd``) is a measured motion with its own millimetre-level covariance: between
+    factors, measurement priors (chosen by leave-one-room-out on the rendered rooms, section
+    6c) and Huber, as the oracle. Monocular odometry
     (``vo-mono``) measures the rotation and the direction of travel, not the speed, which its
     filter input takes from the filter's own estimates as a constant-velocity source does: both
     motion factors (the measured rotation and direction, and the zero-acceleration model for
@@ -186,7 +194,8 @@ def resolve_backend(backend: BackendConfig, motion_source: str) -> BackendConfig
     tight = motion_source == "oracle" or motion_source.startswith("vo")
     auto: dict[str, str] = {"motion_factors": "constant-velocity" if cv else "between",
                             "priors": "update" if cv else
-                            "measurement" if motion_source == "oracle" else "posterior",
+                            "measurement" if motion_source in MEASUREMENT_PRIOR_SOURCES
+                            else "posterior",
                             "robust": "huber" if cv or tight else "none"}
     if motion_source == "vo-mono":
         auto = {"motion_factors": "both", "priors": "update", "robust": "huber"}
