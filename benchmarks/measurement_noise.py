@@ -13,8 +13,8 @@ from pathlib import Path
 
 import numpy as np
 
-from hybridloc.app.config import InputConfig, MotionConfig
-from hybridloc.app.sources import FileMeasurements, make_motion
+from hybridloc.app.config import MotionConfig
+from hybridloc.app.sources import make_motion, seven_scenes_stream
 from hybridloc.backends.factors import GraphInput
 from hybridloc.backends.isam2 import ISAM2Config, SlidingWindowISAM2
 from hybridloc.backends.measurement_noise import estimate_measurement_noise
@@ -30,9 +30,7 @@ def main() -> None:
     print(f"{'stream':<18}{'frames':>7}{'model s':>9}{'ms/frame':>9}{'iSAM2 s':>9}{'ratio':>7}")
     for scene in a.scenes:
         for m in a.methods:
-            s = FileMeasurements(InputConfig(
-                measurements=str(a.data / "estimates" / f"{scene}_{m}.txt"),
-                groundtruth=str(a.data / "groundtruth" / f"{scene}_test.txt"))).load()
+            s = seven_scenes_stream(a.data, scene, m)
             oracle = make_motion(MotionConfig("oracle"), s)
             motions = [oracle.motion(k) for k in range(len(s))]
             base = np.tile(np.eye(6) * 0.03 ** 2, (len(s), 1, 1))

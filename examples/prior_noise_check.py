@@ -13,8 +13,8 @@ from pathlib import Path
 
 import numpy as np
 
-from hybridloc.app.config import InputConfig, MotionConfig
-from hybridloc.app.sources import FileMeasurements, make_motion
+from hybridloc.app.config import MotionConfig
+from hybridloc.app.sources import make_motion, seven_scenes_stream
 from hybridloc.backends.measurement_noise import (
     estimate_measurement_noise,
     integrated_autocorrelation,
@@ -36,9 +36,7 @@ def main() -> None:
           f"{'var truth/meas':>15}{'shortfall':>10}")
     for scene in a.scenes:
         for m in a.methods:
-            s = FileMeasurements(InputConfig(
-                measurements=str(a.data / "estimates" / f"{scene}_{m}.txt"),
-                groundtruth=str(a.data / "groundtruth" / f"{scene}_test.txt"))).load()
+            s = seven_scenes_stream(a.data, scene, m)
             oracle = make_motion(MotionConfig("oracle"), s)
             base = np.tile(np.eye(6) * a.sigma ** 2, (len(s), 1, 1))
             est = estimate_measurement_noise(s.frames, s.valid, base,

@@ -16,8 +16,7 @@ import json
 from collections import defaultdict
 from pathlib import Path
 
-from hybridloc.app.config import InputConfig
-from hybridloc.app.sources import FileMeasurements
+from hybridloc.app.sources import seven_scenes_stream
 from hybridloc.evaluation.metrics import frame_errors, running_mean_error
 
 
@@ -41,9 +40,7 @@ def main() -> None:
     report, held = {}, 0
     for name, rs in sorted(by_stream.items()):
         scene, method = name.split("_", 1)
-        s = FileMeasurements(InputConfig(
-            measurements=str(s7 / "estimates" / f"{name}.txt"),
-            groundtruth=str(s7 / "groundtruth" / f"{scene}_test.txt"))).load()
+        s = seven_scenes_stream(s7, scene, method)
         ref = running_mean_error(s.frames, s.valid, s.groundtruth)[s.valid]
         raw = frame_errors(s.frames.subset(s.valid), s.groundtruth.subset(s.valid))
         mean_r = max(float(r["translation_mean_ratio"]) for r in rs)

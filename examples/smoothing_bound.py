@@ -21,8 +21,8 @@ from pathlib import Path
 
 import numpy as np
 
-from hybridloc.app.config import InputConfig, MotionConfig
-from hybridloc.app.sources import FileMeasurements, make_motion
+from hybridloc.app.config import MotionConfig
+from hybridloc.app.sources import make_motion, seven_scenes_stream
 from hybridloc.backends.batch import BatchConfig, BatchSmoother
 from hybridloc.backends.factors import MAX_STIFFNESS, GraphInput, measured_cv_acc
 from hybridloc.evaluation.metrics import frame_errors, running_mean_error
@@ -61,9 +61,7 @@ def main() -> None:
           f"{'raw max':>9}{'bound max':>11}{'ratio':>7}")
     for scene in a.scenes:
         for m in a.methods:
-            s = FileMeasurements(InputConfig(
-                measurements=str(a.data / "estimates" / f"{scene}_{m}.txt"),
-                groundtruth=str(a.data / "groundtruth" / f"{scene}_test.txt"))).load()
+            s = seven_scenes_stream(a.data, scene, m)
             name = f"{scene}_{m}"
             r = frame_errors(s.frames.subset(s.valid), s.groundtruth.subset(s.valid))["translation"]
 

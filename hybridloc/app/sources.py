@@ -115,6 +115,16 @@ class FileMeasurements:
                                  extra_covs=extra_covs)
 
 
+def seven_scenes_stream(root: str | Path, scene: str, method: str) -> MeasurementStream:
+    """A shared 7-Scenes relocalizer stream: ``root/estimates/<scene>_<method>.txt`` with the
+    ground truth ``root/groundtruth/<scene>_test.txt`` (the layout of
+    ``7scenes_relocalizer_estimates``)."""
+    root = Path(root)
+    return FileMeasurements(InputConfig(
+        measurements=str(root / "estimates" / f"{scene}_{method}.txt"),
+        groundtruth=str(root / "groundtruth" / f"{scene}_test.txt"))).load()
+
+
 def sidecar_path(pose_file: str | Path) -> Path:
     """Where a pose file's per-frame covariances lie beside it: ``<stem>_cov.npy`` (as
     hybridloc writes its own streams: ``pf.txt`` and ``pf_cov.npy``)."""
