@@ -413,6 +413,10 @@ def test_train_and_run_images_cli(rendered, tmp_path):
                  "--quiet"]) == 0
     toml = (out2 / "config.toml").read_text()
     assert 'preset = "cnn"' in toml and 'cnn_select = "first"' in toml
+    # no --motion on a folder with depth: RGB-D odometry, whose default graph takes measurement
+    # priors; 18 measured frames are too few to measure their error model: the posteriors, as
+    # config.toml records
+    assert 'source = "vo"' in toml and 'priors = "posterior"' in toml
     assert "cnn_candidates = 2" in toml
     assert 'cnn_select = "fuse"' in (out / "config.toml").read_text()
     assert "cnn_feature_width = 320" in (out / "config.toml").read_text()

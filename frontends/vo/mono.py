@@ -215,6 +215,13 @@ class MonoOdometry:
         E, mask = cv2.findEssentialMat(na, nb, np.eye(3), method=cv2.USAC_DEFAULT,
                                        prob=0.999, threshold=thr)
         if E is None or mask is None or E.shape[0] < 3 or int(mask.sum()) < c.min_inliers:
+            # no parallax at all (a camera that only turned, or stood still) leaves the
+            # essential matrix undetermined, and RANSAC may find no model: the rotation alone,
+            # when enough matches agree with it
+            Rr, crot, rot_res = rotation_fit(na, nb, self.focal)
+            if int((rot_res < c.ransac_px).sum()) >= c.min_inliers:
+                return self._rotation_only(Rr, crot, int((rot_res < c.ransac_px).sum()),
+                                           "essential matrix undetermined (no parallax)")
             return failed_result(f"essential matrix RANSAC found "
                                  f"{0 if mask is None else int(mask.sum())} inliers "
                                  f"(< {c.min_inliers})")
@@ -266,10 +273,17 @@ class MonoOdometry:
                 return VOResult(True, R, np.zeros(3), cov, "rotation", n,
                                 reason="translation direction too uncertain")
         # the direction is not observed: rotation only, fitted to the bearings
+        return self._rotation_only(Rr, crot, n, "translation direction not observed (too "
+                                   "little parallax)")
+
+    def _rotation_only(self, R: np.ndarray, crot: np.ndarray, n: int, reason: str
+                       ) -> VOResult:
+        """A rotation-only result: ``R`` with its bearing fit's covariance ``crot`` (scaled,
+        floored), the translation unobserved."""
+        c = self.cfg
         cov = np.diag([0.0] * 3 + [FAILED_SIGMAS[1] ** 2] * 3)
         cov[:3, :3] = c.cov_scale * crot + c.floor_rad ** 2 * np.eye(3)
-        return VOResult(True, Rr, np.zeros(3), cov, "rotation", n,
-                        reason="translation direction not observed (too little parallax)")
+        return VOResult(True, R, np.zeros(3), cov, "rotation", n, reason=reason)
 
     def _choose(self, na: np.ndarray, nb: np.ndarray, candidates: list
                 ) -> tuple[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None,

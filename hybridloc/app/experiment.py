@@ -37,7 +37,7 @@ from hybridloc.app.pipeline import (
 from hybridloc.app.registry import make_backends, make_frontend, prior_model
 from hybridloc.app.sources import make_motion, vo_kind
 from hybridloc.backends.factors import measured_cv_acc
-from hybridloc.backends.measurement_noise import estimate_measurement_noise
+from hybridloc.backends.measurement_noise import MIN_FRAMES, estimate_measurement_noise
 from hybridloc.errors import ConfigError
 from hybridloc.evaluation import plots, recording
 from hybridloc.evaluation.consistency import DOF, chi2_interval, nees
@@ -114,10 +114,17 @@ def decide_prior_noise(cfg: RunConfig, stream: MeasurementStream) -> RunConfig:
     its motion chain (:func:`~hybridloc.backends.measurement_noise.estimate_measurement_noise`)
     when ``priors = "measurement"`` and ``prior_noise_source = "measurements"``; recorded as
     ``config`` so that a rerun (or a live localizer given the config) uses the same values.
+    A stream with fewer than ``MIN_FRAMES`` measured frames, or metric odometry that is partly
+    monocular, takes the filter's posteriors instead (a warning; config.toml records it).
     Otherwise unchanged."""
     b = cfg.backend
     if b.priors != "measurement" or b.prior_noise_source == "config":
         return cfg
+    if int(np.sum(stream.valid)) < MIN_FRAMES:
+        log.warning("measurement priors need at least %d measured frames to measure their "
+                    "error model; this stream has %d: the graph takes the filter's posteriors "
+                    "instead", MIN_FRAMES, int(np.sum(stream.valid)))
+        return replace(cfg, backend=replace(b, priors="posterior"))
     motion = make_motion(cfg.motion, stream)
     if not motion_known_ahead(cfg.motion.source, motion) and isinstance(
             motion, VisualOdometryMotion):
