@@ -126,14 +126,14 @@ def decide_prior_noise(cfg: RunConfig, stream: MeasurementStream) -> RunConfig:
                     "instead", MIN_FRAMES, int(np.sum(stream.valid)))
         return replace(cfg, backend=replace(b, priors="posterior"))
     motion = make_motion(cfg.motion, stream)
-    if not motion_known_ahead(cfg.motion.source, motion) and isinstance(
-            motion, VisualOdometryMotion):
+    known = motion_known_ahead(cfg.motion.source, motion)
+    if not known and isinstance(motion, VisualOdometryMotion):
         # 'vo' on a folder where some frames have no depth ran monocular odometry on them
         log.warning("measurement priors need a motion known before the run; this stream's "
                     "odometry is partly scale-free (monocular): the graph takes the filter's "
                     "posteriors instead")
         return replace(cfg, backend=replace(b, priors="posterior"))
-    if not motion_known_ahead(cfg.motion.source, motion):
+    if not known:
         raise ConfigError(f"measurement priors' noise is measured against a motion known before "
                           f"the run (oracle, an odometry file, metric visual odometry); --motion "
                           f"{cfg.motion.source} is not: give prior_noise_source = 'config' with "

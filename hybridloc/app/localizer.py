@@ -202,9 +202,8 @@ class Localizer:
         self.seed = seed
         self.priors = priors
         self.prior_model = prior_model or MeasurementPriors(np.eye(6))
-        #: frame -> (R, t, prior covariance, one frame's error covariance) of its measurement
-        self._measurements: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray,
-                                            np.ndarray]] = {}
+        #: frame -> (R, t, one frame's error covariance) of its measurement
+        self._measurements: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
         self.pf = ParticleFilter(filter_config, seed=seed, report_updates=priors == "update")
         self.tracker = FilterTracker(self.pf, motion)
         self.motion = motion
@@ -324,9 +323,8 @@ class Localizer:
             if vo is not None:
                 lat["vo"] = vo.result()
         if meas is not None and self.priors == "measurement":
-            frame_cov = self.prior_model.frame_cov(self.pf.measurement_cov(cov))
             self._measurements[k] = (meas[0], meas[1],
-                                     self.prior_model.inflation * frame_cov, frame_cov)
+                                     self.prior_model.frame_cov(self.pf.measurement_cov(cov)))
         t0 = time.perf_counter()
         done = self.tracker.step(k, meas, cov, new_segment)
         lat["filter"] = (time.perf_counter() - t0) * 1e3
@@ -382,7 +380,7 @@ class Localizer:
             z = self._measurements.get(j)
             if z is None:
                 return e.R, e.t, e.cov, False
-            R, t, prior_cov, frame_cov = z
+            R, t, frame_cov = z
             d = local_coordinates(e.R, e.t, R, t)
             try:
                 m2 = float(d @ np.linalg.solve(e.cov + frame_cov, d))
@@ -391,7 +389,7 @@ class Localizer:
             if not m2 <= PRIOR_GATE:
                 self.events.setdefault("priors", {})[j] = [Event(EventKind.PRIOR_GATED)]
                 return e.R, e.t, e.cov, False
-            return R, t, prior_cov, True
+            return R, t, self.prior_model.inflation * frame_cov, True
         if self.priors == "update" and e.update is not None:
             return (*e.update, True)
         return e.R, e.t, e.cov, True
