@@ -46,7 +46,6 @@ from hybridloc.evaluation.tables import Column, Table, metric_table
 from hybridloc.events import as_text
 from hybridloc.frontends.pf.filter import measurement_covariance
 from hybridloc.frontends.vo.motion import VisualOdometryMotion
-from hybridloc.io.datasets import read_rgb
 from hybridloc.io.files import OutputFolder, atomic_write, write_json, write_text
 from hybridloc.io.trajectory import write_tum
 
@@ -281,8 +280,8 @@ def _latency_lines(doc: dict[str, Any]) -> list[str]:
 
 
 def write_figures(out: Path, all_runs: Sequence[PipelineResult]) -> list[str]:
-    """The figures of the first run, and the error distributions over all runs (without ground
-    truth: the trajectories and the per-frame uncertainty)."""
+    """The figures of the first run, and the error distributions over ``all_runs`` (without
+    ground truth: the trajectories and the per-frame uncertainty). Returns the file names."""
     r = all_runs[0]
     gt = r.groundtruth
     est = {n: s.trajectory for n, s in r.streams.items() if s.valid is None}
@@ -305,9 +304,7 @@ def write_figures(out: Path, all_runs: Sequence[PipelineResult]) -> list[str]:
         names.append("uncertainty.png")
     if gt is None:
         return names
-    per_run = [{name: frame_errors(s.evaluated(), s.reference(gt))
-                for name, s in rr.streams.items()} for rr in all_runs]
-    errs = per_run[0]
+    errs = {name: frame_errors(s.evaluated(), s.reference(gt)) for name, s in r.streams.items()}
     frames = {name: np.arange(len(gt)) if s.valid is None else np.flatnonzero(s.valid)
               for name, s in r.streams.items()}
     n = len(gt)
@@ -318,10 +315,7 @@ def write_figures(out: Path, all_runs: Sequence[PipelineResult]) -> list[str]:
     plots.trajectories_3d(gt, {**raw, **est}, out / "trajectory_zoom.png", every=1,
                           zoom=slice(z0, z1), oriented=oriented, points_only=list(raw),
                           title=f"zoom: frames {z0}..{z1 - 1}")
-    dist = {name: {k: np.concatenate([e[name][k] for e in per_run])
-                   for k in ("translation", "rotation")} for name in r.streams}
-    plots.error_distributions(dist, out / "error_distributions.png",
-                              title=f"error distributions over {len(all_runs)} run(s)")
+    write_distributions(out, all_runs)
     names += ["trajectory_zoom.png", "error_distributions.png", "recall.png"]
     plots.recall_curves(errs, out / "recall.png", RECALL_THRESHOLDS,
                         title=f"relocalization recall (seed {r.seed})")
@@ -334,6 +328,19 @@ def write_figures(out: Path, all_runs: Sequence[PipelineResult]) -> list[str]:
                                    "bounds of one frame")
         names.append("nees.png")
     return ["errors_per_frame.png"] + names
+
+
+def write_distributions(out: Path, all_runs: Sequence[PipelineResult]) -> None:
+    """The error distributions over all runs (``error_distributions.png``; needs ground
+    truth): the one figure that changes when a run is added."""
+    gt = all_runs[0].groundtruth
+    assert gt is not None
+    dist = {name: {k: np.concatenate([frame_errors(rr.streams[name].evaluated(),
+                                                   rr.streams[name].reference(gt))[k]
+                                      for rr in all_runs])
+                   for k in ("translation", "rotation")} for name in all_runs[0].streams}
+    plots.error_distributions(dist, out / "error_distributions.png",
+                              title=f"error distributions over {len(all_runs)} run(s)")
 
 
 def write_rerun(path: str | Path, r: PipelineResult, stream: MeasurementStream) -> Path:
@@ -349,6 +356,7 @@ def write_rerun(path: str | Path, r: PipelineResult, stream: MeasurementStream) 
                   for name, s in r.streams.items()}
     images = None
     if stream.images is not None:
+        from hybridloc.io.datasets import read_rgb
         images = [(read_rgb(q), read_rgb(k) if k else None) for q, k in stream.images]
     return recording.write_recording(path, r.groundtruth, streams, errors, images)
 
@@ -425,15 +433,16 @@ def _run_into(folder: OutputFolder, cfg: RunConfig, stream: MeasurementStream, f
                          per_run[-1]["pf"]["translation"]["mean"])
             if on_run:
                 on_run(k, r)
-        if results:
-            figures = write_figures(out, results)
-            write_text(out / "report.md", report_markdown(doc, title, figures))
+        if len(results) > 1 and results[0].groundtruth is not None:
+            write_distributions(out, results)    # the first run's figures are written
     except KeyboardInterrupt:
         if results and folder.committed:
             doc = metrics_document(results, per_run, cfg.runs, stream, extra_timings)
             write_json(out / "metrics.json", doc)
             write_tables(out, doc)
             write_text(out / "report.md", report_markdown(doc, title, figures))
+            if len(results) > 1 and results[0].groundtruth is not None:
+                write_distributions(out, results)
         log.warning("interrupted: %d of %d runs finished and written to %s", len(results),
                     cfg.runs, folder.target)
         raise
