@@ -35,6 +35,11 @@ def test_wheel_imports_subpackages(tmp_path):
     assert f"Version: {hybridloc.__version__}" in text          # one version, from the package
     assert "Classifier: License :: OSI Approved :: MIT License" in text
     assert "Project-URL: " in text
+    requires = [ln for ln in text.splitlines() if ln.startswith("Requires-Dist: ")]
+    for name in ("torch", "opencv-python-headless"):       # only through the cnn extra
+        mine = [ln for ln in requires if ln.split()[1].startswith(name)]
+        assert mine and all("extra ==" in ln for ln in mine)
+        assert any('extra == "cnn"' in ln for ln in mine)
     assert any(n.endswith("LICENSE") for n in names)
 
 

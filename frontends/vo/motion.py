@@ -1,10 +1,10 @@
 """Visual odometry as a motion source: the filter's motion model samples the odometry's own
 covariance, and the graph's between factors state it.
 
-:class:`VisualOdometryMotion` holds one :class:`~hybridloc.frontends.vo.rgbd.VOResult` per frame
+:class:`VisualOdometryMotion` holds one :class:`~hybridloc.frontends.vo.result.VOResult` per frame
 (None at a segment's first frame). Where the odometry failed, the frame gets the
 constant-velocity prediction from the filter's own estimates with the configured (wide)
-covariance for the filter, and a between factor of :data:`~hybridloc.frontends.vo.rgbd.
+covariance for the filter, and a between factor of :data:`~hybridloc.frontends.vo.result.
 FAILED_SIGMAS` for the graph: a wide input, never a confident wrong one.
 
 Monocular (scale-free) results: the translation's length is the speed of the filter's own
@@ -24,7 +24,7 @@ import gtsam
 import numpy as np
 
 from hybridloc.frontends.pf.motion import ConstantVelocityMotion, MotionInput
-from hybridloc.frontends.vo.rgbd import FAILED_SIGMAS, VOResult
+from hybridloc.frontends.vo.result import FAILED_SIGMAS, VOResult
 from hybridloc.io.trajectory import Trajectory
 from hybridloc.lie.geometry import compose, matrix_to_euler_zyx
 

@@ -33,13 +33,10 @@ import numpy as np
 from hybridloc.defaults import CHI2_6DOF_95
 from hybridloc.errors import InputError
 from hybridloc.frontends.cnn.locator import pyramid_levels, sift_keypoints
+from hybridloc.frontends.vo.result import FAILED_SIGMAS, VOResult, failed_result  # noqa: F401
 from hybridloc.io.camera import Camera
 from hybridloc.lie.geometry import between, local_coordinates, retract
 from hybridloc.numerics import bisect_decreasing, robust_std
-
-#: Wide motion covariance (rad, m per frame) of a frame whose odometry failed: a motion input
-#: that says how little is known, never a confident wrong one.
-FAILED_SIGMAS = (0.5, 0.5)
 
 
 @dataclass(frozen=True)
@@ -67,39 +64,6 @@ class VOConfig:
     floor_m: float = 0.0
     cov_scale: float = 1.0
     feature_width: int = 1 << 16
-
-
-@dataclass
-class VOResult:
-    """One relative motion ``(R, t)`` = ``x_{k-1}^-1 x_k`` with ``cov`` (gtsam chart), the
-    estimator that gave it (``dense``, ``features`` or ``failed``; monocular: ``essential`` or
-    ``rotation``), its inliers, why it failed, and the ms it took.
-
-    Monocular results are scale-free: for ``essential``, ``t`` is the unit translation
-    direction and ``essential_cov`` (5x5, gtsam's ``EssentialMatrix`` chart: rotation, then
-    direction) its covariance; for ``rotation`` only ``R`` is observed (``t`` zero, the
-    translation block of ``cov`` wide). See :mod:`hybridloc.frontends.vo.mono`."""
-
-    ok: bool
-    R: np.ndarray
-    t: np.ndarray
-    cov: np.ndarray
-    method: str
-    inliers: int = 0
-    reason: str = ""
-    ms: float = 0.0
-    essential_cov: np.ndarray | None = None
-
-    @property
-    def scale_free(self) -> bool:
-        """Whether the translation's length is unobserved (monocular odometry)."""
-        return self.ok and self.method in ("essential", "rotation")
-
-
-def failed_result(reason: str, ms: float = 0.0) -> VOResult:
-    """The identity motion with :data:`FAILED_SIGMAS` (a wide input), flagged as failed."""
-    cov = np.diag([FAILED_SIGMAS[0] ** 2] * 3 + [FAILED_SIGMAS[1] ** 2] * 3)
-    return VOResult(False, np.eye(3), np.zeros(3), cov, "failed", 0, reason, ms)
 
 
 def _project(K: np.ndarray, P: np.ndarray) -> np.ndarray:

@@ -25,9 +25,8 @@ import time
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import Protocol, Sequence, runtime_checkable
+from typing import TYPE_CHECKING, Protocol, Sequence, runtime_checkable
 
-import cv2
 import numpy as np
 
 from hybridloc.app.config import RunConfig, resolve
@@ -39,14 +38,17 @@ from hybridloc.backends.measurement_noise import MeasurementPriors
 from hybridloc.defaults import CHI2_6DOF_999
 from hybridloc.errors import ConfigError, InputError
 from hybridloc.events import Event, EventKind
+from hybridloc.extras import require_extra
 from hybridloc.frontends.pf.filter import FilterEstimate, FilterTracker, ParticleFilter, PFConfig
 from hybridloc.frontends.pf.motion import ConstantVelocityMotion, MotionInput, MotionSource
-from hybridloc.frontends.vo.mono import MonoOdometry, calibrated_mono
 from hybridloc.frontends.vo.motion import VisualOdometryMotion
-from hybridloc.frontends.vo.rgbd import RGBDOdometry, calibrated_odometry
 from hybridloc.io.streams import EstimateStream
 from hybridloc.io.trajectory import Trajectory, fill_missing
 from hybridloc.lie.geometry import local_coordinates
+
+if TYPE_CHECKING:     # the odometry needs OpenCV (the [cnn] extra): imported where used
+    from hybridloc.frontends.vo.mono import MonoOdometry
+    from hybridloc.frontends.vo.rgbd import RGBDOdometry
 
 log = logging.getLogger("hybridloc")
 
@@ -248,10 +250,13 @@ class Localizer:
         cnn = None
         model = model or cfg.input.model
         if model:
+            require_extra("cnn", "a localizer of image frames (a model folder)")
             from hybridloc.frontends.cnn.source import CNNLocalizer
             cnn = CNNLocalizer(model, cnn_settings(cfg.input), device)
         odometry: RGBDOdometry | MonoOdometry | None = None
         if motion is None and cfg.motion.source in VO_SOURCES:
+            from hybridloc.frontends.vo.mono import calibrated_mono
+            from hybridloc.frontends.vo.rgbd import calibrated_odometry
             kind = vo_kind(cfg.motion.source)
             if cnn is None:
                 raise ConfigError(f"--motion {cfg.motion.source} needs image frames and a model "
@@ -355,6 +360,9 @@ class Localizer:
     def _odometry(self, k: int, f: Frame, new_segment: bool) -> None:
         """Visual odometry from the previous frame into this one, for the motion source
         (RGB-D: the image and its depth; monocular: the image)."""
+        import cv2
+
+        from hybridloc.frontends.vo.mono import MonoOdometry
         assert self.odometry is not None and isinstance(self.motion, VisualOdometryMotion)
         mono = isinstance(self.odometry, MonoOdometry)
         if f.image is None or (f.depth is None and not mono):

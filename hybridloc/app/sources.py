@@ -17,7 +17,7 @@ import numpy as np
 from hybridloc.app.config import InputConfig, MotionConfig, RunConfig
 from hybridloc.errors import ConfigError, InputError
 from hybridloc.evaluation.metrics import umeyama
-from hybridloc.frontends.cnn.locator import LocatorConfig
+from hybridloc.extras import require_extra
 from hybridloc.frontends.pf.motion import (
     ConstantVelocityMotion,
     MotionSource,
@@ -303,6 +303,7 @@ def odometry_scale(odo: Trajectory, has: np.ndarray, stream: MeasurementStream, 
 def cnn_settings(c: InputConfig):
     """The CNN frontend's settings (:class:`~hybridloc.frontends.cnn.source.CNNConfig`) from a
     run configuration's ``input`` section (``feed``, ``cnn_*``)."""
+    from hybridloc.frontends.cnn.locator import LocatorConfig
     from hybridloc.frontends.cnn.source import CNNConfig
     return CNNConfig(feed=c.feed if c.feed in ("fused", "unfused") else "fused",
                      candidates=c.cnn_candidates, select=c.cnn_select,
@@ -317,6 +318,7 @@ def load_stream(cfg: RunConfig, device: str = "cpu", progress: bool = True
     stream and the per-frame timings of the image frontends (None for pose files)."""
     if not cfg.input.images:
         return FileMeasurements(cfg.input).load(), None
+    require_extra("cnn", "an image run (--images)")
     from hybridloc.frontends.cnn.source import CNNMeasurements
     if not cfg.input.model:
         raise ConfigError("--images needs --model (a folder of 'hybridloc train')")

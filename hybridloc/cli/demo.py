@@ -19,6 +19,7 @@ import numpy as np
 
 from hybridloc.app import config as C
 from hybridloc.errors import ConfigError
+from hybridloc.extras import require_extra
 from hybridloc.io.files import OutputFolder, write_json, write_text
 from hybridloc.io.streams import MeasurementStream
 from hybridloc.io.trajectory import write_tum
@@ -130,6 +131,9 @@ def command(args) -> int:
     if args.runs < 1 or args.frames < 10:
         raise ConfigError(f"demo needs --runs >= 1 and --frames >= 10 (got {args.runs}, "
                           f"{args.frames})")
+    if not args.poses_only:
+        require_extra("cnn", "the image demo (rendering, the CNN, the odometry; "
+                             "'hybridloc demo --poses-only' runs without it)")
     target = Path(args.out)
     # the demo's generated inputs are part of its output: one staged folder holds both, and
     # replaces an earlier demo output whole once the first run is written

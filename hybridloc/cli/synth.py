@@ -5,6 +5,7 @@ import re
 import time
 
 from hybridloc.errors import ConfigError
+from hybridloc.extras import require
 
 
 def parse_size(text: str) -> tuple[int, int]:
@@ -15,6 +16,7 @@ def parse_size(text: str) -> tuple[int, int]:
 
 
 def command(args) -> int:
+    require("cv2", "rendering a room")
     from hybridloc.simulation.synth import SynthConfig, synthesize
     w, h = parse_size(args.size)
     if args.frames < 10:

@@ -4,9 +4,11 @@ from __future__ import annotations
 import re
 
 from hybridloc.errors import ConfigError
+from hybridloc.extras import require_extra
 
 
 def command(args) -> int:
+    require_extra("cnn", "training the CNN descriptor")
     from hybridloc.frontends.cnn.descriptor import NetConfig
     from hybridloc.frontends.cnn.training import TrainConfig, train
     m = re.fullmatch(r"(\d+)[xX](\d+)", args.input_size.strip())

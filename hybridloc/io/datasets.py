@@ -18,10 +18,10 @@ import re
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
-import cv2
 import numpy as np
 
 from hybridloc.errors import InputError
+from hybridloc.extras import require
 from hybridloc.io.camera import Camera
 from hybridloc.io.trajectory import Trajectory, associate, read_7scenes_pose, read_tum
 
@@ -35,6 +35,11 @@ TUM_CAMERAS = {
 SEVEN_SCENES_CAMERA = Camera(640, 480, 585.0, 585.0, 320.0, 240.0)
 TUM_DEPTH_SCALE = 5000.0
 
+
+
+def _cv2():
+    """OpenCV, which reads the pixels (the ``cnn`` extra); listing a folder needs none."""
+    return require("cv2", "reading images")
 
 @dataclass
 class Frame:
@@ -64,6 +69,7 @@ class ImageDataset:
     def image(self, i: int, rgb: bool = True) -> np.ndarray:
         """The colour image of frame i, uint8 (H, W, 3), RGB (``rgb=False``: OpenCV's BGR)."""
         p = self.frames[i].rgb
+        cv2 = _cv2()
         img = cv2.imread(str(p), cv2.IMREAD_COLOR)
         if img is None:
             raise InputError("cannot read the image (missing, empty or not an image)", p)
@@ -73,6 +79,7 @@ class ImageDataset:
         return cv2.cvtColor(img, cv2.COLOR_BGR2RGB) if rgb else img
 
     def gray(self, i: int) -> np.ndarray:
+        cv2 = _cv2()
         return cv2.cvtColor(self.image(i, rgb=False), cv2.COLOR_BGR2GRAY)
 
     def depth(self, i: int) -> np.ndarray:
@@ -80,6 +87,7 @@ class ImageDataset:
         p = self.frames[i].depth
         if p is None:
             raise InputError(f"frame {i} has no depth image", self.root)
+        cv2 = _cv2()
         d = cv2.imread(str(p), cv2.IMREAD_UNCHANGED)
         if d is None or d.dtype != np.uint16:
             raise InputError("cannot read a 16-bit depth image", p)
@@ -111,6 +119,7 @@ class ImageDataset:
 
 def read_rgb(path: str | Path) -> np.ndarray:
     """A colour image file as uint8 (H, W, 3) RGB."""
+    cv2 = _cv2()
     img = cv2.imread(str(path), cv2.IMREAD_COLOR)
     if img is None:
         raise InputError("cannot read the image (missing, empty or not an image)", path)
@@ -155,6 +164,7 @@ def tum_camera(root: Path, camera: Camera | None = None) -> tuple[Camera, str]:
         img = next(iter(sorted((root / "rgb").glob("*.png"))), None)
         w, h = (int(2 * cx + 1), int(2 * cy + 1))
         if img is not None:
+            cv2 = _cv2()
             im = cv2.imread(str(img), cv2.IMREAD_UNCHANGED)
             if im is not None:
                 h, w = im.shape[:2]
