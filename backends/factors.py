@@ -133,7 +133,8 @@ def frame_factors(g: GraphInput, k: int, robust: str = "none",
     :func:`essential_constraint`: rotation and translation direction),
     ``constant-velocity`` (a :func:`constant_velocity_factor` on frames k-2, k-1, k instead, with
     ``cv_acc = (rad, m)`` per s^1.5: the standard deviation of the velocity change is
-    ``cv_acc * sqrt(dt)``) or ``both``."""
+    ``cv_acc * sqrt(dt)``; a segment's second frame, which has no such factor, takes the
+    between factor of its motion input) or ``both``."""
     factors: list[Any] = []
     if g.valid[k]:
         R, t = g.priors.R[k], g.priors.t[k]
@@ -156,7 +157,11 @@ def frame_factors(g: GraphInput, k: int, robust: str = "none",
             stiffness_limited(check_covariance(C5, "motion covariance", k, dim=5), g, k))
         factors.append(essential_constraint(X(k - 1), X(k), to_essential(Re, d), noise))
         linked = True
-    elif motion_factors != "constant-velocity" and m is not None and not new_segment:
+    elif m is not None and not new_segment and (motion_factors != "constant-velocity"
+                                                 or k == 1 or seg[k - 1] != seg[k - 2]):
+        # constant velocity: no velocity exists before two frames, so the segment's second
+        # frame is linked to its first by the motion input itself (the filter's prediction
+        # there, which an update prior leaves out); the chain is connected from its start
         cov = check_covariance(m.between_cov, "motion covariance", k)
         noise = gtsam.noiseModel.Gaussian.Covariance(stiffness_limited(cov, g, k))
         factors.append(gtsam.BetweenFactorPose3(X(k - 1), X(k), to_pose3(m.R, m.t), noise))
@@ -169,13 +174,19 @@ def frame_factors(g: GraphInput, k: int, robust: str = "none",
                              f"(steps {dt01:g}, {dt12:g} s)", frame=k)
         sd = np.sqrt(0.5 * (dt01 + dt12))
         sig = np.r_[[cv_acc[0] * sd] * 3, [cv_acc[1] * sd] * 3]
+        # the stiffness limit of the between factors (MAX_STIFFNESS): a velocity change of
+        # sig moves frame k by about sig * dt12 from the constant-velocity prediction
+        var = [np.linalg.eigvalsh(g.prior_covs[j])[0] for j in (k - 2, k - 1, k) if g.valid[j]]
+        if var:
+            sig = np.maximum(sig, np.sqrt(min(var)) / MAX_STIFFNESS / dt12)
         factors.append(constant_velocity_factor(k, dt01, dt12, sig))
         linked = True
     return factors, linked
 
 
-#: A between factor's standard deviation is kept at least 1/MAX_STIFFNESS of the tightest
-#: standard deviation of the priors it links: gtsam's elimination reports an indeterminate
+#: A motion factor's standard deviation is kept at least 1/MAX_STIFFNESS of the tightest
+#: standard deviation of the priors it links (a constant-velocity factor's: of the frame
+#: displacement its velocity change makes): gtsam's elimination reports an indeterminate
 #: system from a ratio of about 1000 (measured on the 7-Scenes and floor streams).
 MAX_STIFFNESS = 300.0
 
@@ -203,9 +214,9 @@ def indeterminate_hint(e: Exception) -> str:
         return text.split(". ")[0]
     return (f"indeterminate linear system near {m.group(1)} (besides an unconstrained "
             "variable, gtsam reports this when factors differ by about 1e6 in information; the "
-            f"between factors are kept at most {MAX_STIFFNESS:g} times tighter in standard "
+            f"motion factors are kept at most {MAX_STIFFNESS:g} times tighter in standard "
             "deviation than the priors they link; for oracle motion a larger "
-            "--oracle-factor-std helps)")
+            "--oracle-factor-std helps, for velocity factors a larger --cv-acc)")
 
 
 MOTION_FACTORS = ("between", "constant-velocity", "both")

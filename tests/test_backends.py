@@ -295,6 +295,48 @@ def test_constant_velocity_graph_smooths_and_the_window_equals_batch(rng):
     assert abs(err(plain.trajectory) - err(g.priors)) < 1e-9
 
 
+def test_constant_velocity_graph_links_a_segments_second_frame_by_its_motion(rng):
+    """Update priors leave out the filter's prediction, which a constant-velocity graph states
+    from frame 2 on; frame 1 takes its motion input as a between factor. With priors that do
+    not measure translation after frame 0 (an update whose translation gain is below the
+    floor), frame 1's marginal is then at most frame 0's plus the motion's (information only
+    adds): before, the system was indeterminate at frame 2."""
+    from hybridloc.backends.batch import BatchConfig
+    from hybridloc.backends.factors import frame_factors
+    gt, g = chain(rng, 10, segments=np.array([0] * 6 + [1] * 4))
+    weak = np.diag([0.03 ** 2] * 3 + [1e4] * 3)
+    g.prior_covs[1:] = weak
+    g.prior_covs[6] = SIG_PRIOR                          # the second segment's first frame
+    counts = [len(frame_factors(g, k, motion_factors="constant-velocity")[0]) for k in range(10)]
+    assert counts == [1, 2, 2, 2, 2, 2, 1, 2, 2, 2]      # prior; between at 1 and 7; CV after
+    b = BatchSmoother(BatchConfig(motion_factors="constant-velocity")).run(g).streams["batch"]
+    bound = np.diag(SIG_PRIOR + SIG_MOTION)[3:].sum()
+    for k in (1, 7):
+        assert np.trace(b.covs[k][3:, 3:]) <= 1.01 * bound
+    r = SlidingWindowISAM2(ISAM2Config(lag_frames=100, relinearize_threshold=0.0,
+                                       final_iterations=5,
+                                       motion_factors="constant-velocity")).run(g)
+    assert_same_as_batch(r.streams["isam2_smoothed"], b, tol=1e-5)
+
+
+def test_constant_velocity_factors_keep_the_stiffness_limit(rng):
+    """Accelerations near zero made the velocity factors 1e6 times stiffer than the priors and
+    the system indeterminate; like a between factor, a velocity factor is kept at most
+    MAX_STIFFNESS times tighter (in the frame displacement it makes) than its priors."""
+    from hybridloc.backends.batch import BatchConfig
+    from hybridloc.backends.factors import MAX_STIFFNESS, frame_factors
+    _, g = cv_chain(rng, 12)
+    acc = (1e-7, 1e-7)
+    f = frame_factors(g, 5, motion_factors="constant-velocity", cv_acc=acc)[0][1]
+    dt = float(g.priors.timestamps[5] - g.priors.timestamps[4])
+    floor = np.sqrt(np.linalg.eigvalsh(SIG_PRIOR)[0]) / MAX_STIFFNESS / dt
+    assert np.allclose(f.noiseModel().sigmas(), floor)
+    loose = frame_factors(g, 5, motion_factors="constant-velocity")[0][1]
+    assert (loose.noiseModel().sigmas() > floor).all()         # the default is not limited
+    BatchSmoother(BatchConfig(motion_factors="constant-velocity", cv_acc_rot=acc[0],
+                              cv_acc_trans=acc[1])).run(g)     # solves
+
+
 def test_constant_velocity_factors_respect_segments_and_time(rng):
     from hybridloc.backends.factors import frame_factors
     _, g = cv_chain(rng, 8)

@@ -135,11 +135,6 @@ def case(tmp, floor, name):
         (tmp / "c.toml").write_text('[motion]\ncv_adaptive = "false"\n')
         return run + fused + out + ["--config", str(tmp / "c.toml")], 2, \
             "cv_adaptive = 'false': expected bool"
-    if name == "failing run leaves nothing":
-        heads = shared("7scenes_relocalizer_estimates", "estimates", "heads_dsac_rgb.txt")
-        return ["run", "--measurements", str(heads), "--preset", "paper", "--motion",
-                "constant-velocity", "--backend", "isam2", "--quiet"] + out, 2, \
-            "iSAM2 could not solve"
     raise KeyError(name)
 
 
@@ -149,7 +144,7 @@ ROWS = ["out is a file", "out under a file", "out holds an input", "out not empt
         "unmatched above the limit", "corrupt checkpoint", "corrupt model.json",
         "train batch 0", "train lr nan", "synth huge size", "synth negative noise",
         "evaluate json to a folder", "sim3 on 2 frames", "demo runs 0",
-        "config of the wrong type", "failing run leaves nothing"]
+        "config of the wrong type"]
 
 
 @pytest.mark.parametrize("name", ROWS)
@@ -238,6 +233,26 @@ def test_euroc_is_read_as_euroc_not_as_tum(tmp_path, floor):
 
 
 @pytest.mark.slow
+def test_a_run_failing_midway_leaves_nothing(tmp_path, floor, monkeypatch, capsys):
+    """The smoother fails at frame 20 of the first run (as gtsam does on an indeterminate
+    system): exit 2 with the frame named in one line, no output folder and no staging."""
+    from hybridloc.backends.isam2 import SlidingWindowISAM2
+    from hybridloc.errors import BackendError
+    add = SlidingWindowISAM2.add
+
+    def failing(self, *a, **k):
+        if len(self.buffer) == 20:
+            raise BackendError("iSAM2 could not solve: indeterminate linear system", frame=20)
+        return add(self, *a, **k)
+    monkeypatch.setattr(SlidingWindowISAM2, "add", failing)
+    out = tmp_path / "out"
+    assert main(["run", "--fused", floor["fused"], "--groundtruth", floor["gt"], "--particles",
+                 "100", "--backend", "isam2", "--quiet", "--out", str(out)]) == 2
+    last = capsys.readouterr().err.strip().splitlines()[-1]
+    assert last.startswith("hybridloc run: error: frame 20: iSAM2 could not solve"), last
+    assert not list(tmp_path.iterdir())
+
+
 def test_out_of_memory_is_one_line_and_leaves_nothing(tmp_path, floor):
     """10^7 particles under a 3 GiB address-space limit: exit 2, one line, no output."""
     import resource
