@@ -24,7 +24,10 @@ BASE = {"errors", "defaults", "events"}
 #: Modules a function may import lazily: optional or heavy dependencies of a feature.
 #: The CNN frontend brings torch: a pose-only run does not load it.
 LAZY_OK = {"tqdm", "numba", "torch", "matplotlib", "scipy", "evo", "ray", "rerun",
-           "hybridloc.frontends.pf.engines.numba_kernels", "hybridloc.frontends.cnn.source"}
+           "hybridloc.frontends.pf.engines.numba_kernels", "hybridloc.frontends.cnn.source",
+           # they import OpenCV (the cnn extra): the core imports them where images are read
+           "hybridloc.frontends.cnn.locator", "hybridloc.frontends.vo.mono",
+           "hybridloc.frontends.vo.rgbd", "hybridloc.io.datasets"}
 
 
 def layer_of_module(name: str) -> str | None:
