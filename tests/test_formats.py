@@ -122,7 +122,7 @@ def test_colmap_model_txt_bin_and_folder(tmp_path, rng):
         assert got.names == names                     # sorted by frame
         np.testing.assert_allclose(got.R, tr.R, atol=1e-9)
         np.testing.assert_allclose(got.t, tr.t, atol=1e-9)
-        np.testing.assert_allclose(got.timestamps, np.arange(len(tr)) / 30.0)
+        np.testing.assert_allclose(got.timestamps, 1e4 + np.arange(len(tr)) / 30.0)  # seq 1
 
 
 def test_colmap_bin_truncated_and_trailing_bytes(tmp_path, rng):

@@ -221,3 +221,25 @@ def test_fill_missing_takes_the_last_valid_pose():
     valid = np.array([False, True, False, False, True])
     R2, t2 = fill_missing(R, t, valid)
     assert np.array_equal(t2[:, 0], t[[1, 1, 1, 1, 4], 0]) and np.array_equal(R2[3], R[1])
+
+
+def test_a_multi_sequence_name_list_reads_back_from_the_tum_file_it_writes(tmp_path):
+    """7-Scenes chess has two test sequences: their times increase over the whole stream (the
+    second starts SEQUENCE_SPAN after the first), so the TUM file a run writes reads back with
+    the same poses and times, and evo associates the estimate with it."""
+    from conftest import shared
+    from evo.core import sync
+    from evo.tools import file_interface
+
+    from hybridloc.io.trajectory import SEQUENCE_SPAN, read_trajectory, write_tum
+    gt = read_trajectory(shared("7scenes_relocalizer_estimates", "groundtruth", "chess_test.txt"))
+    assert len(np.unique(gt.segments)) == 2 and (np.diff(gt.timestamps) > 0).all()
+    first = gt.timestamps[gt.segments == gt.segments[0]]
+    assert gt.timestamps[len(first)] - first[0] >= SEQUENCE_SPAN - 1e-9
+    write_tum(tmp_path / "gt.txt", gt)
+    back = read_trajectory(tmp_path / "gt.txt")
+    np.testing.assert_allclose(back.timestamps, gt.timestamps, atol=1e-6)
+    np.testing.assert_allclose(back.t, gt.t, atol=1e-9)
+    a = file_interface.read_tum_trajectory_file(str(tmp_path / "gt.txt"))
+    b, c = sync.associate_trajectories(a, a, max_diff=0.01)
+    assert b.num_poses == len(gt) == c.num_poses

@@ -296,7 +296,7 @@ def write_figures(out: Path, all_runs: Sequence[PipelineResult]) -> list[str]:
                                 f"{primary} every fifth pose")
     plots.top_view(gt, {**raw, **est}, out / "trajectory_top.png", title="top view",
                    points_only=list(raw))
-    with_cov = {n: (s.trajectory.timestamps, s.covs) for n, s in r.streams.items()
+    with_cov = {n: (np.arange(len(s.trajectory)), s.covs) for n, s in r.streams.items()
                 if s.covs is not None and s.valid is None}
     if with_cov:
         plots.uncertainty(with_cov, out / "uncertainty.png",

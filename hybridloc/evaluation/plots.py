@@ -145,22 +145,22 @@ def top_view(gt: Trajectory | None, streams: Mapping[str, Trajectory], path: str
 
 
 def uncertainty(streams: Mapping[str, tuple[np.ndarray, np.ndarray]], path: str | Path,
-                title: str = "") -> Path:
-    """Per-frame uncertainty: ``streams[name] = (timestamps (N,), covs (N, 6, 6))`` in gtsam's
-    chart; plots the root mean square of the three rotation standard deviations (deg) and of
-    the three translation ones (m) over time, log scale (NaN covariances are gaps)."""
+                title: str = "", xlabel: str = "frame") -> Path:
+    """Per-frame uncertainty: ``streams[name] = (x (N,), covs (N, 6, 6))`` in gtsam's chart,
+    ``x`` the frame indices (or times, with ``xlabel``); plots the root mean square of the three
+    rotation standard deviations (deg) and of the three translation ones (m), log scale (NaN
+    covariances are gaps)."""
     fig, axes = plt.subplots(2, 1, figsize=(9, 6), sharex=True)
     for i, (name, (ts, covs)) in enumerate(streams.items()):
         d = np.diagonal(np.asarray(covs, dtype=np.float64), axis1=1, axis2=2)
         with np.errstate(invalid="ignore"):
             rot = np.degrees(np.sqrt(np.abs(d[:, :3]).mean(1)))
             trans = np.sqrt(np.abs(d[:, 3:]).mean(1))
-        t = np.asarray(ts) - float(np.asarray(ts)[0]) if len(ts) else np.asarray(ts)
-        axes[0].plot(t, rot, lw=1, color=_color(name, i), label=name)
-        axes[1].plot(t, trans, lw=1, color=_color(name, i), label=name)
+        axes[0].plot(ts, rot, lw=1, color=_color(name, i), label=name)
+        axes[1].plot(ts, trans, lw=1, color=_color(name, i), label=name)
     axes[0].set_ylabel("rotation std (deg, rms of 3)")
     axes[1].set_ylabel("translation std (m, rms of 3)")
-    axes[1].set_xlabel("time (s)")
+    axes[1].set_xlabel(xlabel)
     for ax in axes:
         ax.set_yscale("log")
         ax.grid(True, which="both", alpha=0.3)

@@ -23,7 +23,13 @@ import numpy as np
 from hybridloc.errors import InputError
 from hybridloc.extras import require
 from hybridloc.io.camera import Camera
-from hybridloc.io.trajectory import Trajectory, associate, read_7scenes_pose, read_tum
+from hybridloc.io.trajectory import (
+    Trajectory,
+    associate,
+    named_frame_time,
+    read_7scenes_pose,
+    read_tum,
+)
 
 TUM_CAMERAS = {
     "freiburg1": Camera(640, 480, 517.3, 516.5, 318.6, 255.3,
@@ -229,7 +235,8 @@ def _split(root: Path, name: str) -> list[int] | None:
 def read_7scenes(root: str | Path, split: str = "all", camera: Camera = SEVEN_SCENES_CAMERA
                  ) -> ImageDataset:
     """A 7-Scenes scene folder; ``split``: ``train`` (``TrainSplit.txt``), ``test`` or ``all``.
-    Frames are in (sequence, frame) order; timestamps are frame / 30 Hz; segments the sequence."""
+    Frames are in (sequence, frame) order; timestamps :func:`~hybridloc.io.trajectory.
+    named_frame_time` (frame / 30 Hz, sequences apart); segments the sequence."""
     root = Path(root)
     if not root.is_dir():
         raise InputError("folder not found", root)
@@ -251,7 +258,8 @@ def read_7scenes(root: str | Path, split: str = "all", camera: Camera = SEVEN_SC
             pose = read_7scenes_pose(pose_p) if pose_p.exists() else None
             depth = s / f"{stem}.depth.png"
             k = int(stem.split("-")[1])
-            frames.append(Frame(k / 30.0, img, depth if depth.exists() else None, pose,
+            frames.append(Frame(named_frame_time(sid, k), img,
+                                depth if depth.exists() else None, pose,
                                 f"{s.name}/{img.name}", sid))
     if not frames:
         raise InputError("no frame-NNNNNN.color.png images", root)

@@ -12,8 +12,8 @@ Formats read and written here:
 * COLMAP-style lists: ``name qw qx qy qz tx ty tz [extra ...]``, **world-to-camera**
   (``p_cam = R(q) p_world + t``), inverted here to camera-to-world. Names like
   ``seq-03/frame-000226.color.png`` (7-Scenes) or ``seq2/frame00001.png`` (Cambridge
-  Landmarks) give the segment (the sequence) and the time (frame / 30 Hz); frames are sorted by
-  (sequence, frame).
+  Landmarks) give the segment (the sequence) and the time (frame / 30 Hz, each sequence
+  :data:`SEQUENCE_SPAN` s after the one before); frames are sorted by (sequence, frame).
 * COLMAP models: ``images.txt``, ``images.bin`` or a model folder holding one
   (:mod:`hybridloc.io.colmap_model`), world-to-camera, names as for the lists.
 * EuRoC / ASL ``data.csv``: ``timestamp [ns], p_x, p_y, p_z, q_w, q_x, q_y, q_z, ...``.
@@ -52,6 +52,11 @@ ORTHONORMAL_TOL = 1e-6
 QUATERNION_NORM_TOL = 1e-2
 #: Frame rate of 7-Scenes sequences, used to turn frame numbers into timestamps.
 SEVEN_SCENES_HZ = 30.0
+#: Seconds between the time origins of consecutive sequences of a named-frame list (7-Scenes,
+#: Cambridge): sequence s, frame f is at ``s * SEQUENCE_SPAN + f / 30 Hz``, so that times
+#: increase over the whole stream (a TUM file written from it reads back, and evo associates
+#: it) while any two lists of the same frames get the same times.
+SEQUENCE_SPAN = 1e4
 #: Frame rate of KITTI odometry sequences: the times of a pose file without ``times.txt``.
 KITTI_HZ = 10.0
 
@@ -317,7 +322,8 @@ def read_7scenes_pose(path: str | Path, project: bool = False) -> tuple[Array, A
 def read_7scenes_folder(path: str | Path, project: bool = False) -> Trajectory:
     """All ``seq-XX/frame-NNNNNN.pose.txt`` (or ``frame-*.pose.txt``) below ``path``, in order.
 
-    Timestamps are frame numbers / 30 Hz; the segment is the sequence number.
+    Timestamps are frame numbers / 30 Hz (:func:`named_frame_time`); the segment is the
+    sequence number.
     """
     path = Path(path)
     files = sorted(path.glob("seq-*/frame-*.pose.txt")) or sorted(path.glob("frame-*.pose.txt"))
@@ -333,11 +339,23 @@ def read_7scenes_folder(path: str | Path, project: bool = False) -> Trajectory:
         ts.append(t)
         names.append(rel)
         seg.append(int(m.group(1)) if m and m.group(1) else 0)
-        stamps.append(int(m.group(2)) / SEVEN_SCENES_HZ if m else len(stamps) / SEVEN_SCENES_HZ)
+        stamps.append(named_frame_time(seg[-1], int(m.group(2)), f) if m
+                      else len(stamps) / SEVEN_SCENES_HZ)
     return Trajectory(np.array(stamps), np.array(Rs), np.array(ts), names, np.array(seg))
 
 
 # ------------------------------------------------------------------------------ COLMAP lists
+
+def named_frame_time(sequence: int, frame: int, path: str | Path | None = None,
+                     line: int | None = None) -> float:
+    """The time (s) of frame ``frame`` of sequence ``sequence`` (30 Hz, one
+    :data:`SEQUENCE_SPAN` per sequence)."""
+    t = frame / SEVEN_SCENES_HZ
+    if not t < SEQUENCE_SPAN:
+        raise InputError(f"frame number {frame} too large for a sequence (at most "
+                         f"{int(SEQUENCE_SPAN * SEVEN_SCENES_HZ) - 1})", path, line)
+    return sequence * SEQUENCE_SPAN + t
+
 
 def _names_order(names: Sequence[str], path: Path, lines: Sequence[int]
                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -349,10 +367,10 @@ def _names_order(names: Sequence[str], path: Path, lines: Sequence[int]
             raise InputError(f"duplicate image name {n!r} (first on line {seen[n]})", path, i)
         seen[n] = i
     seg, stamps = [], []
-    for k, n in enumerate(names):
+    for k, (n, i) in enumerate(zip(names, lines)):
         m = _FRAME.search(n)
         seg.append(int(m.group(1)) if m and m.group(1) else 0)
-        stamps.append(int(m.group(2)) / SEVEN_SCENES_HZ if m else float(k))
+        stamps.append(named_frame_time(seg[-1], int(m.group(2)), path, i) if m else float(k))
     order = np.lexsort((np.array(stamps), np.array(seg)))
     return order, np.array(stamps)[order], np.array(seg, dtype=np.int64)[order]
 
@@ -369,7 +387,7 @@ def read_colmap_list(path: str | Path) -> Trajectory:
     """``name qw qx qy qz tx ty tz [extra...]`` world-to-camera lines -> camera-to-world poses.
 
     Sorted by (sequence, frame) parsed from the name (``seq-XX/frame-NNNNNN`` or
-    ``seqN/frameNNNNN``); timestamps are frame / 30 Hz, segments the sequence number. Extra
+    ``seqN/frameNNNNN``); timestamps :func:`named_frame_time`, segments the sequence number. Extra
     columns (focal length, scores) are ignored.
     """
     path = Path(path)
