@@ -32,7 +32,7 @@ import numpy as np
 
 from hybridloc.backends.batch import BatchConfig, BatchSmoother
 from hybridloc.backends.factors import GraphInput
-from hybridloc.defaults import CHI2_6DOF_999
+from hybridloc.defaults import CHI2_6DOF_999, PRIOR_GATE_QUANTILE
 from hybridloc.errors import ConfigError, InputError
 from hybridloc.io.trajectory import Trajectory
 from hybridloc.lie.geometry import local_coordinates
@@ -53,10 +53,13 @@ FIT_ROBUST = ("cauchy", 2.0)
 @dataclass(frozen=True)
 class MeasurementPriors:
     """Frame k's prior is its measurement with covariance ``inflation * L_k W L_k^T``
-    (``calibration`` W 6x6, ``B_k = L_k L_k^T`` the frame's measurement covariance)."""
+    (``calibration`` W 6x6, ``B_k = L_k L_k^T`` the frame's measurement covariance), unless
+    its squared Mahalanobis distance from the filter's estimate exceeds ``gate`` (the
+    chi-square value, 6 dof; ``inf`` gates nothing)."""
 
     calibration: np.ndarray
     inflation: float = 1.0
+    gate: float = CHI2_6DOF_999
 
     def __post_init__(self) -> None:
         W = np.asarray(self.calibration, dtype=np.float64).reshape(6, 6)
@@ -71,14 +74,23 @@ class MeasurementPriors:
         object.__setattr__(self, "calibration", W)
 
     @classmethod
-    def from_config(cls, calibration: Sequence[float] | None, inflation: float
-                    ) -> "MeasurementPriors":
-        """From ``BackendConfig.prior_calibration`` (36 values, row-major; None: identity) and
-        ``prior_inflation``."""
+    def from_config(cls, calibration: Sequence[float] | None, inflation: float,
+                    gate_quantile: float = PRIOR_GATE_QUANTILE) -> "MeasurementPriors":
+        """From ``BackendConfig.prior_calibration`` (36 values, row-major; None: identity),
+        ``prior_inflation`` and ``prior_gate`` (a chi-square quantile; 1: no gate)."""
         W = np.eye(6) if calibration is None else np.asarray(calibration, dtype=np.float64)
         if W.size != 36:
             raise ConfigError(f"prior_calibration needs 36 values (6x6), got {W.size}")
-        return cls(W.reshape(6, 6), float(inflation))
+        if not 0.5 <= gate_quantile <= 1:
+            raise ConfigError(f"prior_gate must be a quantile in [0.5, 1], got {gate_quantile}")
+        if gate_quantile >= 1:
+            gate = np.inf
+        elif gate_quantile == PRIOR_GATE_QUANTILE:
+            gate = CHI2_6DOF_999                 # the named constant the filter's gates use
+        else:
+            from scipy.stats import chi2
+            gate = float(chi2.ppf(gate_quantile, 6))
+        return cls(W.reshape(6, 6), float(inflation), gate)
 
     def frame_cov(self, base: np.ndarray) -> np.ndarray:
         """The error covariance of one frame whose measurement covariance is ``base`` (6x6):

@@ -9,6 +9,8 @@ from __future__ import annotations
 #: pose residual (recovery, the fusion's outlier test, the optimal proposal's fallback, the
 #: update prior's gate).
 CHI2_6DOF_999 = 22.46
+#: The quantile whose chi-square (6 dof) value gates measurement priors (``prior_gate``).
+PRIOR_GATE_QUANTILE = 0.999
 #: The 0.95 quantile of chi-square with 6 degrees of freedom (agreement of two pose estimates).
 CHI2_6DOF_95 = 12.59
 #: Huber's threshold in standard deviations: 95% efficiency under Gaussian noise.

@@ -442,3 +442,18 @@ def test_measurement_priors_are_measured_recorded_and_replayed_live(floor_dir, t
     assert main([*base, "--motion", "constant-velocity", "--out", str(bad)]) == 2
     assert "--motion constant-velocity is not" in capsys.readouterr().err
     assert not bad.exists()
+
+
+def test_prior_gate_one_gates_nothing(floor_dir, tmp_path):
+    """``prior_gate = 1.0``: the floor's 150 m failure (frame 33), gated by default, reaches the
+    graph, whose Huber kernel is then all that weighs it; config.toml records the value."""
+    c = tmp_path / "c.toml"
+    c.write_text("[backend]\nprior_gate = 1.0\n")
+    out = tmp_path / "o"
+    assert main(["run", "--config", str(c), "--fused", str(floor_dir / "fused.npy"),
+                 "--groundtruth", str(floor_dir / "groundtruth.npy"), "--particles", "200",
+                 "--backend", "isam2", "--priors", "measurement", "--out", str(out),
+                 "--quiet"]) == 0
+    doc = json.loads((out / "metrics.json").read_text())
+    assert "priors" not in doc["events"].get("0", {})
+    assert config_mod.load(out / "config.toml").backend.prior_gate == 1.0

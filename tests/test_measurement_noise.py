@@ -138,3 +138,19 @@ def test_too_short_a_stream_is_refused():
     with pytest.raises(InputError, match="at least 30 measured frames"):
         estimate_measurement_noise(meas, np.ones(20, bool),
                                    np.tile(np.eye(6), (20, 1, 1)), motions)
+
+
+def test_the_gate_is_the_chi_square_quantile_asked_for():
+    """prior_gate is a quantile of chi-square with 6 dof: 0.95 is 12.592 (the closed form
+    2 P(3, x/2) = 0.95), the default 0.999 the filter's named constant, 1 gates nothing; the
+    configuration refuses values outside [0.5, 1]."""
+    from scipy.special import gammainc
+
+    from hybridloc.app.config import BackendConfig, RunConfig, check
+    from hybridloc.defaults import CHI2_6DOF_999
+    g95 = MeasurementPriors.from_config(None, 1.0, 0.95).gate
+    assert gammainc(3, g95 / 2) == pytest.approx(0.95, abs=1e-12)
+    assert MeasurementPriors.from_config(None, 1.0).gate == CHI2_6DOF_999
+    assert MeasurementPriors.from_config(None, 1.0, 1.0).gate == np.inf
+    with pytest.raises(ConfigError, match="prior_gate"):
+        check(RunConfig(backend=BackendConfig(prior_gate=1.5)))

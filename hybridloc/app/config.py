@@ -27,7 +27,7 @@ from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any
 
-from hybridloc.defaults import CV_ACC_ROT, CV_ACC_TRANS, HUBER_THRESHOLD
+from hybridloc.defaults import CV_ACC_ROT, CV_ACC_TRANS, HUBER_THRESHOLD, PRIOR_GATE_QUANTILE
 from hybridloc.errors import ConfigError
 from hybridloc.frontends.pf.filter import PFConfig
 from hybridloc.io.files import check_regular_file
@@ -131,7 +131,10 @@ class BackendConfig:
     or None for the identity; see :mod:`hybridloc.backends.measurement_noise`).
     ``prior_noise_source``: ``measurements`` (W and the inflation measured from the stream
     against its motion chain before the run; config.toml then records the values, as
-    ``config``) or ``config`` (the two fields as given).
+    ``config``) or ``config`` (the two fields as given). ``prior_gate``: a measurement prior
+    is left out when its squared Mahalanobis distance from the filter's estimate exceeds this
+    quantile of chi-square with 6 dof (under the filter's covariance plus one frame's error
+    covariance); 1 gates nothing.
     ``motion_factors``: ``between`` (a ``BetweenFactorPose3`` per motion input),
     ``constant-velocity`` (zero-acceleration factors over three frames, velocity change
     ``cv_acc_rot`` rad/s and ``cv_acc_trans`` m/s per sqrt(s)) or ``both``. ``cv_acc_source``:
@@ -159,6 +162,7 @@ class BackendConfig:
     prior_noise_source: str = "measurements"
     prior_calibration: list[float] | None = None
     prior_inflation: float = 1.0
+    prior_gate: float = PRIOR_GATE_QUANTILE
 
 
 #: Motion sources whose graph takes measurement priors by default (``auto``): chosen over the
@@ -339,6 +343,8 @@ def _check_ranges(cfg: "RunConfig") -> None:
          b.prior_noise_source in ("measurements", "config"), "measurements or config"),
         ("backend", "prior_inflation", b.prior_inflation,
          math.isfinite(b.prior_inflation) and b.prior_inflation >= 1, ">= 1"),
+        ("backend", "prior_gate", b.prior_gate,
+         math.isfinite(b.prior_gate) and 0.5 <= b.prior_gate <= 1, "in [0.5, 1]"),
         ("backend", "prior_calibration", b.prior_calibration,
          b.prior_calibration is None or len(b.prior_calibration) == 36, "36 values (6x6)"),
     ]

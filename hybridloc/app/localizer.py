@@ -52,9 +52,10 @@ if TYPE_CHECKING:     # the odometry needs OpenCV (the [cnn] extra): imported wh
 
 log = logging.getLogger("hybridloc")
 
-#: The gate of a raw measurement against the filter's estimate (measurement priors): the 0.999
-#: quantile of chi-square with 6 dof. The filter (a robust likelihood, recovery) is the
-#: outlier detector; the graph averages what it lets through.
+#: The default gate of a raw measurement against the filter's estimate (measurement priors;
+#: ``MeasurementPriors.gate``, ``prior_gate``): the 0.999 quantile of chi-square with 6 dof. The
+#: filter (a robust likelihood, recovery) is the outlier detector; the graph averages what it
+#: lets through.
 PRIOR_GATE = CHI2_6DOF_999
 
 #: The priors a smoother can take (see ``BackendConfig.priors``): the filter's posterior, its
@@ -380,9 +381,9 @@ class Localizer:
     def _prior(self, j: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, bool]:
         """Frame j's prior ``(R, t, cov, valid)``. Measurement priors: the raw measurement,
         unless the filter rules it out (squared Mahalanobis distance from the filter's estimate
-        under the filter's covariance plus the frame's error covariance beyond
-        :data:`PRIOR_GATE`: event ``prior-gated``); a frame without one has no prior (valid
-        False: the filter's estimate only fills the slot)."""
+        under the filter's covariance plus the frame's error covariance beyond the model's
+        ``gate``, :data:`PRIOR_GATE` by default: event ``prior-gated``); a frame without one
+        has no prior (valid False: the filter's estimate only fills the slot)."""
         e = self.filter_estimates[j]
         if self.priors == "measurement":
             z = self._measurements.get(j)
@@ -394,7 +395,7 @@ class Localizer:
                 m2 = float(d @ np.linalg.solve(e.cov + frame_cov, d))
             except np.linalg.LinAlgError:
                 m2 = np.inf
-            if not m2 <= PRIOR_GATE:
+            if not m2 <= self.prior_model.gate:
                 self.events.setdefault("priors", {})[j] = [Event(EventKind.PRIOR_GATED)]
                 return e.R, e.t, e.cov, False
             return R, t, self.prior_model.inflation * frame_cov, True

@@ -107,7 +107,8 @@ def make_frontend(cfg: RunConfig) -> ParticleFilterFrontend:
 def prior_model(backend: BackendConfig) -> MeasurementPriors:
     """The measurement priors' error model of a ``[backend]`` table (``prior_calibration``,
     ``prior_inflation``; used when ``priors = "measurement"``)."""
-    return MeasurementPriors.from_config(backend.prior_calibration, backend.prior_inflation)
+    return MeasurementPriors.from_config(backend.prior_calibration, backend.prior_inflation,
+                                         backend.prior_gate)
 
 
 def make_backends(cfg: RunConfig) -> list:
