@@ -20,7 +20,7 @@ ALLOWED = {
     "app": {"base", "lie", "io", "frontends", "backends", "simulation", "evaluation"},
     "cli": {"base", "lie", "io", "frontends", "backends", "simulation", "evaluation", "app"},
 }
-BASE = {"errors", "defaults", "events"}
+BASE = {"errors", "defaults", "events", "extras"}
 #: Modules a function may import lazily: optional or heavy dependencies of a feature.
 #: The CNN frontend brings torch: a pose-only run does not load it.
 LAZY_OK = {"tqdm", "numba", "torch", "matplotlib", "scipy", "evo", "ray", "rerun",
