@@ -226,7 +226,8 @@ def test_fill_missing_takes_the_last_valid_pose():
 def test_a_multi_sequence_name_list_reads_back_from_the_tum_file_it_writes(tmp_path):
     """7-Scenes chess has two test sequences: their times increase over the whole stream (the
     second starts SEQUENCE_SPAN after the first), so the TUM file a run writes reads back with
-    the same poses and times, and evo associates the estimate with it."""
+    the same poses, times and sequences, and evo (which skips the segment comments) reads and
+    associates it."""
     from conftest import shared
     from evo.core import sync
     from evo.tools import file_interface
@@ -240,6 +241,7 @@ def test_a_multi_sequence_name_list_reads_back_from_the_tum_file_it_writes(tmp_p
     back = read_trajectory(tmp_path / "gt.txt")
     np.testing.assert_allclose(back.timestamps, gt.timestamps, atol=1e-6)
     np.testing.assert_allclose(back.t, gt.t, atol=1e-9)
+    assert np.array_equal(back.segments, gt.segments)        # the '# segment N' comments
     a = file_interface.read_tum_trajectory_file(str(tmp_path / "gt.txt"))
     b, c = sync.associate_trajectories(a, a, max_diff=0.01)
     assert b.num_poses == len(gt) == c.num_poses

@@ -148,7 +148,14 @@ def _check_times(ts: Array, segments: np.ndarray, path: str | Path, lines: Seque
         raise InputError(f"{kind} timestamp {ts[k]!r} (previous {ts[k - 1]!r})", path, lines[k])
 
 
-def _data_lines(path: Path) -> list[tuple[int, list[str]]]:
+#: A comment line that starts a segment (a sequence) in hybridloc's TUM files; other readers
+#: (evo) skip it as a comment.
+_SEGMENT_MARK = re.compile(r"#\s*segment\s+(-?\d+)\s*$")
+
+
+def _data_lines(path: Path, marks: list[int] | None = None) -> list[tuple[int, list[str]]]:
+    """(line number, fields) of every data line; ``marks``, when given, receives each data
+    line's segment id from the ``# segment N`` comments above it (0 before any)."""
     check_regular_file(path)
     try:
         text = path.read_text(encoding="utf-8-sig")      # a byte order mark is dropped
@@ -159,10 +166,17 @@ def _data_lines(path: Path) -> list[tuple[int, list[str]]]:
     except UnicodeDecodeError as e:
         raise InputError(f"not a text file ({e.reason})", path) from None
     rows = []
+    segment = 0
     for i, line in enumerate(text.splitlines(), start=1):
         s = line.strip()
-        if s and not s.startswith("#"):
+        if s.startswith("#"):
+            m = _SEGMENT_MARK.match(s)
+            if m:
+                segment = int(m.group(1))
+        elif s:
             rows.append((i, s.replace(",", " ").split()))
+            if marks is not None:
+                marks.append(segment)
     if not rows:
         raise InputError("empty file (no data lines)", path)
     return rows
@@ -194,9 +208,11 @@ def _quats(q: Array, path: Path, lines: Sequence[int]) -> None:
 # ------------------------------------------------------------------------------------- TUM
 
 def read_tum(path: str | Path) -> Trajectory:
-    """Read a TUM trajectory file (``timestamp tx ty tz qx qy qz qw``, camera-to-world)."""
+    """Read a TUM trajectory file (``timestamp tx ty tz qx qy qz qw``, camera-to-world); a
+    ``# segment N`` comment (as :func:`format_tum` writes) starts segment N."""
     path = Path(path)
-    rows = _data_lines(path)
+    marks: list[int] = []
+    rows = _data_lines(path, marks)
     lines = [i for i, _ in rows]
     vals = []
     for i, f in rows:
@@ -206,9 +222,9 @@ def read_tum(path: str | Path) -> Trajectory:
         vals.append(_floats(f, path, i))
     a = np.array(vals)
     _quats(a[:, 4:8], path, lines)
-    seg = np.zeros(len(a), dtype=np.int64)
+    seg = np.array(marks, dtype=np.int64)
     _check_times(a[:, 0], seg, path, lines)
-    return Trajectory(a[:, 0], quat_xyzw_to_matrix(a[:, 4:8]), a[:, 1:4])
+    return Trajectory(a[:, 0], quat_xyzw_to_matrix(a[:, 4:8]), a[:, 1:4], segments=seg)
 
 
 def read_euroc(path: str | Path) -> Trajectory:
@@ -231,11 +247,20 @@ def read_euroc(path: str | Path) -> Trajectory:
 
 
 def format_tum(traj: Trajectory, precision: int = 9, time_precision: int = 6) -> str:
-    """TUM text of ``traj``; quaternions with ``w >= 0``."""
+    """TUM text of ``traj``; quaternions with ``w >= 0``. A trajectory of several segments
+    (sequences) has a ``# segment N`` comment before each one's first line (read back by
+    :func:`read_tum`; other readers skip it)."""
     q = matrix_to_quat_xyzw(traj.R)
     a = np.concatenate([traj.t, q], axis=1)
     f = " ".join([f"%.{precision}f"] * 7)
-    body = [f"{ts:.{time_precision}f} " + (f % tuple(row)) for ts, row in zip(traj.timestamps, a)]
+    seg = traj.segments
+    marked = bool((seg != 0).any())
+    starts = set(np.flatnonzero(np.r_[True, seg[1:] != seg[:-1]]).tolist()) if marked else set()
+    body = []
+    for k, (ts, row) in enumerate(zip(traj.timestamps, a)):
+        if k in starts:
+            body.append(f"# segment {int(seg[k])}")
+        body.append(f"{ts:.{time_precision}f} " + (f % tuple(row)))
     return "# timestamp tx ty tz qx qy qz qw\n" + "\n".join(body) + "\n"
 
 
