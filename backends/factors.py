@@ -176,9 +176,9 @@ def frame_factors(g: GraphInput, k: int, robust: str = "none",
         sig = np.r_[[cv_acc[0] * sd] * 3, [cv_acc[1] * sd] * 3]
         # the stiffness limit of the between factors (MAX_STIFFNESS): a velocity change of
         # sig moves frame k by about sig * dt12 from the constant-velocity prediction
-        var = [np.linalg.eigvalsh(g.prior_covs[j])[0] for j in (k - 2, k - 1, k) if g.valid[j]]
-        if var:
-            sig = np.maximum(sig, np.sqrt(min(var)) / MAX_STIFFNESS / dt12)
+        var = tightest_prior_variance(g, (k - 2, k - 1, k))
+        if var is not None:
+            sig = np.maximum(sig, np.sqrt(var) / MAX_STIFFNESS / dt12)
         factors.append(constant_velocity_factor(k, dt01, dt12, sig))
         linked = True
     return factors, linked
@@ -191,14 +191,21 @@ def frame_factors(g: GraphInput, k: int, robust: str = "none",
 MAX_STIFFNESS = 300.0
 
 
+def tightest_prior_variance(g: GraphInput, frames: Sequence[int]) -> float | None:
+    """The smallest eigenvalue of the prior covariances of ``frames`` (those with a prior),
+    or None when none has one: what a motion factor's stiffness is limited against."""
+    var = [np.linalg.eigvalsh(g.prior_covs[j])[0] for j in frames if g.valid[j]]
+    return min(var) if var else None
+
+
 def stiffness_limited(cov: np.ndarray, g: GraphInput, k: int) -> np.ndarray:
     """``cov`` of the between factor into frame k, its eigenvalues raised to at least the
     smallest prior variance of frames k-1 and k over ``MAX_STIFFNESS**2`` (unchanged when
     neither has a prior or none is that much looser)."""
-    var = [np.linalg.eigvalsh(g.prior_covs[j])[0] for j in (k - 1, k) if g.valid[j]]
-    if not var:
+    var = tightest_prior_variance(g, (k - 1, k))
+    if var is None:
         return cov
-    floor = min(var) / MAX_STIFFNESS ** 2
+    floor = var / MAX_STIFFNESS ** 2
     w, V = np.linalg.eigh(cov)
     if w[0] >= floor:
         return cov

@@ -27,15 +27,6 @@ def require(module: str, purpose: str) -> ModuleType:
         raise ConfigError(f"{purpose} needs {module}, which is not installed ({hint})") from e
 
 
-def available(module: str) -> bool:
-    """Whether ``module`` imports (without keeping an error)."""
-    try:
-        importlib.import_module(module)
-    except ImportError:
-        return False
-    return True
-
-
 def require_extra(extra: str, purpose: str) -> None:
     """Every module of ``extra`` (see :data:`EXTRAS`), or the :class:`ConfigError` of
     :func:`require` for the first one missing."""
