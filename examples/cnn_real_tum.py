@@ -10,19 +10,40 @@ writes one report folder per motion.
 ``--cnn-cov-calibration floor|scale`` calibrates the CNN's covariance on held-out training
 frames, ``--priors posterior|update`` overrides the graph's priors (default: each motion's
 own). The last lines give, per motion, the range over the runs of the causal and lagged median
-translation over the unfused median.
+translation over the unfused median, and what limits them: the unfused stream's mean
+world-frame error over the query frames (its bias, which no relative motion can see) and the
+running mean of its raw errors along the ground-truth chain (``running_mean_error``, the
+simplest causal estimator with exact motion). ``--train-seed`` trains another model (the spread
+over training seeds is the one that matters here: one sequence, one bias per model).
 """
 from __future__ import annotations
 
 import argparse
 from pathlib import Path
 
+import numpy as np
+
 from hybridloc.app.config import BackendConfig, FilterConfig, InputConfig, MotionConfig, RunConfig
 from hybridloc.app.experiment import run_experiment
+from hybridloc.evaluation.metrics import running_mean_error
 from hybridloc.frontends.cnn.descriptor import NetConfig
 from hybridloc.frontends.cnn.source import CNNConfig, CNNMeasurements
 from hybridloc.frontends.cnn.training import TrainConfig, train
 from hybridloc.io.files import write_json
+
+
+def bounds(stream) -> dict:
+    """The unfused stream's bias (norm of its mean world-frame translation error over the valid
+    query frames, m) and the median of its causal running-mean error along the ground-truth
+    chain, each also over the unfused median error."""
+    un, ok, gt = stream.extra["cnn_unfused"], stream.extra_valid["cnn_unfused"], \
+        stream.groundtruth
+    e = un.t[ok] - gt.t[ok]
+    med = float(np.median(np.linalg.norm(e, axis=1)))
+    bias = float(np.linalg.norm(e.mean(0)))
+    run = float(np.median(running_mean_error(un, ok, gt)[ok]))
+    return {"unfused_median_m": med, "bias_m": bias, "bias_ratio": bias / med,
+            "running_mean_median_m": run, "running_mean_ratio": run / med}
 
 
 def main() -> None:
@@ -35,11 +56,12 @@ def main() -> None:
     ap.add_argument("--model", type=Path, help="a model trained before on the same first part")
     ap.add_argument("--cnn-cov-calibration", default="none", choices=["none", "floor", "scale"])
     ap.add_argument("--priors", default="auto", choices=["auto", "posterior", "update"])
+    ap.add_argument("--train-seed", type=int, default=TrainConfig().seed)
     a = ap.parse_args()
     model = a.model or a.out / "model"
     hist = None if a.model else \
-        train(a.data, model, NetConfig(), TrainConfig(epochs=a.epochs), resume=False,
-              fraction=(0.0, a.train_fraction))["history"]
+        train(a.data, model, NetConfig(), TrainConfig(epochs=a.epochs, seed=a.train_seed),
+              resume=False, fraction=(0.0, a.train_fraction))["history"]
     stream = CNNMeasurements(a.data, model, CNNConfig(cov_calibration=a.cnn_cov_calibration),
                              progress=True,
                              fraction=(a.train_fraction, 1.0), odometry=("rgbd", "mono")).load()
@@ -67,6 +89,7 @@ def main() -> None:
                    for n in ("isam2_causal", "isam2_lagged")} for r in doc["runs"]]
         summary["motions"][motion]["ratio_ranges"] = {
             n: [min(x[n] for x in ratios), max(x[n] for x in ratios)] for n in ratios[0]}
+    summary["bounds"] = bounds(stream)
     write_json(a.out / "summary.json", summary)
     print(f"\nTUM fr1/rpy: {info['frames']} query frames; recall@1 "
           f"{info['retrieval_recall_at_1']:.3f}; locator failure rate "
@@ -85,6 +108,10 @@ def main() -> None:
         rr = streams["ratio_ranges"]
         print(f"  {motion:<18} causal {rr['isam2_causal'][0]:.3f}-{rr['isam2_causal'][1]:.3f}"
               f"  lagged {rr['isam2_lagged'][0]:.3f}-{rr['isam2_lagged'][1]:.3f}")
+    b = summary["bounds"]
+    print(f"  cnn_unfused bias (|mean error|) {b['bias_m']:.4f} m = {b['bias_ratio']:.3f} of its "
+          f"median; running mean along the true chain: median {b['running_mean_median_m']:.4f}"
+          f" m = {b['running_mean_ratio']:.3f}")
 
 
 if __name__ == "__main__":
