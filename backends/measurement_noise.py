@@ -55,11 +55,23 @@ class MeasurementPriors:
     """Frame k's prior is its measurement with covariance ``inflation * L_k W L_k^T``
     (``calibration`` W 6x6, ``B_k = L_k L_k^T`` the frame's measurement covariance), unless
     its squared Mahalanobis distance from the filter's estimate exceeds ``gate`` (the
-    chi-square value, 6 dof; ``inf`` gates nothing)."""
+    chi-square value, 6 dof; ``inf`` gates nothing).
+
+    ``consensus``: the gate trusts the filter, which is wrong where it settled on a burst of
+    wrong measurements (a sequence that starts with them): then every right measurement after
+    the burst is gated out until the filter comes round. So a gated measurement is let in when
+    more of the earlier measurements of its motion chain, each carried to its frame along the
+    chain, agree with it (the same gate under the two frames' error covariances plus the
+    chain's) than with the filter's estimate, and at least one does: the measurements outvote
+    the filter (:func:`consensus_votes`). ``None``: every earlier measurement of the chain
+    votes (a wrong burst is let in only once it outnumbers everything measured before it);
+    N: the last N frames' (a burst of N/2 frames outvotes the filter); 0: none (the filter
+    decides alone)."""
 
     calibration: np.ndarray
     inflation: float = 1.0
     gate: float = CHI2_6DOF_999
+    consensus: int | None = None
 
     def __post_init__(self) -> None:
         W = np.asarray(self.calibration, dtype=np.float64).reshape(6, 6)
@@ -71,13 +83,19 @@ class MeasurementPriors:
             raise ConfigError("prior_calibration must be positive definite") from None
         if not (np.isfinite(self.inflation) and self.inflation >= 1.0):
             raise ConfigError(f"prior_inflation must be >= 1, got {self.inflation}")
+        if self.consensus is not None and (int(self.consensus) != self.consensus
+                                           or self.consensus < 0):
+            raise ConfigError(f"prior_consensus must be a whole number of frames >= 0, got "
+                              f"{self.consensus}")
         object.__setattr__(self, "calibration", W)
 
     @classmethod
     def from_config(cls, calibration: Sequence[float] | None, inflation: float,
-                    gate_quantile: float = PRIOR_GATE_QUANTILE) -> "MeasurementPriors":
+                    gate_quantile: float = PRIOR_GATE_QUANTILE, consensus: int | str = "all"
+                    ) -> "MeasurementPriors":
         """From ``BackendConfig.prior_calibration`` (36 values, row-major; None: identity),
-        ``prior_inflation`` and ``prior_gate`` (a chi-square quantile; 1: no gate)."""
+        ``prior_inflation``, ``prior_gate`` (a chi-square quantile; 1: no gate) and
+        ``prior_consensus`` (``"all"`` or a number of frames)."""
         W = np.eye(6) if calibration is None else np.asarray(calibration, dtype=np.float64)
         if W.size != 36:
             raise ConfigError(f"prior_calibration needs 36 values (6x6), got {W.size}")
@@ -90,7 +108,11 @@ class MeasurementPriors:
         else:
             from scipy.stats import chi2
             gate = float(chi2.ppf(gate_quantile, 6))
-        return cls(W.reshape(6, 6), float(inflation), gate)
+        if consensus != "all" and not (isinstance(consensus, int) and consensus >= 0):
+            raise ConfigError(f'prior_consensus must be "all" or a whole number of frames >= 0, '
+                              f"got {consensus!r}")
+        return cls(W.reshape(6, 6), float(inflation), gate,
+                   None if consensus == "all" else int(consensus))
 
     def frame_cov(self, base: np.ndarray) -> np.ndarray:
         """The error covariance of one frame whose measurement covariance is ``base`` (6x6):
@@ -103,6 +125,33 @@ class MeasurementPriors:
         """The prior covariance of a frame whose measurement covariance is ``base`` (6x6):
         ``inflation * L W L^T``."""
         return self.inflation * self.frame_cov(base)
+
+
+def consensus_votes(z: tuple[np.ndarray, np.ndarray, np.ndarray],
+                    estimate: tuple[np.ndarray, np.ndarray, np.ndarray],
+                    others: tuple[np.ndarray, np.ndarray, np.ndarray], gate: float
+                    ) -> tuple[int, int]:
+    """How many of ``others`` agree with the measurement ``z`` and how many with the filter's
+    ``estimate``, all of one frame: ``z`` and ``estimate`` each ``(R, t, cov)`` (camera-to-world,
+    6x6 gtsam chart; ``z``'s covariance one frame's error covariance, the estimate's the
+    filter's), ``others`` the same stacked ``(R (N,3,3), t (N,3), cov (N,6,6))`` (each an
+    earlier frame's measurement carried to this frame, with its error covariance plus its motion
+    chain's). Two agree where the squared Mahalanobis distance of ``Log(a^-1 b)`` under the
+    sum of their covariances is at most ``gate``."""
+    R, t, C = (np.asarray(x, dtype=np.float64) for x in others)
+    if len(t) == 0:
+        return 0, 0
+
+    def agree(a) -> int:
+        d = local_coordinates(a[0], a[1], R, t)
+        S = C + a[2]
+        try:
+            m2 = np.einsum("ni,ni->n", d, np.linalg.solve(S, d[..., None])[..., 0])
+        except np.linalg.LinAlgError:
+            return 0
+        return int(np.sum(m2 <= gate))
+
+    return agree(z), agree(estimate)
 
 
 @dataclass(frozen=True)

@@ -24,6 +24,7 @@ class EventKind(str, Enum):
     BEFORE_FIRST = "before-first-measurement"   # took the segment's first estimate
     REANCHORED = "re-anchored"           # a smoother's frame had no prior and no motion factor
     PRIOR_GATED = "prior-gated"          # a raw measurement the filter's estimate ruled out
+    PRIOR_CONSENSUS = "prior-consensus"  # ruled out by the filter, let in by the recent ones
 
 
 @dataclass(frozen=True)

@@ -154,3 +154,87 @@ def test_the_gate_is_the_chi_square_quantile_asked_for():
     assert MeasurementPriors.from_config(None, 1.0, 1.0).gate == np.inf
     with pytest.raises(ConfigError, match="prior_gate"):
         check(RunConfig(backend=BackendConfig(prior_gate=1.5)))
+
+
+@pytest.mark.parametrize("value", [-1, 2.5, True, "some", None])
+def test_a_bad_consensus_window_is_refused(value, tmp_path):
+    """prior_consensus is "all" (every earlier measurement votes, the default), 0 or a number
+    of frames; anything else is refused by the configuration, naming the field, and a window
+    given in a config file is the one the run's priors use."""
+    from hybridloc.app import config as config_mod
+    from hybridloc.app.config import BackendConfig, RunConfig, check
+    from hybridloc.app.registry import prior_model
+    with pytest.raises(ConfigError, match="prior_consensus"):
+        check(RunConfig(backend=BackendConfig(prior_consensus=value)))
+    assert prior_model(BackendConfig()).consensus is None
+    p = tmp_path / "c.toml"
+    p.write_text('[input]\nfused = "x.npy"\n[backend]\nprior_consensus = 12\n')
+    assert prior_model(config_mod.load(p).backend).consensus == 12
+
+
+def test_consensus_votes_are_the_agreements_under_the_summed_covariances(rng):
+    """Each vote is one squared Mahalanobis distance under the two covariances' sum, computed
+    here from the definition: six measurements near the truth, three near a pose 0.3 m off."""
+    from hybridloc.backends.measurement_noise import consensus_votes
+    from hybridloc.lie.geometry import local_coordinates, se3_exp
+    C = np.diag([1e-4] * 3 + [1e-4] * 3)
+    R0, t0 = se3_exp(np.array([0.1, -0.2, 0.3, 1.0, 2.0, 0.5]))
+    Rw, tw = retract(R0, t0, np.array([0.0, 0.0, 0.0, 0.3, 0.0, 0.0]))
+    others = [(*retract(R0, t0, rng.normal(scale=0.005, size=6)), C) for _ in range(6)] + \
+             [(*retract(Rw, tw, rng.normal(scale=0.005, size=6)), C) for _ in range(3)]
+    z, est = (R0, t0, C), (Rw, tw, 4 * C)
+
+    def by_definition(a):
+        return sum(float(d @ np.linalg.solve(a[2] + o[2], d)) <= 22.458
+                   for o in others for d in [local_coordinates(a[0], a[1], o[0], o[1])])
+
+    stacked = tuple(np.array([o[i] for o in others]) for i in range(3))
+    assert consensus_votes(z, est, stacked, 22.458) == (by_definition(z), by_definition(est))
+    assert consensus_votes(z, est, stacked, 22.458) == (6, 3)
+    empty = (np.zeros((0, 3, 3)), np.zeros((0, 3)), np.zeros((0, 6, 6)))
+    assert consensus_votes(z, est, empty, 22.458) == (0, 0)
+
+
+def test_consensus_lets_in_what_a_filter_settled_on_a_wrong_start_gates_out():
+    """A sequence that starts with 15 measurements 0.4 m off (consistent among themselves, as
+    a relocalizer's wrong burst is), then right ones: the filter settles on the burst and the
+    gate keeps the right measurements out; with a consensus window of 10 frames the recent
+    measurements outvote the filter within a window of the burst's end, with every earlier
+    measurement voting (the default) once the right ones outnumber the burst, and either way
+    the causal stream after the burst is nearer the ground truth."""
+    from hybridloc.app.pipeline import run_pipeline
+    from hybridloc.frontends.pf.filter import ParticleFilterFrontend, preset
+    from hybridloc.io.streams import MeasurementStream
+    gt, meas, motions = relocalizer_stream(200, 0.8, seed=7)
+    burst = 15
+    R, t = retract(meas.R[:burst], meas.t[:burst], np.tile([0, 0, 0, 0.4, 0.0, 0.0], (burst, 1)))
+    meas.R[:burst], meas.t[:burst] = R, t
+    n = len(gt)
+    base = np.tile(np.diag([0.01 ** 2] * 3 + [0.02 ** 2] * 3), (n, 1, 1))
+    stream = MeasurementStream(meas, np.ones(n, bool), base, gt)
+    oracle = OracleMotion(gt, factor_std=3e-5)
+    Li = np.diag(1 / np.sqrt(np.diag(base[0])))
+    W = Li @ SIGMA @ Li                          # the errors whitened by the base covariance
+    results = {}
+    for window in (0, 10, None):
+        model = MeasurementPriors(0.5 * (W + W.T), 5.0, consensus=window)
+        r = run_pipeline(stream, oracle, ParticleFilterFrontend(preset("default",
+                                                                       n_particles=500)),
+                         [SlidingWindowISAM2(ISAM2Config(lag_frames=10, robust="huber"))],
+                         seed=0, priors="measurement", prior_model=model)
+        ev = r.events.get("priors", {})
+        after = np.arange(burst, n)
+        err = np.linalg.norm(r.streams["isam2_causal"].trajectory.t[after] - gt.t[after], axis=1)
+        gated = [j for j in after if ev.get(j) and ev[j][0].kind.value == "prior-gated"]
+        let_in = [j for j in after if ev.get(j) and ev[j][0].kind.value == "prior-consensus"]
+        results[window] = (len(gated), let_in, float(err.mean()))
+    gated0, let0, err0 = results[0]
+    gated10, let10, err10 = results[10]
+    gated_all, let_all, err_all = results[None]
+    assert gated0 >= 20 and not let0             # the filter holds to the burst a while
+    assert let10 and let10[0] <= burst + 10      # outvoted within a window of the burst's end
+    assert gated10 < gated0 / 2
+    assert err10 < err0
+    # every earlier measurement votes: the burst's 15 are outvoted once 16 right ones agree
+    assert let_all and burst + 10 <= let_all[0] <= burst + 20
+    assert gated_all < gated0 / 2 and err_all < err0

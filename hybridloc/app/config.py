@@ -134,7 +134,11 @@ class BackendConfig:
     ``config``) or ``config`` (the two fields as given). ``prior_gate``: a measurement prior
     is left out when its squared Mahalanobis distance from the filter's estimate exceeds this
     quantile of chi-square with 6 dof (under the filter's covariance plus one frame's error
-    covariance); 1 gates nothing.
+    covariance); 1 gates nothing. ``prior_consensus``: a measurement the gate leaves out is
+    let in when more of the earlier measurements of its segment, carried to its frame along
+    the motion chain, agree with it than with the filter's estimate (the filter settled on a
+    wrong start; see :class:`~hybridloc.backends.measurement_noise.MeasurementPriors`):
+    ``all`` (the default), all of them vote; N, the last N frames'; 0, none.
     ``motion_factors``: ``between`` (a ``BetweenFactorPose3`` per motion input),
     ``constant-velocity`` (zero-acceleration factors over three frames, velocity change
     ``cv_acc_rot`` rad/s and ``cv_acc_trans`` m/s per sqrt(s)) or ``both``. ``cv_acc_source``:
@@ -163,6 +167,7 @@ class BackendConfig:
     prior_calibration: list[float] | None = None
     prior_inflation: float = 1.0
     prior_gate: float = PRIOR_GATE_QUANTILE
+    prior_consensus: int | str = "all"
 
 
 #: Motion sources whose graph takes measurement priors by default (``auto``): chosen over the
@@ -345,6 +350,9 @@ def _check_ranges(cfg: "RunConfig") -> None:
          math.isfinite(b.prior_inflation) and b.prior_inflation >= 1, ">= 1"),
         ("backend", "prior_gate", b.prior_gate,
          math.isfinite(b.prior_gate) and 0.5 <= b.prior_gate <= 1, "in [0.5, 1]"),
+        ("backend", "prior_consensus", b.prior_consensus, b.prior_consensus == "all"
+         or (isinstance(b.prior_consensus, int) and not isinstance(b.prior_consensus, bool)
+             and b.prior_consensus >= 0), '"all" or a whole number of frames >= 0'),
         ("backend", "prior_calibration", b.prior_calibration,
          b.prior_calibration is None or len(b.prior_calibration) == 36, "36 values (6x6)"),
     ]

@@ -34,7 +34,7 @@ from hybridloc.app.registry import make_backends, make_filter_config, prior_mode
 from hybridloc.app.sources import VO_SOURCES, cnn_settings, motion_source, vo_kind
 from hybridloc.backends.factors import GraphInput
 from hybridloc.backends.isam2 import FrameEstimate
-from hybridloc.backends.measurement_noise import MeasurementPriors
+from hybridloc.backends.measurement_noise import MeasurementPriors, consensus_votes
 from hybridloc.defaults import CHI2_6DOF_999
 from hybridloc.errors import ConfigError, InputError
 from hybridloc.events import Event, EventKind
@@ -44,7 +44,7 @@ from hybridloc.frontends.pf.motion import ConstantVelocityMotion, MotionInput, M
 from hybridloc.frontends.vo.motion import VisualOdometryMotion
 from hybridloc.io.streams import EstimateStream
 from hybridloc.io.trajectory import Trajectory, fill_missing
-from hybridloc.lie.geometry import local_coordinates
+from hybridloc.lie.geometry import between, compose, local_coordinates
 
 if TYPE_CHECKING:     # the odometry needs OpenCV (the [cnn] extra): imported where used
     from hybridloc.frontends.vo.mono import MonoOdometry
@@ -207,6 +207,7 @@ class Localizer:
         self.prior_model = prior_model or MeasurementPriors(np.eye(6))
         #: frame -> (R, t, one frame's error covariance) of its measurement
         self._measurements: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
+        self._chains: dict[int, tuple[int, np.ndarray, np.ndarray, np.ndarray]] = {}
         self.pf = ParticleFilter(filter_config, seed=seed, report_updates=priors == "update")
         self.tracker = FilterTracker(self.pf, motion)
         self.motion = motion
@@ -396,12 +397,60 @@ class Localizer:
             except np.linalg.LinAlgError:
                 m2 = np.inf
             if not m2 <= self.prior_model.gate:
-                self.events.setdefault("priors", {})[j] = [Event(EventKind.PRIOR_GATED)]
-                return e.R, e.t, e.cov, False
+                if not self._outvotes_filter(j, (R, t, frame_cov), e):
+                    self.events.setdefault("priors", {})[j] = [Event(EventKind.PRIOR_GATED)]
+                    return e.R, e.t, e.cov, False
+                self.events.setdefault("priors", {})[j] = [Event(EventKind.PRIOR_CONSENSUS)]
             return R, t, self.prior_model.inflation * frame_cov, True
         if self.priors == "update" and e.update is not None:
             return (*e.update, True)
         return e.R, e.t, e.cov, True
+
+    def _chain(self, j: int) -> tuple[int, np.ndarray, np.ndarray, np.ndarray]:
+        """Frame j on its motion chain: ``(chain id, R, t, S)``, the pose of frame j in the
+        chain's first frame (the motion inputs composed) and the sum of their covariances
+        (the chain breaks where a segment starts or a motion input is missing)."""
+        k = j
+        while k not in self._chains and k > 0:        # the last frame already on its chain
+            k -= 1
+        seg = self.recorder.segments
+        for i in range(k, j + 1):
+            if i in self._chains:
+                continue
+            m = self.motions.get(i)
+            if i == 0 or m is None or seg[i] != seg[i - 1]:
+                self._chains[i] = (i, np.eye(3), np.zeros(3), np.zeros((6, 6)))
+            else:
+                cid, R, t, S = self._chains[i - 1]
+                R, t = compose(R, t, m.R, m.t)
+                self._chains[i] = (cid, R, t,
+                                   S + (m.cov if m.factor_cov is None else m.factor_cov))
+        return self._chains[j]
+
+    def _outvotes_filter(self, j: int, z: tuple, e) -> bool:
+        """Whether frame j's gated measurement ``z = (R, t, frame_cov)`` is let in: more of the
+        earlier measurements of its motion chain (every one, or the last
+        ``prior_model.consensus`` frames'), carried to frame j along the chain, agree with it
+        than with the filter's estimate (see ``MeasurementPriors``)."""
+        window = self.prior_model.consensus
+        if window == 0:
+            return False
+        cid, Rj, tj, Sj = self._chain(j)
+        first = cid if window is None else max(cid, j - window)
+        frames = [i for i in range(first, j) if i in self._measurements]
+        if not frames:
+            return False
+        # measurement i carried to frame j: z_i C_i^-1 C_j (C: the pose on the chain)
+        Ci = [self._chain(i) for i in frames]
+        Rz = np.array([self._measurements[i][0] for i in frames])
+        tz = np.array([self._measurements[i][1] for i in frames])
+        Rc, tc = between(np.array([c[1] for c in Ci]), np.array([c[2] for c in Ci]), Rj, tj)
+        Rm, tm = compose(Rz, tz, Rc, tc)
+        cov = np.array([self._measurements[i][2] for i in frames]) + \
+            (Sj - np.array([c[3] for c in Ci]))
+        votes_z, votes_filter = consensus_votes(z, (e.R, e.t, e.cov), (Rm, tm, cov),
+                                                self.prior_model.gate)
+        return votes_z >= 1 and votes_z > votes_filter
 
     def _smooth(self, b: StreamingBackend, j: int, out: dict[str, list[PoseEstimate]]) -> None:
         R, t, cov, valid = self._prior(j)
