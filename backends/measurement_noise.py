@@ -83,10 +83,11 @@ class MeasurementPriors:
             raise ConfigError("prior_calibration must be positive definite") from None
         if not (np.isfinite(self.inflation) and self.inflation >= 1.0):
             raise ConfigError(f"prior_inflation must be >= 1, got {self.inflation}")
-        if self.consensus is not None and (int(self.consensus) != self.consensus
-                                           or self.consensus < 0):
-            raise ConfigError(f"prior_consensus must be a whole number of frames >= 0, got "
-                              f"{self.consensus}")
+        c = self.consensus
+        if c is not None and not (isinstance(c, (int, np.integer)) and not isinstance(c, bool)
+                                  and c >= 0):
+            raise ConfigError(f'prior_consensus must be "all" or a whole number of frames >= 0, '
+                              f"got {c!r}")
         object.__setattr__(self, "calibration", W)
 
     @classmethod
@@ -108,11 +109,8 @@ class MeasurementPriors:
         else:
             from scipy.stats import chi2
             gate = float(chi2.ppf(gate_quantile, 6))
-        if consensus != "all" and not (isinstance(consensus, int) and consensus >= 0):
-            raise ConfigError(f'prior_consensus must be "all" or a whole number of frames >= 0, '
-                              f"got {consensus!r}")
         return cls(W.reshape(6, 6), float(inflation), gate,
-                   None if consensus == "all" else int(consensus))
+                   None if consensus == "all" else consensus)  # type: ignore[arg-type]
 
     def frame_cov(self, base: np.ndarray) -> np.ndarray:
         """The error covariance of one frame whose measurement covariance is ``base`` (6x6):
