@@ -17,6 +17,16 @@ stated covariance honest:
 Frame k's prior covariance is ``tau L_k W L_k^T`` (``B_k = L_k L_k^T``; gtsam chart
 ``[rotation, translation]`` in the body frame).
 
+* ``shared`` beta (optional, 0 by default): the fraction of one frame's error covariance that
+  every frame of a sequence shares (a relocalizer's bias over a scene region). No number of
+  frames averages it away and no residual against the chain shows it (the chain moves with
+  it), so it cannot be measured from the stream: it is a calibration learned where ground
+  truth exists (docs/RESULTS.md section 8). Modelled as a constant ``b ~ N(0, beta S)`` added
+  to every measurement of a segment (``S`` the mean of its frames' ``L W L^T``), which with
+  an exact chain makes every graph estimate's covariance the graph's own plus ``beta S``
+  (the estimates do not change): that is what the localizer reports
+  (:meth:`MeasurementPriors.shared_cov`).
+
 :func:`estimate_measurement_noise` measures W and tau from a stream before the run, against
 the chain its motion inputs make (a robust batch fit of the raw measurements tied by the
 motion's between factors): no ground truth. It needs the motion inputs ahead of the run
@@ -66,12 +76,15 @@ class MeasurementPriors:
     the filter (:func:`consensus_votes`). ``None``: every earlier measurement of the chain
     votes (a wrong burst is let in only once it outnumbers everything measured before it);
     N: the last N frames' (a burst of N/2 frames outvotes the filter); 0: none (the filter
-    decides alone)."""
+    decides alone).
+
+    ``shared``: beta of the module docstring, added to the graph streams' covariances."""
 
     calibration: np.ndarray
     inflation: float = 1.0
     gate: float = CHI2_6DOF_999
     consensus: int | None = None
+    shared: float = 0.0
 
     def __post_init__(self) -> None:
         W = np.asarray(self.calibration, dtype=np.float64).reshape(6, 6)
@@ -88,15 +101,18 @@ class MeasurementPriors:
                                   and c >= 0):
             raise ConfigError(f'prior_consensus must be "all" or a whole number of frames >= 0, '
                               f"got {c!r}")
+        if not (isinstance(self.shared, (int, float, np.floating)) and not
+                isinstance(self.shared, bool) and np.isfinite(self.shared) and self.shared >= 0):
+            raise ConfigError(f"prior_shared must be a number >= 0, got {self.shared!r}")
         object.__setattr__(self, "calibration", W)
 
     @classmethod
     def from_config(cls, calibration: Sequence[float] | None, inflation: float,
-                    gate_quantile: float = PRIOR_GATE_QUANTILE, consensus: int | str = "all"
-                    ) -> "MeasurementPriors":
+                    gate_quantile: float = PRIOR_GATE_QUANTILE, consensus: int | str = "all",
+                    shared: float = 0.0) -> "MeasurementPriors":
         """From ``BackendConfig.prior_calibration`` (36 values, row-major; None: identity),
-        ``prior_inflation``, ``prior_gate`` (a chi-square quantile; 1: no gate) and
-        ``prior_consensus`` (``"all"`` or a number of frames)."""
+        ``prior_inflation``, ``prior_gate`` (a chi-square quantile; 1: no gate),
+        ``prior_consensus`` (``"all"`` or a number of frames) and ``prior_shared``."""
         W = np.eye(6) if calibration is None else np.asarray(calibration, dtype=np.float64)
         if W.size != 36:
             raise ConfigError(f"prior_calibration needs 36 values (6x6), got {W.size}")
@@ -110,7 +126,8 @@ class MeasurementPriors:
             from scipy.stats import chi2
             gate = float(chi2.ppf(gate_quantile, 6))
         return cls(W.reshape(6, 6), float(inflation), gate,
-                   None if consensus == "all" else consensus)  # type: ignore[arg-type]
+                   None if consensus == "all" else consensus,  # type: ignore[arg-type]
+                   shared)
 
     def frame_cov(self, base: np.ndarray) -> np.ndarray:
         """The error covariance of one frame whose measurement covariance is ``base`` (6x6):
@@ -123,6 +140,14 @@ class MeasurementPriors:
         """The prior covariance of a frame whose measurement covariance is ``base`` (6x6):
         ``inflation * L W L^T``."""
         return self.inflation * self.frame_cov(base)
+
+    def shared_cov(self, mean_frame_cov: np.ndarray | None) -> np.ndarray:
+        """``shared * S``: the covariance of the error all frames of a segment share, ``S``
+        (6x6) the mean of the error covariances (:meth:`frame_cov`) of the segment's measured
+        frames; zeros when ``shared`` is 0 or ``S`` is None (nothing measured yet)."""
+        if self.shared == 0 or mean_frame_cov is None:
+            return np.zeros((6, 6))
+        return float(self.shared) * np.asarray(mean_frame_cov, dtype=np.float64)
 
 
 def consensus_votes(z: tuple[np.ndarray, np.ndarray, np.ndarray],

@@ -7,7 +7,11 @@ scenes and reported on the held-out one, next to the best value in hindsight the
     python examples/leave_one_scene_out.py out/robust --axis backend.robust
 
 Streams are named ``<scene>_<method>`` (the 7-Scenes grids); ``--estimate`` and ``--metric``
-pick what is compared (default: isam2_causal, translation_mean_ratio).
+pick what is compared (default: isam2_causal, translation_mean_ratio). ``--log-distance-to X``
+compares ``|log(metric / X)|`` instead (a setting of the covariances, by ANEES, 6 when right):
+
+    python examples/leave_one_scene_out.py out/shared --axis backend.prior_shared \
+        --metric anees --log-distance-to 6
 """
 from __future__ import annotations
 
@@ -20,8 +24,10 @@ from pathlib import Path
 import numpy as np
 
 
-def load(folder: Path, estimate: str, metric: str, axis: str) -> dict:
-    """{scene: {value: [metric of every cell of that scene]}} from summary.csv."""
+def load(folder: Path, estimate: str, metric: str, axis: str, target: float | None = None
+         ) -> dict:
+    """{scene: {value: [metric of every cell of that scene]}} from summary.csv; with
+    ``target``, ``|log(metric / target)|``."""
     with open(folder / "summary.csv") as f:
         rows = [r for r in csv.DictReader(f) if r["estimate"] == estimate]
     if not rows:
@@ -30,8 +36,12 @@ def load(folder: Path, estimate: str, metric: str, axis: str) -> dict:
         raise SystemExit(f"{folder}/summary.csv has no axis {axis!r}; axes: "
                          f"{', '.join(k for k in rows[0] if k not in ('cell', 'estimate'))}")
     out: dict = defaultdict(lambda: defaultdict(list))
+    if metric not in rows[0]:
+        raise SystemExit(f"{folder}/summary.csv has no metric {metric!r}")
     for r in rows:
-        out[r["stream"].split("_")[0]][r[axis]].append(float(r[metric]))
+        x = float(r[metric]) if r[metric] != "" else float("nan")
+        out[r["stream"].split("_")[0]][r[axis]].append(
+            x if target is None else abs(float(np.log(x / target))))
     return out
 
 
@@ -41,11 +51,14 @@ def main() -> None:
     ap.add_argument("--axis", required=True, help="the varied setting, e.g. backend.robust")
     ap.add_argument("--estimate", default="isam2_causal")
     ap.add_argument("--metric", default="translation_mean_ratio")
+    ap.add_argument("--log-distance-to", type=float, default=None, metavar="X",
+                    help="compare |log(metric / X)| (e.g. --metric anees --log-distance-to 6)")
     a = ap.parse_args()
-    data = load(a.sweep, a.estimate, a.metric, a.axis)
+    data = load(a.sweep, a.estimate, a.metric, a.axis, a.log_distance_to)
     scenes = sorted(data)
     values = sorted({v for s in data.values() for v in s})
-    print(f"{a.metric} of {a.estimate} (lower is better), mean over streams and seeds")
+    what = a.metric if a.log_distance_to is None else f"|log({a.metric} / {a.log_distance_to:g})|"
+    print(f"{what} of {a.estimate} (lower is better), mean over streams and seeds")
     print(f"  {'scene':<10}" + "".join(f"{v:>14}" for v in values))
     for s in scenes:
         print(f"  {s:<10}" + "".join(f"{np.mean(data[s][v]):>14.4f}" if data[s][v] else
@@ -65,7 +78,8 @@ def main() -> None:
         print(f"  {held:<10} chosen {chosen!r} on {', '.join(train)}: {got:.4f} "
               f"(worst cell {report[held]['worst_cell_held_out']:.4f}); best in hindsight "
               f"{best!r}: {ideal:.4f}")
-    out = a.sweep / f"loso_{a.axis.replace('.', '_')}.json"
+    out = a.sweep / f"loso_{a.axis.replace('.', '_')}" \
+        f"{'' if a.log_distance_to is None else '_' + a.metric}.json"
     out.write_text(json.dumps(report, indent=2) + "\n")
     print(f"\nwrote {out}")
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 import subprocess
 import sys
 
@@ -96,9 +97,9 @@ def test_online_localization(tmp_path):
 
 def _summary(path, rows) -> None:
     import csv
-    cols = ["cell", "stream", "backend.robust", "motion.source", "estimate", "runs",
-            "translation_mean", "translation_max", "translation_mean_ratio",
-            "translation_max_ratio"]
+    cols = ["cell", "stream", "backend.robust", "backend.prior_shared", "motion.source",
+            "estimate", "runs", "translation_mean", "translation_max", "translation_mean_ratio",
+            "translation_max_ratio", "anees"]
     with open(path / "summary.csv", "w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=cols)
         w.writeheader()
@@ -120,6 +121,26 @@ def test_leave_one_scene_out_chooses_on_the_other_scenes(tmp_path):
     assert rep["heads"]["chosen"] == "a" and rep["heads"]["best_in_hindsight"] == "b"
     assert rep["chess"]["chosen"] == "b" and rep["chess"]["held_out"] == 0.9
     assert rep["fire"]["chosen"] == "a" and rep["fire"]["chosen_on"] == ["chess", "heads"]
+
+
+def test_leave_one_scene_out_by_log_distance_to_a_target(tmp_path):
+    """--metric anees --log-distance-to 6: beta 0.1 puts chess at 6 and fire at 3, beta 0 at
+    24 and 12 (|log| 0 + 0.69 against 1.39 + 0.69): held-out heads gets 0.1 though 0 is right
+    there (6 against 2); held-out chess gets 0 (fire 0.69 + heads 0 against 0.69 + 1.10),
+    held-out fire 0.1 (chess 0 + heads 1.10 against 1.39 + 0)."""
+    vals = {"chess": {"0.0": 24.0, "0.1": 6.0}, "fire": {"0.0": 12.0, "0.1": 3.0},
+            "heads": {"0.0": 6.0, "0.1": 2.0}}
+    rows = [{"cell": f"{s}_{k}", "stream": f"{s}_x", "backend.prior_shared": k,
+             "estimate": "isam2_causal", "anees": v}
+            for s, kv in vals.items() for k, v in kv.items()]
+    _summary(tmp_path, rows)
+    run("examples/leave_one_scene_out.py", str(tmp_path), "--axis", "backend.prior_shared",
+        "--metric", "anees", "--log-distance-to", "6")
+    rep = json.loads((tmp_path / "loso_backend_prior_shared_anees.json").read_text())
+    assert rep["heads"]["chosen"] == "0.1" and rep["heads"]["best_in_hindsight"] == "0.0"
+    assert rep["heads"]["held_out"] == pytest.approx(math.log(3))
+    assert rep["chess"]["chosen"] == "0.0"
+    assert rep["fire"]["chosen"] == "0.1"
 
 
 def test_seven_scenes_targets_against_the_running_mean(tmp_path):

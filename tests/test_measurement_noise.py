@@ -238,3 +238,117 @@ def test_consensus_lets_in_what_a_filter_settled_on_a_wrong_start_gates_out():
     # every earlier measurement votes: the burst's 15 are outvoted once 16 right ones agree
     assert let_all and burst + 10 <= let_all[0] <= burst + 20
     assert gated_all < gated0 / 2 and err_all < err0
+
+
+def _shared_bias_run(shared: float, gt: Trajectory, meas: Trajectory, base: np.ndarray,
+                     W: np.ndarray, inflation: float, lag: int = 10):
+    from hybridloc.app.pipeline import run_pipeline
+    from hybridloc.frontends.pf.filter import ParticleFilterFrontend, preset
+    from hybridloc.io.streams import MeasurementStream
+    n = len(gt)
+    stream = MeasurementStream(meas, np.ones(n, bool), base, gt)
+    model = MeasurementPriors(W, inflation, gate=np.inf, shared=shared)
+    return run_pipeline(stream, OracleMotion(gt, factor_std=3e-5),
+                        ParticleFilterFrontend(preset("default", n_particles=200)),
+                        [SlidingWindowISAM2(ISAM2Config(lag_frames=lag))],
+                        seed=0, priors="measurement", prior_model=model)
+
+
+def test_shared_error_covariance_is_an_explicit_bias_variable_of_gtsam():
+    """prior_shared beta against gtsam's marginals of the model it stands for: a still camera
+    (exact chain: identity steps with the oracle's 3e-5 noise), every measurement ``x_k + b +
+    n_k`` with ``n_k ~ N(0, tau S)`` and one bias ``b ~ N(0, beta S)`` shared by the segment
+    as a variable of its own (Vector6 variables, between factors; small errors, so the Pose3
+    graph is linear to about 1e-3). The causal and lagged covariances equal the bias graph's
+    marginals, the estimates are those of beta = 0."""
+    import gtsam
+    n, beta, tau = 40, 0.2, 3.0
+    gt = Trajectory(np.arange(n) / 30.0, np.tile(np.eye(3), (n, 1, 1)), np.zeros((n, 3)))
+    sd = 1e-4 * np.array([1.0, 2.0, 1.5, 3.0, 2.0, 1.0])
+    S = np.diag(sd ** 2)
+    rng = np.random.default_rng(0)
+    R, t = retract(gt.R, gt.t, rng.normal(size=(n, 6)) * sd)
+    meas = Trajectory(gt.timestamps, R, t)
+    base = np.tile(S, (n, 1, 1))                 # W = I: one frame's error covariance is S
+    with_b = _shared_bias_run(beta, gt, meas, base, np.eye(6), tau)
+    without = _shared_bias_run(0.0, gt, meas, base, np.eye(6), tau)
+    step = OracleMotion(gt, factor_std=3e-5).motion(1).between_cov
+
+    def bias_graph_marginal(k: int, last: int | None = None) -> np.ndarray:
+        """x_k's covariance given z_0..z_last (default k), the bias a variable (b' = -b: z_j
+        = x_j - b')."""
+        g, v = gtsam.NonlinearFactorGraph(), gtsam.Values()
+        B = gtsam.symbol("b", 0)
+        g.add(gtsam.PriorFactorVector(B, np.zeros(6),
+                                      gtsam.noiseModel.Gaussian.Covariance(beta * S)))
+        v.insert(B, np.zeros(6))
+        for j in range((k if last is None else last) + 1):
+            g.add(gtsam.BetweenFactorVector(B, gtsam.symbol("x", j), np.zeros(6),
+                                            gtsam.noiseModel.Gaussian.Covariance(tau * S)))
+            if j:
+                g.add(gtsam.BetweenFactorVector(gtsam.symbol("x", j - 1), gtsam.symbol("x", j),
+                                                np.zeros(6),
+                                                gtsam.noiseModel.Gaussian.Covariance(step)))
+            v.insert(gtsam.symbol("x", j), np.zeros(6))
+        return gtsam.Marginals(g, v).marginalCovariance(gtsam.symbol("x", k))
+
+    Pb = with_b.streams["isam2_causal"].covs
+    P0 = without.streams["isam2_causal"].covs
+    for k in (0, 5, 20, n - 1):
+        ref = bias_graph_marginal(k)
+        np.testing.assert_allclose(Pb[k], ref, rtol=2e-3, atol=1e-3 * np.abs(ref).max())
+        assert not np.allclose(P0[k], ref, rtol=0.05, atol=0)    # the floor is what differs
+    lagged = with_b.streams["isam2_lagged"].covs
+    for k, last in ((0, 9), (20, 29), (n - 1, n - 1)):  # final as it leaves the 10-frame window
+        ref = bias_graph_marginal(k, last)
+        np.testing.assert_allclose(lagged[k], ref, rtol=2e-3, atol=1e-3 * np.abs(ref).max())
+    for name in ("isam2_causal", "isam2_lagged"):
+        np.testing.assert_array_equal(with_b.streams[name].trajectory.t,
+                                      without.streams[name].trajectory.t)
+
+
+def test_shared_error_makes_a_biased_relocalizer_consistent():
+    """A relocalizer whose 20 sequences each carry their own bias (``b ~ N(0, beta S)``,
+    ``beta`` 0.1) on white errors ``N(0, S)``: with the exact chain the graph's covariance
+    falls like S / N and its ANEES (chi-square 6 when right) is far above 6; with
+    ``prior_shared = beta`` it is 6 to within the spread of 20 bias draws."""
+    n_seg, per, beta = 20, 40, 0.1
+    segs = [handheld_path(per, hz=30.0, seed=s) for s in range(n_seg)]
+    ts = np.concatenate([s.timestamps + 10.0 * i for i, s in enumerate(segs)])
+    gt = Trajectory(ts, np.concatenate([s.R for s in segs]), np.concatenate([s.t for s in segs]),
+                    segments=np.repeat(np.arange(n_seg), per))
+    rng = np.random.default_rng(1)
+    L = np.linalg.cholesky(SIGMA)
+    e = rng.normal(size=(len(gt), 6)) @ L.T
+    e += np.repeat(rng.normal(size=(n_seg, 6)) @ L.T * np.sqrt(beta), per, axis=0)
+    R, t = retract(gt.R, gt.t, e)
+    meas = Trajectory(gt.timestamps, R, t, segments=gt.segments)
+    base = np.tile(SIGMA, (len(gt), 1, 1))
+    anees = {}
+    for shared in (0.0, beta):
+        r = _shared_bias_run(shared, gt, meas, base, np.eye(6), 1.0)
+        s = r.streams["isam2_lagged"]
+        anees[shared] = float(nees(s.trajectory, gt, s.covs).mean())
+    assert anees[0.0] > 15
+    assert 4.0 < anees[beta] < 8.5
+
+
+@pytest.mark.parametrize("value", [-0.1, float("nan"), float("inf"), True, "0.1"])
+def test_a_bad_shared_fraction_is_refused(value):
+    from hybridloc.app.config import BackendConfig, RunConfig, check
+    with pytest.raises(ConfigError, match="prior_shared"):
+        check(RunConfig(backend=BackendConfig(prior_shared=value)))
+    with pytest.raises(ConfigError, match="prior_shared"):
+        MeasurementPriors(np.eye(6), shared=value)
+
+
+def test_a_shared_fraction_needs_measurement_priors():
+    from hybridloc.app.config import BackendConfig, RunConfig, check
+    from hybridloc.app.localizer import Localizer
+    from hybridloc.frontends.pf.filter import preset
+    with pytest.raises(ConfigError, match="prior_shared.*measurement"):
+        check(RunConfig(backend=BackendConfig(prior_shared=0.1, priors="posterior")))
+    gt = handheld_path(10, hz=30.0, seed=0)
+    with pytest.raises(ConfigError, match="prior_shared.*measurement"):
+        Localizer(preset("default", n_particles=100), OracleMotion(gt), priors="posterior",
+                  prior_model=MeasurementPriors(np.eye(6), shared=0.1))

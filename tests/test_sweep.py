@@ -116,6 +116,7 @@ def test_local_engine_worker_counts_agree_and_match_a_cell_rerun_alone(tmp_path,
                                                            rel=1e-5)
     assert float(row["translation_mean_ratio"]) == pytest.approx(
         c["pf"]["translation"]["mean"] / c["fused"]["translation"]["mean"], rel=1e-5)
+    assert float(row["anees"]) == pytest.approx(c["pf"]["nees"]["anees"], rel=1e-5)
     md = (one / "summary.md").read_text()
     assert "## isam2_causal" in md and "![sweep_seed.png](sweep_seed.png)" in md
     for axis in ("seed", "filter_n_particles"):

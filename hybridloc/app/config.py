@@ -139,6 +139,13 @@ class BackendConfig:
     the motion chain, agree with it than with the filter's estimate (the filter settled on a
     wrong start; see :class:`~hybridloc.backends.measurement_noise.MeasurementPriors`):
     ``all`` (the default), all of them vote; N, the last N frames'; 0, none.
+    ``prior_shared``: beta >= 0, the fraction of one frame's error covariance that the frames of
+    a segment share (a relocalizer's bias over a scene, which no averaging removes and no
+    residual shows): added as ``beta S`` (``S`` the segment's mean frame error covariance) to
+    the graph streams' covariances, which then state what a chain of biased measurements can
+    know; the estimates do not change. 0 (the default) adds nothing; a value is a calibration
+    learned where ground truth exists (0.07 on the 7-Scenes relocalizers by
+    leave-one-scene-out, docs/RESULTS.md section 8). Measurement priors only.
     ``motion_factors``: ``between`` (a ``BetweenFactorPose3`` per motion input),
     ``constant-velocity`` (zero-acceleration factors over three frames, velocity change
     ``cv_acc_rot`` rad/s and ``cv_acc_trans`` m/s per sqrt(s)) or ``both``. ``cv_acc_source``:
@@ -168,6 +175,7 @@ class BackendConfig:
     prior_inflation: float = 1.0
     prior_gate: float = PRIOR_GATE_QUANTILE
     prior_consensus: int | str = "all"
+    prior_shared: float = 0.0
 
 
 #: Motion sources whose graph takes measurement priors by default (``auto``): chosen over the
@@ -353,6 +361,10 @@ def _check_ranges(cfg: "RunConfig") -> None:
         ("backend", "prior_consensus", b.prior_consensus, b.prior_consensus == "all"
          or (isinstance(b.prior_consensus, int) and not isinstance(b.prior_consensus, bool)
              and b.prior_consensus >= 0), '"all" or a whole number of frames >= 0'),
+        ("backend", "prior_shared", b.prior_shared, not isinstance(b.prior_shared, bool)
+         and isinstance(b.prior_shared, (int, float)) and _non_negative(b.prior_shared), ">= 0"),
+        ("backend", "prior_shared", b.prior_shared, b.prior_shared == 0
+         or b.priors in ("auto", "measurement"), "0 unless priors are measurement priors"),
         ("backend", "prior_calibration", b.prior_calibration,
          b.prior_calibration is None or len(b.prior_calibration) == 36, "36 values (6x6)"),
     ]

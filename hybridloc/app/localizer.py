@@ -143,10 +143,12 @@ class OfflineBackend(Protocol):
     def run(self, g: GraphInput, progress: bool = False): ...
 
 
-def _pose_estimate(f: FrameEstimate) -> PoseEstimate:
-    """A smoother's estimate (gtsam ``Pose3``) as a :class:`PoseEstimate`."""
+def _pose_estimate(f: FrameEstimate, shared: np.ndarray | None = None) -> PoseEstimate:
+    """A smoother's estimate (gtsam ``Pose3``) as a :class:`PoseEstimate`, ``shared`` (6x6,
+    the error its segment's measurements share) added to its covariance."""
+    cov = f.cov if shared is None or f.cov is None else f.cov + shared
     return PoseEstimate(f.frame, f.pose.rotation().matrix(), np.asarray(f.pose.translation()),
-                        f.cov)
+                        cov)
 
 
 class _Recorder:
@@ -205,6 +207,12 @@ class Localizer:
         self.seed = seed
         self.priors = priors
         self.prior_model = prior_model or MeasurementPriors(np.eye(6))
+        if self.prior_model.shared and priors != "measurement":
+            raise ConfigError(f"prior_shared = {self.prior_model.shared:g} needs measurement "
+                              f"priors (the error it describes is the measurements'); the graph "
+                              f"takes {priors!r} priors")
+        #: segment -> (sum, count) of its measured frames' error covariances (prior_shared)
+        self._frame_cov_sums: dict[int, tuple[np.ndarray, int]] = {}
         #: frame -> (R, t, one frame's error covariance) of its measurement
         self._measurements: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
         self._chains: dict[int, tuple[int, np.ndarray, np.ndarray, np.ndarray]] = {}
@@ -330,8 +338,10 @@ class Localizer:
             if vo is not None:
                 lat["vo"] = vo.result()
         if meas is not None and self.priors == "measurement":
-            self._measurements[k] = (meas[0], meas[1],
-                                     self.prior_model.frame_cov(self.pf.measurement_cov(cov)))
+            fc = self.prior_model.frame_cov(self.pf.measurement_cov(cov))
+            self._measurements[k] = (meas[0], meas[1], fc)
+            acc, n = self._frame_cov_sums.get(frame.segment, (np.zeros((6, 6)), 0))
+            self._frame_cov_sums[frame.segment] = (acc + fc, n + 1)
         t0 = time.perf_counter()
         done = self.tracker.step(k, meas, cov, new_segment)
         lat["filter"] = (time.perf_counter() - t0) * 1e3
@@ -452,14 +462,25 @@ class Localizer:
                                                 self.prior_model.gate)
         return votes_z >= 1 and votes_z > votes_filter
 
+    def _shared(self, frame: int) -> np.ndarray | None:
+        """What the graph streams add to frame ``frame``'s covariance: the error its segment's
+        measurements share (``prior_shared`` times their mean error covariance so far;
+        :meth:`MeasurementPriors.shared_cov`), or None when nothing is added."""
+        if not self.prior_model.shared:
+            return None
+        got = self._frame_cov_sums.get(self.recorder.segments[frame])
+        return self.prior_model.shared_cov(None if got is None else got[0] / got[1])
+
     def _smooth(self, b: StreamingBackend, j: int, out: dict[str, list[PoseEstimate]]) -> None:
         R, t, cov, valid = self._prior(j)
         rec = self.recorder
         s = b.add(R, t, cov, valid, self.motions[j], rec.timestamps[j], rec.segments[j])
         name = b.backend_name
-        out.setdefault(f"{name}_causal", []).append(_pose_estimate(s.causal))
+        out.setdefault(f"{name}_causal", []).append(_pose_estimate(s.causal,
+                                                                   self._shared(s.causal.frame)))
         if s.finalized:
-            out.setdefault(f"{name}_lagged", []).extend(_pose_estimate(f) for f in s.finalized)
+            out.setdefault(f"{name}_lagged", []).extend(_pose_estimate(f, self._shared(f.frame))
+                                                        for f in s.finalized)
         if s.events:
             self.events.setdefault(name, {})[j] = list(s.events)
 
@@ -476,7 +497,8 @@ class Localizer:
                 continue
             final = b.finish()
             if final:
-                out.setdefault(f"{name}_lagged", []).extend(_pose_estimate(f) for f in final)
+                out.setdefault(f"{name}_lagged", []).extend(_pose_estimate(f, self._shared(f.frame))
+                                                            for f in final)
         for name, es in out.items():
             for e in es:
                 self.recorder.add(name, e)
@@ -498,8 +520,10 @@ class Localizer:
                 self.offline_seconds[ob.backend_name] = time.perf_counter() - t0
                 for sname, s in r.streams.items():
                     for k in range(len(s.trajectory)):
+                        shared = self._shared(k)
+                        cov = s.covs[k] if shared is None else s.covs[k] + shared
                         self.recorder.add(sname, PoseEstimate(k, s.trajectory.R[k],
-                                                              s.trajectory.t[k], s.covs[k]))
+                                                              s.trajectory.t[k], cov))
                 if r.events:
                     self.events[ob.backend_name] = r.events
         return out

@@ -108,7 +108,8 @@ def prior_model(backend: BackendConfig) -> MeasurementPriors:
     """The measurement priors' error model of a ``[backend]`` table (``prior_calibration``,
     ``prior_inflation``; used when ``priors = "measurement"``)."""
     return MeasurementPriors.from_config(backend.prior_calibration, backend.prior_inflation,
-                                         backend.prior_gate, backend.prior_consensus)
+                                         backend.prior_gate, backend.prior_consensus,
+                                         backend.prior_shared)
 
 
 def make_backends(cfg: RunConfig) -> list:

@@ -47,10 +47,11 @@ log = logging.getLogger("hybridloc")
 ENGINES = ("local", "ray")
 CELL_FILE = "sweep_cell.json"
 #: Metric columns of summary.csv: each the mean over the cell's runs of the per-run value
-#: (translation in m, rotation chordal and in degrees); ``*_ratio``: over the fed raw stream's.
+#: (translation in m, rotation chordal and in degrees); ``*_ratio``: over the fed raw stream's;
+#: ``anees``: the stream's ANEES (6 when its covariances are right; empty without covariances).
 METRIC_FIELDS = ("translation_mean", "translation_median", "translation_max", "rotation_mean",
                  "rotation_deg_mean", "ate_rmse", "translation_mean_ratio",
-                 "translation_max_ratio")
+                 "translation_max_ratio", "anees")
 #: Environment variables that bound the threads of numerical libraries in a worker.
 THREAD_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "NUMBA_NUM_THREADS")
 
@@ -369,6 +370,8 @@ def cell_rows(cell: Cell, doc: dict[str, Any]) -> list[dict[str, Any]]:
         row["rotation_mean"] = mean(s, lambda m: m["rotation"]["mean"])
         row["rotation_deg_mean"] = mean(s, lambda m: m["rotation_deg"]["mean"])
         row["ate_rmse"] = mean(s, lambda m: m["ate"]["translation"]["rmse"])
+        if all("anees" in r["streams"][s].get("nees", {}) for r in runs):
+            row["anees"] = mean(s, lambda m: m["nees"]["anees"])
         if raw is not None:
             r_mean = mean(raw, lambda m: m["translation"]["mean"])
             r_max = mean(raw, lambda m: m["translation"]["max"])
