@@ -5,7 +5,7 @@ calibration target), for the three estimators of ``hybridloc.frontends.vo.rgbd``
 (SIFT + depth, PnP), dense (``cv2.Odometry`` RGB_DEPTH alone, as it comes) and the two together
 (dense where it agrees with the features, the default).
 
-    python benchmarks/vo_accuracy.py FOLDER [FOLDER ...] [--frames 100]
+    python benchmarks/vo_accuracy.py FOLDER [FOLDER ...] [--frames 100] [--trackers klt,sift]
 
 FOLDER: a ``hybridloc synth`` output (the covariance floor is learned on its ``train`` folder,
 measured on ``query``) or a TUM RGB-D folder with depth such as
@@ -86,22 +86,30 @@ def main() -> None:
     ap.add_argument("--feature-width", type=int, default=VOConfig().feature_width,
                     help="SIFT on the image halved until at most this wide (default: "
                          "VOConfig's)")
+    ap.add_argument("--dense-width", type=int, default=VOConfig().dense_width,
+                    help="the dense search on the images halved until at most this wide")
+    ap.add_argument("--trackers", default="klt,sift",
+                    help="the feature trackers to compare (VOConfig.tracker), comma-separated")
     a = ap.parse_args()
-    fw = {"feature_width": a.feature_width}
+    trackers = a.trackers.split(",")
     print(f"{'folder':<22}{'estimator':<20}{'pairs':>6}{'fails':>6}{'t med mm':>9}{'t p90':>8}"
           f"{'R med deg':>10}{'R p90':>7}{'NEES':>7}{'NEES med':>9}{'ms/frame':>9}")
-    for folder in a.folders:
+    for folder, tracker in ((f, tr) for f in a.folders for tr in trackers):
+        fw = {"feature_width": a.feature_width, "tracker": tracker,
+              "dense_width": a.dense_width}
         train, query = split(folder, a.split)
         cal = calibrate_floor(train, VOConfig(**fw))
-        print(f"{folder.name}: floor learned on {cal.pairs} training pairs: "
+        print(f"{folder.name}, tracker {tracker}: floor learned on {cal.pairs} training pairs: "
               f"{cal.floor_rad:.4f} rad, {cal.floor_m * 1e3:.2f} mm, scale {cal.cov_scale:.2f} "
               f"(training NEES "
               f"{cal.nees_fit:.1f} -> {cal.nees_calibrated:.1f})")
         floor = {"floor_rad": cal.floor_rad, "floor_m": cal.floor_m,
                  "cov_scale": cal.cov_scale, **fw}
-        for name, cfg, dense_only in (("features", VOConfig(dense=False, **floor), False),
+        for name, cfg, dense_only in ((f"{tracker}", VOConfig(dense=False, **floor), False),
                                       ("dense (cv2.Odometry)", VOConfig(**fw), True),
-                                      ("features + dense", VOConfig(**floor), False)):
+                                      (f"{tracker} + dense", VOConfig(**floor), False)):
+            if dense_only and tracker != trackers[0]:
+                continue                     # the same with every tracker
             r = run(query, a.frames, cfg, dense_only)
             label = f"{folder.name[:12]} {r['size']}"
             print(f"{label:<22}{name:<20}{r['pairs']:>6}{r['fails']:>6}{r['t_med']:>9.2f}"

@@ -80,7 +80,7 @@ def test_benchmarks_run(tmp_path):
     syn = tmp_path / "syn"
     assert main_synth(syn)
     out = run("benchmarks/vo_accuracy.py", str(syn), "--frames", "12")
-    assert "features + dense" in out and "floor learned on" in out
+    assert "klt + dense" in out and "sift + dense" in out and "floor learned on" in out
     out = run("benchmarks/vo_mono.py", str(syn), "--frames", "12", "--opencv")
     assert "mono (hybridloc)" in out and "cv2.slam.VisualOdometry" in out
 

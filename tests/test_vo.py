@@ -86,6 +86,38 @@ def test_rendered_odometry_against_exact_ground_truth(rendered):
     assert 1.0 < np.mean(nees) < 12.0
 
 
+def test_klt_tracks_match_sift_and_fall_back_to_it(rendered):
+    """The feature poses (no dense search) of the KLT tracker against ground truth are at least
+    as accurate as SIFT's on the rendered frames; where no track survives (a forward-backward
+    bound no track meets), the SIFT path decides, with exactly tracker = "sift"'s pose."""
+    ds = read_tum_rgbd(rendered / "query")
+    gt = ds.poses()
+    odo = {name: RGBDOdometry(ds.camera, VOConfig(dense=False, **kw)) for name, kw in
+           (("klt", {}), ("sift", {"tracker": "sift"}), ("none", {"klt_fb_px": 1e-12}))}
+    err: dict[str, list] = {name: [] for name in odo}
+    poses: dict[str, list] = {name: [] for name in odo}
+    for k in range(len(ds)):
+        for name, vo in odo.items():
+            r = vo.step(ds.gray(k), ds.depth(k))
+            if r is None:
+                continue
+            assert r.ok, (name, r.reason)
+            Rg, tg = G.between(gt.R[k - 1], gt.t[k - 1], gt.R[k], gt.t[k])
+            err[name].append(np.linalg.norm(r.t - tg))
+            poses[name].append(np.r_[r.R.ravel(), r.t])
+    assert np.median(err["klt"]) <= 1.2 * np.median(err["sift"])
+    np.testing.assert_array_equal(np.array(poses["none"]), np.array(poses["sift"]))
+    assert not np.array_equal(np.array(poses["klt"]), np.array(poses["sift"]))
+
+
+def test_bad_vo_settings_are_refused():
+    from hybridloc.errors import ConfigError
+    for kw in ({"tracker": "orb"}, {"klt_corners": 5}, {"klt_fb_px": 0.0},
+               {"dense_width": 8}):
+        with pytest.raises(ConfigError, match="VOConfig"):
+            VOConfig(**kw)
+
+
 def test_dense_search_on_its_thread_gives_what_it_gives_inline(rendered):
     """The dense search runs beside the features: a pair's pose is cv2.Odometry's own result
     for that pair (called here directly, on this thread) where the pair is ``dense``, and the

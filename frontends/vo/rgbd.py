@@ -2,9 +2,14 @@
 
 Two estimators, measured against each other (``benchmarks/vo_accuracy.py``):
 
-* **features**: SIFT keypoints of frame k-1 back-projected with its depth (undistorted, pinhole
-  intrinsics), matched to frame k by Lowe's ratio test, ``cv2.solvePnPRansac`` (EPnP inside
-  RANSAC) and ``cv2.solvePnPRefineLM`` on the inliers. Robust to large motions.
+* **features**: points of frame k-1 back-projected with its depth (undistorted, pinhole
+  intrinsics) and found again in frame k, then ``cv2.solvePnPRansac`` (EPnP inside RANSAC) and
+  ``cv2.solvePnPRefineLM`` on the inliers. The points are Shi-Tomasi corners tracked by
+  pyramidal Lucas-Kanade (``cv2.calcOpticalFlowPyrLK``, kept where the backward track returns
+  to within ``klt_fb_px``: ``tracker = "klt"``, the default); where tracking leaves too few
+  inliers (a large or blurred motion), SIFT keypoints matched by Lowe's ratio test, what
+  ``tracker = "sift"`` always uses. As accurate as SIFT on the rendered rooms and TUM and a
+  fraction of its cost (docs/PERFORMANCE.md).
 * **dense**: OpenCV 5's ``cv2.Odometry`` (``RGB_DEPTH``: photometric and ICP terms, coarse to
   fine). Sub-millimetre where it converges, but it starts from the identity and fails or
   converges to a wrong pose on larger motions.
@@ -31,7 +36,7 @@ import cv2
 import numpy as np
 
 from hybridloc.defaults import CHI2_6DOF_95
-from hybridloc.errors import InputError
+from hybridloc.errors import ConfigError, InputError
 from hybridloc.frontends.cnn.locator import pyramid_levels, sift_keypoints
 from hybridloc.frontends.vo.result import FAILED_SIGMAS, VOResult, failed_result  # noqa: F401
 from hybridloc.io.camera import Camera
@@ -50,7 +55,13 @@ class VOConfig:
     ``cov_scale``: the factor on the fit's covariance where it is conservative (exact rendered
     depth against the depth-noise model); both learned on posed frames by
     :func:`calibrate_floor`; ``feature_width``: SIFT runs on the image halved until it is at most
-    this wide (keypoints in full-image pixels; see the CNN locator's ``feature_width``)."""
+    this wide (keypoints in full-image pixels; see the CNN locator's ``feature_width``).
+    ``dense_width``: the dense search runs on the images halved (``cv2.pyrDown``, depth
+    subsampled at the same pixels) until they are at most this wide, with the intrinsics
+    halved alike (at 640x480 it costs 2.6x less, 0.4 mm more median error on TUM).
+    ``tracker``: ``klt`` (corners tracked by Lucas-Kanade, SIFT where that fails) or ``sift``;
+    ``klt_corners`` at most, ``klt_window`` px square, ``klt_levels`` pyramid levels above the
+    image, ``klt_fb_px`` the largest forward-backward distance of a kept track."""
 
     n_features: int = 1000
     ratio: float = 0.8
@@ -64,6 +75,23 @@ class VOConfig:
     floor_m: float = 0.0
     cov_scale: float = 1.0
     feature_width: int = 1 << 16
+    dense_width: int = 320
+    tracker: str = "klt"
+    klt_corners: int = 500
+    klt_window: int = 15
+    klt_levels: int = 3
+    klt_fb_px: float = 0.5
+
+    def __post_init__(self) -> None:
+        if self.tracker not in TRACKERS:
+            raise ConfigError(f"VOConfig.tracker must be one of {TRACKERS}, got {self.tracker!r}")
+        if self.klt_corners < self.min_inliers or self.klt_window < 3 or self.klt_levels < 0 \
+                or not self.klt_fb_px > 0 or self.dense_width < 16:
+            raise ConfigError("VOConfig: klt_corners >= min_inliers, klt_window >= 3, "
+                              "klt_levels >= 0, klt_fb_px > 0 and dense_width >= 16")
+
+
+TRACKERS = ("klt", "sift")
 
 
 def _project(K: np.ndarray, P: np.ndarray) -> np.ndarray:
@@ -129,14 +157,18 @@ class RGBDOdometry:
         self.levels = pyramid_levels(camera.width, config.feature_width)
         self._thread = ThreadPoolExecutor(1, "hybridloc-dense-vo") if config.dense else None
         self.dense = None
+        self.dense_levels = pyramid_levels(camera.width, config.dense_width)
         if config.dense:
             st = cv2.OdometrySettings()
-            st.setCameraMatrix(self.K.astype(np.float32))
+            Kd = self.K.copy()
+            Kd[:2] /= 2 ** self.dense_levels     # pyrDown's pixel i is the full image's 2i
+            st.setCameraMatrix(Kd.astype(np.float32))
             st.setMinDepth(config.min_depth)
             st.setMaxDepth(config.max_depth)
             self.dense = cv2.Odometry(cv2.OdometryType_RGB_DEPTH, st,
                                       cv2.OdometryAlgoType_COMMON)
-        self._prev: tuple | None = None
+        #: the previous frame: [gray, depth, SIFT keypoints, descriptors] (None until needed)
+        self._prev: list | None = None
 
     def reset(self) -> None:
         """Forget the previous frame (a new segment starts)."""
@@ -159,19 +191,55 @@ class RGBDOdometry:
         # the dense search needs only the two images: it runs on its own thread meanwhile
         dense = None if prev is None or self._thread is None else \
             self._thread.submit(self._dense, prev[0], prev[1], gray, depth)
-        px, desc = sift_keypoints(gray, self.sift, self.levels)
-        self._prev = (gray, depth, px, desc)
+        # a frame's SIFT keypoints are extracted when first needed (with the KLT tracker:
+        # only where tracking fails), at most once
+        cur: list = [gray, depth, None, None]
+        if self.cfg.tracker == "sift":
+            cur[2:] = sift_keypoints(gray, self.sift, self.levels)
+        self._prev = cur
         if prev is None:
             return None
-        res = self._estimate(prev, (gray, depth, px, desc), dense)
+        res = self._estimate(prev, cur, dense)
         res.ms = (time.perf_counter() - t0) * 1e3
         return res
+
+    def _sift(self, frame: list) -> tuple[np.ndarray, np.ndarray | None]:
+        if frame[2] is None:
+            frame[2:] = sift_keypoints(frame[0], self.sift, self.levels)
+        return frame[2], frame[3]
+
+    def _tracks(self, g0: np.ndarray, d0: np.ndarray, g1: np.ndarray
+                ) -> tuple[np.ndarray, np.ndarray]:
+        """Shi-Tomasi corners of frame k-1 with depth (N, 2) and where pyramidal Lucas-Kanade
+        finds them in frame k (N, 2), full-image pixels, the tracks that return to within
+        ``klt_fb_px`` when tracked back."""
+        c = self.cfg
+        p0 = cv2.goodFeaturesToTrack(g0, c.klt_corners, 0.01, 5, mask=(d0 > 0).astype(np.uint8),
+                                     blockSize=5)
+        if p0 is None or len(p0) < c.min_inliers:
+            return np.zeros((0, 2)), np.zeros((0, 2))
+        p0 = p0.astype(np.float32)
+        win = (c.klt_window, c.klt_window)
+        crit = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 30, 0.01)
+        p1, st, _ = cv2.calcOpticalFlowPyrLK(g0, g1, p0, None, winSize=win,
+                                             maxLevel=c.klt_levels, criteria=crit)
+        pb, stb, _ = cv2.calcOpticalFlowPyrLK(g1, g0, p1, None, winSize=win,
+                                              maxLevel=c.klt_levels, criteria=crit)
+        ok = (st[:, 0] == 1) & (stb[:, 0] == 1) & \
+            (np.linalg.norm(pb[:, 0] - p0[:, 0], axis=1) < c.klt_fb_px)
+        h, w = g1.shape[:2]
+        q = p1[:, 0]
+        ok &= (q[:, 0] >= 0) & (q[:, 0] <= w - 1) & (q[:, 1] >= 0) & (q[:, 1] <= h - 1)
+        return p0[ok, 0].astype(np.float64), q[ok].astype(np.float64)
+
+    def _undistort(self, px: np.ndarray) -> np.ndarray:
+        return cv2.undistortPoints(px[:, None], self.K, self.dist, P=self.K)[:, 0] \
+            if self.dist is not None and len(px) else px
 
     def _points(self, px: np.ndarray, depth: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Undistorted pixels of keypoints (full-image pixels ``px``) and their back-projected
         3D points (NaN without depth)."""
-        uv = cv2.undistortPoints(px[:, None], self.K, self.dist, P=self.K)[:, 0] \
-            if self.dist is not None and len(px) else px
+        uv = self._undistort(px)
         h, w = depth.shape
         z = depth[np.clip(np.round(px[:, 1]).astype(int), 0, h - 1),
                   np.clip(np.round(px[:, 0]).astype(int), 0, w - 1)].astype(np.float64)
@@ -180,7 +248,7 @@ class RGBDOdometry:
         X[z <= 0] = np.nan
         return uv, X
 
-    def _estimate(self, a: tuple, b: tuple, dense_job=None) -> VOResult:
+    def _estimate(self, a: list, b: list, dense_job=None) -> VOResult:
         try:
             return self._estimate_features(a, b, dense_job)
         finally:
@@ -188,44 +256,71 @@ class RGBDOdometry:
                 # never leave it running: cancelled if not started, else waited for
                 dense_job.cancel() or dense_job.result()
 
-    def _estimate_features(self, a: tuple, b: tuple, dense_job) -> VOResult:
-        g0, d0, k0, de0 = a
-        g1, d1, k1, de1 = b
+    def _estimate_features(self, a: list, b: list, dense_job) -> VOResult:
+        g0, d0 = a[0], a[1]
+        g1 = b[0]
         c = self.cfg
-        if de0 is None or de1 is None or len(k0) < c.min_inliers or len(k1) < c.min_inliers:
-            return failed_result("too few keypoints (a frame without texture?)")
         if not (d0 > 0).any():
             return failed_result("no valid depth in the previous frame")
-        pairs = cv2.BFMatcher(cv2.NORM_L2).knnMatch(de0, de1, k=2)
-        good = [m[0] for m in pairs if len(m) == 2 and m[0].distance < c.ratio * m[1].distance]
-        if len(good) < c.min_inliers:
-            return failed_result(f"{len(good)} ratio-test matches (< {c.min_inliers})")
-        _, X0 = self._points(k0[[m.queryIdx for m in good]], d0)
-        uv1, _ = self._points(k1[[m.trainIdx for m in good]], d1)
+        fit: tuple | str | None = None
+        if c.tracker == "klt":
+            p0, p1 = self._tracks(g0, d0, g1)
+            if len(p0) >= c.min_inliers:
+                fit = self._pnp(p0, p1, d0)
+        if fit is None or isinstance(fit, str):
+            k0, de0 = self._sift(a)
+            k1, de1 = self._sift(b)
+            if de0 is None or de1 is None or len(k0) < c.min_inliers or \
+                    len(k1) < c.min_inliers:
+                return failed_result("too few keypoints (a frame without texture?)")
+            pairs = cv2.BFMatcher(cv2.NORM_L2).knnMatch(de0, de1, k=2)
+            good = [m[0] for m in pairs if len(m) == 2 and m[0].distance < c.ratio * m[1].distance]
+            if len(good) < c.min_inliers:
+                return failed_result(f"{len(good)} ratio-test matches (< {c.min_inliers})")
+            fit = self._pnp(k0[[m.queryIdx for m in good]], k1[[m.trainIdx for m in good]], d0)
+            if isinstance(fit, str):
+                return failed_result(fit)
+        R, t, X, uv = fit
+        return self._result(R, t, X, uv, dense_job)
+
+    def _pnp(self, px0: np.ndarray, px1: np.ndarray, d0: np.ndarray
+             ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | str:
+        """The relative pose of frame k (camera k in k-1) from pixels ``px0`` of frame k-1
+        (back-projected with its depth ``d0``) seen at ``px1`` in frame k: ``(R, t, X, uv)``
+        with the inliers' points and undistorted pixels, or why it failed."""
+        c = self.cfg
+        _, X0 = self._points(px0, d0)
+        uv1 = self._undistort(px1)
         ok = np.isfinite(X0).all(1)
         if ok.sum() < c.min_inliers:
-            return failed_result(f"{int(ok.sum())} matches with depth (< {c.min_inliers})")
+            return f"{int(ok.sum())} matches with depth (< {c.min_inliers})"
         X, uv = X0[ok], uv1[ok]
         found, rvec, tvec, inl = cv2.solvePnPRansac(X, uv, self.K, None,
                                                     reprojectionError=c.ransac_px,
                                                     iterationsCount=200,
                                                     flags=cv2.SOLVEPNP_EPNP)
         if not found or inl is None or len(inl) < c.min_inliers:
-            return failed_result(f"PnP RANSAC found {0 if inl is None else len(inl)} inliers "
-                                 f"(< {c.min_inliers})")
+            return (f"PnP RANSAC found {0 if inl is None else len(inl)} inliers "
+                    f"(< {c.min_inliers})")
         idx = inl[:, 0]
         rvec, tvec = cv2.solvePnPRefineLM(X[idx], uv[idx], self.K, None, rvec, tvec)
         Rk, _ = cv2.Rodrigues(rvec)
         R, t = Rk.T, -Rk.T @ tvec[:, 0]          # U = [Rk | tk]^-1: camera k in camera k-1
+        return R, t, X[idx], uv[idx]
+
+    def _result(self, R: np.ndarray, t: np.ndarray, X: np.ndarray, uv: np.ndarray, dense_job
+                ) -> VOResult:
+        """The feature pose with its covariance, or the dense pose where it agrees."""
+        c = self.cfg
         try:
-            fit = fit_covariance(self.K, X[idx], uv[idx], R, t)
+            fit = fit_covariance(self.K, X, uv, R, t)
         except np.linalg.LinAlgError:
             fit = np.full((6, 6), np.nan)
         if not (np.isfinite(fit).all() and np.linalg.eigvalsh(fit)[0] > 0):
-            return failed_result(f"degenerate PnP fit on {len(idx)} inliers (its information "
+            return failed_result(f"degenerate PnP fit on {len(X)} inliers (its information "
                                  "matrix is singular)")
         cov = c.cov_scale * fit + np.diag([c.floor_rad ** 2] * 3 + [c.floor_m ** 2] * 3)
-        res = VOResult(True, R, t, cov, "features", len(idx))
+        res = VOResult(True, R, t, cov, "features", len(X))
         if dense_job is not None:
             dense = dense_job.result()
             if dense is not None:
@@ -234,13 +329,16 @@ class RGBDOdometry:
                 # the gate asks whether the dense search found the feature fit's basin: under
                 # the fit's own covariance (the calibration changes what is stated, not this)
                 if float(e @ np.linalg.solve(fit, e)) <= c.agree_gate:
-                    res = VOResult(True, Rd, td, cov, "dense", len(idx))
+                    res = VOResult(True, Rd, td, cov, "dense", len(X))
         return res
 
     def _dense(self, g0, d0, g1, d1) -> tuple[np.ndarray, np.ndarray] | None:
         """``cv2.Odometry``'s relative pose (camera k in k-1), or None where it failed."""
         assert self.dense is not None
-        ok, Rt = self.dense.compute(d0, g0, d1, g1)
+        for _ in range(self.dense_levels):
+            g0, g1 = cv2.pyrDown(g0), cv2.pyrDown(g1)
+            d0, d1 = d0[::2, ::2], d1[::2, ::2]
+        ok, Rt = self.dense.compute(np.ascontiguousarray(d0), g0, np.ascontiguousarray(d1), g1)
         if not ok or Rt is None or not np.isfinite(Rt).all():
             return None
         # cv2.Odometry's Rt maps frame k-1's points into frame k: U is its inverse
@@ -272,7 +370,8 @@ def calibrate_floor(ds, config: VOConfig = VOConfig(), max_pairs: int = 150
     covariance gives more (overconfident: real sensors), a floor is added: its shape is the
     robust variance per axis (1.4826 MAD, squared) of the error ``Log(U^-1 U_gt)`` less the
     fit's median variance on that axis, averaged over the three rotation and the three
-    translation axes, its size found by bisection. Where it gives less (conservative: rendered
+    translation axes (where that is zero, the fit's median variances), its size found by
+    bisection. Where it gives less (conservative: rendered
     frames with exact depth), the fit's covariance is scaled down instead."""
     keep = np.flatnonzero(ds.has_pose() & np.array([f.depth is not None for f in ds.frames]))
     if len(keep) < 3:
@@ -309,6 +408,11 @@ def calibrate_floor(ds, config: VOConfig = VOConfig(), max_pairs: int = 150
         # conservative fit: scale it down to the target (the dense/feature gate keeps the
         # fit's own covariance, so the pairs and poses are the same: exact)
         return FloorCalibration(0.0, 0.0, fit / NEES_TARGET, len(errs), fit, NEES_TARGET)
+    if not shape.any():
+        # the robust errors are inside the fit's variances and a few pairs make the mean:
+        # the floor takes the shape of the fit's own median variances
+        med = np.median(v, 0)
+        shape = np.diag([med[:3].mean()] * 3 + [med[3:].mean()] * 3)
     if shape.any():
         scale = bisect_decreasing(lambda s: nees(s * shape), NEES_TARGET)
     floor = scale * shape
