@@ -93,7 +93,8 @@ def test_klt_tracks_match_sift_and_fall_back_to_it(rendered):
     ds = read_tum_rgbd(rendered / "query")
     gt = ds.poses()
     odo = {name: RGBDOdometry(ds.camera, VOConfig(dense=False, **kw)) for name, kw in
-           (("klt", {}), ("sift", {"tracker": "sift"}), ("none", {"klt_fb_px": 1e-12}))}
+           (("klt", {"tracker": "klt"}), ("sift", {}),
+            ("none", {"tracker": "klt", "klt_fb_px": 1e-12}))}
     err: dict[str, list] = {name: [] for name in odo}
     poses: dict[str, list] = {name: [] for name in odo}
     for k in range(len(ds)):

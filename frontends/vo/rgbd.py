@@ -4,12 +4,13 @@ Two estimators, measured against each other (``benchmarks/vo_accuracy.py``):
 
 * **features**: points of frame k-1 back-projected with its depth (undistorted, pinhole
   intrinsics) and found again in frame k, then ``cv2.solvePnPRansac`` (EPnP inside RANSAC) and
-  ``cv2.solvePnPRefineLM`` on the inliers. The points are Shi-Tomasi corners tracked by
-  pyramidal Lucas-Kanade (``cv2.calcOpticalFlowPyrLK``, kept where the backward track returns
-  to within ``klt_fb_px``: ``tracker = "klt"``, the default); where tracking leaves too few
-  inliers (a large or blurred motion), SIFT keypoints matched by Lowe's ratio test, what
-  ``tracker = "sift"`` always uses. As accurate as SIFT on the rendered rooms and TUM and a
-  fraction of its cost (docs/PERFORMANCE.md).
+  ``cv2.solvePnPRefineLM`` on the inliers. The points are SIFT keypoints matched by Lowe's
+  ratio test (``tracker = "sift"``, the default), or Shi-Tomasi corners tracked by pyramidal
+  Lucas-Kanade (``cv2.calcOpticalFlowPyrLK``, kept where the backward track returns to within
+  ``klt_fb_px``; SIFT where tracking leaves too few inliers: ``tracker = "klt"``). KLT costs a
+  fraction of SIFT and is as accurate on most pairs, but on fast rotations (10-15 deg per frame
+  in the demo's rooms 4 and 5) a few of its pairs are metres off with dozens of consistent
+  inliers: a wrong confident motion, so it is not the default (docs/PERFORMANCE.md).
 * **dense**: OpenCV 5's ``cv2.Odometry`` (``RGB_DEPTH``: photometric and ICP terms, coarse to
   fine). Sub-millimetre where it converges, but it starts from the identity and fails or
   converges to a wrong pose on larger motions.
@@ -59,7 +60,8 @@ class VOConfig:
     ``dense_width``: the dense search runs on the images halved (``cv2.pyrDown``, depth
     subsampled at the same pixels) until they are at most this wide, with the intrinsics
     halved alike (at 640x480 it costs 2.6x less, 0.4 mm more median error on TUM).
-    ``tracker``: ``klt`` (corners tracked by Lucas-Kanade, SIFT where that fails) or ``sift``;
+    ``tracker``: ``sift`` (the default) or ``klt`` (corners tracked by Lucas-Kanade, SIFT where
+    that fails; faster, but see the module docstring);
     ``klt_corners`` at most, ``klt_window`` px square, ``klt_levels`` pyramid levels above the
     image, ``klt_fb_px`` the largest forward-backward distance of a kept track."""
 
@@ -76,7 +78,7 @@ class VOConfig:
     cov_scale: float = 1.0
     feature_width: int = 1 << 16
     dense_width: int = 320
-    tracker: str = "klt"
+    tracker: str = "sift"
     klt_corners: int = 500
     klt_window: int = 15
     klt_levels: int = 3
