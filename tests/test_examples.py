@@ -107,17 +107,23 @@ def _summary(path, rows) -> None:
             w.writerow({c: r.get(c, "") for c in cols})
 
 
+def _loso(tmp_path, vals: dict, axis: str, metric: str, *args: str) -> dict:
+    """leave_one_scene_out.py on a summary of one cell per scene and value (``vals``: scene ->
+    value -> metric); its report."""
+    rows = [{"cell": f"{s}_{k}", "stream": f"{s}_x", axis: k, "estimate": "isam2_causal",
+             metric: v} for s, kv in vals.items() for k, v in kv.items()]
+    _summary(tmp_path, rows)
+    run("examples/leave_one_scene_out.py", str(tmp_path), "--axis", axis, *args)
+    name = f"loso_{axis.replace('.', '_')}{'_' + metric if args else ''}.json"
+    return json.loads((tmp_path / name).read_text())
+
+
 def test_leave_one_scene_out_chooses_on_the_other_scenes(tmp_path):
     """Kernel 'a' is best on chess and fire, 'b' on heads: held-out heads gets 'a' (chosen on
     chess and fire), held-out chess gets 'b' (on fire and heads: a 0.3+0.5 > b 0.4+0.2)."""
     vals = {"chess": {"a": 0.1, "b": 0.9}, "fire": {"a": 0.3, "b": 0.4},
             "heads": {"a": 0.5, "b": 0.2}}
-    rows = [{"cell": f"{s}_{k}", "stream": f"{s}_x", "backend.robust": k,
-             "estimate": "isam2_causal", "translation_mean_ratio": v}
-            for s, kv in vals.items() for k, v in kv.items()]
-    _summary(tmp_path, rows)
-    run("examples/leave_one_scene_out.py", str(tmp_path), "--axis", "backend.robust")
-    rep = json.loads((tmp_path / "loso_backend_robust.json").read_text())
+    rep = _loso(tmp_path, vals, "backend.robust", "translation_mean_ratio")
     assert rep["heads"]["chosen"] == "a" and rep["heads"]["best_in_hindsight"] == "b"
     assert rep["chess"]["chosen"] == "b" and rep["chess"]["held_out"] == 0.9
     assert rep["fire"]["chosen"] == "a" and rep["fire"]["chosen_on"] == ["chess", "heads"]
@@ -130,13 +136,8 @@ def test_leave_one_scene_out_by_log_distance_to_a_target(tmp_path):
     held-out fire 0.1 (chess 0 + heads 1.10 against 1.39 + 0)."""
     vals = {"chess": {"0.0": 24.0, "0.1": 6.0}, "fire": {"0.0": 12.0, "0.1": 3.0},
             "heads": {"0.0": 6.0, "0.1": 2.0}}
-    rows = [{"cell": f"{s}_{k}", "stream": f"{s}_x", "backend.prior_shared": k,
-             "estimate": "isam2_causal", "anees": v}
-            for s, kv in vals.items() for k, v in kv.items()]
-    _summary(tmp_path, rows)
-    run("examples/leave_one_scene_out.py", str(tmp_path), "--axis", "backend.prior_shared",
-        "--metric", "anees", "--log-distance-to", "6")
-    rep = json.loads((tmp_path / "loso_backend_prior_shared_anees.json").read_text())
+    rep = _loso(tmp_path, vals, "backend.prior_shared", "anees", "--metric", "anees",
+                "--log-distance-to", "6")
     assert rep["heads"]["chosen"] == "0.1" and rep["heads"]["best_in_hindsight"] == "0.0"
     assert rep["heads"]["held_out"] == pytest.approx(math.log(3))
     assert rep["chess"]["chosen"] == "0.0"
