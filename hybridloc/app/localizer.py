@@ -340,8 +340,9 @@ class Localizer:
         if meas is not None and self.priors == "measurement":
             fc = self.prior_model.frame_cov(self.pf.measurement_cov(cov))
             self._measurements[k] = (meas[0], meas[1], fc)
-            acc, n = self._frame_cov_sums.get(frame.segment, (np.zeros((6, 6)), 0))
-            self._frame_cov_sums[frame.segment] = (acc + fc, n + 1)
+            if self.prior_model.shared:
+                acc, n = self._frame_cov_sums.get(frame.segment, (np.zeros((6, 6)), 0))
+                self._frame_cov_sums[frame.segment] = (acc + fc, n + 1)
         t0 = time.perf_counter()
         done = self.tracker.step(k, meas, cov, new_segment)
         lat["filter"] = (time.perf_counter() - t0) * 1e3
