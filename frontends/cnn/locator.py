@@ -392,7 +392,7 @@ class GeometricLocator:
             flags=PNP_MINIMAL[cfg.pnp_minimal])
         if not ok or inl is None or len(inl) < cfg.min_points:
             return LocatorResult(False, reason="PnP RANSAC found too few inliers")
-        inl = inl.ravel()
+        inl = np.asarray(inl).ravel().astype(np.intp)
         X, uv, tri_err = X[inl], uv[inl], tri_err[inl]
         if cfg.refine == "opencv":
             rvec, tvec = cv2.solvePnPRefineLM(X, uv, cam.K, None, rvec, tvec)

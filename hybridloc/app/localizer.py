@@ -414,7 +414,8 @@ class Localizer:
                 self.events.setdefault("priors", {})[j] = [Event(EventKind.PRIOR_CONSENSUS)]
             return R, t, self.prior_model.inflation * frame_cov, True
         if self.priors == "update" and e.update is not None:
-            return (*e.update, True)
+            Ru, tu, cu = e.update
+            return Ru, tu, cu, True
         return e.R, e.t, e.cov, True
 
     def _chain(self, j: int) -> tuple[int, np.ndarray, np.ndarray, np.ndarray]:
