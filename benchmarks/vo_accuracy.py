@@ -58,7 +58,8 @@ def run(ds, frames: int, cfg: VOConfig, dense_only: bool = False) -> dict:
             res = vo.step(gray, depth)
             if res is None:
                 continue
-            methods[res.method] = methods.get(res.method, 0) + 1
+            m = f"{res.method}/{res.tracker}" if res.tracker else res.method
+            methods[m] = methods.get(m, 0) + 1
             if not res.ok:
                 fails += 1
                 continue
@@ -105,16 +106,20 @@ def main() -> None:
               f"{cal.nees_fit:.1f} -> {cal.nees_calibrated:.1f})")
         floor = {"floor_rad": cal.floor_rad, "floor_m": cal.floor_m,
                  "cov_scale": cal.cov_scale, **fw}
-        for name, cfg, dense_only in ((f"{tracker}", VOConfig(dense=False, **floor), False),
+        for name, cfg, dense_only in ((f"{tracker}", None, False),
                                       ("dense (cv2.Odometry)", VOConfig(**fw), True),
                                       (f"{tracker} + dense", VOConfig(**floor), False)):
             if dense_only and tracker != trackers[0]:
                 continue                     # the same with every tracker
+            if cfg is None:
+                if tracker == "klt":
+                    continue                 # KLT poses are kept only where dense confirms
+                cfg = VOConfig(dense=False, **floor)
             r = run(query, a.frames, cfg, dense_only)
             label = f"{folder.name[:12]} {r['size']}"
             print(f"{label:<22}{name:<20}{r['pairs']:>6}{r['fails']:>6}{r['t_med']:>9.2f}"
                   f"{r['t_p90']:>8.2f}{r['r_med']:>10.3f}{r['r_p90']:>7.3f}{r['nees']:>7.1f}"
-                  f"{r['nees_med']:>9.1f}{r['ms']:>9.1f}")
+                  f"{r['nees_med']:>9.1f}{r['ms']:>9.1f}  {r['methods'] or ''}")
 
 
 if __name__ == "__main__":

@@ -57,6 +57,8 @@ def main() -> None:
     ap.add_argument("--cnn-cov-calibration", default="none", choices=["none", "floor", "scale"])
     ap.add_argument("--priors", default="auto", choices=["auto", "posterior", "update"])
     ap.add_argument("--train-seed", type=int, default=TrainConfig().seed)
+    ap.add_argument("--vo-tracker", default=MotionConfig().vo_tracker, choices=["klt", "sift"],
+                    help="the RGB-D odometry's points ([motion] vo_tracker)")
     a = ap.parse_args()
     model = a.model or a.out / "model"
     hist = None if a.model else \
@@ -64,7 +66,8 @@ def main() -> None:
               resume=False, fraction=(0.0, a.train_fraction))["history"]
     stream = CNNMeasurements(a.data, model, CNNConfig(cov_calibration=a.cnn_cov_calibration),
                              progress=True,
-                             fraction=(a.train_fraction, 1.0), odometry=("rgbd", "mono")).load()
+                             fraction=(a.train_fraction, 1.0), odometry=("rgbd", "mono"),
+                             vo_tracker=a.vo_tracker).load()
     info = stream.info
     summary = {"train_history": hist, "frames": info["frames"],
                "retrieval_recall_at_1": info["retrieval_recall_at_1"],
@@ -77,7 +80,8 @@ def main() -> None:
     extra["vo"] = info["vo"]["ms_per_frame"]
     for motion in ("constant-velocity", "vo-rgbd", "vo-mono", "oracle"):
         cfg = RunConfig(InputConfig(images=str(a.data), model=str(model)),
-                        MotionConfig(motion, rot_std=0.3, trans_std=0.2), FilterConfig("cnn", {}),
+                        MotionConfig(motion, rot_std=0.3, trans_std=0.2,
+                                     vo_tracker=a.vo_tracker), FilterConfig("cnn", {}),
                         BackendConfig(["isam2"], lag_frames=10, priors=a.priors), a.runs, 0)
         doc = run_experiment(cfg, stream, a.out / motion, title=f"TUM fr1/rpy, CNN, {motion}",
                              extra_timings=extra)

@@ -86,37 +86,77 @@ def test_rendered_odometry_against_exact_ground_truth(rendered):
     assert 1.0 < np.mean(nees) < 12.0
 
 
-def test_klt_tracks_match_sift_and_fall_back_to_it(rendered):
-    """The feature poses (no dense search) of the KLT tracker against ground truth are at least
-    as accurate as SIFT's on the rendered frames; where no track survives (a forward-backward
-    bound no track meets), the SIFT path decides, with exactly tracker = "sift"'s pose."""
+def test_klt_poses_are_kept_only_where_the_dense_search_confirms_them(rendered, monkeypatch):
+    """With tracker = "klt" every pair is either a KLT pose that the dense search (run here
+    directly on the same pair) confirms within klt_confirm_gate under twice the stated
+    covariance, or exactly tracker = "sift"'s result; the mix meets the accuracy bounds of the
+    SIFT odometry's test against ground truth. Where no track survives (a forward-backward
+    bound no track meets) or the dense search fails on every pair, no KLT pose is kept: the
+    results are SIFT's, exactly."""
     ds = read_tum_rgbd(rendered / "query")
     gt = ds.poses()
-    odo = {name: RGBDOdometry(ds.camera, VOConfig(dense=False, **kw)) for name, kw in
+    odo = {name: RGBDOdometry(ds.camera, VOConfig(**kw)) for name, kw in
            (("klt", {"tracker": "klt"}), ("sift", {}),
             ("none", {"tracker": "klt", "klt_fb_px": 1e-12}))}
+    ref = RGBDOdometry(ds.camera)
+    gate = VOConfig().klt_confirm_gate
     err: dict[str, list] = {name: [] for name in odo}
-    poses: dict[str, list] = {name: [] for name in odo}
+    res: dict[str, list] = {name: [] for name in odo}
+    steps = []
+    prev = None
     for k in range(len(ds)):
+        g, d = ds.gray(k), ds.depth(k)
+        dd = np.where((d >= 0.1) & (d <= 8.0), d, 0).astype(np.float32)
         for name, vo in odo.items():
-            r = vo.step(ds.gray(k), ds.depth(k))
+            r = vo.step(g, d)
             if r is None:
                 continue
             assert r.ok, (name, r.reason)
+            res[name].append(r)
             Rg, tg = G.between(gt.R[k - 1], gt.t[k - 1], gt.R[k], gt.t[k])
             err[name].append(np.linalg.norm(r.t - tg))
-            poses[name].append(np.r_[r.R.ravel(), r.t])
-    assert np.median(err["klt"]) <= 1.2 * np.median(err["sift"])
-    np.testing.assert_array_equal(np.array(poses["none"]), np.array(poses["sift"]))
-    assert not np.array_equal(np.array(poses["klt"]), np.array(poses["sift"]))
+            if name == "klt" and r.tracker == "klt":
+                dense = ref._dense(*prev, g, dd)
+                assert dense is not None
+                if r.method == "features":
+                    e = G.local_coordinates(r.R, r.t, *dense)
+                    assert e @ np.linalg.solve(2 * r.cov, e) <= gate
+                else:
+                    assert np.array_equal(r.R, dense[0]) and np.array_equal(r.t, dense[1])
+        if k:
+            steps.append(np.linalg.norm(G.between(gt.R[k - 1], gt.t[k - 1], gt.R[k], gt.t[k])[1]))
+        prev = (g, dd)
+    trackers = [r.tracker for r in res["klt"]]
+    # this loop moves 15-30 cm and up to 35 deg per frame: the dense search converges on a
+    # few pairs only, so both paths are taken
+    assert "klt" in trackers and "sift" in trackers
+    for r, s_ in zip(res["klt"], res["sift"]):
+        if r.tracker == "sift":
+            assert np.array_equal(r.R, s_.R) and np.array_equal(r.t, s_.t)
+    # the bounds of test_rendered_odometry_against_exact_ground_truth on the same frames
+    et, step = np.array(err["klt"]), np.median(steps)
+    assert np.median(et) < 0.1 * step and np.percentile(et, 90) < 0.25 * step
+    for r, s_ in zip(res["none"], res["sift"]):
+        assert r.tracker == "sift" and np.array_equal(r.R, s_.R) and np.array_equal(r.t, s_.t)
+    # the dense search fails everywhere: nothing confirms a KLT pose
+    monkeypatch.setattr(RGBDOdometry, "_dense", lambda self, *a: None)
+    klt, sift = RGBDOdometry(ds.camera, VOConfig(tracker="klt")), RGBDOdometry(ds.camera)
+    for k in range(8):
+        a, b = klt.step(ds.gray(k), ds.depth(k)), sift.step(ds.gray(k), ds.depth(k))
+        if a is not None:
+            assert a.tracker == "sift" and np.array_equal(a.R, b.R) and np.array_equal(a.t, b.t)
 
 
 def test_bad_vo_settings_are_refused():
     from hybridloc.errors import ConfigError
     for kw in ({"tracker": "orb"}, {"klt_corners": 5}, {"klt_fb_px": 0.0},
-               {"dense_width": 8}):
+               {"dense_width": 8}, {"tracker": "klt", "dense": False},
+               {"klt_confirm_gate": 0.0}):
         with pytest.raises(ConfigError, match="VOConfig"):
             VOConfig(**kw)
+    from hybridloc.app import config as C
+    with pytest.raises(ConfigError, match=r"\[motion\] vo_tracker = 'orb': expected klt or sift"):
+        C.check(C.from_dict({"motion": {"source": "vo", "vo_tracker": "orb"}}))
 
 
 def test_dense_search_on_its_thread_gives_what_it_gives_inline(rendered):
@@ -236,10 +276,14 @@ def test_vo_motion_through_the_cli(rendered, model, tmp_path):
     doc = json.loads((out / "metrics.json").read_text())
     s = doc["runs"][0]["streams"]
     assert {"vo", "pf", "isam2_causal"} <= set(s)
-    assert doc["info"]["vo"]["failures"] == 0 and "vo" in doc["timings_ms_per_frame"]
+    info = doc["info"]["vo"]
+    assert info["failures"] == 0 and "vo" in doc["timings_ms_per_frame"]
     assert 'source = "vo"' in (out / "config.toml").read_text()
-    # the odometry alone, chained: it drifts slowly from where it started
+    assert 'vo_tracker = "klt"' in (out / "config.toml").read_text()
     from hybridloc.io.trajectory import read_tum
+    pairs = len(read_tum(out / "groundtruth.txt").t) - 1
+    assert info["tracker"] == "klt" and sum(info["trackers"].values()) == pairs
+    # the odometry alone, chained: it drifts slowly from where it started
     vo, gt = read_tum(out / "run_000" / "vo.txt"), read_tum(out / "groundtruth.txt")
     rel_vo = G.between(vo.R[0], vo.t[0], vo.R, vo.t)[1]
     rel_gt = G.between(gt.R[0], gt.t[0], gt.R, gt.t)[1]
@@ -247,6 +291,15 @@ def test_vo_motion_through_the_cli(rendered, model, tmp_path):
         np.diff(gt.t, axis=0), axis=1).sum()          # under 10% of the path length
     assert main(["run", "--measurements", str(rendered / "query" / "groundtruth.txt"),
                  "--motion", "vo", "--out", str(tmp_path / "bad"), "--quiet"]) == 2
+    # --vo-tracker reaches the odometry: SIFT matches on every pair, recorded
+    sift = tmp_path / "sift"
+    assert main(["run", "--images", str(rendered / "query"), "--model", str(model), "--motion",
+                 "vo", "--vo-tracker", "sift", "--backend", "isam2", "--out", str(sift),
+                 "--quiet"]) == 0
+    info = json.loads((sift / "metrics.json").read_text())["info"]["vo"]
+    assert info["tracker"] == "sift" and info["trackers"]["klt"] == 0 \
+        and info["trackers"]["sift"] == pairs
+    assert 'vo_tracker = "sift"' in (sift / "config.toml").read_text()
 
 
 def test_a_missing_depth_frame_is_named(rendered, model, tmp_path, capsys):

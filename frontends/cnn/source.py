@@ -32,7 +32,7 @@ from hybridloc.frontends.cnn.locator import GeometricLocator, LocatorConfig, Loc
 from hybridloc.frontends.cnn.retrieval import similar_poses
 from hybridloc.frontends.cnn.training import frame_range, load_model
 from hybridloc.frontends.vo.mono import calibrated_mono
-from hybridloc.frontends.vo.rgbd import calibrated_odometry
+from hybridloc.frontends.vo.rgbd import VOConfig, calibrated_odometry
 from hybridloc.io.datasets import ImageDataset, read_tum_rgbd
 from hybridloc.io.streams import MeasurementStream, check_unmatched
 from hybridloc.io.trajectory import Trajectory, fill_missing
@@ -357,6 +357,8 @@ class CNNMeasurements:
     #: ``auto`` (RGB-D where every frame has depth, monocular where none has), or several of
     #: them (a tuple: the stream's ``odometries``, its ``odometry`` the first)
     odometry: bool | str | tuple[str, ...] | None = None
+    #: the RGB-D odometry's points (``VOConfig.tracker``)
+    vo_tracker: str = "klt"
 
     def load(self) -> MeasurementStream:
         ds = read_tum_rgbd(self.images)
@@ -403,8 +405,11 @@ class CNNMeasurements:
         for kind in (odometry_kind(ds, a) for a in asked):
             if kind is None or kind in odometries:
                 continue
-            run = rgbd_odometry if kind == "rgbd" else mono_odometry
-            odometries[kind], info[f"vo_{kind}"] = run(ds, loc.train, self.progress)
+            if kind == "rgbd":
+                odometries[kind], info[f"vo_{kind}"] = rgbd_odometry(
+                    ds, loc.train, self.progress, VOConfig(tracker=self.vo_tracker))
+            else:
+                odometries[kind], info[f"vo_{kind}"] = mono_odometry(ds, loc.train, self.progress)
             if odo is None:
                 odo, info["vo"] = odometries[kind], info[f"vo_{kind}"]
         train_rgb = [str(f.rgb) for f in loc.train.frames]
@@ -467,8 +472,8 @@ def mono_odometry(ds: ImageDataset, train: ImageDataset, progress: bool = False
     return out, info
 
 
-def rgbd_odometry(ds: ImageDataset, train: ImageDataset, progress: bool = False
-                  ) -> tuple[list, dict]:
+def rgbd_odometry(ds: ImageDataset, train: ImageDataset, progress: bool = False,
+                  config: VOConfig = VOConfig()) -> tuple[list, dict]:
     """RGB-D odometry over the query frames (``RGBDOdometry``; a new segment starts anew), its
     covariance floor learned on the model's training frames (``calibrate_floor``: they have
     ground truth, the query frames' is never read). Returns the per-frame results and what to
@@ -478,11 +483,13 @@ def rgbd_odometry(ds: ImageDataset, train: ImageDataset, progress: bool = False
         raise InputError(f"--motion vo-rgbd needs a depth image for every frame; frame {missing} "
                          f"({ds.frames[missing].name}) has none in depth.txt", ds.root)
     t0 = time.perf_counter()
-    vo, cal = calibrated_odometry(train, ds.camera)
+    vo, cal = calibrated_odometry(train, ds.camera, config)
     out, run = _odometry_over(ds, vo, lambda k: vo.step(ds.gray(k), ds.depth(k)),
                               ("dense", "features", "failed"), "RGB-D odometry", progress)
-    info = {"kind": "rgbd", "floor_rad": cal.floor_rad, "floor_m": cal.floor_m,
-            "cov_scale": cal.cov_scale, "calibration_pairs": cal.pairs,
+    done = [r for r in out if r is not None and r.ok]
+    run["trackers"] = {tr: sum(r.tracker == tr for r in done) for tr in ("klt", "sift")}
+    info = {"kind": "rgbd", "tracker": config.tracker, "floor_rad": cal.floor_rad,
+            "floor_m": cal.floor_m, "cov_scale": cal.cov_scale, "calibration_pairs": cal.pairs,
             "calibration_nees": cal.nees_calibrated, **run,
             "setup_seconds": time.perf_counter() - t0}
     return out, info

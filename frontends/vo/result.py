@@ -21,7 +21,10 @@ class VOResult:
     Monocular results are scale-free: for ``essential``, ``t`` is the unit translation
     direction and ``essential_cov`` (5x5, gtsam's ``EssentialMatrix`` chart: rotation, then
     direction) its covariance; for ``rotation`` only ``R`` is observed (``t`` zero, the
-    translation block of ``cov`` wide). See :mod:`hybridloc.frontends.vo.mono`."""
+    translation block of ``cov`` wide). See :mod:`hybridloc.frontends.vo.mono`.
+    ``fit_cov``: the RGB-D feature fit's own covariance, before the calibration's scale and
+    floor (what :func:`~hybridloc.frontends.vo.rgbd.calibrate_floor` learns from);
+    ``tracker``: which points gave an RGB-D feature fit (``klt`` or ``sift``)."""
 
     ok: bool
     R: np.ndarray
@@ -32,6 +35,8 @@ class VOResult:
     reason: str = ""
     ms: float = 0.0
     essential_cov: np.ndarray | None = None
+    fit_cov: np.ndarray | None = None
+    tracker: str = ""
 
     @property
     def scale_free(self) -> bool:

@@ -4,13 +4,16 @@ Two estimators, measured against each other (``benchmarks/vo_accuracy.py``):
 
 * **features**: points of frame k-1 back-projected with its depth (undistorted, pinhole
   intrinsics) and found again in frame k, then ``cv2.solvePnPRansac`` (EPnP inside RANSAC) and
-  ``cv2.solvePnPRefineLM`` on the inliers. The points are SIFT keypoints matched by Lowe's
-  ratio test (``tracker = "sift"``, the default), or Shi-Tomasi corners tracked by pyramidal
-  Lucas-Kanade (``cv2.calcOpticalFlowPyrLK``, kept where the backward track returns to within
-  ``klt_fb_px``; SIFT where tracking leaves too few inliers: ``tracker = "klt"``). KLT costs a
-  fraction of SIFT and is as accurate on most pairs, but on fast rotations (10-15 deg per frame
-  in the demo's rooms 4 and 5) a few of its pairs are metres off with dozens of consistent
-  inliers: a wrong confident motion, so it is not the default (docs/PERFORMANCE.md).
+  ``cv2.solvePnPRefineLM`` on the inliers. The points are Shi-Tomasi corners tracked by
+  pyramidal Lucas-Kanade (``cv2.calcOpticalFlowPyrLK``, kept where the backward track returns
+  to within ``klt_fb_px``: ``tracker = "klt"``, the default) or SIFT keypoints matched by
+  Lowe's ratio test (``tracker = "sift"``). KLT costs a fraction of SIFT and is as accurate on
+  most pairs, but on fast rotations (10-15 deg per frame in the demo's rooms 4 and 5) a few of
+  its pairs are metres off with dozens of consistent inliers. So a KLT pose is kept only where
+  the dense search (below, an independent estimator: photometric and depth terms over the
+  whole image) confirms it, within the two estimates' stated covariances
+  (``klt_confirm_gate``); where the dense search failed or disagrees, the SIFT path decides,
+  as with ``tracker = "sift"``.
 * **dense**: OpenCV 5's ``cv2.Odometry`` (``RGB_DEPTH``: photometric and ICP terms, coarse to
   fine). Sub-millimetre where it converges, but it starts from the identity and fails or
   converges to a wrong pose on larger motions.
@@ -36,7 +39,7 @@ from dataclasses import dataclass, replace
 import cv2
 import numpy as np
 
-from hybridloc.defaults import CHI2_6DOF_95
+from hybridloc.defaults import CHI2_6DOF_95, CHI2_6DOF_999
 from hybridloc.errors import ConfigError, InputError
 from hybridloc.frontends.cnn.locator import pyramid_levels, sift_keypoints
 from hybridloc.frontends.vo.result import FAILED_SIGMAS, VOResult, failed_result  # noqa: F401
@@ -60,8 +63,11 @@ class VOConfig:
     ``dense_width``: the dense search runs on the images halved (``cv2.pyrDown``, depth
     subsampled at the same pixels) until they are at most this wide, with the intrinsics
     halved alike (at 640x480 it costs 2.6x less, 0.4 mm more median error on TUM).
-    ``tracker``: ``sift`` (the default) or ``klt`` (corners tracked by Lucas-Kanade, SIFT where
-    that fails; faster, but see the module docstring);
+    ``tracker``: ``klt`` (the default: corners tracked by Lucas-Kanade and kept where the
+    dense search confirms the pose, the SIFT path elsewhere; needs ``dense``) or ``sift``:
+    ``klt_confirm_gate``, the largest ``e^T (2 C)^-1 e`` of the difference ``e`` between the
+    KLT and dense poses, ``C`` the stated (calibrated) covariance of each (chi-square's 0.999
+    quantile);
     ``klt_corners`` at most, ``klt_window`` px square, ``klt_levels`` pyramid levels above the
     image, ``klt_fb_px`` the largest forward-backward distance of a kept track."""
 
@@ -78,11 +84,12 @@ class VOConfig:
     cov_scale: float = 1.0
     feature_width: int = 1 << 16
     dense_width: int = 320
-    tracker: str = "sift"
+    tracker: str = "klt"
     klt_corners: int = 500
     klt_window: int = 15
     klt_levels: int = 3
     klt_fb_px: float = 0.5
+    klt_confirm_gate: float = CHI2_6DOF_999
 
     def __post_init__(self) -> None:
         if self.tracker not in TRACKERS:
@@ -91,6 +98,12 @@ class VOConfig:
                 or not self.klt_fb_px > 0 or self.dense_width < 16:
             raise ConfigError("VOConfig: klt_corners >= min_inliers, klt_window >= 3, "
                               "klt_levels >= 0, klt_fb_px > 0 and dense_width >= 16")
+        if self.tracker == "klt" and not self.dense:
+            raise ConfigError("VOConfig: tracker = 'klt' needs dense = True (the dense search "
+                              "is what confirms a KLT pose)")
+        if not self.klt_confirm_gate > 0:
+            raise ConfigError(f"VOConfig.klt_confirm_gate must be > 0, got "
+                              f"{self.klt_confirm_gate!r}")
 
 
 TRACKERS = ("klt", "sift")
@@ -264,26 +277,28 @@ class RGBDOdometry:
         c = self.cfg
         if not (d0 > 0).any():
             return failed_result("no valid depth in the previous frame")
-        fit: tuple | str | None = None
         if c.tracker == "klt":
             p0, p1 = self._tracks(g0, d0, g1)
             if len(p0) >= c.min_inliers:
-                fit = self._pnp(p0, p1, d0)
-        if fit is None or isinstance(fit, str):
-            k0, de0 = self._sift(a)
-            k1, de1 = self._sift(b)
-            if de0 is None or de1 is None or len(k0) < c.min_inliers or \
-                    len(k1) < c.min_inliers:
-                return failed_result("too few keypoints (a frame without texture?)")
-            pairs = cv2.BFMatcher(cv2.NORM_L2).knnMatch(de0, de1, k=2)
-            good = [m[0] for m in pairs if len(m) == 2 and m[0].distance < c.ratio * m[1].distance]
-            if len(good) < c.min_inliers:
-                return failed_result(f"{len(good)} ratio-test matches (< {c.min_inliers})")
-            fit = self._pnp(k0[[m.queryIdx for m in good]], k1[[m.trainIdx for m in good]], d0)
-            if isinstance(fit, str):
-                return failed_result(fit)
-        R, t, X, uv = fit
-        return self._result(R, t, X, uv, dense_job)
+                klt = self._pnp(p0, p1, d0)
+                if not isinstance(klt, str):
+                    res = self._result(*klt, dense_job, tracker="klt")
+                    if res is not None:
+                        return res
+        k0, de0 = self._sift(a)
+        k1, de1 = self._sift(b)
+        if de0 is None or de1 is None or len(k0) < c.min_inliers or len(k1) < c.min_inliers:
+            return failed_result("too few keypoints (a frame without texture?)")
+        pairs = cv2.BFMatcher(cv2.NORM_L2).knnMatch(de0, de1, k=2)
+        good = [m[0] for m in pairs if len(m) == 2 and m[0].distance < c.ratio * m[1].distance]
+        if len(good) < c.min_inliers:
+            return failed_result(f"{len(good)} ratio-test matches (< {c.min_inliers})")
+        fit = self._pnp(k0[[m.queryIdx for m in good]], k1[[m.trainIdx for m in good]], d0)
+        if isinstance(fit, str):
+            return failed_result(fit)
+        res = self._result(*fit, dense_job, tracker="sift")
+        assert res is not None
+        return res
 
     def _pnp(self, px0: np.ndarray, px1: np.ndarray, d0: np.ndarray
              ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | str:
@@ -310,9 +325,11 @@ class RGBDOdometry:
         R, t = Rk.T, -Rk.T @ tvec[:, 0]          # U = [Rk | tk]^-1: camera k in camera k-1
         return R, t, X[idx], uv[idx]
 
-    def _result(self, R: np.ndarray, t: np.ndarray, X: np.ndarray, uv: np.ndarray, dense_job
-                ) -> VOResult:
-        """The feature pose with its covariance, or the dense pose where it agrees."""
+    def _result(self, R: np.ndarray, t: np.ndarray, X: np.ndarray, uv: np.ndarray, dense_job,
+                tracker: str = "sift") -> VOResult | None:
+        """The feature pose with its covariance, or the dense pose where it agrees. For a KLT
+        pose (``tracker``), None unless the dense search converged and its pose lies
+        within ``klt_confirm_gate`` of the feature pose under twice the stated covariance."""
         c = self.cfg
         try:
             fit = fit_covariance(self.K, X, uv, R, t)
@@ -322,16 +339,21 @@ class RGBDOdometry:
             return failed_result(f"degenerate PnP fit on {len(X)} inliers (its information "
                                  "matrix is singular)")
         cov = c.cov_scale * fit + np.diag([c.floor_rad ** 2] * 3 + [c.floor_m ** 2] * 3)
-        res = VOResult(True, R, t, cov, "features", len(X))
-        if dense_job is not None:
-            dense = dense_job.result()
-            if dense is not None:
-                Rd, td = dense
-                e = local_coordinates(R, t, Rd, td)
-                # the gate asks whether the dense search found the feature fit's basin: under
-                # the fit's own covariance (the calibration changes what is stated, not this)
-                if float(e @ np.linalg.solve(fit, e)) <= c.agree_gate:
-                    res = VOResult(True, Rd, td, cov, "dense", len(X))
+        res = VOResult(True, R, t, cov, "features", len(X), fit_cov=fit, tracker=tracker)
+        dense = None if dense_job is None else dense_job.result()
+        if tracker == "klt":
+            if dense is None:
+                return None
+            e = local_coordinates(R, t, *dense)
+            if float(e @ np.linalg.solve(2.0 * cov, e)) > c.klt_confirm_gate:
+                return None
+        if dense is not None:
+            Rd, td = dense
+            e = local_coordinates(R, t, Rd, td)
+            # the gate asks whether the dense search found the feature fit's basin: under
+            # the fit's own covariance (the calibration changes what is stated, not this)
+            if float(e @ np.linalg.solve(fit, e)) <= c.agree_gate:
+                res = VOResult(True, Rd, td, cov, "dense", len(X), fit_cov=fit, tracker=tracker)
         return res
 
     def _dense(self, g0, d0, g1, d1) -> tuple[np.ndarray, np.ndarray] | None:
@@ -374,24 +396,34 @@ def calibrate_floor(ds, config: VOConfig = VOConfig(), max_pairs: int = 150
     fit's median variance on that axis, averaged over the three rotation and the three
     translation axes (where that is zero, the fit's median variances), its size found by
     bisection. Where it gives less (conservative: rendered
-    frames with exact depth), the fit's covariance is scaled down instead."""
+    frames with exact depth), the fit's covariance is scaled down instead.
+
+    With ``tracker = "klt"`` the covariance also decides which KLT poses the dense search
+    confirms, so the calibration runs twice: on the SIFT path first (its floor is the
+    confirmation's covariance), then with the KLT tracker, whose pairs give the floor
+    returned."""
     keep = np.flatnonzero(ds.has_pose() & np.array([f.depth is not None for f in ds.frames]))
     if len(keep) < 3:
         raise InputError("the covariance calibration needs posed frames with depth", ds.root)
     sub = ds.subset(keep[:max_pairs + 1])
+    stated = replace(config, floor_rad=0.0, floor_m=0.0, cov_scale=1.0)
+    if config.tracker == "klt":
+        first = calibrate_floor(ds, replace(config, tracker="sift"), max_pairs)
+        stated = replace(config, floor_rad=first.floor_rad, floor_m=first.floor_m,
+                         cov_scale=first.cov_scale)
     gt = sub.poses()
-    vo = RGBDOdometry(sub.camera, replace(config, floor_rad=0.0, floor_m=0.0, cov_scale=1.0))
+    vo = RGBDOdometry(sub.camera, stated)
     errs, fit_var, covs = [], [], []
     for k in range(len(sub)):
         if k > 0 and sub.frames[k].segment != sub.frames[k - 1].segment:
             vo.reset()
         r = vo.step(sub.gray(k), sub.depth(k))
-        if r is None or not r.ok:
+        if r is None or not r.ok or r.fit_cov is None:
             continue
         Rg, tg = between(gt.R[k - 1], gt.t[k - 1], gt.R[k], gt.t[k])
         errs.append(local_coordinates(r.R, r.t, Rg, tg))
-        fit_var.append(np.diag(r.cov))
-        covs.append(r.cov)
+        fit_var.append(np.diag(r.fit_cov))
+        covs.append(r.fit_cov)
     if len(errs) < 10:
         raise InputError(f"only {len(errs)} frame pairs gave odometry; the covariance "
                          "calibration needs at least 10", ds.root)

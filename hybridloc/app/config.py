@@ -95,7 +95,10 @@ class MotionConfig:
     ``odometry_scale`` ``metric`` (its translations are metres) or ``align`` (scale-free: its
     scale is the Sim(3) fit of its positions to the first ``odometry_align_frames`` absolute
     measurements); frames between its poses (keyframe-only odometry) are interpolated (see
-    :func:`hybridloc.app.sources.odometry_on_frames`)."""
+    :func:`hybridloc.app.sources.odometry_on_frames`). ``vo_tracker``: the points of the RGB-D
+    odometry (``vo``, ``vo-rgbd``): ``klt`` (corners tracked by Lucas-Kanade, kept where the
+    dense search confirms the pose, SIFT matches elsewhere) or ``sift`` (SIFT matches on every
+    pair); see :class:`hybridloc.frontends.vo.rgbd.VOConfig`."""
 
     source: str = "oracle"
     noise_fraction: float = 0.05
@@ -109,6 +112,7 @@ class MotionConfig:
     oracle_factor_std: float = 3e-5
     odometry_scale: str = "metric"
     odometry_align_frames: int = 30
+    vo_tracker: str = "klt"
 
 
 @dataclass
@@ -340,6 +344,7 @@ def _check_ranges(cfg: "RunConfig") -> None:
         ("motion", "floor_m", m.floor_m, _non_negative(m.floor_m), ">= 0"),
         ("motion", "oracle_factor_std", m.oracle_factor_std,
          _non_negative(m.oracle_factor_std), ">= 0"),
+        ("motion", "vo_tracker", m.vo_tracker, m.vo_tracker in ("klt", "sift"), "klt or sift"),
         ("input", "feed", i.feed, i.feed in ("fused", "unfused"), "fused or unfused"),
         ("input", "cnn_candidates", i.cnn_candidates, i.cnn_candidates >= 1, ">= 1"),
         ("input", "cnn_feature_width", i.cnn_feature_width, i.cnn_feature_width >= 16, ">= 16"),

@@ -266,7 +266,7 @@ class Localizer:
         odometry: RGBDOdometry | MonoOdometry | None = None
         if motion is None and cfg.motion.source in VO_SOURCES:
             from hybridloc.frontends.vo.mono import calibrated_mono
-            from hybridloc.frontends.vo.rgbd import calibrated_odometry
+            from hybridloc.frontends.vo.rgbd import VOConfig, calibrated_odometry
             kind = vo_kind(cfg.motion.source)
             if cnn is None:
                 raise ConfigError(f"--motion {cfg.motion.source} needs image frames and a model "
@@ -278,7 +278,8 @@ class Localizer:
             if kind == "mono":
                 odometry, _ = calibrated_mono(cnn.train, cnn.train.camera)
             else:
-                odometry, _ = calibrated_odometry(cnn.train, cnn.train.camera)
+                odometry, _ = calibrated_odometry(cnn.train, cnn.train.camera,
+                                                  VOConfig(tracker=cfg.motion.vo_tracker))
             cv = motion_source(replace(cfg.motion, source="constant-velocity"), frame_interval)
             assert isinstance(cv, ConstantVelocityMotion)
             motion = VisualOdometryMotion([], cv)

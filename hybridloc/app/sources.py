@@ -328,7 +328,8 @@ def load_stream(cfg: RunConfig, device: str = "cpu", progress: bool = True
     stream = CNNMeasurements(cfg.input.images, cfg.input.model, cnn, device, progress,
                              max_unmatched=cfg.input.max_unmatched,
                              odometry=vo_kind(cfg.motion.source)
-                             if cfg.motion.source in VO_SOURCES else None).load()
+                             if cfg.motion.source in VO_SOURCES else None,
+                             vo_tracker=cfg.motion.vo_tracker).load()
     extra = {f"cnn_{k}": v for k, v in stream.info["cnn_ms_per_frame"].items()}
     if "vo" in stream.info:
         extra["vo"] = stream.info["vo"]["ms_per_frame"]

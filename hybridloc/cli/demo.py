@@ -80,7 +80,8 @@ def image_stream(out: Path, frames: int, seed: int, progress: bool, cfg: C.RunCo
     log.info("trained in %.1f s: validation recall@1 %.2f", t2 - t1, hist[-1]["val_recall_at_1"])
     cnn = cnn_settings(cfg.input)
     stream = CNNMeasurements(out / "data" / "query", out / "model", cnn,
-                             progress=progress, odometry=True).load()
+                             progress=progress, odometry=True,
+                             vo_tracker=cfg.motion.vo_tracker).load()
     log.info("localized %d query frames in %.1f s", len(stream), time.perf_counter() - t2)
     stream.info.update(train_history=hist, render_seconds=t1 - t0, train_seconds=t2 - t1)
     return stream

@@ -85,6 +85,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="an odometry file's translations are metres (metric, the default) or "
                         "scale-free (align: scaled by the Sim(3) fit to the first 30 absolute "
                         "measurements)")
+    r.add_argument("--vo-tracker", choices=["klt", "sift"],
+                   help="the RGB-D odometry's points: klt (Lucas-Kanade tracks kept where the "
+                        "dense search confirms them, SIFT elsewhere; the default) or sift")
     r.add_argument("--motion-rot-std", type=float, help="constant-velocity/odometry rotation "
                    "noise, rad per sqrt(s)")
     r.add_argument("--motion-trans-std", type=float, help="constant-velocity/odometry "

@@ -44,7 +44,7 @@ FLAG_FIELDS: dict[str, tuple[str | None, str]] = {
     "motion": ("motion", "source"), "motion_rot_std": ("motion", "rot_std"),
     "motion_trans_std": ("motion", "trans_std"),
     "oracle_factor_std": ("motion", "oracle_factor_std"),
-    "odometry_scale": ("motion", "odometry_scale"),
+    "odometry_scale": ("motion", "odometry_scale"), "vo_tracker": ("motion", "vo_tracker"),
     "particles": ("filter", "n_particles"), "pf_engine": ("filter", "engine"),
     "pf_device": ("filter", "device"), "pf_dtype": ("filter", "dtype"),
     "lag": ("backend", "lag_frames"), "robust": ("backend", "robust"),
