@@ -162,14 +162,14 @@ def test_a_bad_consensus_window_is_refused(value, tmp_path):
     of frames; anything else is refused by the configuration, naming the field, and a window
     given in a config file is the one the run's priors use."""
     from hybridloc.app import config as config_mod
-    from hybridloc.app.config import BackendConfig, RunConfig, check
+    from hybridloc.app.config import BackendConfig, RunConfig, check, resolve_backend
     from hybridloc.app.registry import prior_model
     with pytest.raises(ConfigError, match="prior_consensus"):
         check(RunConfig(backend=BackendConfig(prior_consensus=value)))
-    assert prior_model(BackendConfig()).consensus is None
+    assert prior_model(resolve_backend(BackendConfig(), "oracle")).consensus is None
     p = tmp_path / "c.toml"
     p.write_text('[input]\nfused = "x.npy"\n[backend]\nprior_consensus = 12\n')
-    assert prior_model(config_mod.load(p).backend).consensus == 12
+    assert prior_model(config_mod.resolve(config_mod.load(p)).backend).consensus == 12
 
 
 def test_consensus_votes_are_the_agreements_under_the_summed_covariances(rng):
@@ -352,3 +352,28 @@ def test_a_shared_fraction_needs_measurement_priors():
     with pytest.raises(ConfigError, match="prior_shared.*measurement"):
         Localizer(preset("default", n_particles=100), OracleMotion(gt), priors="posterior",
                   prior_model=MeasurementPriors(np.eye(6), shared=0.1))
+
+
+def test_the_shared_fraction_defaults_to_the_chosen_value_with_measurement_priors():
+    """prior_shared = "auto" (the default) resolves to PRIOR_SHARED where the graph takes
+    measurement priors (the oracle, metric odometry, or asked for) and to 0 with any other
+    priors, so that a posterior or update graph needs no setting; config.toml records the
+    number; a value given is kept."""
+    from hybridloc.app import config as C
+    from hybridloc.app.config import PRIOR_SHARED, BackendConfig, RunConfig, resolve_backend
+    assert BackendConfig().prior_shared == "auto"
+    for source, want in (("oracle", PRIOR_SHARED), ("vo", PRIOR_SHARED),
+                         ("vo-rgbd", PRIOR_SHARED), ("constant-velocity", 0.0),
+                         ("vo-mono", 0.0)):
+        assert resolve_backend(BackendConfig(), source).prior_shared == want, source
+    assert resolve_backend(BackendConfig(priors="posterior"), "oracle").prior_shared == 0.0
+    assert resolve_backend(BackendConfig(priors="measurement"),
+                           "constant-velocity").prior_shared == PRIOR_SHARED
+    for given in (0.0, 0.15):
+        assert resolve_backend(BackendConfig(prior_shared=given), "oracle").prior_shared == given
+    cfg = C.resolve(C.check(RunConfig(C.InputConfig(fused="x.npy"),
+                                      backend=BackendConfig(priors="posterior"))))
+    assert C.is_resolved(cfg) and "prior_shared = 0.0" in C.dumps(cfg)
+    cfg = C.resolve(RunConfig(C.InputConfig(fused="x.npy")))          # oracle motion
+    assert f"prior_shared = {PRIOR_SHARED}" in C.dumps(cfg)
+    assert not C.is_resolved(RunConfig())

@@ -147,9 +147,10 @@ class BackendConfig:
     a segment share (a relocalizer's bias over a scene, which no averaging removes and no
     residual shows): added as ``beta S`` (``S`` the segment's mean frame error covariance) to
     the graph streams' covariances, which then state what a chain of biased measurements can
-    know; the estimates do not change. 0 (the default) adds nothing; a value is a calibration
-    learned where ground truth exists (0.07 on the 7-Scenes relocalizers by
-    leave-one-scene-out, docs/RESULTS.md section 8). Measurement priors only.
+    know; the estimates do not change. 0 adds nothing; ``auto`` (the default) is
+    :data:`PRIOR_SHARED` with measurement priors and 0 with any other (chosen by
+    leave-one-scene-out on the 7-Scenes relocalizers, docs/RESULTS.md section 8). A number
+    above 0 needs measurement priors.
     ``motion_factors``: ``between`` (a ``BetweenFactorPose3`` per motion input),
     ``constant-velocity`` (zero-acceleration factors over three frames, velocity change
     ``cv_acc_rot`` rad/s and ``cv_acc_trans`` m/s per sqrt(s)) or ``both``. ``cv_acc_source``:
@@ -179,13 +180,18 @@ class BackendConfig:
     prior_inflation: float = 1.0
     prior_gate: float = PRIOR_GATE_QUANTILE
     prior_consensus: int | str = "all"
-    prior_shared: float = 0.0
+    prior_shared: float | str = "auto"
 
 
 #: Motion sources whose graph takes measurement priors by default (``auto``): chosen over the
 #: filter's posteriors by leave-one-scene-out on the 16 shared 7-Scenes streams (oracle) and
 #: leave-one-room-out on the rendered rooms (RGB-D odometry), docs/RESULTS.md sections 7 and 6c.
 MEASUREMENT_PRIOR_SOURCES = ("oracle", "vo", "vo-rgbd")
+
+#: ``prior_shared`` with measurement priors (``auto``): chosen by leave-one-scene-out on the 16
+#: shared 7-Scenes streams (isam2_causal ANEES; 0.07 on three of the four splits, 0.1 on the
+#: fourth), docs/RESULTS.md section 8.
+PRIOR_SHARED = 0.07
 
 
 def resolve_backend(backend: BackendConfig, motion_source: str) -> BackendConfig:
@@ -221,6 +227,9 @@ def resolve_backend(backend: BackendConfig, motion_source: str) -> BackendConfig
     if motion_source == "vo-mono":
         auto = {"motion_factors": "both", "priors": "update", "robust": "huber"}
     chosen: dict[str, Any] = {k: v for k, v in auto.items() if getattr(backend, k) == "auto"}
+    if backend.prior_shared == "auto":
+        priors = chosen.get("priors", backend.priors)
+        chosen["prior_shared"] = PRIOR_SHARED if priors == "measurement" else 0.0
     return replace(backend, **chosen)
 
 
@@ -233,7 +242,7 @@ def resolve(cfg: "RunConfig") -> "RunConfig":
 def is_resolved(cfg: "RunConfig") -> bool:
     """Whether no ``auto`` field is left (:func:`resolve` was applied)."""
     b = cfg.backend
-    return "auto" not in (b.priors, b.robust, b.motion_factors)
+    return "auto" not in (b.priors, b.robust, b.motion_factors, b.prior_shared)
 
 
 @dataclass
@@ -366,10 +375,12 @@ def _check_ranges(cfg: "RunConfig") -> None:
         ("backend", "prior_consensus", b.prior_consensus, b.prior_consensus == "all"
          or (isinstance(b.prior_consensus, int) and not isinstance(b.prior_consensus, bool)
              and b.prior_consensus >= 0), '"all" or a whole number of frames >= 0'),
-        ("backend", "prior_shared", b.prior_shared, not isinstance(b.prior_shared, bool)
-         and isinstance(b.prior_shared, (int, float)) and _non_negative(b.prior_shared), ">= 0"),
-        ("backend", "prior_shared", b.prior_shared, b.prior_shared == 0
-         or b.priors in ("auto", "measurement"), "0 unless priors are measurement priors"),
+        ("backend", "prior_shared", b.prior_shared, b.prior_shared == "auto" or (
+            not isinstance(b.prior_shared, (bool, str)) and isinstance(b.prior_shared, (int, float))
+            and _non_negative(b.prior_shared)), '"auto" or a number >= 0'),
+        ("backend", "prior_shared", b.prior_shared, b.prior_shared in (0, "auto")
+         or b.priors in ("auto", "measurement"), "0 or auto unless priors are measurement "
+         "priors"),
         ("backend", "prior_calibration", b.prior_calibration,
          b.prior_calibration is None or len(b.prior_calibration) == 36, "36 values (6x6)"),
     ]

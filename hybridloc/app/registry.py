@@ -106,7 +106,12 @@ def make_frontend(cfg: RunConfig) -> ParticleFilterFrontend:
 
 def prior_model(backend: BackendConfig) -> MeasurementPriors:
     """The measurement priors' error model of a ``[backend]`` table (``prior_calibration``,
-    ``prior_inflation``; used when ``priors = "measurement"``)."""
+    ``prior_inflation``; used when ``priors = "measurement"``), of a resolved configuration
+    (``prior_shared`` a number)."""
+    if backend.prior_shared == "auto":
+        raise ConfigError("prior_shared is still 'auto': resolve the configuration first "
+                          "(hybridloc.app.config.resolve)")
+    assert not isinstance(backend.prior_shared, str)
     return MeasurementPriors.from_config(backend.prior_calibration, backend.prior_inflation,
                                          backend.prior_gate, backend.prior_consensus,
                                          backend.prior_shared)
