@@ -1,9 +1,10 @@
 """RGB-D odometry against ground truth, frame to frame: translation and rotation error of the
-relative pose of consecutive frames (median, 90th percentile), failures, ms per frame, and the
-consistency of its covariance (mean NEES of ``Log(U^-1 U_gt)``; 6 is perfect, 3-12 is the
-calibration target), for the three estimators of ``hybridloc.frontends.vo.rgbd``: features
-(SIFT + depth, PnP), dense (``cv2.Odometry`` RGB_DEPTH alone, as it comes) and the two together
-(dense where it agrees with the features, the default).
+relative pose of consecutive frames (median, 90th percentile), failures, ms per frame (the
+odometry's mean and median, ``VOResult.ms``, and the mean with the images read from disk), and
+the consistency of its covariance (mean NEES of ``Log(U^-1 U_gt)``; 6 is perfect, 3-12 is the
+calibration target), for the estimators of ``hybridloc.frontends.vo.rgbd``: features (SIFT +
+depth, PnP), dense (``cv2.Odometry`` RGB_DEPTH alone, as it comes) and the two together (KLT
+tracks confirmed by the dense search, the default; SIFT with the dense pose where it agrees).
 
     python benchmarks/vo_accuracy.py FOLDER [FOLDER ...] [--frames 100] [--trackers klt,sift]
 
@@ -40,7 +41,7 @@ def run(ds, frames: int, cfg: VOConfig, dense_only: bool = False) -> dict:
     ds = ds.subset(keep[:frames])
     gt = ds.poses()
     vo = RGBDOdometry(ds.camera, cfg)
-    et, er, nees, fails, methods = [], [], [], 0, {}
+    et, er, nees, fails, methods, step_ms = [], [], [], 0, {}, []
     prev = None
     t0 = time.perf_counter()
     for k in range(len(ds)):
@@ -49,7 +50,9 @@ def run(ds, frames: int, cfg: VOConfig, dense_only: bool = False) -> dict:
             pair, prev = prev, (gray, depth)
             if pair is None:
                 continue
+            t1 = time.perf_counter()
             dense = vo._dense(*pair, gray, depth)
+            step_ms.append((time.perf_counter() - t1) * 1e3)
             if dense is None:
                 fails += 1
                 continue
@@ -58,6 +61,7 @@ def run(ds, frames: int, cfg: VOConfig, dense_only: bool = False) -> dict:
             res = vo.step(gray, depth)
             if res is None:
                 continue
+            step_ms.append(res.ms)
             m = f"{res.method}/{res.tracker}" if res.tracker else res.method
             methods[m] = methods.get(m, 0) + 1
             if not res.ok:
@@ -76,6 +80,7 @@ def run(ds, frames: int, cfg: VOConfig, dense_only: bool = False) -> dict:
             np.percentile(et, 90), "r_med": np.median(er), "r_p90": np.percentile(er, 90),
             "nees": float(np.mean(nees)) if nees else float("nan"),
             "nees_med": float(np.median(nees)) if nees else float("nan"), "ms": ms,
+            "step_ms": float(np.mean(step_ms)), "step_p50": float(np.median(step_ms)),
             "methods": methods, "size": f"{ds.camera.width}x{ds.camera.height}"}
 
 
@@ -94,7 +99,8 @@ def main() -> None:
     a = ap.parse_args()
     trackers = a.trackers.split(",")
     print(f"{'folder':<22}{'estimator':<20}{'pairs':>6}{'fails':>6}{'t med mm':>9}{'t p90':>8}"
-          f"{'R med deg':>10}{'R p90':>7}{'NEES':>7}{'NEES med':>9}{'ms/frame':>9}")
+          f"{'R med deg':>10}{'R p90':>7}{'NEES':>7}{'NEES med':>9}{'ms/frame':>9}"
+          f"{'p50 ms':>7}{'w/ read':>8}")
     for folder, tracker in ((f, tr) for f in a.folders for tr in trackers):
         fw = {"feature_width": a.feature_width, "tracker": tracker,
               "dense_width": a.dense_width}
@@ -119,7 +125,8 @@ def main() -> None:
             label = f"{folder.name[:12]} {r['size']}"
             print(f"{label:<22}{name:<20}{r['pairs']:>6}{r['fails']:>6}{r['t_med']:>9.2f}"
                   f"{r['t_p90']:>8.2f}{r['r_med']:>10.3f}{r['r_p90']:>7.3f}{r['nees']:>7.1f}"
-                  f"{r['nees_med']:>9.1f}{r['ms']:>9.1f}  {r['methods'] or ''}")
+                  f"{r['nees_med']:>9.1f}{r['step_ms']:>9.1f}{r['step_p50']:>7.1f}{r['ms']:>8.1f}  "
+                  f"{r['methods'] or ''}")
 
 
 if __name__ == "__main__":

@@ -66,6 +66,8 @@ def main() -> None:
     ap.add_argument("--speed", type=float, default=1.0)
     ap.add_argument("--no-drop", action="store_true")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--vo-tracker", default=MotionConfig().vo_tracker, choices=["klt", "sift"],
+                    help="the RGB-D odometry's points ([motion] vo_tracker)")
     ap.add_argument("--motion", default=None, help="vo (RGB-D odometry; the default where the "
                     "folder has depth) or constant-velocity")
     a = ap.parse_args()
@@ -79,7 +81,7 @@ def main() -> None:
     motion = a.motion or ("vo" if all(f.depth is not None for f in ds.frames) else
                           "constant-velocity")
     cfg = RunConfig(InputConfig(model=str(model)),
-                    MotionConfig(motion, rot_std=0.3, trans_std=0.2),
+                    MotionConfig(motion, rot_std=0.3, trans_std=0.2, vo_tracker=a.vo_tracker),
                     FilterConfig("cnn", {}), BackendConfig(["isam2"], lag_frames=10), 1, a.seed)
     loc = Localizer.from_config(cfg, frame_interval=float(np.median(np.diff(ts))))
     res = replay(loc, ds, a.speed, not a.no_drop)

@@ -184,10 +184,14 @@ class RGBDOdometry:
                                       cv2.OdometryAlgoType_COMMON)
         #: the previous frame: [gray, depth, SIFT keypoints, descriptors] (None until needed)
         self._prev: list | None = None
+        #: whether the last pair took the SIFT path (KLT tracker: its next frame's keypoints
+        #: are extracted beside the dense search)
+        self._sift_last = False
 
     def reset(self) -> None:
         """Forget the previous frame (a new segment starts)."""
         self._prev = None
+        self._sift_last = False
 
     def _check(self, gray: np.ndarray, depth: np.ndarray) -> None:
         h, w = self.camera.height, self.camera.width
@@ -206,15 +210,17 @@ class RGBDOdometry:
         # the dense search needs only the two images: it runs on its own thread meanwhile
         dense = None if prev is None or self._thread is None else \
             self._thread.submit(self._dense, prev[0], prev[1], gray, depth)
-        # a frame's SIFT keypoints are extracted when first needed (with the KLT tracker:
-        # only where tracking fails), at most once
+        # a frame's SIFT keypoints are extracted at most once: with the KLT tracker when first
+        # needed, or here, beside the dense search, while the last pair needed them (the SIFT
+        # path decides in runs of fast motion); the keypoints, so the poses, are the same
         cur: list = [gray, depth, None, None]
-        if self.cfg.tracker == "sift":
+        if self.cfg.tracker == "sift" or self._sift_last:
             cur[2:] = sift_keypoints(gray, self.sift, self.levels)
         self._prev = cur
         if prev is None:
             return None
         res = self._estimate(prev, cur, dense)
+        self._sift_last = res.tracker == "sift" or not res.ok
         res.ms = (time.perf_counter() - t0) * 1e3
         return res
 
