@@ -41,7 +41,7 @@ def live_and_offline_image_run(query: Path, model: Path, motion: str, odometry, 
         resolve,
     )
     from hybridloc.app.pipeline import run_pipeline
-    from hybridloc.app.registry import make_backends, make_frontend
+    from hybridloc.app.registry import make_backends, make_frontend, prior_model
     from hybridloc.app.sources import make_motion
     from hybridloc.frontends.cnn.source import CNNMeasurements
     from hybridloc.io.datasets import read_tum_rgbd
@@ -50,7 +50,8 @@ def live_and_offline_image_run(query: Path, model: Path, motion: str, odometry, 
                             BackendConfig(["isam2"], lag_frames=5)))
     stream = CNNMeasurements(query, model, odometry=odometry).load()
     offline = run_pipeline(stream, make_motion(cfg.motion, stream), make_frontend(cfg),
-                           make_backends(cfg), seed=seed, priors=cfg.backend.priors)
+                           make_backends(cfg), seed=seed, priors=cfg.backend.priors,
+                           prior_model=prior_model(cfg.backend))
     ds = read_tum_rgbd(query)
     ts = np.array([f.timestamp for f in ds.frames])
     loc = Localizer.from_config(cfg, seed=seed, frame_interval=float(np.median(np.diff(ts))))

@@ -457,3 +457,25 @@ def test_prior_gate_one_gates_nothing(floor_dir, tmp_path):
     doc = json.loads((out / "metrics.json").read_text())
     assert "priors" not in doc["events"].get("0", {})
     assert config_mod.load(out / "config.toml").backend.prior_gate == 1.0
+
+
+def test_too_few_measured_frames_take_posteriors_and_no_shared_error(floor_dir):
+    """Measurement priors need MIN_FRAMES measured frames to measure their error model; with
+    fewer the graph takes the filter's posteriors, and prior_shared (0.07 by default with
+    measurement priors) becomes 0, which a posterior graph needs; the run goes through."""
+    from hybridloc.app.config import PRIOR_SHARED
+    from hybridloc.backends.measurement_noise import MIN_FRAMES
+    cfg = resolve_config(RunConfig(InputConfig(fused=str(floor_dir / "fused.npy"),
+                                               groundtruth=str(floor_dir / "groundtruth.npy")),
+                                   MotionConfig("oracle"),
+                                   FilterConfig("paper", {"n_particles": 100}),
+                                   BackendConfig(["isam2"])))
+    assert cfg.backend.priors == "measurement" and cfg.backend.prior_shared == PRIOR_SHARED
+    stream = FileMeasurements(cfg.input).load()
+    stream.valid[MIN_FRAMES - 1:] = False
+    low = decide_prior_noise(cfg, stream)
+    assert low.backend.priors == "posterior" and low.backend.prior_shared == 0.0
+    r = run_pipeline(stream, make_motion(low.motion, stream), make_frontend(low),
+                     make_backends(low), seed=0, priors=low.backend.priors,
+                     prior_model=prior_model(low.backend))
+    assert "isam2_causal" in r.streams

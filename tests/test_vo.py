@@ -87,8 +87,8 @@ def test_rendered_odometry_against_exact_ground_truth(rendered):
 
 
 def test_klt_poses_are_kept_only_where_the_dense_search_confirms_them(rendered, monkeypatch):
-    """With tracker = "klt" every pair is either a KLT pose that the dense search (run here
-    directly on the same pair) confirms within klt_confirm_gate under twice the stated
+    """With tracker = "klt" (the default) every pair is either a KLT pose that the dense search
+    (run here directly on the same pair) confirms within klt_confirm_gate under twice the stated
     covariance, or exactly tracker = "sift"'s result; the mix meets the accuracy bounds of the
     SIFT odometry's test against ground truth. Where no track survives (a forward-backward
     bound no track meets) or the dense search fails on every pair, no KLT pose is kept: the
@@ -96,7 +96,7 @@ def test_klt_poses_are_kept_only_where_the_dense_search_confirms_them(rendered, 
     ds = read_tum_rgbd(rendered / "query")
     gt = ds.poses()
     odo = {name: RGBDOdometry(ds.camera, VOConfig(**kw)) for name, kw in
-           (("klt", {"tracker": "klt"}), ("sift", {}),
+           (("klt", {}), ("sift", {"tracker": "sift"}),
             ("none", {"tracker": "klt", "klt_fb_px": 1e-12}))}
     ref = RGBDOdometry(ds.camera)
     gate = VOConfig().klt_confirm_gate
@@ -140,7 +140,7 @@ def test_klt_poses_are_kept_only_where_the_dense_search_confirms_them(rendered, 
         assert r.tracker == "sift" and np.array_equal(r.R, s_.R) and np.array_equal(r.t, s_.t)
     # the dense search fails everywhere: nothing confirms a KLT pose
     monkeypatch.setattr(RGBDOdometry, "_dense", lambda self, *a: None)
-    klt, sift = RGBDOdometry(ds.camera, VOConfig(tracker="klt")), RGBDOdometry(ds.camera)
+    klt, sift = RGBDOdometry(ds.camera), RGBDOdometry(ds.camera, VOConfig(tracker="sift"))
     for k in range(8):
         a, b = klt.step(ds.gray(k), ds.depth(k)), sift.step(ds.gray(k), ds.depth(k))
         if a is not None:
@@ -164,8 +164,10 @@ def test_dense_search_on_its_thread_gives_what_it_gives_inline(rendered):
     for that pair (called here directly, on this thread) where the pair is ``dense``, and the
     features' fit otherwise; the features' fit equals a features-only odometry's."""
     ds = read_tum_rgbd(rendered / "query")
-    vo, feats = RGBDOdometry(ds.camera), RGBDOdometry(ds.camera, VOConfig(dense=False))
-    ref = RGBDOdometry(ds.camera)
+    sift = VOConfig(tracker="sift")
+    vo, feats = RGBDOdometry(ds.camera, sift), \
+        RGBDOdometry(ds.camera, VOConfig(tracker="sift", dense=False))
+    ref = RGBDOdometry(ds.camera, sift)
     methods = []
     prev = None
     for k in range(12):

@@ -114,7 +114,8 @@ def decide_prior_noise(cfg: RunConfig, stream: MeasurementStream) -> RunConfig:
     when ``priors = "measurement"`` and ``prior_noise_source = "measurements"``; recorded as
     ``config`` so that a rerun (or a live localizer given the config) uses the same values.
     A stream with fewer than ``MIN_FRAMES`` measured frames, or metric odometry that is partly
-    monocular, takes the filter's posteriors instead (a warning; config.toml records it).
+    monocular, takes the filter's posteriors instead, and ``prior_shared`` 0 (it describes the
+    measurements' shared error; a warning; config.toml records both).
     Otherwise unchanged."""
     b = cfg.backend
     if b.priors != "measurement" or b.prior_noise_source == "config":
@@ -122,16 +123,16 @@ def decide_prior_noise(cfg: RunConfig, stream: MeasurementStream) -> RunConfig:
     if int(np.sum(stream.valid)) < MIN_FRAMES:
         log.warning("measurement priors need at least %d measured frames to measure their "
                     "error model; this stream has %d: the graph takes the filter's posteriors "
-                    "instead", MIN_FRAMES, int(np.sum(stream.valid)))
-        return replace(cfg, backend=replace(b, priors="posterior"))
+                    "instead (prior_shared 0)", MIN_FRAMES, int(np.sum(stream.valid)))
+        return replace(cfg, backend=replace(b, priors="posterior", prior_shared=0.0))
     motion = make_motion(cfg.motion, stream)
     known = motion_known_ahead(cfg.motion.source, motion)
     if not known and isinstance(motion, VisualOdometryMotion):
         # 'vo' on a folder where some frames have no depth ran monocular odometry on them
         log.warning("measurement priors need a motion known before the run; this stream's "
                     "odometry is partly scale-free (monocular): the graph takes the filter's "
-                    "posteriors instead")
-        return replace(cfg, backend=replace(b, priors="posterior"))
+                    "posteriors instead (prior_shared 0)")
+        return replace(cfg, backend=replace(b, priors="posterior", prior_shared=0.0))
     if not known:
         raise ConfigError(f"measurement priors' noise is measured against a motion known before "
                           f"the run (oracle, an odometry file, metric visual odometry); --motion "
