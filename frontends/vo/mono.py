@@ -33,7 +33,13 @@ import numpy as np
 
 from hybridloc.errors import InputError
 from hybridloc.frontends.cnn.locator import pyramid_levels, sift_keypoints
-from hybridloc.frontends.vo.rgbd import FAILED_SIGMAS, MIN_PIXEL_SIGMA, VOResult, failed_result
+from hybridloc.frontends.vo.rgbd import (
+    FAILED_SIGMAS,
+    MIN_PIXEL_SIGMA,
+    VOResult,
+    failed_result,
+    ratio_matches,
+)
 from hybridloc.io.camera import Camera
 from hybridloc.lie.geometry import between, so3_log, to_essential
 from hybridloc.numerics import bisect_decreasing, robust_std
@@ -201,16 +207,11 @@ class MonoOdometry:
         return cv2.undistortPoints(px[:, None].astype(np.float64), self.K, self.dist)[:, 0]
 
     def _estimate(self, a: tuple, b: tuple) -> VOResult:
-        (k0, de0), (k1, de1) = a, b
         c = self.cfg
-        if de0 is None or de1 is None or len(k0) < c.min_inliers or len(k1) < c.min_inliers:
-            return failed_result("too few keypoints (a frame without texture?)")
-        pairs = cv2.BFMatcher(cv2.NORM_L2).knnMatch(de0, de1, k=2)
-        good = [m[0] for m in pairs if len(m) == 2 and m[0].distance < c.ratio * m[1].distance]
-        if len(good) < c.min_inliers:
-            return failed_result(f"{len(good)} ratio-test matches (< {c.min_inliers})")
-        na = self._normalized(k0[[m.queryIdx for m in good]])
-        nb = self._normalized(k1[[m.trainIdx for m in good]])
+        matched = ratio_matches(a, b, c.ratio, c.min_inliers)
+        if isinstance(matched, str):
+            return failed_result(matched)
+        na, nb = self._normalized(matched[0]), self._normalized(matched[1])
         thr = c.ransac_px / self.focal
         E, mask = cv2.findEssentialMat(na, nb, np.eye(3), method=cv2.USAC_DEFAULT,
                                        prob=0.999, threshold=thr)

@@ -109,6 +109,20 @@ class VOConfig:
 TRACKERS = ("klt", "sift")
 
 
+def ratio_matches(a: tuple[np.ndarray, np.ndarray | None], b: tuple[np.ndarray, np.ndarray | None],
+                  ratio: float, min_matches: int) -> tuple[np.ndarray, np.ndarray] | str:
+    """Keypoints ``(pixels (N, 2), descriptors)`` of two frames matched by Lowe's ratio test
+    (brute force, L2): the matched pixels of each, in order, or why there are too few."""
+    (k0, de0), (k1, de1) = a, b
+    if de0 is None or de1 is None or len(k0) < min_matches or len(k1) < min_matches:
+        return "too few keypoints (a frame without texture?)"
+    pairs = cv2.BFMatcher(cv2.NORM_L2).knnMatch(de0, de1, k=2)
+    good = [m[0] for m in pairs if len(m) == 2 and m[0].distance < ratio * m[1].distance]
+    if len(good) < min_matches:
+        return f"{len(good)} ratio-test matches (< {min_matches})"
+    return k0[[m.queryIdx for m in good]], k1[[m.trainIdx for m in good]]
+
+
 def _project(K: np.ndarray, P: np.ndarray) -> np.ndarray:
     """Pinhole projection of camera-frame points (N, 3) -> pixels (N, 2)."""
     z = P[:, 2:3]
@@ -291,15 +305,10 @@ class RGBDOdometry:
                     res = self._result(*klt, dense_job, tracker="klt")
                     if res is not None:
                         return res
-        k0, de0 = self._sift(a)
-        k1, de1 = self._sift(b)
-        if de0 is None or de1 is None or len(k0) < c.min_inliers or len(k1) < c.min_inliers:
-            return failed_result("too few keypoints (a frame without texture?)")
-        pairs = cv2.BFMatcher(cv2.NORM_L2).knnMatch(de0, de1, k=2)
-        good = [m[0] for m in pairs if len(m) == 2 and m[0].distance < c.ratio * m[1].distance]
-        if len(good) < c.min_inliers:
-            return failed_result(f"{len(good)} ratio-test matches (< {c.min_inliers})")
-        fit = self._pnp(k0[[m.queryIdx for m in good]], k1[[m.trainIdx for m in good]], d0)
+        matched = ratio_matches(self._sift(a), self._sift(b), c.ratio, c.min_inliers)
+        if isinstance(matched, str):
+            return failed_result(matched)
+        fit = self._pnp(*matched, d0)
         if isinstance(fit, str):
             return failed_result(fit)
         res = self._result(*fit, dense_job, tracker="sift")
