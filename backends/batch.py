@@ -12,6 +12,7 @@ from hybridloc.backends.factors import (
     BackendResult,
     EstimateStream,
     GraphInput,
+    V,
     X,
     check_motion_factors,
     frame_graph,
@@ -47,13 +48,15 @@ def build_graph(g: GraphInput, robust: str = "none", threshold: float = HUBER_TH
     events: dict[int, list[Event]] = {}
     previous = None
     for k in range(len(g)):
-        factors, guess, ev = frame_graph(g, k, previous, robust, threshold, motion_factors,
-                                         cv_acc, reanchor)
+        factors, guess, ev, velocity = frame_graph(g, k, previous, robust, threshold,
+                                                   motion_factors, cv_acc, reanchor)
         for f in factors:
             graph.add(f)
         if ev:
             events[k] = ev
         values.insert(X(k), guess)
+        if velocity is not None:
+            values.insert(V(k), velocity)
         previous = guess
     return graph, values, events
 

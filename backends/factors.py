@@ -1,7 +1,7 @@
 """Factors shared by the backends: a ``PriorFactorPose3`` per frame from the frontend's mean and
-covariance, a ``BetweenFactorPose3`` per motion input or a zero-acceleration factor over three
-consecutive frames (the constant-velocity model in the graph), optional robust kernels on the
-priors.
+covariance, a ``BetweenFactorPose3`` per motion input, or the constant-velocity model in the
+graph (a zero-acceleration factor over three consecutive frames, or gtsam's white-noise-on-
+acceleration prior over a velocity variable per frame), optional robust kernels on the priors.
 
 Covariances are 6x6 in gtsam's ``[rotation, translation]`` body-frame chart, which is what
 ``gtsam.noiseModel.Gaussian.Covariance`` means for a ``Pose3`` factor (tested by sampling).
@@ -30,6 +30,12 @@ ROBUST_KERNELS = ("none", "huber", "cauchy", "tukey", "geman-mcclure", "dcs", "w
 def X(k: int) -> int:
     """The key of frame k's pose variable."""
     return gtsam.symbol("x", k)
+
+
+def V(k: int) -> int:
+    """The key of frame k's body velocity variable (``wnoa`` motion factors): a 6-vector
+    ``[omega, v]`` in rad/s and m/s, gtsam's chart of ``Pose3``."""
+    return gtsam.symbol("v", k)
 
 
 def robust_kernel(name: str, threshold: float):
@@ -134,17 +140,14 @@ def frame_factors(g: GraphInput, k: int, robust: str = "none",
     ``constant-velocity`` (a :func:`constant_velocity_factor` on frames k-2, k-1, k instead, with
     ``cv_acc = (rad, m)`` per s^1.5: the standard deviation of the velocity change is
     ``cv_acc * sqrt(dt)``; a segment's second frame, which has no such factor, takes the
-    between factor of its motion input) or ``both``."""
-    factors: list[Any] = []
-    if g.valid[k]:
-        R, t = g.priors.R[k], g.priors.t[k]
-        if not (np.isfinite(R).all() and np.isfinite(t).all()):
-            raise InputError("prior pose has NaN or inf", frame=k)
-        cov = check_covariance(g.prior_covs[k], "prior covariance", k)
-        noise: Any = gtsam.noiseModel.Gaussian.Covariance(cov)
-        if robust != "none":
-            noise = gtsam.noiseModel.Robust.Create(robust_kernel(robust, threshold), noise)
-        factors.append(gtsam.PriorFactorPose3(X(k), to_pose3(R, t), noise))
+    between factor of its motion input), ``both``, or ``wnoa`` (the constant-velocity model as
+    gtsam's ``WnoaMotionFactorPose3``: a body velocity ``V(k)`` per frame, white noise on
+    acceleration of power spectral density ``cv_acc**2`` between consecutive frames, the same
+    ``cv_acc * sqrt(dt)`` velocity change; a segment's first velocity takes a weak prior,
+    :data:`VELOCITY_PRIOR_SIGMAS`; no motion input is used)."""
+    if motion_factors == "wnoa":
+        return _wnoa_frame_factors(g, k, robust, threshold, cv_acc)
+    factors: list[Any] = _prior_factor(g, k, robust, threshold)
     m = g.motions[k]
     seg = g.priors.segments
     new_segment = k == 0 or seg[k] != seg[k - 1]
@@ -153,7 +156,7 @@ def frame_factors(g: GraphInput, k: int, robust: str = "none",
     if motion_factors != "constant-velocity" and essential is not None and not new_segment:
         # scale-free (monocular) motion: rotation and translation direction only
         Re, d, C5 = essential
-        noise = gtsam.noiseModel.Gaussian.Covariance(
+        noise: Any = gtsam.noiseModel.Gaussian.Covariance(
             stiffness_limited(check_covariance(C5, "motion covariance", k, dim=5), g, k))
         factors.append(essential_constraint(X(k - 1), X(k), to_essential(Re, d), noise))
         linked = True
@@ -182,6 +185,61 @@ def frame_factors(g: GraphInput, k: int, robust: str = "none",
         factors.append(constant_velocity_factor(k, dt01, dt12, sig))
         linked = True
     return factors, linked
+
+
+def _prior_factor(g, k: int, robust: str, threshold: float) -> list:
+    """Frame k's ``PriorFactorPose3`` (none when it has no prior)."""
+    if not g.valid[k]:
+        return []
+    R, t = g.priors.R[k], g.priors.t[k]
+    if not (np.isfinite(R).all() and np.isfinite(t).all()):
+        raise InputError("prior pose has NaN or inf", frame=k)
+    cov = check_covariance(g.prior_covs[k], "prior covariance", k)
+    noise: Any = gtsam.noiseModel.Gaussian.Covariance(cov)
+    if robust != "none":
+        noise = gtsam.noiseModel.Robust.Create(robust_kernel(robust, threshold), noise)
+    return [gtsam.PriorFactorPose3(X(k), to_pose3(R, t), noise)]
+
+
+#: Standard deviations (rad/s, m/s) of the zero-mean prior on a segment's first velocity
+#: (``wnoa``): a hand-held or robot camera's speed, so weak against any run of priors, and
+#: within the stiffness that gtsam's elimination takes (``MAX_STIFFNESS``).
+VELOCITY_PRIOR_SIGMAS = (1.0, 1.0)
+
+
+def _wnoa_frame_factors(g, k: int, robust: str, threshold: float,
+                        cv_acc: tuple[float, float]) -> tuple[list, bool]:
+    """``frame_factors`` for ``wnoa``: the prior, and the white-noise-on-acceleration factor
+    from ``(X(k-1), V(k-1))`` to ``(X(k), V(k))``, or a segment's first velocity prior."""
+    factors = _prior_factor(g, k, robust, threshold)
+    seg, ts = g.priors.segments, g.priors.timestamps
+    if k == 0 or seg[k] != seg[k - 1]:
+        sig = np.r_[[VELOCITY_PRIOR_SIGMAS[0]] * 3, [VELOCITY_PRIOR_SIGMAS[1]] * 3]
+        factors.append(gtsam.PriorFactorVector(V(k), np.zeros(6),
+                                               gtsam.noiseModel.Diagonal.Sigmas(sig)))
+        return factors, False
+    dt = float(ts[k] - ts[k - 1])
+    if not dt > 0:
+        raise InputError(f"timestamps must increase for wnoa factors (step {dt:g} s)", frame=k)
+    qc = np.r_[[cv_acc[0] ** 2] * 3, [cv_acc[1] ** 2] * 3]
+    # the stiffness limit of the between factors: the displacement a velocity change makes
+    # over the step, sqrt(qc dt^3), at least the priors' std over MAX_STIFFNESS
+    var = tightest_prior_variance(g, (k - 1, k))
+    if var is not None:
+        qc = np.maximum(qc, var / MAX_STIFFNESS ** 2 / dt ** 3)
+    factors.append(gtsam.WnoaMotionFactorPose3(
+        gtsam.StateData(X(k - 1), V(k - 1), float(ts[k - 1])),
+        gtsam.StateData(X(k), V(k), float(ts[k])), qc))
+    return factors, True
+
+
+def wnoa_velocity_guess(g, k: int, previous, guess: "gtsam.Pose3") -> np.ndarray:
+    """Frame k's initial body velocity (``wnoa``): ``Log(previous^-1 guess) / dt`` from the
+    estimate of frame k-1, zero at a segment's start."""
+    seg, ts = g.priors.segments, g.priors.timestamps
+    if previous is None or k == 0 or seg[k] != seg[k - 1]:
+        return np.zeros(6)
+    return np.asarray(gtsam.Pose3.Logmap(previous.between(guess))) / float(ts[k] - ts[k - 1])
 
 
 #: A motion factor's standard deviation is kept at least 1/MAX_STIFFNESS of the tightest
@@ -226,7 +284,7 @@ def indeterminate_hint(e: Exception) -> str:
             "--oracle-factor-std helps, for velocity factors a larger --cv-acc)")
 
 
-MOTION_FACTORS = ("between", "constant-velocity", "both")
+MOTION_FACTORS = ("between", "constant-velocity", "both", "wnoa")
 
 
 def essential_constraint(key1: int, key2: int, measured: "gtsam.EssentialMatrix", noise
@@ -326,13 +384,15 @@ REANCHOR_SIGMAS = (np.pi, 100.0)
 
 def frame_graph(g, k: int, previous, robust: str, threshold: float, motion_factors: str,
                 cv_acc: tuple[float, float], reanchor: bool
-                ) -> tuple[list, "gtsam.Pose3", list[Event]]:
+                ) -> tuple[list, "gtsam.Pose3", list[Event], np.ndarray | None]:
     """Frame k's factors (:func:`frame_factors`), its initial value (:func:`initial_guess`
-    from ``previous``, the estimate of frame k-1) and events: a frame with neither a prior nor
-    a motion factor gets a weak prior (:data:`REANCHOR_SIGMAS`) at its guess when ``reanchor``,
-    else :class:`BackendError` names it. The one rule both smoothers follow."""
+    from ``previous``, the estimate of frame k-1), events, and the initial value of its
+    velocity ``V(k)`` (``wnoa``; None for the other motion factors): a frame with neither a
+    prior nor a motion factor gets a weak prior (:data:`REANCHOR_SIGMAS`) at its guess when
+    ``reanchor``, else :class:`BackendError` names it. The one rule both smoothers follow."""
     factors, linked = frame_factors(g, k, robust, threshold, motion_factors, cv_acc)
     guess = initial_guess(g, k, previous if linked else None)
+    velocity = wnoa_velocity_guess(g, k, previous, guess) if motion_factors == "wnoa" else None
     events: list[Event] = []
     if not g.valid[k] and not linked:
         if not reanchor:
@@ -342,7 +402,7 @@ def frame_graph(g, k: int, previous, robust: str, threshold: float, motion_facto
         factors.append(gtsam.PriorFactorPose3(X(k), guess,
                                               gtsam.noiseModel.Diagonal.Sigmas(sig)))
         events.append(Event(EventKind.REANCHORED))
-    return factors, guess, events
+    return factors, guess, events, velocity
 
 
 #: A prior further than this (squared Mahalanobis distance under its own covariance: 100

@@ -32,6 +32,7 @@ from hybridloc.backends.factors import (
     BackendResult,
     GraphBuffer,
     GraphInput,
+    V,
     X,
     check_motion_factors,
     frame_graph,
@@ -50,7 +51,9 @@ class ISAM2Config:
     (whitened units); iSAM2 relinearization; ``final_iterations``: extra updates at the end;
     ``motion_factors``: ``between`` (from the motion inputs), ``constant-velocity`` (zero
     acceleration over three frames, ``cv_acc_rot`` rad/s and ``cv_acc_trans`` m/s of velocity
-    change per sqrt(s); see :func:`~hybridloc.backends.factors.frame_factors`) or ``both``."""
+    change per sqrt(s); see :func:`~hybridloc.backends.factors.frame_factors`), ``both``, or
+    ``wnoa`` (the same model as gtsam's white-noise-on-acceleration factor over a velocity
+    variable per frame, marginalized with its frame)."""
 
     lag_frames: int | None = 30
     lag_seconds: float | None = None
@@ -145,9 +148,9 @@ class SlidingWindowISAM2:
         c = self.config
         g = self.buffer
         k = g.append(R, t, cov, valid, motion, timestamp, segment)
-        factors, guess, events = frame_graph(g, k, self._previous, c.robust,
-                                             c.robust_threshold, c.motion_factors,
-                                             (c.cv_acc_rot, c.cv_acc_trans), c.reanchor)
+        factors, guess, events, velocity = frame_graph(
+            g, k, self._previous, c.robust, c.robust_threshold, c.motion_factors,
+            (c.cv_acc_rot, c.cv_acc_trans), c.reanchor)
         graph = gtsam.NonlinearFactorGraph()
         for f in factors:
             graph.add(f)
@@ -156,6 +159,9 @@ class SlidingWindowISAM2:
         stamps = gtsam.FixedLagSmootherKeyTimestampMap()
         now = self._clock(k)
         stamps.insert((X(k), now))
+        if velocity is not None:
+            values.insert(V(k), velocity)
+            stamps.insert((V(k), now))
         # the variables about to leave the window: record their last estimate now
         leaving = [j for j in self._in_window if now - self._clock(j) > self.lag]
         finalized: list[FrameEstimate] = []

@@ -124,7 +124,7 @@ def main() -> None:
     ap.add_argument("--priors", default="auto",
                     choices=["auto", "posterior", "update", "measurement"])
     ap.add_argument("--motion-factors", default="auto",
-                    choices=["auto", "between", "constant-velocity", "both"])
+                    choices=["auto", "between", "constant-velocity", "both", "wnoa"])
     ap.add_argument("--robust", default="auto", help="robust kernel on the priors")
     ap.add_argument("--cv-acc", default=None, metavar="measured|ROT,TRANS")
     ap.add_argument("--oracle-factor-std", type=float, default=None)

@@ -354,6 +354,121 @@ def test_constant_velocity_factors_respect_segments_and_time(rng):
         ISAM2Config(motion_factors="constant-velocity", cv_acc_rot=0.0).validate()
 
 
+# ------------------------------------------------ the same model with velocity variables (wnoa)
+
+def test_wnoa_factor_is_the_white_noise_on_acceleration_prior(rng):
+    """gtsam's WnoaMotionFactorPose3 as frame_factors builds it, against the closed form of the
+    constant-velocity Gaussian-process prior (Barfoot, State Estimation for Robotics, 11.3):
+    e = [Log(x0^-1 x1) - dt v0, J^-1 v1 - v0] with Q = Qc [[dt^3/3, dt^2/2], [dt^2/2, dt]],
+    Qc = diag(cv_acc^2); and its Jacobians against central differences: exact for the first
+    block and for the velocities; for the poses in the second block gtsam approximates the
+    derivative of J^-1 v1 (relative error 3e-6 at a frame's step of 0.07 rad and m, 2e-4 at
+    0.3, 3% at 1.4: the second check shows that the first can fail)."""
+    from hybridloc.backends.factors import V, frame_factors
+    _, g = cv_chain(rng, 3, dt=0.13)
+    acc = (0.4, 0.7)
+    f = frame_factors(g, 1, motion_factors="wnoa", cv_acc=acc)[0][1]
+    dt = 0.13
+    Qc = np.diag([acc[0] ** 2] * 3 + [acc[1] ** 2] * 3)
+    Q = np.block([[dt ** 3 / 3 * Qc, dt ** 2 / 2 * Qc], [dt ** 2 / 2 * Qc, dt * Qc]])
+
+    def worst_relative(step_scale):
+        x0 = gtsam.Pose3.Expmap(rng.normal(scale=0.5, size=6))
+        step = step_scale * np.array([0.6, -0.8, 0.5, 0.3, 0.9, -0.4])
+        x1 = x0.compose(gtsam.Pose3.Expmap(step))
+        v0 = np.array([0.3, -0.2, 0.5, 1.0, -0.4, 0.2])
+        v1 = np.array([-0.5, 0.4, 0.1, 0.8, 0.6, -1.0])
+        vals = gtsam.Values()
+        for key, val in ((X(0), x0), (X(1), x1), (V(0), v0), (V(1), v1)):
+            vals.insert(key, val)
+        xi = gtsam.Pose3.Logmap(x0.between(x1))
+        e = np.r_[xi - dt * v0, gtsam.Pose3.LogmapDerivative(x0.between(x1)) @ v1 - v0]
+        np.testing.assert_allclose(f.unwhitenedError(vals), e, atol=1e-12)
+        assert f.error(vals) == pytest.approx(0.5 * e @ np.linalg.solve(Q, e), rel=1e-9)
+        lin = f.linearize(vals)
+        A, _ = lin.jacobian()
+        H = np.linalg.solve(f.noiseModel().R(), A)            # unwhitened Jacobian
+        worst = 0.0
+        h = 1e-6
+        for key, base in ((X(0), x0), (V(0), v0), (X(1), x1), (V(1), v1)):
+            col = 6 * list(lin.keys()).index(key)
+            for j in range(6):
+                d = np.zeros(6)
+                d[j] = h
+                vp, vm = gtsam.Values(vals), gtsam.Values(vals)
+                if isinstance(base, np.ndarray):
+                    vp.update(key, base + d)
+                    vm.update(key, base - d)
+                else:
+                    vp.update(key, base.retract(d))
+                    vm.update(key, base.retract(-d))
+                num = (f.unwhitenedError(vp) - f.unwhitenedError(vm)) / (2 * h)
+                diff = np.abs(H[:, col + j] - num)
+                assert diff[:6].max() < 1e-6 * max(1.0, np.abs(num).max())
+                if isinstance(base, np.ndarray):
+                    assert diff.max() < 1e-6 * max(1.0, np.abs(num).max())
+                worst = max(worst, diff[6:].max() / np.abs(num[6:]).max())
+        return worst
+
+    assert worst_relative(0.05) < 1e-5
+    assert worst_relative(1.0) > 1e-2
+
+
+def test_wnoa_graph_is_the_zero_acceleration_graph_with_velocities(rng):
+    """The same model, the same acceleration noise: gtsam's velocity-variable prior and the
+    three-frame factor smooth the same priors to the same trajectory (up to the models'
+    discretization: the three-frame factor equates mean velocities over a step, the GP prior
+    the instantaneous ones), the window equals batch, and both beat the priors."""
+    from hybridloc.backends.batch import BatchConfig
+    gt, g = cv_chain(rng, 50)
+    opts = dict(cv_acc_rot=0.05, cv_acc_trans=0.05)
+    w = BatchSmoother(BatchConfig(motion_factors="wnoa", **opts)).run(g).streams["batch"]
+    cv = BatchSmoother(BatchConfig(motion_factors="constant-velocity", **opts)).run(g)
+    cv = cv.streams["batch"]
+    err = lambda tr: np.linalg.norm(tr.t - gt.t, axis=1)  # noqa: E731
+    assert err(w.trajectory).mean() < 0.5 * err(g.priors).mean()
+    # per frame within a tenth of the priors' error of each other
+    assert np.abs(err(w.trajectory) - err(cv.trajectory)).max() < 0.1 * err(g.priors).mean()
+    r = SlidingWindowISAM2(ISAM2Config(lag_frames=100, relinearize_threshold=0.0,
+                                       final_iterations=5, motion_factors="wnoa", **opts)).run(g)
+    assert_same_as_batch(r.streams["isam2_smoothed"], w)
+    # a short window marginalizes velocities with their frames and still solves
+    short = SlidingWindowISAM2(ISAM2Config(lag_frames=5, motion_factors="wnoa", **opts)).run(g)
+    assert err(short.streams["isam2_lagged"].trajectory).mean() < err(g.priors).mean()
+
+
+def test_wnoa_factors_respect_segments_time_and_stiffness(rng):
+    from hybridloc.backends.batch import BatchConfig
+    from hybridloc.backends.factors import MAX_STIFFNESS, VELOCITY_PRIOR_SIGMAS, frame_factors
+    _, g = cv_chain(rng, 8)
+    g.priors.segments = np.array([0, 0, 0, 0, 1, 1, 1, 1])
+    fs = [frame_factors(g, k, motion_factors="wnoa")[0] for k in range(8)]
+    kinds = [[type(f).__name__ for f in f_k] for f_k in fs]
+    # a segment's first frame: its prior and a weak velocity prior; then the motion factor
+    for k in (0, 4):
+        assert kinds[k] == ["PriorFactorPose3", "PriorFactorVector"]
+        assert np.allclose(fs[k][1].noiseModel().sigmas(), VELOCITY_PRIOR_SIGMAS[0])
+    for k in (1, 2, 3, 5, 6, 7):
+        assert kinds[k] == ["PriorFactorPose3", "WnoaMotionFactorPose3"]
+    b = BatchSmoother(BatchConfig(motion_factors="wnoa")).run(g).streams["batch"]
+    assert np.isfinite(b.covs).all()
+    # accelerations near zero: the displacement a velocity change makes is kept above the
+    # priors' std over MAX_STIFFNESS, as for the other motion factors (the system solves)
+    acc = (1e-7, 1e-7)
+    stiff = frame_factors(g, 2, motion_factors="wnoa", cv_acc=acc)[0][1]
+    dt = float(g.priors.timestamps[2] - g.priors.timestamps[1])
+    qc = np.linalg.eigvalsh(SIG_PRIOR)[0] / MAX_STIFFNESS ** 2 / dt ** 3
+    Rm = stiff.noiseModel().R()                    # sqrt information of Q(dt) Qc
+    Q = np.linalg.inv(Rm.T @ Rm)
+    assert np.allclose(np.diag(Q)[6:], qc * dt)
+    BatchSmoother(BatchConfig(motion_factors="wnoa", cv_acc_rot=acc[0],
+                              cv_acc_trans=acc[1])).run(g)
+    g.priors.timestamps[5] = g.priors.timestamps[4]
+    g.priors.segments[:] = 0
+    with pytest.raises(InputError, match="frame 5: timestamps must increase"):
+        frame_factors(g, 5, motion_factors="wnoa")
+
+
 def test_auto_backend_follows_the_motion_source():
     from hybridloc.app.config import BackendConfig, resolve_backend
     cv = resolve_backend(BackendConfig(), "constant-velocity")

@@ -153,7 +153,9 @@ class BackendConfig:
     above 0 needs measurement priors.
     ``motion_factors``: ``between`` (a ``BetweenFactorPose3`` per motion input),
     ``constant-velocity`` (zero-acceleration factors over three frames, velocity change
-    ``cv_acc_rot`` rad/s and ``cv_acc_trans`` m/s per sqrt(s)) or ``both``. ``cv_acc_source``:
+    ``cv_acc_rot`` rad/s and ``cv_acc_trans`` m/s per sqrt(s)), ``both``, or ``wnoa`` (that
+    model as gtsam's white-noise-on-acceleration factor over a body velocity variable per
+    frame, acceleration spectral density ``cv_acc**2``). ``cv_acc_source``:
     ``config`` (those two values) or ``measurements`` (estimated from the measurement stream's
     own velocity changes before the run, :func:`hybridloc.backends.factors.measured_cv_acc`;
     config.toml records the values used).

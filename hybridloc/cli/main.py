@@ -111,10 +111,13 @@ def build_parser() -> argparse.ArgumentParser:
                    help="torch particle filter precision (default float64); implies torch")
     r.add_argument("--backend", help="none | isam2 | batch, or several comma-separated")
     r.add_argument("--lag", type=int, help="iSAM2 window in frames")
-    r.add_argument("--motion-factors", choices=["auto", "between", "constant-velocity", "both"],
-                   help="backend motion factors: between factors from the motion input, or "
-                        "zero-acceleration factors over three frames (auto, the default: "
-                        "zero-acceleration with --motion constant-velocity, else between)")
+    r.add_argument("--motion-factors",
+                   choices=["auto", "between", "constant-velocity", "both", "wnoa"],
+                   help="backend motion factors: between factors from the motion input, "
+                        "zero-acceleration factors over three frames, or wnoa (the same model "
+                        "as gtsam's white-noise-on-acceleration prior over a velocity per "
+                        "frame; auto, the default: zero-acceleration with --motion "
+                        "constant-velocity, else between)")
     r.add_argument("--cv-acc", metavar="measured|ROT,TRANS",
                    help="velocity change of the zero-acceleration factors, rad/s and m/s per "
                         "sqrt(s) (default 0.3,0.15), or 'measured': from the measurement "
