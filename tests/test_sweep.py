@@ -280,3 +280,20 @@ for _ in _pool_rounds(tasks, 2, sleep_long):
     finally:
         if p.poll() is None:
             p.kill()
+
+
+@pytest.mark.parametrize("grid", sorted((Path(__file__).resolve().parents[1] / "examples"
+                                         / "grids").glob("*.toml")), ids=lambda p: p.stem)
+def test_every_shipped_grid_expands_and_names_files_that_exist(grid):
+    """The grid files the README and docs/RESULTS.md name parse, expand to valid run
+    configurations, and point at files that exist in the shared data (their ${data})."""
+    data = shared("floor_cnn_estimates").parent
+    g = load_grid(grid, {"data": str(data)})
+    assert g.cells
+    checked = 0
+    for cell in g.cells:
+        for value in cell.config.get("input", {}).values():
+            if isinstance(value, str) and str(data) in value:
+                assert Path(value).exists(), f"{grid.name}: cell {cell.name}: {value} missing"
+                checked += 1
+    assert checked >= len(g.cells)                  # every cell reads shared files
