@@ -473,3 +473,27 @@ def test_update_priors_give_the_measurement_back_for_a_sharp_update(rng):
     e = G.local_coordinates(*z, Rz, tz)
     assert e @ np.linalg.solve(S, e) < 0.05
     assert np.linalg.norm(Sz - S) / np.linalg.norm(S) < 0.1
+
+
+@pytest.mark.parametrize("spread", [0.01, 0.2])
+def test_karcher_estimate_is_the_converged_mean(spread, rng):
+    """The filter's Karcher estimate (stopping at KARCHER_TOL) equals the weighted Karcher
+    mean iterated to machine precision, for a filter-sized cloud and a wide one, and its
+    covariance is the chart covariance about that mean (hybridloc.lie.means)."""
+    from hybridloc.frontends.pf.filter import KARCHER_TOL
+    from hybridloc.lie import means
+    n = 5000
+    mu = G.se3_exp(np.array([0.4, -0.2, 1.1, 1.0, -2.0, 0.5]))
+    R, t = G.retract(mu[0], mu[1], rng.normal(scale=spread, size=(n, 6)))
+    logw = rng.normal(size=n)
+    pf = ParticleFilter(preset("default", n_particles=n), seed=0)
+    pf.set_particles(np.ascontiguousarray(R), t, logw)
+    Re, te, cov, _, _ = pf.estimate()
+    w = np.exp(logw - logw.max())
+    w /= w.sum()
+    Rm, tm, P = means.karcher_mean(R, t, w, iterations=100, tol=1e-15)
+    # within the next step of the fixed point: a step times the contraction (about the
+    # cloud's variance per axis)
+    bound = max(1e-11, 10 * spread ** 2 * KARCHER_TOL)
+    np.testing.assert_allclose(G.local_coordinates(Rm, tm, Re, te), 0, atol=bound)
+    np.testing.assert_allclose(cov, P, atol=1e-12 * max(1.0, np.abs(P).max()))

@@ -54,6 +54,12 @@ from hybridloc.lie.means import check_covariance
 #: A frame's measurement: ``(R (3,3), t (3,))`` camera-to-world, or None.
 Measurement = tuple[np.ndarray, np.ndarray] | None
 
+#: The Karcher estimate stops once a step is below this (rad and m): the step just taken
+#: leaves it within about the next step of the fixed point, and each step is about the
+#: cloud's variance times the last (1e-5, 1e-9, 1e-13 at the filter's 0.01-scale clouds), so
+#: 1e-8 ends one pass sooner than 1e-10 did, 1e-13 from the same mean.
+KARCHER_TOL = 1e-8
+
 __all__ = ["ENGINES", "MAX_PARTICLES", "PRESETS", "PFConfig", "preset", "FilterEstimate",
            "FilterResult", "ParticleFilter", "FilterTracker", "TrackedFrame",
            "ParticleFilterFrontend"]
@@ -402,7 +408,7 @@ class ParticleFilter:
         Rp, tp = ops.paper_mean_pose(pm)
         if self.config.estimator == "karcher":
             R, t, cov = ops.karcher_mean(self.R, self.t, w, init=(Rp, tp), iterations=10,
-                                         tol=1e-10)
+                                         tol=KARCHER_TOL)
             R, t, cov = to_numpy(R), to_numpy(t), to_numpy(cov)
         else:
             R, t = Rp, tp
