@@ -7,8 +7,8 @@ writes one report folder per motion.
     python examples/cnn_real_tum.py ../shared/data/tum_fr1_rpy_10hz --out out/tum_rpy
 
 ``--model DIR`` takes a model this script trained before (``OUT/model``) instead of training;
-``--cnn-cov-calibration floor|scale`` calibrates the CNN's covariance on held-out training
-frames, ``--priors posterior|update`` overrides the graph's priors (default: each motion's
+``--cnn-cov-calibration none|scale`` keeps the CNN's fit covariance or scales it instead of
+the default floor learned on held-out training frames, ``--priors posterior|update`` overrides the graph's priors (default: each motion's
 own). The last lines give, per motion, the range over the runs of the causal and lagged median
 translation over the unfused median, and what limits them: the unfused stream's mean
 world-frame error over the query frames (its bias, which no relative motion can see) and the
@@ -54,7 +54,8 @@ def main() -> None:
     ap.add_argument("--epochs", type=int, default=6)
     ap.add_argument("--runs", type=int, default=3)
     ap.add_argument("--model", type=Path, help="a model trained before on the same first part")
-    ap.add_argument("--cnn-cov-calibration", default="none", choices=["none", "floor", "scale"])
+    ap.add_argument("--cnn-cov-calibration", default=InputConfig().cnn_cov_calibration,
+                    choices=["none", "floor", "scale"])
     ap.add_argument("--priors", default="auto", choices=["auto", "posterior", "update"])
     ap.add_argument("--train-seed", type=int, default=TrainConfig().seed)
     ap.add_argument("--vo-tracker", default=MotionConfig().vo_tracker, choices=["klt", "sift"],

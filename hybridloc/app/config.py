@@ -47,9 +47,11 @@ class InputConfig:
     unfused pose comes from them (:class:`hybridloc.frontends.cnn.source.CNNConfig`);
     ``cnn_feature_width``: SIFT runs on the query and database images halved until they are at
     most this many pixels wide (:class:`hybridloc.frontends.cnn.locator.LocatorConfig`);
-    ``cnn_cov_calibration``: ``none``, ``floor`` or ``scale``: the unfused covariance as the
-    locator's fit gives it, or calibrated on held-out training frames
-    (:mod:`hybridloc.frontends.cnn.calibration`);
+    ``cnn_cov_calibration``: ``floor`` (the default), ``none`` or ``scale``: the unfused
+    covariance with a floor per axis learned on held-out training frames, as the locator's fit
+    gives it, or scaled (:mod:`hybridloc.frontends.cnn.calibration`; the floor is zero where
+    the fit is already consistent, as on the rendered rooms, and makes the real TUM frames'
+    covariances honest: docs/RESULTS.md section 6d);
     ``measurement_covs``: an ``(N, 6, 6)`` ``.npy`` of per-frame covariances (gtsam chart) of the
     fed file, used instead of the configured measurement noise (default: the sidecar
     ``<stem>_cov.npy`` beside the fed file, when it exists). Formats: auto, tum, npy, 7scenes,
@@ -68,7 +70,7 @@ class InputConfig:
     cnn_candidates: int = 5
     cnn_select: str = "fuse"
     cnn_feature_width: int = 320
-    cnn_cov_calibration: str = "none"
+    cnn_cov_calibration: str = "floor"
     groundtruth: str | None = None
     measurement_covs: str | None = None
     format: str = "auto"

@@ -64,9 +64,9 @@ def build_parser() -> argparse.ArgumentParser:
                    "images halved until they are at most this wide (default 320: 640x480 "
                    "images are matched at 320x240; give their width for full resolution)")
     r.add_argument("--cnn-cov-calibration", choices=["none", "floor", "scale"],
-                   help="with --images: the unfused covariance as the locator's fit gives it "
-                        "(none, the default), or calibrated on 40 held-out training frames: a "
-                        "floor per axis added (floor) or the fit scaled (scale)")
+                   help="with --images: the unfused covariance calibrated on 40 held-out "
+                        "training frames, a floor per axis added (floor, the default) or the "
+                        "fit scaled (scale), or as the locator's fit gives it (none)")
     r.add_argument("--device", default="cpu", help="torch device for the CNN (cpu, cuda)")
     r.add_argument("--format", choices=["auto", *FORMATS],
                    help="format of the measurement files (default: detected)")
