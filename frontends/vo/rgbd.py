@@ -59,7 +59,9 @@ class VOConfig:
     ``cov_scale``: the factor on the fit's covariance where it is conservative (exact rendered
     depth against the depth-noise model); both learned on posed frames by
     :func:`calibrate_floor`; ``feature_width``: SIFT runs on the image halved until it is at most
-    this wide (keypoints in full-image pixels; see the CNN locator's ``feature_width``).
+    this wide (keypoints in full-image pixels; see the CNN locator's ``feature_width``; at
+    640x480 the SIFT path, which decides the pairs KLT cannot, runs at 320x240: as accurate on
+    TUM and on rendered 640x480 rooms, 1.5x faster, docs/PERFORMANCE.md).
     ``dense_width``: the dense search runs on the images halved (``cv2.pyrDown``, depth
     subsampled at the same pixels) until they are at most this wide, with the intrinsics
     halved alike (at 640x480 it costs 2.6x less, 0.4 mm more median error on TUM).
@@ -82,7 +84,7 @@ class VOConfig:
     floor_rad: float = 0.0
     floor_m: float = 0.0
     cov_scale: float = 1.0
-    feature_width: int = 1 << 16
+    feature_width: int = 320
     dense_width: int = 320
     tracker: str = "klt"
     klt_corners: int = 500
