@@ -7,14 +7,15 @@ writes one report folder per motion.
     python examples/cnn_real_tum.py ../shared/data/tum_fr1_rpy_10hz --out out/tum_rpy
 
 ``--model DIR`` takes a model this script trained before (``OUT/model``) instead of training;
-``--cnn-cov-calibration none|scale`` keeps the CNN's fit covariance or scales it instead of
-the default floor learned on held-out training frames, ``--priors posterior|update`` overrides the graph's priors (default: each motion's
-own). The last lines give, per motion, the range over the runs of the causal and lagged median
-translation over the unfused median, and what limits them: the unfused stream's mean
-world-frame error over the query frames (its bias, which no relative motion can see) and the
-running mean of its raw errors along the ground-truth chain (``running_mean_error``, the
-simplest causal estimator with exact motion). ``--train-seed`` trains another model (the spread
-over training seeds is the one that matters here: one sequence, one bias per model).
+``--cnn-cov-calibration none|scale`` keeps the CNN's fit covariance or scales it instead of the
+default floor learned on held-out training frames, ``--priors posterior|update`` overrides the
+graph's priors (default: each motion's own). The last lines give, per motion, the range over the
+runs of the causal and lagged median translation over the unfused median, and what limits them:
+the unfused stream's mean world-frame error over the query frames (its bias, which no relative
+motion can see) and the running mean of its raw errors along the ground-truth chain
+(``running_mean_error``, the simplest causal estimator with exact motion). ``--train-seed``
+trains another model (the spread over training seeds is the one that matters here: one sequence,
+one bias per model).
 """
 from __future__ import annotations
 
