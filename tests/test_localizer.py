@@ -24,16 +24,18 @@ from hybridloc.cli.main import main
 LAG = 10
 
 
-def _cfg(floor_dir, motion="constant-velocity", names=("isam2", "batch")):
+def _cfg(floor_dir, motion="constant-velocity", names=("isam2", "batch"), factors="auto"):
     return resolve(RunConfig(InputConfig(fused=str(floor_dir / "fused.npy"),
                                  groundtruth=str(floor_dir / "groundtruth.npy")),
                      MotionConfig(motion), FilterConfig("default", {"n_particles": 300}),
-                     BackendConfig(list(names), lag_frames=LAG)))
+                     BackendConfig(list(names), lag_frames=LAG, motion_factors=factors)))
 
 
-@pytest.mark.parametrize("motion", ["constant-velocity", "oracle"])
-def test_offline_streams_equal_what_the_localizer_returned_frame_by_frame(floor_dir, motion):
-    cfg = _cfg(floor_dir, motion)
+@pytest.mark.parametrize("motion,factors", [("constant-velocity", "auto"), ("oracle", "auto"),
+                                            ("constant-velocity", "wnoa")])
+def test_offline_streams_equal_what_the_localizer_returned_frame_by_frame(floor_dir, motion,
+                                                                          factors):
+    cfg = _cfg(floor_dir, motion, factors=factors)
     stream = FileMeasurements(cfg.input).load()
     offline = run_pipeline(stream, make_motion(cfg.motion, stream), make_frontend(cfg),
                            make_backends(cfg), seed=3,
