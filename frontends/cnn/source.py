@@ -358,7 +358,7 @@ class CNNMeasurements:
     #: them (a tuple: the stream's ``odometries``, its ``odometry`` the first)
     odometry: bool | str | tuple[str, ...] | None = None
     #: the RGB-D odometry's points (``VOConfig.tracker``)
-    vo_tracker: str = "klt"
+    vo_tracker: str = VOConfig().tracker
 
     def load(self) -> MeasurementStream:
         ds = read_tum_rgbd(self.images)

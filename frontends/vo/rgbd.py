@@ -358,19 +358,16 @@ class RGBDOdometry:
         cov = c.cov_scale * fit + np.diag([c.floor_rad ** 2] * 3 + [c.floor_m ** 2] * 3)
         res = VOResult(True, R, t, cov, "features", len(X), fit_cov=fit, tracker=tracker)
         dense = None if dense_job is None else dense_job.result()
-        if tracker == "klt":
-            if dense is None:
-                return None
-            e = local_coordinates(R, t, *dense)
-            if float(e @ np.linalg.solve(2.0 * cov, e)) > c.klt_confirm_gate:
-                return None
-        if dense is not None:
-            Rd, td = dense
-            e = local_coordinates(R, t, Rd, td)
-            # the gate asks whether the dense search found the feature fit's basin: under
-            # the fit's own covariance (the calibration changes what is stated, not this)
-            if float(e @ np.linalg.solve(fit, e)) <= c.agree_gate:
-                res = VOResult(True, Rd, td, cov, "dense", len(X), fit_cov=fit, tracker=tracker)
+        if dense is None:
+            return None if tracker == "klt" else res
+        Rd, td = dense
+        e = local_coordinates(R, t, Rd, td)
+        if tracker == "klt" and float(e @ np.linalg.solve(2.0 * cov, e)) > c.klt_confirm_gate:
+            return None
+        # the gate asks whether the dense search found the feature fit's basin: under
+        # the fit's own covariance (the calibration changes what is stated, not this)
+        if float(e @ np.linalg.solve(fit, e)) <= c.agree_gate:
+            res = VOResult(True, Rd, td, cov, "dense", len(X), fit_cov=fit, tracker=tracker)
         return res
 
     def _dense(self, g0, d0, g1, d1) -> tuple[np.ndarray, np.ndarray] | None:
