@@ -94,6 +94,8 @@ def main() -> None:
                          "VOConfig's)")
     ap.add_argument("--dense-width", type=int, default=VOConfig().dense_width,
                     help="the dense search on the images halved until at most this wide")
+    ap.add_argument("--dense-points", type=float, default=VOConfig().dense_points,
+                    help="the fraction of pixels the dense search's depth term samples")
     ap.add_argument("--trackers", default="klt,sift",
                     help="the feature trackers to compare (VOConfig.tracker), comma-separated")
     a = ap.parse_args()
@@ -103,7 +105,7 @@ def main() -> None:
           f"{'p50 ms':>7}{'w/ read':>8}")
     for folder, tracker in ((f, tr) for f in a.folders for tr in trackers):
         fw = {"feature_width": a.feature_width, "tracker": tracker,
-              "dense_width": a.dense_width}
+              "dense_width": a.dense_width, "dense_points": a.dense_points}
         train, query = split(folder, a.split)
         cal = calibrate_floor(train, VOConfig(**fw))
         print(f"{folder.name}, tracker {tracker}: floor learned on {cal.pairs} training pairs: "

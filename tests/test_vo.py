@@ -151,7 +151,7 @@ def test_bad_vo_settings_are_refused():
     from hybridloc.errors import ConfigError
     for kw in ({"tracker": "orb"}, {"klt_corners": 5}, {"klt_fb_px": 0.0},
                {"dense_width": 8}, {"tracker": "klt", "dense": False},
-               {"klt_confirm_gate": 0.0}):
+               {"klt_confirm_gate": 0.0}, {"dense_points": 0.0}, {"dense_points": 1.5}):
         with pytest.raises(ConfigError, match="VOConfig"):
             VOConfig(**kw)
     from hybridloc.app import config as C

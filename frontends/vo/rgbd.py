@@ -65,6 +65,8 @@ class VOConfig:
     ``dense_width``: the dense search runs on the images halved (``cv2.pyrDown``, depth
     subsampled at the same pixels) until they are at most this wide, with the intrinsics
     halved alike (at 640x480 it costs 2.6x less, 0.4 mm more median error on TUM).
+    ``dense_points``: the fraction of a level's pixels the dense search's depth (ICP) term
+    samples (OpenCV's ``maxPointsPart``, 0.07 as it comes).
     ``tracker``: ``klt`` (the default: corners tracked by Lucas-Kanade and kept where the
     dense search confirms the pose, the SIFT path elsewhere; needs ``dense``) or ``sift``:
     ``klt_confirm_gate``, the largest ``e^T (2 C)^-1 e`` of the difference ``e`` between the
@@ -86,6 +88,7 @@ class VOConfig:
     cov_scale: float = 1.0
     feature_width: int = 320
     dense_width: int = 320
+    dense_points: float = 0.07
     tracker: str = "klt"
     klt_corners: int = 500
     klt_window: int = 15
@@ -103,6 +106,9 @@ class VOConfig:
         if self.tracker == "klt" and not self.dense:
             raise ConfigError("VOConfig: tracker = 'klt' needs dense = True (the dense search "
                               "is what confirms a KLT pose)")
+        if not 0 < self.dense_points <= 1:
+            raise ConfigError(f"VOConfig.dense_points must be in (0, 1], got "
+                              f"{self.dense_points!r}")
         if not self.klt_confirm_gate > 0:
             raise ConfigError(f"VOConfig.klt_confirm_gate must be > 0, got "
                               f"{self.klt_confirm_gate!r}")
@@ -196,6 +202,7 @@ class RGBDOdometry:
             st.setCameraMatrix(Kd.astype(np.float32))
             st.setMinDepth(config.min_depth)
             st.setMaxDepth(config.max_depth)
+            st.setMaxPointsPart(config.dense_points)
             self.dense = cv2.Odometry(cv2.OdometryType_RGB_DEPTH, st,
                                       cv2.OdometryAlgoType_COMMON)
         #: the previous frame: [gray, depth, SIFT keypoints, descriptors] (None until needed)
