@@ -51,7 +51,7 @@ def time_filter(cfg, z, motions) -> float:
 def backend_settings(spec: str) -> dict:
     """``numpy``, ``numba`` or ``torch:DEVICE:DTYPE`` as PFConfig fields."""
     if spec == "numpy":
-        return {}
+        return {"engine": "numpy"}     # not the default: that is 'auto', numba where installed
     if spec == "numba":
         return {"engine": "numba"}
     kind, device, dtype = (spec.split(":") + ["cpu", "float64"])[:3]

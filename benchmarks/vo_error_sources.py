@@ -65,6 +65,8 @@ def main() -> None:
     ap.add_argument("folder", type=Path)
     ap.add_argument("--frames", type=int, default=96)
     ap.add_argument("--split", type=float, default=0.6)
+    ap.add_argument("--calibration-pairs", type=int, default=150,
+                    help="training pairs the covariance floor is learned on (at most)")
     a = ap.parse_args()
     ds_all = read_tum_rgbd(a.folder)
     train = ds_all.subset(frame_range(len(ds_all), (0.0, a.split)))
@@ -79,7 +81,7 @@ def main() -> None:
 
     for dense_width in (320, 640):
         cfg = VOConfig(dense_width=dense_width)
-        cal = calibrate_floor(train, cfg)
+        cal = calibrate_floor(train, cfg, a.calibration_pairs)
         cfg = replace(cfg, floor_rad=cal.floor_rad, floor_m=cal.floor_m, cov_scale=cal.cov_scale)
         vo = RGBDOdometry(ds.camera, cfg)
         K = ds.camera.K.astype(np.float64)

@@ -83,6 +83,11 @@ def test_benchmarks_run(tmp_path):
     assert "klt + dense" in out and "sift + dense" in out and "floor learned on" in out
     out = run("benchmarks/vo_mono.py", str(syn), "--frames", "12", "--opencv")
     assert "mono (hybridloc)" in out and "cv2.slam.VisualOdometry" in out
+    out = run("benchmarks/karcher_passes.py", "--particles", "2000", "--reps", "1")
+    assert "same mean: True" in out and "ratio of the medians" in out
+    out = run("benchmarks/vo_error_sources.py", str(shared("tum_fr1_rpy_10hz")), "--frames", "8",
+              "--calibration-pairs", "12")
+    assert out.count("dense where it confirms") == 6 and "information-weighted" in out
 
 
 @pytest.mark.slow

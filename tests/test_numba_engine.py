@@ -107,9 +107,21 @@ def test_moment_kernels_equal_numpy(n, rng):
     Rc = np.ascontiguousarray(Rc)
     # converged (tol), stopped by the iteration cap (1, 2), and no iteration at all
     for iterations in (10, 2, 1, 0):
-        for a, b in zip(ops.karcher_mean(Rc, tc, w, iterations=iterations, tol=1e-10),
-                        means.karcher_mean(Rc, tc, w, iterations=iterations, tol=1e-10)):
-            np.testing.assert_allclose(a, b, atol=1e-12)
+        for last in (False, True):
+            kw = {"iterations": iterations, "tol": 1e-10, "last_pass_cov": last}
+            for a, b in zip(ops.karcher_mean(Rc, tc, w, **kw), means.karcher_mean(Rc, tc, w, **kw)):
+                np.testing.assert_allclose(a, b, atol=1e-12)
+    # the covariance of the pass that gave the last step: the same mean, the covariance within
+    # O(|step|) relative of the one about the returned mean (a step below tol)
+    for tol in (1e-10, 1e-4):
+        for mean in (ops.karcher_mean, means.karcher_mean):
+            Ra, ta, Pa = mean(Rc, tc, w, tol=tol)
+            Rb, tb, Pb = mean(Rc, tc, w, tol=tol, last_pass_cov=True)
+            np.testing.assert_array_equal(Ra, Rb)
+            np.testing.assert_array_equal(ta, tb)
+            assert np.abs(Pa - Pb).max() <= 10 * tol * np.abs(Pa).max()
+            if tol == 1e-4:
+                assert np.abs(Pa - Pb).max() > 0       # it did take the earlier pass's
     np.testing.assert_allclose(ops.sample_cov_in_chart(R[3], t[3], Rc, tc, w),
                                means.sample_cov_in_chart(R[3], t[3], Rc, tc, w), atol=1e-12)
     Rp, tp = ops.paper_mean_pose(pm)

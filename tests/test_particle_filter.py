@@ -479,7 +479,8 @@ def test_update_priors_give_the_measurement_back_for_a_sharp_update(rng):
 def test_karcher_estimate_is_the_converged_mean(spread, rng):
     """The filter's Karcher estimate (stopping at KARCHER_TOL) equals the weighted Karcher
     mean iterated to machine precision, for a filter-sized cloud and a wide one, and its
-    covariance is the chart covariance about that mean (hybridloc.lie.means)."""
+    covariance is the chart covariance about that mean (hybridloc.lie.means), to the last
+    step's size relative (it is summed in the pass that gave that step)."""
     from hybridloc.frontends.pf.filter import KARCHER_TOL
     from hybridloc.lie import means
     n = 5000
@@ -496,4 +497,4 @@ def test_karcher_estimate_is_the_converged_mean(spread, rng):
     # cloud's variance per axis)
     bound = max(1e-11, 10 * spread ** 2 * KARCHER_TOL)
     np.testing.assert_allclose(G.local_coordinates(Rm, tm, Re, te), 0, atol=bound)
-    np.testing.assert_allclose(cov, P, atol=1e-12 * max(1.0, np.abs(P).max()))
+    np.testing.assert_allclose(cov, P, atol=10 * KARCHER_TOL * np.abs(P).max())

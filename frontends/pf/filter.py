@@ -408,7 +408,7 @@ class ParticleFilter:
         Rp, tp = ops.paper_mean_pose(pm)
         if self.config.estimator == "karcher":
             R, t, cov = ops.karcher_mean(self.R, self.t, w, init=(Rp, tp), iterations=10,
-                                         tol=KARCHER_TOL)
+                                         tol=KARCHER_TOL, last_pass_cov=True)
             R, t, cov = to_numpy(R), to_numpy(t), to_numpy(cov)
         else:
             R, t = Rp, tp

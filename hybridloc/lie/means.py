@@ -87,7 +87,8 @@ def paper_mean_pose(mean: ArrayLike) -> tuple[Array, Array]:
 
 def karcher_mean(R: ArrayLike, t: ArrayLike, weights: ArrayLike | None = None,
                  init: tuple[ArrayLike, ArrayLike] | None = None, iterations: int = 20,
-                 tol: float = 1e-12) -> tuple[Array, Array, Array]:
+                 tol: float = 1e-12, last_pass_cov: bool = False
+                 ) -> tuple[Array, Array, Array]:
     """Weighted Frechet mean on SE(3) and its covariance in gtsam's chart at the mean.
 
     ``R (N,3,3)``, ``t (N,3)``, ``weights (N,)`` (normalized here). Iterates
@@ -95,6 +96,11 @@ def karcher_mean(R: ArrayLike, t: ArrayLike, weights: ArrayLike | None = None,
     until the step is below ``tol`` (at least 1e-6 for float32 tensors). Returns
     ``(R_mu (3,3), t_mu (3,), P (6,6))`` with
     ``P = sum_i w_i xi_i xi_i^T``, ``xi_i = Log(mu^-1 x_i) = [omega, v]`` (body frame at mu).
+
+    ``last_pass_cov``: where the step is below ``tol``, ``P`` is taken about the iterate that
+    step starts from (the pass that gave the step), saving the pass at the returned mean. The
+    two differ by ``O(|step|)`` relative (``Log(Exp(-s) y) = Log(y) - s + O(|s| |Log y|)``):
+    1e-8 at the filter's tolerance, far below the cloud's own sampling error.
     """
     R, t = as_arrays(R, t)
     w = _weights(len(t), weights, t)
@@ -109,8 +115,11 @@ def karcher_mean(R: ArrayLike, t: ArrayLike, weights: ArrayLike | None = None,
     for _ in range(iterations):
         step = w @ xi
         Rm, tm = retract(Rm, tm, step)
+        converged = float((step * step).sum()) < tol * tol
+        if converged and last_pass_cov:
+            break
         xi = local_coordinates(Rm, tm, R, t)
-        if float((step * step).sum()) < tol * tol:
+        if converged:
             break
     P = (xi * w[:, None]).T @ xi
     return Rm, tm, 0.5 * (P + P.T)

@@ -240,10 +240,14 @@ class NumbaOps:
         self.k.chart_moments_k(len(t), _c(Rm), _c(tm), R, t, w, m1, m2, True)
         return m1, m2
 
-    def karcher_mean(self, R, t, weights=None, init=None, iterations=20, tol=1e-12):
+    def karcher_mean(self, R, t, weights=None, init=None, iterations=20, tol=1e-12,
+                     last_pass_cov: bool = False):
         """:func:`hybridloc.lie.means.karcher_mean`, one fused pass per iteration; the second
         moments only in the pass at the final mean (the step that led there is known before
-        the pass: below ``tol``, or the last iteration)."""
+        the pass: below ``tol``, or the last iteration). ``last_pass_cov``: every pass also sums
+        the second moments, and where its step is below ``tol`` they are the covariance (about
+        the iterate that step starts from, as the reference does), without a pass at the
+        returned mean."""
         n = len(t)
         w = _normalized(n, weights)
         if init is None:
@@ -252,12 +256,20 @@ class NumbaOps:
         else:
             Rm, tm = init
         if iterations > 0:
-            step = self._mean(Rm, tm, R, t, w)
+            step, m2 = self._moments(Rm, tm, R, t, w) if last_pass_cov else \
+                (self._mean(Rm, tm, R, t, w), None)
             for it in range(iterations):
                 Rm, tm = retract(Rm, tm, step)
-                if float(step @ step) < tol * tol or it == iterations - 1:
+                if float(step @ step) < tol * tol:
+                    if m2 is not None:
+                        return Rm, tm, m2
                     break
-                step = self._mean(Rm, tm, R, t, w)
+                if it == iterations - 1:
+                    break
+                if last_pass_cov:
+                    step, m2 = self._moments(Rm, tm, R, t, w)
+                else:
+                    step = self._mean(Rm, tm, R, t, w)
         return Rm, tm, self._moments(Rm, tm, R, t, w)[1]
 
     def _mean(self, Rm, tm, R, t, w):
