@@ -27,8 +27,8 @@ END_TO_END = {"test_examples", "test_packaging"}
 
 def live_and_offline_image_run(query: Path, model: Path, motion: str, odometry, depth: bool,
                                seed: int = 2):
-    """An image run two ways: offline (``CNNMeasurements`` with ``odometry``, then
-    ``run_pipeline``) and live (``Localizer.from_config`` stepped frame by frame, with each
+    """An image run two ways: offline (``CNNMeasurements`` with the configuration's CNN
+    settings and ``odometry``, then ``run_pipeline``) and live (``Localizer.from_config`` stepped frame by frame, with each
     frame's depth when ``depth``). Returns ``(cfg, offline, live streams, step results,
     dataset, timestamps)``; the CNN preset with 500 particles, iSAM2 with a 5-frame window."""
     from hybridloc import Frame, Localizer
@@ -42,13 +42,16 @@ def live_and_offline_image_run(query: Path, model: Path, motion: str, odometry, 
     )
     from hybridloc.app.pipeline import run_pipeline
     from hybridloc.app.registry import make_backends, make_frontend, prior_model
-    from hybridloc.app.sources import make_motion
+    from hybridloc.app.sources import cnn_settings, make_motion
     from hybridloc.frontends.cnn.source import CNNMeasurements
     from hybridloc.io.datasets import read_tum_rgbd
     cfg = resolve(RunConfig(InputConfig(images=str(query), model=str(model)),
                             MotionConfig(motion), FilterConfig("cnn", {"n_particles": 500}),
                             BackendConfig(["isam2"], lag_frames=5)))
-    stream = CNNMeasurements(query, model, odometry=odometry).load()
+    # the CNN's settings of the run configuration, as `hybridloc run` takes them (its
+    # covariance calibration included: the live localizer applies the same)
+    stream = CNNMeasurements(query, model, cnn_settings(cfg.input), odometry=odometry,
+                             vo_tracker=cfg.motion.vo_tracker).load()
     offline = run_pipeline(stream, make_motion(cfg.motion, stream), make_frontend(cfg),
                            make_backends(cfg), seed=seed, priors=cfg.backend.priors,
                            prior_model=prior_model(cfg.backend))
