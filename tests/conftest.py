@@ -28,9 +28,10 @@ END_TO_END = {"test_examples", "test_packaging"}
 def live_and_offline_image_run(query: Path, model: Path, motion: str, odometry, depth: bool,
                                seed: int = 2):
     """An image run two ways: offline (``CNNMeasurements`` with the configuration's CNN
-    settings and ``odometry``, then ``run_pipeline``) and live (``Localizer.from_config`` stepped frame by frame, with each
-    frame's depth when ``depth``). Returns ``(cfg, offline, live streams, step results,
-    dataset, timestamps)``; the CNN preset with 500 particles, iSAM2 with a 5-frame window."""
+    settings and ``odometry``, then ``run_pipeline``) and live (``Localizer.from_config``
+    stepped frame by frame, with each frame's depth when ``depth``). Returns ``(cfg, offline,
+    live streams, step results, dataset, timestamps)``; the CNN preset with 500 particles,
+    iSAM2 with a 5-frame window."""
     from hybridloc import Frame, Localizer
     from hybridloc.app.config import (
         BackendConfig,
