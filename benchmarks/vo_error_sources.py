@@ -31,7 +31,14 @@ from hybridloc.frontends.cnn.training import frame_range
 from hybridloc.frontends.vo.rgbd import RGBDOdometry, VOConfig, calibrate_floor, fit_covariance
 from hybridloc.io.datasets import read_tum_rgbd
 from hybridloc.io.trajectory import read_tum
-from hybridloc.lie.geometry import adjoint, between, local_coordinates, retract, rotation_angle
+from hybridloc.lie.geometry import (
+    adjoint,
+    between,
+    inverse,
+    local_coordinates,
+    retract,
+    rotation_angle,
+)
 
 
 def warp_depth(depth: np.ndarray, K: np.ndarray, R_cd: np.ndarray) -> np.ndarray:
@@ -79,28 +86,29 @@ def main() -> None:
         return slerp(ts).as_matrix(), np.stack([np.interp(ts, gt.timestamps, gt.t[:, i])
                                                 for i in range(3)], -1)
 
+    # what does not depend on the dense search's width: the frames, their capture times, and
+    # the KLT poses on the depth as recorded
+    K = ds.camera.K.astype(np.float64)
+    P = ds.poses()
+    limits = VOConfig()
+    G = [ds.gray(k) for k in range(len(ds))]
+    D0 = [np.where((d >= limits.min_depth) & (d <= limits.max_depth), d, 0).astype(np.float32)
+          for d in (ds.depth(k) for k in range(len(ds)))]
+    tc = np.array([f.timestamp for f in ds.frames])
+    td = np.array([float(Path(f.depth).stem) for f in ds.frames])   # TUM names: stamps
+    ang = [np.degrees(rotation_angle(c.T @ d)) for c, d in zip(gt_at(tc)[0], gt_at(td)[0])]
+    dt = np.abs(td - tc) * 1e3
+    print(f"depth capture - colour capture: median |dt| {np.median(dt):.1f} ms (max "
+          f"{dt.max():.1f}); rotation between the two: "
+          f"median {np.median(ang):.2f} deg, p90 {np.percentile(ang, 90):.2f}")
+    tracker = RGBDOdometry(ds.camera, limits)
+    klt0 = [None] + [tracker._pnp(*tracker._tracks(G[k - 1], D0[k - 1], G[k]), D0[k - 1])
+                     for k in range(1, len(ds))]
     for dense_width in (320, 640):
         cfg = VOConfig(dense_width=dense_width)
         cal = calibrate_floor(train, cfg, a.calibration_pairs)
         cfg = replace(cfg, floor_rad=cal.floor_rad, floor_m=cal.floor_m, cov_scale=cal.cov_scale)
         vo = RGBDOdometry(ds.camera, cfg)
-        K = ds.camera.K.astype(np.float64)
-        P = ds.poses()
-        G = [ds.gray(k) for k in range(len(ds))]
-        D0 = [np.where((d >= cfg.min_depth) & (d <= cfg.max_depth), d, 0).astype(np.float32)
-              for d in (ds.depth(k) for k in range(len(ds)))]
-        tc = np.array([f.timestamp for f in ds.frames])
-        td = np.array([float(Path(f.depth).stem) for f in ds.frames])   # TUM names: stamps
-        if dense_width == 320:
-            dr = gt_at(td)[0]
-            cr = gt_at(tc)[0]
-            ang = [np.degrees(rotation_angle(c.T @ d)) for c, d in zip(cr, dr)]
-            dt = np.abs(td - tc) * 1e3
-            print(f"depth capture - colour capture: median |dt| {np.median(dt):.1f} ms (max "
-                  f"{dt.max():.1f}); rotation between the two: "
-                  f"median {np.median(ang):.2f} deg, p90 {np.percentile(ang, 90):.2f}")
-        klt0 = [None] + [vo._pnp(*vo._tracks(G[k - 1], D0[k - 1], G[k]), D0[k - 1])
-                         for k in range(1, len(ds))]
         print(f"-- dense search on images at most {dense_width} px wide")
         for mode in ("none", "oracle", "causal"):
             D = []
@@ -128,8 +136,7 @@ def main() -> None:
                 if isinstance(fit, str):
                     continue
                 R, t, X, uv = fit
-                cov = cfg.cov_scale * fit_covariance(K, X, uv, R, t) + np.diag(
-                    [cfg.floor_rad ** 2] * 3 + [cfg.floor_m ** 2] * 3)
+                cov = cfg.stated_covariance(fit_covariance(K, X, uv, R, t))
                 rows["klt"].append(err(R, t, Rg, tg))
                 dense = vo._dense(G[k - 1], D[k - 1], G[k], D[k])
                 chosen = (R, t)
@@ -153,7 +160,7 @@ def main() -> None:
             f, b = vo._pnp(p0, p1, D0[k - 1]), vo._pnp(p1, p0, D0[k])
             if isinstance(f, str) or isinstance(b, str):
                 continue
-            Rb, tb = b[0].T, -b[0].T @ b[1]
+            Rb, tb = inverse(b[0], b[1])
             Cf = fit_covariance(K, f[2], f[3], f[0], f[1])
             A = adjoint(b[0], b[1])
             Cb = A @ fit_covariance(K, b[2], b[3], b[0], b[1]) @ A.T   # of the inverse

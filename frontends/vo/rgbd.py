@@ -113,6 +113,11 @@ class VOConfig:
             raise ConfigError(f"VOConfig.klt_confirm_gate must be > 0, got "
                               f"{self.klt_confirm_gate!r}")
 
+    def stated_covariance(self, fit: np.ndarray) -> np.ndarray:
+        """The covariance a pose is stated with: the fit's (6x6, gtsam chart) scaled by
+        ``cov_scale`` plus the floor per rotation and translation axis."""
+        return self.cov_scale * fit + np.diag([self.floor_rad ** 2] * 3 + [self.floor_m ** 2] * 3)
+
 
 TRACKERS = ("klt", "sift")
 
@@ -362,7 +367,7 @@ class RGBDOdometry:
         if not (np.isfinite(fit).all() and np.linalg.eigvalsh(fit)[0] > 0):
             return failed_result(f"degenerate PnP fit on {len(X)} inliers (its information "
                                  "matrix is singular)")
-        cov = c.cov_scale * fit + np.diag([c.floor_rad ** 2] * 3 + [c.floor_m ** 2] * 3)
+        cov = c.stated_covariance(fit)
         res = VOResult(True, R, t, cov, "features", len(X), fit_cov=fit, tracker=tracker)
         dense = None if dense_job is None else dense_job.result()
         if dense is None:

@@ -255,21 +255,22 @@ class NumbaOps:
             Rm, tm = R[k], t[k]
         else:
             Rm, tm = init
+        def one_pass(Rm, tm):
+            """The step from ``(Rm, tm)``, and its second moments with ``last_pass_cov``."""
+            if last_pass_cov:
+                return self._moments(Rm, tm, R, t, w)
+            return self._mean(Rm, tm, R, t, w), None
+
         if iterations > 0:
-            step, m2 = self._moments(Rm, tm, R, t, w) if last_pass_cov else \
-                (self._mean(Rm, tm, R, t, w), None)
+            step, m2 = one_pass(Rm, tm)
             for it in range(iterations):
                 Rm, tm = retract(Rm, tm, step)
-                if float(step @ step) < tol * tol:
-                    if m2 is not None:
-                        return Rm, tm, m2
+                converged = float(step @ step) < tol * tol
+                if converged and m2 is not None:
+                    return Rm, tm, m2
+                if converged or it == iterations - 1:
                     break
-                if it == iterations - 1:
-                    break
-                if last_pass_cov:
-                    step, m2 = self._moments(Rm, tm, R, t, w)
-                else:
-                    step = self._mean(Rm, tm, R, t, w)
+                step, m2 = one_pass(Rm, tm)
         return Rm, tm, self._moments(Rm, tm, R, t, w)[1]
 
     def _mean(self, Rm, tm, R, t, w):
