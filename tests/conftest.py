@@ -75,6 +75,18 @@ def shared(*parts: str) -> Path:
     return p
 
 
+def pytest_configure(config) -> None:
+    """Under pytest-xdist (``-n N``, the README's test command), compile the particle filter's
+    numba kernels once in the controller before the workers start: on a fresh clone the workers
+    then load them from numba's on-disk cache instead of each compiling (about 30 s of both
+    cores) and writing the same cache entries at once."""
+    if not getattr(config.option, "numprocesses", None) or hasattr(config, "workerinput"):
+        return
+    from hybridloc.frontends.pf.engines.ops import numba_installed, ops_for
+    if numba_installed():
+        ops_for("numba")
+
+
 def pytest_collection_modifyitems(config, items) -> None:
     """Mark every test unit, integration or e2e by its module (slow tests count as e2e)."""
     for item in items:
