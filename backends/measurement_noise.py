@@ -226,6 +226,26 @@ def integrated_autocorrelation(u: np.ndarray, segments: np.ndarray, ok: np.ndarr
     return max(tau, 1.0), lag
 
 
+def segment_mean_share(x: np.ndarray, segments: np.ndarray) -> tuple[float, float]:
+    """How much of the errors ``x`` (N, D; one row per frame) each segment's mean holds: the
+    integrated autocorrelation time (frames) of ``x`` less its segments' means (each the mean
+    of the segment's inliers of :func:`robust_covariance`), and the share of the variance in
+    the means, ``1 - trace(C_demeaned) / trace(C)`` (robust covariances about zero). On the
+    ground-truth errors of a stream these are what a fit to the measurements cannot see: the
+    share is what ``shared`` (beta) states (docs/RESULTS.md section 8)."""
+    x = np.asarray(x, dtype=np.float64)
+    seg = np.asarray(segments)
+    C, ok = robust_covariance(x)
+    d = x.copy()
+    for g in np.unique(seg):
+        sel = seg == g
+        d[sel] -= x[sel & ok].mean(0)
+    Cd, okd = robust_covariance(d)
+    u = np.linalg.solve(np.linalg.cholesky(Cd), d.T).T
+    tau, _ = integrated_autocorrelation(u, seg, okd)
+    return tau, 1.0 - float(np.trace(Cd) / np.trace(C))
+
+
 def estimate_measurement_noise(frames: Trajectory, valid: np.ndarray, base_covs: np.ndarray,
                                motions: Sequence) -> NoiseEstimate:
     """W and tau (see the module) of a stream's measurements (``frames`` where ``valid``, each

@@ -2,7 +2,10 @@
 stream, the correlation length tau and the error covariance's size that
 ``estimate_measurement_noise`` measures against the oracle chain, next to the same statistics
 of the ground-truth errors (what the model should have found). Their product is how far the
-graph's stated covariance falls short (docs/RESULTS.md section 8).
+graph's stated covariance falls short (docs/RESULTS.md section 8). The last two columns take
+each sequence's mean out of the ground-truth errors (what a fit to the measurements cannot
+see): the correlation length of what is left, and the share of the errors' variance that the
+sequences' means carry (what ``prior_shared`` states).
 
     python examples/prior_noise_check.py --scenes chess fire heads office
 """
@@ -19,6 +22,7 @@ from hybridloc.backends.measurement_noise import (
     estimate_measurement_noise,
     integrated_autocorrelation,
     robust_covariance,
+    segment_mean_share,
 )
 from hybridloc.lie.geometry import local_coordinates
 
@@ -33,7 +37,7 @@ def main() -> None:
                     help="the filter's measurement std (m and rad), the model's unit")
     a = ap.parse_args()
     print(f"{'stream':<18}{'tau measured':>13}{'tau truth':>10}{'truth/meas':>11}"
-          f"{'var truth/meas':>15}{'shortfall':>10}")
+          f"{'var truth/meas':>15}{'shortfall':>10}{'tau demeaned':>13}{'mean share':>11}")
     for scene in a.scenes:
         for m in a.methods:
             s = seven_scenes_stream(a.data, scene, m)
@@ -50,8 +54,10 @@ def main() -> None:
             tau, _ = integrated_autocorrelation(u, s.frames.segments[v], ok)
             var = np.trace(C) / np.trace(measured)
             t_ratio = tau / est.priors.inflation
+            tau_d, share = segment_mean_share(x, s.frames.segments[v])
             print(f"{scene}_{m:<{17 - len(scene)}}{est.priors.inflation:>13.0f}{tau:>10.0f}"
-                  f"{t_ratio:>11.2f}{var:>15.2f}{t_ratio * var:>10.2f}")
+                  f"{t_ratio:>11.2f}{var:>15.2f}{t_ratio * var:>10.2f}{tau_d:>13.0f}"
+                  f"{share:>11.2f}")
 
 
 if __name__ == "__main__":

@@ -42,6 +42,7 @@ def test_compare_and_bound(tmp_path):
               "dsac_rgb")
     row = out.splitlines()[1].split()
     assert row[0] == "heads_dsac_rgb" and float(row[1]) >= 1 and float(row[2]) >= 1
+    assert float(row[6]) >= 1 and 0 <= float(row[7]) < 1         # demeaned tau, mean share
 
 
 @pytest.mark.slow
@@ -57,34 +58,47 @@ def test_cnn_real_tum(tmp_path):
     assert "recall@1" in out and (tmp_path / "summary.json").exists()
 
 
-@pytest.mark.slow
 def main_synth(out) -> bool:
     from hybridloc.cli.main import main
     return main(["synth", "--out", str(out), "--frames", "40", "--quiet"]) == 0
 
 
-def test_benchmarks_run(tmp_path):
+# the benchmarks' smoke runs, in five tests so that the test command's workers share them
+
+def test_filter_and_graph_benchmarks_run():
     assert "ratio loop / vectorized" in run("benchmarks/pf_throughput.py", "--steps", "2",
                                             "--max-particles", "1000", "--loop-steps", "1")
     assert "ratio" in run("benchmarks/backend_cost.py", "--lengths", "200", "--windows", "10",
                           "--repeats", "1")
+    out = run("benchmarks/karcher_passes.py", "--particles", "2000", "--reps", "1")
+    assert "same mean: True" in out and "ratio of the medians" in out
+
+
+def test_render_and_cnn_benchmarks_run(tmp_path):
     assert "frames/s" in run("benchmarks/synth_speed.py", "--frames", "10")
     assert "wall / frame" in run("benchmarks/cnn_stages.py", "--frames", "10", "--out",
                              str(tmp_path))
+
+
+def test_localizer_and_noise_benchmarks_run():
     out = run("benchmarks/localizer_latency.py", "--data",
               str(shared("7scenes_relocalizer_estimates")), "--frames", "40", "--lag", "10")
     assert out.count(" total ") == 4 and "p95 ms" in out
     out = run("benchmarks/measurement_noise.py", "--data",
               str(shared("7scenes_relocalizer_estimates")), "--scenes", "heads")
     assert out.splitlines()[1].split()[0] == "heads_dsac_rgb"
+
+
+def test_vo_benchmarks_run(tmp_path):
     syn = tmp_path / "syn"
     assert main_synth(syn)
     out = run("benchmarks/vo_accuracy.py", str(syn), "--frames", "12")
     assert "klt + dense" in out and "sift + dense" in out and "floor learned on" in out
     out = run("benchmarks/vo_mono.py", str(syn), "--frames", "12", "--opencv")
     assert "mono (hybridloc)" in out and "cv2.slam.VisualOdometry" in out
-    out = run("benchmarks/karcher_passes.py", "--particles", "2000", "--reps", "1")
-    assert "same mean: True" in out and "ratio of the medians" in out
+
+
+def test_vo_error_sources_benchmark_runs():
     out = run("benchmarks/vo_error_sources.py", str(shared("tum_fr1_rpy_10hz")), "--frames", "8",
               "--calibration-pairs", "12")
     assert out.count("dense where it confirms") == 6 and "information-weighted" in out

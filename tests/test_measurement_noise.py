@@ -15,6 +15,7 @@ from hybridloc.backends.measurement_noise import (
     estimate_measurement_noise,
     integrated_autocorrelation,
     robust_covariance,
+    segment_mean_share,
 )
 from hybridloc.errors import ConfigError, InputError
 from hybridloc.evaluation.consistency import nees
@@ -73,6 +74,24 @@ def test_autocorrelation_does_not_pair_frames_of_two_segments():
     tau_one, _ = integrated_autocorrelation(u, np.zeros(400, int), np.ones(400, bool),
                                             max_lag=50)
     assert tau_one < tau_seg                                    # the sign change is counted
+
+
+def test_segment_mean_share_of_a_bias_per_segment_is_its_variance_share():
+    # white noise of unit variance per axis plus one constant bias per segment of variance b:
+    # the means hold b / (1 + b) of the variance (to the sampling of 40 biases), and with them
+    # taken out the rest is white (tau 1); with them in, tau is about 1 + b N / (1 + b)
+    rng = np.random.default_rng(7)
+    n_seg, length, b = 40, 500, 0.25
+    seg = np.repeat(np.arange(n_seg), length)
+    bias = rng.normal(scale=np.sqrt(b), size=(n_seg, 6))
+    x = rng.normal(size=(n_seg * length, 6)) + bias[seg]
+    tau, share = segment_mean_share(x, seg)
+    sampled = float(np.mean(bias ** 2))                # the biases' own variance as drawn
+    assert share == pytest.approx(sampled / (1 + sampled), abs=0.01)
+    assert tau == pytest.approx(1.0, abs=0.15)
+    tau_in, _ = integrated_autocorrelation(x / np.sqrt(1 + sampled), seg,
+                                           np.ones(len(x), bool), max_lag=length - 1)
+    assert tau_in > 10 * tau                          # the bias is most of the correlation
 
 
 def test_robust_covariance_ignores_gross_rows():
