@@ -229,17 +229,18 @@ def integrated_autocorrelation(u: np.ndarray, segments: np.ndarray, ok: np.ndarr
 def segment_mean_share(x: np.ndarray, segments: np.ndarray) -> tuple[float, float]:
     """How much of the errors ``x`` (N, D; one row per frame) each segment's mean holds: the
     integrated autocorrelation time (frames) of ``x`` less its segments' means (each the mean
-    of the segment's inliers of :func:`robust_covariance`), and the share of the variance in
-    the means, ``1 - trace(C_demeaned) / trace(C)`` (robust covariances about zero). On the
-    ground-truth errors of a stream these are what a fit to the measurements cannot see: the
-    share is what ``shared`` (beta) states (docs/RESULTS.md section 8)."""
+    of the segment's inliers of :func:`robust_covariance`, of all its rows where it has none),
+    and the share of the variance in the means, ``1 - trace(C_demeaned) / trace(C)`` (robust
+    covariances about zero). On the ground-truth errors of a stream these are what a fit to
+    the measurements cannot see: the share is what ``shared`` (beta) states (docs/RESULTS.md
+    section 8)."""
     x = np.asarray(x, dtype=np.float64)
     seg = np.asarray(segments)
     C, ok = robust_covariance(x)
     d = x.copy()
     for g in np.unique(seg):
         sel = seg == g
-        d[sel] -= x[sel & ok].mean(0)
+        d[sel] -= x[sel & ok].mean(0) if (sel & ok).any() else x[sel].mean(0)
     Cd, okd = robust_covariance(d)
     u = np.linalg.solve(np.linalg.cholesky(Cd), d.T).T
     tau, _ = integrated_autocorrelation(u, seg, okd)
