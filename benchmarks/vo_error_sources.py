@@ -14,6 +14,9 @@ RGB-D folder with depth.
    inverse), and the information-weighted mean of the two fits.
 3. The ground truth's timing: the KLT poses against ground truth interpolated at the colour
    frames' times plus an offset (the loader uses the nearest motion-capture sample).
+4. The two estimators together: the correlation per axis of the KLT and dense poses' errors,
+   and their minimum-variance blend per axis (``U_klt Exp(w * Log(U_klt^-1 U_dense))``), the
+   weights learned on the first part's pairs and reported on the query pairs.
 
 The covariance floor is learned on the first part, as ``benchmarks/vo_accuracy.py`` does.
 """
@@ -65,6 +68,42 @@ def stats(rows: list[tuple[float, float]]) -> str:
 
 def err(R, t, Rg, tg) -> tuple[float, float]:
     return float(np.linalg.norm(t - tg) * 1e3), float(np.degrees(rotation_angle(R.T @ Rg)))
+
+
+def klt_dense_pairs(ds, cfg: VOConfig, max_pairs: int) -> list[tuple]:
+    """``(R, t, e, R_gt, t_gt)`` of consecutive pairs where the KLT fit and the dense search
+    both gave a pose within 5 cm of each other: the KLT pose, the dense pose's local
+    coordinates ``e`` about it, and the ground-truth relative pose."""
+    vo = RGBDOdometry(ds.camera, cfg)
+    P = ds.poses()
+    out = []
+    prev = None
+    for k in range(min(len(ds), max_pairs + 1)):
+        g, d = ds.gray(k), ds.depth(k)
+        d = np.where((d >= cfg.min_depth) & (d <= cfg.max_depth), d, 0).astype(np.float32)
+        if prev is not None:
+            fit = vo._pnp(*vo._tracks(prev[0], prev[1], g), prev[1])
+            dense = None if isinstance(fit, str) else vo._dense(prev[0], prev[1], g, d)
+            if dense is not None:
+                e = local_coordinates(fit[0], fit[1], *dense)
+                if np.linalg.norm(e[3:]) < 0.05:
+                    out.append((fit[0], fit[1], e) +
+                               between(P.R[k - 1], P.t[k - 1], P.R[k], P.t[k]))
+        prev = (g, d)
+    return out
+
+
+def blend_weights(pairs: list[tuple]) -> np.ndarray:
+    """Per axis, the weight ``w`` in [0, 1] of the dense pose that minimizes the squared error
+    of ``e_klt - w * e`` (``e``: the dense pose about the KLT one, ``e_klt``: the KLT pose's
+    error, both local coordinates; least squares over the pairs)."""
+    ek = np.array([local_coordinates(R, t, Rg, tg) for R, t, _, Rg, tg in pairs])
+    e = np.array([p[2] for p in pairs])
+    return np.clip((ek * e).sum(0) / (e * e).sum(0), 0.0, 1.0)
+
+
+def blend_rows(pairs: list[tuple], w: np.ndarray) -> list[tuple[float, float]]:
+    return [err(*retract(R, t, w * e), Rg, tg) for R, t, e, Rg, tg in pairs]
 
 
 def main() -> None:
@@ -210,6 +249,24 @@ def main() -> None:
         noise = 1.4826 * np.median(np.abs(d2 - np.median(d2, 0)), 0) / np.sqrt(6) * 1e3
         print("   ground truth noise per axis from its second differences (mm): "
               + " ".join(f"{v:.2f}" for v in noise))
+        # 4. the two estimators together, the blend learned on the first part
+        tr, qu = (klt_dense_pairs(p, VOConfig(), n) for p, n in
+                  ((train, a.calibration_pairs), (ds, len(ds))))
+        if len(tr) < 2 or len(qu) < 2:
+            print("-- too few pairs with both poses for the blend")
+            continue
+        ek = np.array([local_coordinates(R, t, Rg, tg) for R, t, _, Rg, tg in qu])
+        ed = np.array([local_coordinates(*retract(R, t, e), Rg, tg) for R, t, e, Rg, tg in qu])
+        w = blend_weights(tr)
+        print(f"-- KLT and dense poses together ({len(tr)} first-part pairs, {len(qu)} query "
+              "pairs with both)")
+        print("   error correlation per axis (query), rotation x y z, translation x y z: "
+              + " ".join(f"{np.corrcoef(ek[:, i], ed[:, i])[0, 1]:+.2f}" for i in range(6)))
+        print("   blend weights of the dense pose learned on the first part: "
+              + " ".join(f"{v:.2f}" for v in w))
+        for name, wv in (("klt", np.zeros(6)), ("dense", np.ones(6)), ("blend, learned", w),
+                         ("blend, translation only", np.r_[np.zeros(3), w[3:]])):
+            print(f"   {name:<24} {stats(blend_rows(qu, wv))}")
 
 
 if __name__ == "__main__":

@@ -102,6 +102,7 @@ def test_vo_error_sources_benchmark_runs():
     out = run("benchmarks/vo_error_sources.py", str(shared("tum_fr1_rpy_10hz")), "--frames", "8",
               "--calibration-pairs", "12")
     assert out.count("dense where it confirms") == 6 and "information-weighted" in out
+    assert "blend, learned" in out and "blend weights of the dense pose" in out
 
 
 @pytest.mark.slow

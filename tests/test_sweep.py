@@ -186,13 +186,14 @@ HAS_RAY = importlib.util.find_spec("ray") is not None
 @pytest.mark.skipif(not HAS_RAY and not IN_CI, reason="ray not installed (pip install "
                     "-e '.[ray]'); required under CI")
 def test_ray_engine_gives_the_local_numbers(tmp_path, capsys):
-    grid = floor_grid(tmp_path)
+    # two cells, one per Ray worker: Ray's own processes make this the suite's longest test
+    grid = floor_grid(tmp_path, axes="seed = [0, 1]")
     local, ray_out = tmp_path / "local", tmp_path / "ray"
     assert main(["sweep", grid, "--out", str(local), "--workers", "2", "--quiet"]) == 0
     os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
     assert main(["sweep", grid, "--out", str(ray_out), "--engine", "ray", "--workers", "2",
                  "--quiet"]) == 0
-    assert rows(local) == rows(ray_out)
+    assert len(rows(local)) == 2 * 6 and rows(local) == rows(ray_out)
 
 
 def crash_or_answer(config, record, out, overwrite, cwd=None, log_level=0):
