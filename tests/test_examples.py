@@ -56,6 +56,10 @@ def test_cnn_real_tum(tmp_path):
     out = run("examples/cnn_real_tum.py", str(shared("tum_fr1_rpy_10hz")), "--out", str(tmp_path),
               "--train-fraction", "0.9", "--epochs", "1", "--runs", "1")
     assert "recall@1" in out and (tmp_path / "summary.json").exists()
+    out = run("examples/query_bias_check.py", str(tmp_path / "model"), str(tmp_path / "vo-rgbd"),
+              "--frames", "8")
+    query = out.splitlines()[-1].split()
+    assert query[0] == "query" and 0 <= float(query[-2]) <= 1 and 0 <= float(query[-1]) <= 1
 
 
 def main_synth(out) -> bool:
