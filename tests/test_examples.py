@@ -80,8 +80,12 @@ def test_filter_and_graph_benchmarks_run():
 
 def test_render_and_cnn_benchmarks_run(tmp_path):
     assert "frames/s" in run("benchmarks/synth_speed.py", "--frames", "10")
-    assert "wall / frame" in run("benchmarks/cnn_stages.py", "--frames", "10", "--out",
-                             str(tmp_path))
+    out = run("benchmarks/cnn_stages.py", "--frames", "20", "--out", str(tmp_path))
+    head = next(ln for ln in out.splitlines() if ln.startswith("| variant"))
+    row = next(ln for ln in out.splitlines() if ln.startswith("| default"))
+    cols = dict(zip([c.strip() for c in head.split("|")], [c.strip() for c in row.split("|")]))
+    # the default localizes most of a rendered loop (10 frames localized none: a weak check)
+    assert 0 < float(cols["median dt (m)"]) < 0.05 and float(cols["failures"]) < 0.5
 
 
 def test_localizer_and_noise_benchmarks_run():
