@@ -5,7 +5,9 @@ of the ground-truth errors (what the model should have found). Their product is 
 graph's stated covariance falls short (docs/RESULTS.md section 8). The last two columns take
 each sequence's mean out of the ground-truth errors (what a fit to the measurements cannot
 see): the correlation length of what is left, and the share of the errors' variance that the
-sequences' means carry (what ``prior_shared`` states).
+sequences' means carry (what ``prior_shared`` states), in the chart at each frame (body axes)
+and, for the translation alone, in the world frame (an offset of the map shows there even
+where the camera turns, which averages it out in body axes; TUM, docs/RESULTS.md section 8).
 
     python examples/prior_noise_check.py --scenes chess fire heads office
 """
@@ -37,7 +39,8 @@ def main() -> None:
                     help="the filter's measurement std (m and rad), the model's unit")
     a = ap.parse_args()
     print(f"{'stream':<18}{'tau measured':>13}{'tau truth':>10}{'truth/meas':>11}"
-          f"{'var truth/meas':>15}{'shortfall':>10}{'tau demeaned':>13}{'mean share':>11}")
+          f"{'var truth/meas':>15}{'shortfall':>10}{'tau demeaned':>13}{'mean share':>11}"
+          f"{'world t share':>14}")
     for scene in a.scenes:
         for m in a.methods:
             s = seven_scenes_stream(a.data, scene, m)
@@ -55,9 +58,11 @@ def main() -> None:
             var = np.trace(C) / np.trace(measured)
             t_ratio = tau / est.priors.inflation
             tau_d, share = segment_mean_share(x, s.frames.segments[v])
+            _, world = segment_mean_share(s.frames.t[v] - s.groundtruth.t[v],
+                                          s.frames.segments[v])
             print(f"{scene}_{m:<{17 - len(scene)}}{est.priors.inflation:>13.0f}{tau:>10.0f}"
                   f"{t_ratio:>11.2f}{var:>15.2f}{t_ratio * var:>10.2f}{tau_d:>13.0f}"
-                  f"{share:>11.2f}")
+                  f"{share:>11.2f}{world:>14.2f}")
 
 
 if __name__ == "__main__":

@@ -43,6 +43,7 @@ def test_compare_and_bound(tmp_path):
     row = out.splitlines()[1].split()
     assert row[0] == "heads_dsac_rgb" and float(row[1]) >= 1 and float(row[2]) >= 1
     assert float(row[6]) >= 1 and 0 <= float(row[7]) < 1         # demeaned tau, mean share
+    assert 0 <= float(row[8]) < 1                                  # the world frame's share
 
 
 @pytest.mark.slow
