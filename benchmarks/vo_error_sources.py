@@ -70,10 +70,10 @@ def err(R, t, Rg, tg) -> tuple[float, float]:
     return float(np.linalg.norm(t - tg) * 1e3), float(np.degrees(rotation_angle(R.T @ Rg)))
 
 
-def klt_dense_pairs(ds, cfg: VOConfig, max_pairs: int) -> list[tuple]:
-    """``(R, t, e, R_gt, t_gt)`` of consecutive pairs where the KLT fit and the dense search
-    both gave a pose within 5 cm of each other: the KLT pose, the dense pose's local
-    coordinates ``e`` about it, and the ground-truth relative pose."""
+def klt_dense_pairs(ds, cfg: VOConfig, max_pairs: int) -> tuple[np.ndarray, ...]:
+    """``(R, t, e, R_gt, t_gt)``, stacked over the consecutive pairs where the KLT fit and the
+    dense search both gave a pose within 5 cm of each other: the KLT pose, the dense pose's
+    local coordinates ``e`` about it, and the ground-truth relative pose."""
     vo = RGBDOdometry(ds.camera, cfg)
     P = ds.poses()
     out = []
@@ -90,20 +90,25 @@ def klt_dense_pairs(ds, cfg: VOConfig, max_pairs: int) -> list[tuple]:
                     out.append((fit[0], fit[1], e) +
                                between(P.R[k - 1], P.t[k - 1], P.R[k], P.t[k]))
         prev = (g, d)
-    return out
+    if not out:
+        return (np.zeros((0, 3, 3)), np.zeros((0, 3)), np.zeros((0, 6)), np.zeros((0, 3, 3)),
+                np.zeros((0, 3)))
+    return tuple(np.array(x) for x in zip(*out))
 
 
-def blend_weights(pairs: list[tuple]) -> np.ndarray:
+def blend_weights(R, t, e, Rg, tg) -> np.ndarray:
     """Per axis, the weight ``w`` in [0, 1] of the dense pose that minimizes the squared error
-    of ``e_klt - w * e`` (``e``: the dense pose about the KLT one, ``e_klt``: the KLT pose's
-    error, both local coordinates; least squares over the pairs)."""
-    ek = np.array([local_coordinates(R, t, Rg, tg) for R, t, _, Rg, tg in pairs])
-    e = np.array([p[2] for p in pairs])
+    of ``e_klt - w * e`` over the pairs (``e``: the dense pose about the KLT one, ``e_klt``:
+    the KLT pose's error, both local coordinates; least squares)."""
+    ek = local_coordinates(R, t, Rg, tg)
     return np.clip((ek * e).sum(0) / (e * e).sum(0), 0.0, 1.0)
 
 
-def blend_rows(pairs: list[tuple], w: np.ndarray) -> list[tuple[float, float]]:
-    return [err(*retract(R, t, w * e), Rg, tg) for R, t, e, Rg, tg in pairs]
+def blend_rows(R, t, e, Rg, tg, w: np.ndarray) -> np.ndarray:
+    """Per pair, the translation (mm) and rotation (deg) error of ``U_klt Exp(w * e)``."""
+    Rb, tb = retract(R, t, w * e)
+    return np.c_[np.linalg.norm(tb - tg, axis=1) * 1e3,
+                 np.degrees(rotation_angle(np.swapaxes(Rb, -1, -2) @ Rg))]
 
 
 def main() -> None:
@@ -252,13 +257,14 @@ def main() -> None:
         # 4. the two estimators together, the blend learned on the first part
         tr, qu = (klt_dense_pairs(p, VOConfig(), n) for p, n in
                   ((train, a.calibration_pairs), (ds, len(ds))))
-        if len(tr) < 2 or len(qu) < 2:
+        if min(len(tr[0]), len(qu[0])) < 2:
             print("-- too few pairs with both poses for the blend")
             continue
-        ek = np.array([local_coordinates(R, t, Rg, tg) for R, t, _, Rg, tg in qu])
-        ed = np.array([local_coordinates(*retract(R, t, e), Rg, tg) for R, t, e, Rg, tg in qu])
-        w = blend_weights(tr)
-        print(f"-- KLT and dense poses together ({len(tr)} first-part pairs, {len(qu)} query "
+        R, t, e, Rg, tg = qu
+        ek = local_coordinates(R, t, Rg, tg)
+        ed = local_coordinates(*retract(R, t, e), Rg, tg)
+        w = blend_weights(*tr)
+        print(f"-- KLT and dense poses together ({len(tr[0])} first-part pairs, {len(R)} query "
               "pairs with both)")
         print("   error correlation per axis (query), rotation x y z, translation x y z: "
               + " ".join(f"{np.corrcoef(ek[:, i], ed[:, i])[0, 1]:+.2f}" for i in range(6)))
@@ -266,7 +272,7 @@ def main() -> None:
               + " ".join(f"{v:.2f}" for v in w))
         for name, wv in (("klt", np.zeros(6)), ("dense", np.ones(6)), ("blend, learned", w),
                          ("blend, translation only", np.r_[np.zeros(3), w[3:]])):
-            print(f"   {name:<24} {stats(blend_rows(qu, wv))}")
+            print(f"   {name:<24} {stats(blend_rows(*qu, wv))}")
 
 
 if __name__ == "__main__":

@@ -26,7 +26,9 @@ from hybridloc.lie.geometry import local_coordinates
 
 
 def mean_share(e: np.ndarray) -> float:
-    """``|mean(e)|^2 / mean(|e|^2)`` over the rows of ``e`` (N, 3)."""
+    """``|mean(e)|^2 / mean(|e|^2)`` over the rows of ``e`` (N, 3): every frame counts, gross
+    failures too (``segment_mean_share``, which ``prior_noise_check.py`` prints, takes the
+    robust inliers' mean and covariance instead)."""
     return float((e.mean(0) ** 2).sum() / (e ** 2).sum(1).mean())
 
 
@@ -62,7 +64,7 @@ def main() -> None:
     g = read_tum(a.run / "groundtruth.txt")
     iq, ig = associate(q.timestamps, g.timestamps)
     qw = q.t[iq] - g.t[ig]
-    qb = np.array([local_coordinates(g.R[j], g.t[j], q.R[i], q.t[i])[3:] for i, j in zip(iq, ig)])
+    qb = local_coordinates(g.R[ig], g.t[ig], q.R[iq], q.t[iq])[:, 3:]
     print(f"{'frames':<10}{'count':>7}   {'mean error (world x, y, z)':<27}{'median |e|, mm':>15}"
           f"{'share world':>13}{'share body':>12}")
     if len(world) >= 2:
