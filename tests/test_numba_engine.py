@@ -43,6 +43,33 @@ def hard_poses(rng, n):
     return np.ascontiguousarray(R), t, xi
 
 
+def test_lane_transcendentals_are_within_two_ulp_of_numpy(rng):
+    """The branch-free atan2, sin and cos that let the kernels' loops vectorize, against numpy's
+    (libm's) on angles and ratios over many orders of magnitude and at the octant edges."""
+    from numba import njit
+
+    @njit
+    def run(s, c, x, at, sn, cs):
+        for i in range(len(s)):
+            at[i] = K._atan2_pos(s[i], c[i])
+            sn[i], cs[i] = K._sincos(x[i])
+
+    n = 200_000
+    s = np.abs(rng.normal(size=n)) * np.exp(rng.uniform(-30, 5, n))
+    c = rng.normal(size=n) * np.exp(rng.uniform(-30, 5, n))
+    edges = np.array([0.0, 1.0, 0.0, 0.0, 1.0, 1.0, 0.66, 1.0, 1e-300])
+    s[:9], c[:9] = edges, np.array([1.0, 0.0, -1.0, 0.0, 1.0, -1.0, 1.0, 0.66, -1.0])
+    x = np.concatenate([rng.uniform(-60, 60, n // 2), rng.normal(scale=1e-3, size=n // 2)])
+    x[:8] = np.arange(8) * np.pi / 4                       # the octant boundaries
+    at, sn, cs = np.empty(n), np.empty(n), np.empty(n)
+    run(s, c, x, at, sn, cs)
+    ref = np.arctan2(s, c)
+    assert (np.abs(at - ref) <= 2 * np.spacing(np.abs(ref))).all()
+    # an absolute bound: near a zero of sin or cos the reduction's own rounding is the limit
+    np.testing.assert_allclose(sn, np.sin(x), rtol=4.5e-16, atol=2.3e-16)
+    np.testing.assert_allclose(cs, np.cos(x), rtol=4.5e-16, atol=2.3e-16)
+
+
 @pytest.mark.parametrize("n", COUNTS)
 def test_geometry_kernels_equal_numpy(n, rng):
     R, t, xi = hard_poses(rng, n)

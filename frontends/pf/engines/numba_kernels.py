@@ -3,9 +3,10 @@
 The numpy engine runs a filter step as about two hundred array passes over the particles; each
 kernel here is one pass that does a whole stage per particle (the motion model, the measurement
 residual and its Mahalanobis norm, the moments of an estimate), in parallel over particles.
-The formulas are those of :mod:`hybridloc.lie.geometry` and :mod:`hybridloc.lie.means`, written
-for one pose at a time (the same branches: Taylor series below 1e-3 rad, the axis from the symmetric
-part above ``cos < -0.9``), so a kernel equals its numpy counterpart to rounding (tested).
+The formulas are those of :mod:`hybridloc.lie.geometry` and :mod:`hybridloc.lie.means` (the same
+branches: Taylor series below 1e-3 rad, the axis from the symmetric part above ``cos < -0.9``),
+so a kernel equals its numpy counterpart to rounding (tested). The hot loops run over blocks of
+particles as vector lanes (see "blocks of particles as lanes" below).
 
 Conventions are the project's: poses ``(R (N,3,3), t (N,3))`` camera-to-world, tangent vectors
 ``[omega, v]`` in the body frame (gtsam's chart); the paper's twist ``[v, omega]`` only where
@@ -94,13 +95,6 @@ def _log_sc(m00, m01, m02, m10, m11, m12, m20, m21, m22):
 
 
 @njit(inline="always", **_jit)
-def _log(m00, m01, m02, m10, m11, m12, m20, m21, m22):
-    """so3_log of a rotation given row major: the rotation vector (3-tuple)."""
-    w0, w1, w2, _, _ = _log_sc(m00, m01, m02, m10, m11, m12, m20, m21, m22)
-    return w0, w1, w2
-
-
-@njit(inline="always", **_jit)
 def _jinv_apply(w0, w1, w2, st, ct, v0, v1, v2):
     """``V(w)^-1 v`` given ``sin, cos`` of the angle of ``w``."""
     t2 = w0 * w0 + w1 * w1 + w2 * w2
@@ -115,79 +109,6 @@ def _jinv_apply(w0, w1, w2, st, ct, v0, v1, v2):
     wv = w0 * v0 + w1 * v1 + w2 * v2
     return (v0 - 0.5 * x0 + d * (w0 * wv - t2 * v0), v1 - 0.5 * x1 + d * (w1 * wv - t2 * v1),
             v2 - 0.5 * x2 + d * (w2 * wv - t2 * v2))
-
-
-@njit(inline="always", **_jit)
-def _jacobian_apply(w0, w1, w2, v0, v1, v2):
-    """``V(w) v`` (geometry._left_jacobian_apply)."""
-    t2 = w0 * w0 + w1 * w1 + w2 * w2
-    theta = math.sqrt(t2)
-    x0 = w1 * v2 - w2 * v1
-    x1 = w2 * v0 - w0 * v2
-    x2 = w0 * v1 - w1 * v0
-    wv = w0 * v0 + w1 * v1 + w2 * v2
-    q0, q1, q2 = w0 * wv - t2 * v0, w1 * wv - t2 * v1, w2 * wv - t2 * v2
-    _, b, c = _coeffs(theta)
-    return v0 + b * x0 + c * q0, v1 + b * x1 + c * q1, v2 + b * x2 + c * q2
-
-
-@njit(inline="always", **_jit)
-def _local(Ra, ta, Rb, tb):
-    """``Log(a^-1 b)`` as a 6-tuple ``[omega, v]`` (gtsam chart)."""
-    m00 = Ra[0, 0] * Rb[0, 0] + Ra[1, 0] * Rb[1, 0] + Ra[2, 0] * Rb[2, 0]
-    m01 = Ra[0, 0] * Rb[0, 1] + Ra[1, 0] * Rb[1, 1] + Ra[2, 0] * Rb[2, 1]
-    m02 = Ra[0, 0] * Rb[0, 2] + Ra[1, 0] * Rb[1, 2] + Ra[2, 0] * Rb[2, 2]
-    m10 = Ra[0, 1] * Rb[0, 0] + Ra[1, 1] * Rb[1, 0] + Ra[2, 1] * Rb[2, 0]
-    m11 = Ra[0, 1] * Rb[0, 1] + Ra[1, 1] * Rb[1, 1] + Ra[2, 1] * Rb[2, 1]
-    m12 = Ra[0, 1] * Rb[0, 2] + Ra[1, 1] * Rb[1, 2] + Ra[2, 1] * Rb[2, 2]
-    m20 = Ra[0, 2] * Rb[0, 0] + Ra[1, 2] * Rb[1, 0] + Ra[2, 2] * Rb[2, 0]
-    m21 = Ra[0, 2] * Rb[0, 1] + Ra[1, 2] * Rb[1, 1] + Ra[2, 2] * Rb[2, 1]
-    m22 = Ra[0, 2] * Rb[0, 2] + Ra[1, 2] * Rb[1, 2] + Ra[2, 2] * Rb[2, 2]
-    d0, d1, d2 = tb[0] - ta[0], tb[1] - ta[1], tb[2] - ta[2]
-    u0 = Ra[0, 0] * d0 + Ra[1, 0] * d1 + Ra[2, 0] * d2
-    u1 = Ra[0, 1] * d0 + Ra[1, 1] * d1 + Ra[2, 1] * d2
-    u2 = Ra[0, 2] * d0 + Ra[1, 2] * d1 + Ra[2, 2] * d2
-    w0, w1, w2, st, ct = _log_sc(m00, m01, m02, m10, m11, m12, m20, m21, m22)
-    v0, v1, v2 = _jinv_apply(w0, w1, w2, st, ct, u0, u1, u2)
-    return w0, w1, w2, v0, v1, v2
-
-
-@njit(inline="always", **_jit)
-def _se3_log(R, t):
-    """``Log(x)`` of one pose ``(R (3,3), t (3,))`` as a 6-tuple ``[omega, v]``."""
-    w0, w1, w2, st, ct = _log_sc(R[0, 0], R[0, 1], R[0, 2], R[1, 0], R[1, 1], R[1, 2],
-                                 R[2, 0], R[2, 1], R[2, 2])
-    v0, v1, v2 = _jinv_apply(w0, w1, w2, st, ct, t[0], t[1], t[2])
-    return w0, w1, w2, v0, v1, v2
-
-
-@njit(inline="always", **_jit)
-def _retract_into(R, t, x0, x1, x2, x3, x4, x5, Ro, to):
-    """``(Ro, to) = (R, t) Exp(x)``, ``R`` given as a 9-tuple row major."""
-    e = _exp(x0, x1, x2)
-    u0, u1, u2 = _jacobian_apply(x0, x1, x2, x3, x4, x5)
-    for a in range(3):
-        r0, r1, r2 = R[3 * a], R[3 * a + 1], R[3 * a + 2]
-        to[a] = r0 * u0 + r1 * u1 + r2 * u2 + t[a]
-        Ro[a, 0] = r0 * e[0] + r1 * e[3] + r2 * e[6]
-        Ro[a, 1] = r0 * e[1] + r1 * e[4] + r2 * e[7]
-        Ro[a, 2] = r0 * e[2] + r1 * e[5] + r2 * e[8]
-
-
-@njit(inline="always", **_jit)
-def _rows9(R):
-    return (R[0, 0], R[0, 1], R[0, 2], R[1, 0], R[1, 1], R[1, 2], R[2, 0], R[2, 1], R[2, 2])
-
-
-@njit(inline="always", **_jit)
-def _mahalanobis2(W, e):
-    """``|W e|^2`` for the 6x6 whitening ``W`` and a 6-tuple ``e``."""
-    m2 = 0.0
-    for j in range(6):
-        z = (W[j, 0] * e[0] + W[j, 1] * e[1] + W[j, 2] * e[2] + W[j, 3] * e[3] +
-             W[j, 4] * e[4] + W[j, 5] * e[5])
-        m2 += z * z
-    return m2
 
 
 @njit(inline="always", **_jit)
@@ -211,93 +132,353 @@ def _unpack2(acc, out):
             k += 1
 
 
+# ------------------------------------------------------------------ blocks of particles as lanes
+# The hot kernels run over blocks of BLOCK particles held as rows (structure of arrays): each
+# branch of the one-pose formulas above is a select there and each transcendental a polynomial
+# (Cephes' atan, sin and cos, within 2 ulp of libm), so that LLVM vectorizes the loop across
+# particles (4 float64 lanes with AVX2; llvmlite's PyPI build has no SVML for libm's calls).
+# Lanes near pi (cos < NEAR_PI_COS: the axis from the symmetric part) are redone by the one-pose
+# functions after the vectorized loop. Block buffers: ``buf`` (12, BLOCK) a pose per column (the
+# rotation row major, then the translation), ``e`` (6, BLOCK) a tangent vector per column.
+
+BLOCK = 128
+B = BLOCK
+LANE_ROWS = 18      # a block's lanes, one flat array: rows 0-11 a pose, rows 12-17 a tangent vector
+
+_AT_P = (-8.750608600031904122785e-1, -1.615753718733365076637e1, -7.500855792314704667340e1,
+         -1.228866684490136173410e2, -6.485021904942025371773e1)
+_AT_Q = (2.485846490142306297962e1, 1.650270098316988542046e2, 4.328810604912902668951e2,
+         4.853903996359136964868e2, 1.945506571482613964425e2)
+_MOREBITS = 6.123233995736765886130e-17
+_SIN_C = (1.58962301576546568060e-10, -2.50507477628578072866e-8, 2.75573136213857245213e-6,
+          -1.98412698295895385996e-4, 8.33333333332211858878e-3, -1.66666666666666307295e-1)
+_COS_C = (-1.13585365213876817300e-11, 2.08757008419747316778e-9, -2.75573141792967388112e-7,
+          2.48015872888517045348e-5, -1.38888888888730564116e-3, 4.16666666666665929218e-2)
+_DP1, _DP2, _DP3 = 7.85398125648498535156e-1, 3.77489470793079817668e-8, 2.69515142907905952645e-15
+_FOUR_OVER_PI = 4 / math.pi
+
+
+@njit(inline="always", **_jit)
+def _atan2_pos(s, c):
+    """``atan2(s, c)`` for ``s >= 0`` without branches: Cephes' atan of ``min/max`` of
+    ``s, |c|`` (reduced by pi/4 above 0.66), then the octant by selects."""
+    ac = abs(c)
+    x = min(s, ac) / max(max(s, ac), 1e-300)           # in [0, 1]
+    red = x > 0.66
+    xr = (x - 1) / (x + 1) if red else x
+    z = xr * xr
+    pz = (((_AT_P[0] * z + _AT_P[1]) * z + _AT_P[2]) * z + _AT_P[3]) * z + _AT_P[4]
+    qz = ((((z + _AT_Q[0]) * z + _AT_Q[1]) * z + _AT_Q[2]) * z + _AT_Q[3]) * z + _AT_Q[4]
+    r = xr * (z * pz / qz) + xr
+    r = (r + 0.5 * _MOREBITS) + math.pi / 4 if red else r
+    r = (math.pi / 2 - r) + _MOREBITS if s > ac else r      # pi/2 = math.pi/2 + _MOREBITS
+    return (math.pi - r) + 2 * _MOREBITS if c < 0 else r
+
+
+@njit(inline="always", **_jit)
+def _sincos(x):
+    """``sin x, cos x`` without branches: Cephes' reduction by pi/4 (three-part pi) and its
+    polynomials on [-pi/4, pi/4], the quadrant by selects (accurate for |x| < 1e9)."""
+    ax = abs(x)
+    y = np.floor(ax * _FOUR_OVER_PI)
+    y = y + (y - 2 * np.floor(0.5 * y))               # to the even octant
+    q = y - 8 * np.floor(0.125 * y)                   # 0, 2, 4 or 6
+    z = ((ax - y * _DP1) - y * _DP2) - y * _DP3
+    zz = z * z
+    ps = z + z * zz * (((((_SIN_C[0] * zz + _SIN_C[1]) * zz + _SIN_C[2]) * zz + _SIN_C[3]) * zz
+                        + _SIN_C[4]) * zz + _SIN_C[5])
+    pc = 1.0 - 0.5 * zz + zz * zz * (((((_COS_C[0] * zz + _COS_C[1]) * zz + _COS_C[2]) * zz
+                                       + _COS_C[3]) * zz + _COS_C[4]) * zz + _COS_C[5])
+    swap = (q == 2.0) | (q == 6.0)
+    s = pc if swap else ps
+    c = ps if swap else pc
+    s = -s if q >= 4.0 else s
+    c = -c if (q == 2.0) | (q == 4.0) else c
+    return (-s if x < 0 else s), c
+
+
+@njit(**_jit)
+def _log_lanes(L, m):
+    """Rows 12-17 of the lanes ``j < m``: ``Log`` (``[omega, v]``) of the poses in rows 0-11;
+    :func:`_log_sc` and :func:`_jinv_apply` as one vectorized loop, lanes near pi redone by
+    those two."""
+    nfix = 0
+    for j in range(m):
+        m00, m01, m02 = L[j], L[1 * B + j], L[2 * B + j]
+        m10, m11, m12 = L[3 * B + j], L[4 * B + j], L[5 * B + j]
+        m20, m21, m22 = L[6 * B + j], L[7 * B + j], L[8 * B + j]
+        s0 = 0.5 * (m21 - m12)
+        s1 = 0.5 * (m02 - m20)
+        s2 = 0.5 * (m10 - m01)
+        cos = min(max((m00 + m11 + m22 - 1) / 2, -1.0), 1.0)
+        sin = math.sqrt(s0 * s0 + s1 * s1 + s2 * s2)
+        theta = _atan2_pos(sin, cos)
+        r = math.sqrt(sin * sin + cos * cos)
+        st, ct = sin / r, cos / r
+        t2 = theta * theta
+        ratio = 1 + t2 / 6 + 7 * t2 * t2 / 360 if theta < SMALL else theta / max(sin, 1e-300)
+        w0, w1, w2 = ratio * s0, ratio * s1, ratio * s2
+        v0, v1, v2 = L[9 * B + j], L[10 * B + j], L[11 * B + j]
+        q2 = w0 * w0 + w1 * w1 + w2 * w2
+        th = math.sqrt(q2)
+        d = 1 / 12 + q2 / 720 + q2 * q2 / 30240 if th < SMALL else \
+            (1 - th * st / (2 * (1 - ct))) / q2
+        x0 = w1 * v2 - w2 * v1
+        x1 = w2 * v0 - w0 * v2
+        x2 = w0 * v1 - w1 * v0
+        wv = w0 * v0 + w1 * v1 + w2 * v2
+        L[12 * B + j], L[13 * B + j], L[14 * B + j] = w0, w1, w2
+        L[15 * B + j] = v0 - 0.5 * x0 + d * (w0 * wv - q2 * v0)
+        L[16 * B + j] = v1 - 0.5 * x1 + d * (w1 * wv - q2 * v1)
+        L[17 * B + j] = v2 - 0.5 * x2 + d * (w2 * wv - q2 * v2)
+        if cos < NEAR_PI_COS:
+            nfix += 1
+    if nfix:
+        for j in range(m):
+            if min(max((L[j] + L[4 * B + j] + L[8 * B + j] - 1) / 2, -1.0), 1.0) < NEAR_PI_COS:
+                w0, w1, w2, st, ct = _log_sc(L[j], L[1 * B + j], L[2 * B + j], L[3 * B + j],
+                                             L[4 * B + j], L[5 * B + j], L[6 * B + j], L[7 * B + j],
+                                             L[8 * B + j])
+                v0, v1, v2 = _jinv_apply(w0, w1, w2, st, ct, L[9 * B + j], L[10 * B + j],
+                                         L[11 * B + j])
+                for k, x in enumerate((w0, w1, w2, v0, v1, v2)):
+                    L[(12 + k) * B + j] = x
+
+
+@njit(**_jit)
+def _exp_lanes(L, m):
+    """Rows 0-11 of the lanes ``j < m``: ``Exp`` of the tangent vectors in rows 12-17, :func:`_exp`
+    and ``V(omega) v`` as
+    one vectorized loop (the rotation row major, then ``V(omega) v``)."""
+    for j in range(m):
+        w0, w1, w2 = L[12 * B + j], L[13 * B + j], L[14 * B + j]
+        v0, v1, v2 = L[15 * B + j], L[16 * B + j], L[17 * B + j]
+        t2 = w0 * w0 + w1 * w1 + w2 * w2
+        theta = math.sqrt(t2)
+        s, c = _sincos(theta)
+        small = theta < SMALL
+        a = 1 - t2 / 6 + t2 * t2 / 120 if small else s / theta
+        b = 0.5 - t2 / 24 + t2 * t2 / 720 if small else (1 - c) / t2
+        g = 1 / 6 - t2 / 120 + t2 * t2 / 5040 if small else (theta - s) / (theta * t2)
+        bxy, bxz, byz = b * w0 * w1, b * w0 * w2, b * w1 * w2
+        L[j], L[1 * B + j], L[2 * B + j] = c + b * w0 * w0, bxy - a * w2, bxz + a * w1
+        L[3 * B + j], L[4 * B + j], L[5 * B + j] = bxy + a * w2, c + b * w1 * w1, byz - a * w0
+        L[6 * B + j], L[7 * B + j], L[8 * B + j] = bxz - a * w1, byz + a * w0, c + b * w2 * w2
+        x0 = w1 * v2 - w2 * v1
+        x1 = w2 * v0 - w0 * v2
+        x2 = w0 * v1 - w1 * v0
+        wv = w0 * v0 + w1 * v1 + w2 * v2
+        L[9 * B + j] = v0 + b * x0 + g * (w0 * wv - t2 * v0)
+        L[10 * B + j] = v1 + b * x1 + g * (w1 * wv - t2 * v1)
+        L[11 * B + j] = v2 + b * x2 + g * (w2 * wv - t2 * v2)
+
+
+@njit(**_jit)
+def _euler_lanes(L, m):
+    """Rows 0-8: the rotation of the paper's eq. (2) of the angles ``roll, pitch, yaw`` in rows
+    12-14 (``Rz(yaw) Ry(pitch) Rx(roll)``, row major)."""
+    for j in range(m):
+        sr, cr = _sincos(L[12 * B + j])
+        sp, cp = _sincos(L[13 * B + j])
+        sy, cy = _sincos(L[14 * B + j])
+        L[j], L[B + j] = cy * cp, cy * sp * sr - sy * cr
+        L[2 * B + j] = cy * sp * cr + sy * sr
+        L[3 * B + j], L[4 * B + j] = sy * cp, sy * sp * sr + cy * cr
+        L[5 * B + j] = sy * sp * cr - cy * sr
+        L[6 * B + j], L[7 * B + j], L[8 * B + j] = -sp, cp * sr, cp * cr
+
+
+@njit(**_jit)
+def _sincos_lanes(L, m):
+    """Rows 0-2 and 3-5: the sines and cosines of rows 12-14."""
+    for j in range(m):
+        L[j], L[3 * B + j] = _sincos(L[12 * B + j])
+        L[B + j], L[4 * B + j] = _sincos(L[13 * B + j])
+        L[2 * B + j], L[5 * B + j] = _sincos(L[14 * B + j])
+
+
+@njit(inline="always", **_jit)
+def _fill_inv_mul(Ra, ta, R, t, b0, m, L):
+    """Rows 0-11: ``a^-1 x_(b0+j)`` for a fixed pose ``a``."""
+    for j in range(m):
+        i = b0 + j
+        for c in range(3):
+            for k in range(3):
+                L[(3 * c + k) * B + j] = Ra[0, c] * R[i, 0, k] + Ra[1, c] * R[i, 1, k] + \
+                    Ra[2, c] * R[i, 2, k]
+        d0, d1, d2 = t[i, 0] - ta[0], t[i, 1] - ta[1], t[i, 2] - ta[2]
+        for c in range(3):
+            L[(9 + c) * B + j] = Ra[0, c] * d0 + Ra[1, c] * d1 + Ra[2, c] * d2
+
+
+@njit(inline="always", **_jit)
+def _fill_inv_mul_by(R, t, Rb, tb, b0, m, L):
+    """``L[(:) * B + j] = x_(b0+j)^-1 b`` for a fixed pose ``b``."""
+    for j in range(m):
+        i = b0 + j
+        for c in range(3):
+            for k in range(3):
+                L[(3 * c + k) * B + j] = R[i, 0, c] * Rb[0, k] + R[i, 1, c] * Rb[1, k] + \
+                    R[i, 2, c] * Rb[2, k]
+        d0, d1, d2 = tb[0] - t[i, 0], tb[1] - t[i, 1], tb[2] - t[i, 2]
+        for c in range(3):
+            L[(9 + c) * B + j] = R[i, 0, c] * d0 + R[i, 1, c] * d1 + R[i, 2, c] * d2
+
+
+@njit(inline="always", **_jit)
+def _fill_pose(R, t, b0, m, L):
+    """``L[(:) * B + j] = x_(b0+j)``."""
+    for j in range(m):
+        i = b0 + j
+        for c in range(3):
+            for k in range(3):
+                L[(3 * c + k) * B + j] = R[i, c, k]
+            L[(9 + c) * B + j] = t[i, c]
+
+
+@njit(inline="always", **_jit)
+def _compose_into(R, t, b0, m, L, Ro, to):
+    """``(Ro, to)[b0+j] = x_(b0+j) L[(:) * B + j]`` ."""
+    for j in range(m):
+        i = b0 + j
+        u0, u1, u2 = L[9 * B + j], L[10 * B + j], L[11 * B + j]
+        for a in range(3):
+            r0, r1, r2 = R[i, a, 0], R[i, a, 1], R[i, a, 2]
+            to[i, a] = r0 * u0 + r1 * u1 + r2 * u2 + t[i, a]
+            Ro[i, a, 0] = r0 * L[j] + r1 * L[3 * B + j] + r2 * L[6 * B + j]
+            Ro[i, a, 1] = r0 * L[1 * B + j] + r1 * L[4 * B + j] + r2 * L[7 * B + j]
+            Ro[i, a, 2] = r0 * L[2 * B + j] + r1 * L[5 * B + j] + r2 * L[8 * B + j]
+
+
 # ----------------------------------------------------------------------- elementwise kernels
 
 def _paper_motion(R, t, C, s, noise, Ro, to):
     """The paper's eq. (3): ``c = C + s noise_i``, ``R_i eq2(c[3:])``, ``t_i + c[:3]``."""
     n = len(t)
     for ch in prange(CHUNKS):
-        for i in range(ch * n // CHUNKS, (ch + 1) * n // CHUNKS):
-            r = C[3] + noise[i, 3] * s[3]
-            p = C[4] + noise[i, 4] * s[4]
-            y = C[5] + noise[i, 5] * s[5]
-            cr, sr, cp, sp = math.cos(r), math.sin(r), math.cos(p), math.sin(p)
-            cy, sy = math.cos(y), math.sin(y)
-            e00, e01, e02 = cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr
-            e10, e11, e12 = sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr
-            e20, e21, e22 = -sp, cp * sr, cp * cr
-            for a in range(3):
-                x0, x1, x2 = R[i, a, 0], R[i, a, 1], R[i, a, 2]
-                Ro[i, a, 0] = x0 * e00 + x1 * e10 + x2 * e20
-                Ro[i, a, 1] = x0 * e01 + x1 * e11 + x2 * e21
-                Ro[i, a, 2] = x0 * e02 + x1 * e12 + x2 * e22
-                to[i, a] = t[i, a] + (C[a] + noise[i, a] * s[a])
+        lo, hi = ch * n // CHUNKS, (ch + 1) * n // CHUNKS
+        L = np.empty(LANE_ROWS * BLOCK)
+        for b0 in range(lo, hi, BLOCK):
+            m = min(BLOCK, hi - b0)
+            for j in range(m):
+                for k in range(3):
+                    L[(12 + k) * B + j] = C[3 + k] + noise[b0 + j, 3 + k] * s[3 + k]
+            _euler_lanes(L, m)
+            for j in range(m):
+                i = b0 + j
+                for a in range(3):
+                    x0, x1, x2 = R[i, a, 0], R[i, a, 1], R[i, a, 2]
+                    Ro[i, a, 0] = x0 * L[j] + x1 * L[3 * B + j] + x2 * L[6 * B + j]
+                    Ro[i, a, 1] = x0 * L[1 * B + j] + x1 * L[4 * B + j] + x2 * L[7 * B + j]
+                    Ro[i, a, 2] = x0 * L[2 * B + j] + x1 * L[5 * B + j] + x2 * L[8 * B + j]
+                    to[i, a] = t[i, a] + (C[a] + noise[i, a] * s[a])
 
 
 def _body_motion(R, t, UR, Ut, LT, noise, Ro, to):
     """``x U Exp(L noise_i)`` per particle (motion.apply_body_motion); ``LT = L^T``."""
     n = len(t)
     for ch in prange(CHUNKS):
-        for i in range(ch * n // CHUNKS, (ch + 1) * n // CHUNKS):
-            x0 = x1 = x2 = x3 = x4 = x5 = 0.0
-            for k in range(6):
-                g = noise[i, k]
-                x0 += g * LT[k, 0]
-                x1 += g * LT[k, 1]
-                x2 += g * LT[k, 2]
-                x3 += g * LT[k, 3]
-                x4 += g * LT[k, 4]
-                x5 += g * LT[k, 5]
-            R1 = (R[i, 0, 0] * UR[0, 0] + R[i, 0, 1] * UR[1, 0] + R[i, 0, 2] * UR[2, 0],
-                  R[i, 0, 0] * UR[0, 1] + R[i, 0, 1] * UR[1, 1] + R[i, 0, 2] * UR[2, 1],
-                  R[i, 0, 0] * UR[0, 2] + R[i, 0, 1] * UR[1, 2] + R[i, 0, 2] * UR[2, 2],
-                  R[i, 1, 0] * UR[0, 0] + R[i, 1, 1] * UR[1, 0] + R[i, 1, 2] * UR[2, 0],
-                  R[i, 1, 0] * UR[0, 1] + R[i, 1, 1] * UR[1, 1] + R[i, 1, 2] * UR[2, 1],
-                  R[i, 1, 0] * UR[0, 2] + R[i, 1, 1] * UR[1, 2] + R[i, 1, 2] * UR[2, 2],
-                  R[i, 2, 0] * UR[0, 0] + R[i, 2, 1] * UR[1, 0] + R[i, 2, 2] * UR[2, 0],
-                  R[i, 2, 0] * UR[0, 1] + R[i, 2, 1] * UR[1, 1] + R[i, 2, 2] * UR[2, 1],
-                  R[i, 2, 0] * UR[0, 2] + R[i, 2, 1] * UR[1, 2] + R[i, 2, 2] * UR[2, 2])
-            t1 = (R[i, 0, 0] * Ut[0] + R[i, 0, 1] * Ut[1] + R[i, 0, 2] * Ut[2] + t[i, 0],
-                  R[i, 1, 0] * Ut[0] + R[i, 1, 1] * Ut[1] + R[i, 1, 2] * Ut[2] + t[i, 1],
-                  R[i, 2, 0] * Ut[0] + R[i, 2, 1] * Ut[1] + R[i, 2, 2] * Ut[2] + t[i, 2])
-            _retract_into(R1, t1, x0, x1, x2, x3, x4, x5, Ro[i], to[i])
+        lo, hi = ch * n // CHUNKS, (ch + 1) * n // CHUNKS
+        L = np.empty(LANE_ROWS * BLOCK)
+        for b0 in range(lo, hi, BLOCK):
+            m = min(BLOCK, hi - b0)
+            for j in range(m):
+                i = b0 + j
+                x0 = x1 = x2 = x3 = x4 = x5 = 0.0
+                for k in range(6):
+                    g = noise[i, k]
+                    x0 += g * LT[k, 0]
+                    x1 += g * LT[k, 1]
+                    x2 += g * LT[k, 2]
+                    x3 += g * LT[k, 3]
+                    x4 += g * LT[k, 4]
+                    x5 += g * LT[k, 5]
+                L[12 * B + j], L[13 * B + j], L[14 * B + j] = x0, x1, x2
+                L[15 * B + j], L[16 * B + j], L[17 * B + j] = x3, x4, x5
+            _exp_lanes(L, m)
+            for j in range(m):
+                i = b0 + j
+                u0, u1, u2 = L[9 * B + j], L[10 * B + j], L[11 * B + j]
+                for a in range(3):
+                    # the row of x U, then of (x U) Exp(.)
+                    r0 = R[i, a, 0] * UR[0, 0] + R[i, a, 1] * UR[1, 0] + R[i, a, 2] * UR[2, 0]
+                    r1 = R[i, a, 0] * UR[0, 1] + R[i, a, 1] * UR[1, 1] + R[i, a, 2] * UR[2, 1]
+                    r2 = R[i, a, 0] * UR[0, 2] + R[i, a, 1] * UR[1, 2] + R[i, a, 2] * UR[2, 2]
+                    ta = R[i, a, 0] * Ut[0] + R[i, a, 1] * Ut[1] + R[i, a, 2] * Ut[2] + t[i, a]
+                    to[i, a] = r0 * u0 + r1 * u1 + r2 * u2 + ta
+                    Ro[i, a, 0] = r0 * L[j] + r1 * L[3 * B + j] + r2 * L[6 * B + j]
+                    Ro[i, a, 1] = r0 * L[1 * B + j] + r1 * L[4 * B + j] + r2 * L[7 * B + j]
+                    Ro[i, a, 2] = r0 * L[2 * B + j] + r1 * L[5 * B + j] + r2 * L[8 * B + j]
 
 
 def _retract_rows(R, t, xi, Ro, to):
     """``(Ro, to)[i] = x_i Exp(xi_i)``."""
     n = len(t)
     for ch in prange(CHUNKS):
-        for i in range(ch * n // CHUNKS, (ch + 1) * n // CHUNKS):
-            _retract_into(_rows9(R[i]), t[i], xi[i, 0], xi[i, 1], xi[i, 2], xi[i, 3],
-                          xi[i, 4], xi[i, 5], Ro[i], to[i])
+        lo, hi = ch * n // CHUNKS, (ch + 1) * n // CHUNKS
+        L = np.empty(LANE_ROWS * BLOCK)
+        for b0 in range(lo, hi, BLOCK):
+            m = min(BLOCK, hi - b0)
+            for j in range(m):
+                for k in range(6):
+                    L[(12 + k) * B + j] = xi[b0 + j, k]
+            _exp_lanes(L, m)
+            _compose_into(R, t, b0, m, L, Ro, to)
 
 
 def _local_rows(Rm, tm, R, t, out):
     """``out[i] = Log(m^-1 x_i)``."""
     n = len(t)
     for ch in prange(CHUNKS):
-        for i in range(ch * n // CHUNKS, (ch + 1) * n // CHUNKS):
-            e = _local(Rm, tm, R[i], t[i])
-            for j in range(6):
-                out[i, j] = e[j]
+        lo, hi = ch * n // CHUNKS, (ch + 1) * n // CHUNKS
+        L = np.empty(LANE_ROWS * BLOCK)
+        for b0 in range(lo, hi, BLOCK):
+            m = min(BLOCK, hi - b0)
+            _fill_inv_mul(Rm, tm, R, t, b0, m, L)
+            _log_lanes(L, m)
+            for j in range(m):
+                for k in range(6):
+                    out[b0 + j, k] = L[(12 + k) * B + j]
+
+
+@njit(inline="always", **_jit)
+def _m2_lanes(W, L, m, m2, b0):
+    """``m2[b0+j] = |W L[(12 + :) * B + j]|^2`` for ``j < m``."""
+    for j in range(m):
+        acc = 0.0
+        for r in range(6):
+            z = (W[r, 0] * L[12 * B + j] + W[r, 1] * L[13 * B + j] + W[r, 2] * L[14 * B + j] +
+                 W[r, 3] * L[15 * B + j] + W[r, 4] * L[16 * B + j] + W[r, 5] * L[17 * B + j])
+            acc += z * z
+        m2[b0 + j] = acc
 
 
 def _relative_residual(R, t, Rz, tz, W, out, m2):
     """``out[i] = Log(x_i^-1 z)`` and its squared Mahalanobis norm under the whitening ``W``."""
     n = len(t)
     for ch in prange(CHUNKS):
-        for i in range(ch * n // CHUNKS, (ch + 1) * n // CHUNKS):
-            e = _local(R[i], t[i], Rz, tz)
-            for j in range(6):
-                out[i, j] = e[j]
-            m2[i] = _mahalanobis2(W, e)
+        lo, hi = ch * n // CHUNKS, (ch + 1) * n // CHUNKS
+        L = np.empty(LANE_ROWS * BLOCK)
+        for b0 in range(lo, hi, BLOCK):
+            m = min(BLOCK, hi - b0)
+            _fill_inv_mul_by(R, t, Rz, tz, b0, m, L)
+            _log_lanes(L, m)
+            for j in range(m):
+                for k in range(6):
+                    out[b0 + j, k] = L[(12 + k) * B + j]
+            _m2_lanes(W, L, m, m2, b0)
 
 
 def _relative_m2(R, t, Rz, tz, W, m2):
     n = len(t)
     for ch in prange(CHUNKS):
-        for i in range(ch * n // CHUNKS, (ch + 1) * n // CHUNKS):
-            m2[i] = _mahalanobis2(W, _local(R[i], t[i], Rz, tz))
+        lo, hi = ch * n // CHUNKS, (ch + 1) * n // CHUNKS
+        L = np.empty(LANE_ROWS * BLOCK)
+        for b0 in range(lo, hi, BLOCK):
+            m = min(BLOCK, hi - b0)
+            _fill_inv_mul_by(R, t, Rz, tz, b0, m, L)
+            _log_lanes(L, m)
+            _m2_lanes(W, L, m, m2, b0)
 
 
 def _paper_twist_m2(R, t, twz, W, rv, m2):
@@ -306,20 +487,36 @@ def _paper_twist_m2(R, t, twz, W, rv, m2):
     estimate's eq. 7 reuses them)."""
     n = len(t)
     for ch in prange(CHUNKS):
-        for i in range(ch * n // CHUNKS, (ch + 1) * n // CHUNKS):
-            w0, w1, w2, v0, v1, v2 = _se3_log(R[i], t[i])
-            rv[i, 0], rv[i, 1], rv[i, 2] = w0, w1, w2
-            m2[i] = _mahalanobis2(W, (v0 - twz[0], v1 - twz[1], v2 - twz[2],
-                                      w0 - twz[3], w1 - twz[4], w2 - twz[5]))
+        lo, hi = ch * n // CHUNKS, (ch + 1) * n // CHUNKS
+        L = np.empty(LANE_ROWS * BLOCK)
+        for b0 in range(lo, hi, BLOCK):
+            m = min(BLOCK, hi - b0)
+            _fill_pose(R, t, b0, m, L)
+            _log_lanes(L, m)
+            for j in range(m):
+                for k in range(3):
+                    rv[b0 + j, k] = L[(12 + k) * B + j]
+                # to the paper's [v, omega] order, less the measurement's twist
+                v0, v1, v2 = L[15 * B + j] - twz[0], L[16 * B + j] - twz[1], L[17 * B + j] - twz[2]
+                for k in range(3):
+                    L[(15 + k) * B + j] = L[(12 + k) * B + j] - twz[3 + k]
+                L[12 * B + j], L[13 * B + j], L[14 * B + j] = v0, v1, v2
+            _m2_lanes(W, L, m, m2, b0)
 
 
 def _se3_log_rows(R, t, out):
     """``out[i] = Log(x_i)``, gtsam's ``[omega, v]``."""
     n = len(t)
     for ch in prange(CHUNKS):
-        for i in range(ch * n // CHUNKS, (ch + 1) * n // CHUNKS):
-            out[i, 0], out[i, 1], out[i, 2], out[i, 3], out[i, 4], out[i, 5] = \
-                _se3_log(R[i], t[i])
+        lo, hi = ch * n // CHUNKS, (ch + 1) * n // CHUNKS
+        L = np.empty(LANE_ROWS * BLOCK)
+        for b0 in range(lo, hi, BLOCK):
+            m = min(BLOCK, hi - b0)
+            _fill_pose(R, t, b0, m, L)
+            _log_lanes(L, m)
+            for j in range(m):
+                for k in range(6):
+                    out[b0 + j, k] = L[(12 + k) * B + j]
 
 
 def _so3_exp_rows(w, out):
@@ -334,10 +531,18 @@ def _so3_exp_rows(w, out):
 def _so3_log_rows(R, out):
     n = len(R)
     for ch in prange(CHUNKS):
-        for i in range(ch * n // CHUNKS, (ch + 1) * n // CHUNKS):
-            out[i, 0], out[i, 1], out[i, 2] = _log(R[i, 0, 0], R[i, 0, 1], R[i, 0, 2],
-                                                   R[i, 1, 0], R[i, 1, 1], R[i, 1, 2],
-                                                   R[i, 2, 0], R[i, 2, 1], R[i, 2, 2])
+        lo, hi = ch * n // CHUNKS, (ch + 1) * n // CHUNKS
+        L = np.zeros(LANE_ROWS * BLOCK)                      # the translation rows stay zero
+        for b0 in range(lo, hi, BLOCK):
+            m = min(BLOCK, hi - b0)
+            for j in range(m):
+                for c in range(3):
+                    for k in range(3):
+                        L[(3 * c + k) * B + j] = R[b0 + j, c, k]
+            _log_lanes(L, m)
+            for j in range(m):
+                for k in range(3):
+                    out[b0 + j, k] = L[(12 + k) * B + j]
 
 
 # -------------------------------------------------------------------------------- reductions
@@ -349,14 +554,21 @@ def _chart_moments(Rm, tm, R, t, w, m1, m2, second):
     n = len(t)
     p = np.zeros((CHUNKS, 27))
     for ch in prange(CHUNKS):
+        lo, hi = ch * n // CHUNKS, (ch + 1) * n // CHUNKS
         acc = np.zeros(27)
-        for i in range(ch * n // CHUNKS, (ch + 1) * n // CHUNKS):
-            e = _local(Rm, tm, R[i], t[i])
-            wi = w[i]
-            for j in range(6):
-                acc[21 + j] += wi * e[j]
+        L = np.empty(LANE_ROWS * BLOCK)
+        for b0 in range(lo, hi, BLOCK):
+            m = min(BLOCK, hi - b0)
+            _fill_inv_mul(Rm, tm, R, t, b0, m, L)
+            _log_lanes(L, m)
+            for j in range(m):
+                wi = w[b0 + j]
+                for k in range(6):
+                    acc[21 + k] += wi * L[(12 + k) * B + j]
             if second:
-                _accumulate2(acc, wi, e)
+                for j in range(m):
+                    _accumulate2(acc, w[b0 + j], (L[12 * B + j], L[13 * B + j], L[14 * B + j],
+                                                  L[15 * B + j], L[16 * B + j], L[17 * B + j]))
         p[ch] = acc
     s = p.sum(0)
     m1[:] = s[21:]
@@ -370,20 +582,29 @@ def _paper_moments(t, rv, w, mean, cov):
     n = len(t)
     p = np.zeros((CHUNKS, 9))
     for ch in prange(CHUNKS):
-        s0 = s1 = s2 = a0 = a1 = a2 = b0 = b1 = b2 = 0.0
-        for i in range(ch * n // CHUNKS, (ch + 1) * n // CHUNKS):
-            wi = w[i]
-            s0 += wi * t[i, 0]
-            s1 += wi * t[i, 1]
-            s2 += wi * t[i, 2]
-            a0 += wi * math.sin(rv[i, 0])
-            a1 += wi * math.sin(rv[i, 1])
-            a2 += wi * math.sin(rv[i, 2])
-            b0 += wi * math.cos(rv[i, 0])
-            b1 += wi * math.cos(rv[i, 1])
-            b2 += wi * math.cos(rv[i, 2])
+        lo, hi = ch * n // CHUNKS, (ch + 1) * n // CHUNKS
+        L = np.empty(LANE_ROWS * BLOCK)
+        s0 = s1 = s2 = a0 = a1 = a2 = b0_ = b1 = b2 = 0.0
+        for b0 in range(lo, hi, BLOCK):
+            m = min(BLOCK, hi - b0)
+            for j in range(m):
+                for k in range(3):
+                    L[(12 + k) * B + j] = rv[b0 + j, k]
+            _sincos_lanes(L, m)
+            for j in range(m):
+                i = b0 + j
+                wi = w[i]
+                s0 += wi * t[i, 0]
+                s1 += wi * t[i, 1]
+                s2 += wi * t[i, 2]
+                a0 += wi * L[j]
+                a1 += wi * L[1 * B + j]
+                a2 += wi * L[2 * B + j]
+                b0_ += wi * L[3 * B + j]
+                b1 += wi * L[4 * B + j]
+                b2 += wi * L[5 * B + j]
         p[ch, 0], p[ch, 1], p[ch, 2], p[ch, 3], p[ch, 4] = s0, s1, s2, a0, a1
-        p[ch, 5], p[ch, 6], p[ch, 7], p[ch, 8] = a2, b0, b1, b2
+        p[ch, 5], p[ch, 6], p[ch, 7], p[ch, 8] = a2, b0_, b1, b2
     s = p.sum(0)
     mean[0], mean[1], mean[2] = s[0], s[1], s[2]
     mean[3], mean[4], mean[5] = math.atan2(s[3], s[6]), math.atan2(s[4], s[7]), \
@@ -410,14 +631,19 @@ def _local_rows_range(Rm, tm, R, t, out, lo, hi):
     plo = np.full((CHUNKS, 6), np.inf)
     phi = np.full((CHUNKS, 6), -np.inf)
     for ch in prange(CHUNKS):
+        first, last = ch * n // CHUNKS, (ch + 1) * n // CHUNKS
         a = np.full(6, np.inf)
         b = np.full(6, -np.inf)
-        for i in range(ch * n // CHUNKS, (ch + 1) * n // CHUNKS):
-            e = _local(Rm, tm, R[i], t[i])
-            for j in range(6):
-                out[i, j] = e[j]
-                a[j] = min(a[j], e[j])
-                b[j] = max(b[j], e[j])
+        L = np.empty(LANE_ROWS * BLOCK)
+        for b0 in range(first, last, BLOCK):
+            m = min(BLOCK, last - b0)
+            _fill_inv_mul(Rm, tm, R, t, b0, m, L)
+            _log_lanes(L, m)
+            for j in range(m):
+                for k in range(6):
+                    out[b0 + j, k] = L[(12 + k) * B + j]
+                    a[k] = min(a[k], L[(12 + k) * B + j])
+                    b[k] = max(b[k], L[(12 + k) * B + j])
         plo[ch] = a
         phi[ch] = b
     for j in range(6):
@@ -429,10 +655,15 @@ def _retract_scaled_rows(R, t, noise, scale, Ro, to):
     """``(Ro, to)[i] = x_i Exp(noise_i * scale)`` (per-axis scale): roughening's jitter."""
     n = len(t)
     for ch in prange(CHUNKS):
-        for i in range(ch * n // CHUNKS, (ch + 1) * n // CHUNKS):
-            _retract_into(_rows9(R[i]), t[i], noise[i, 0] * scale[0], noise[i, 1] * scale[1],
-                          noise[i, 2] * scale[2], noise[i, 3] * scale[3],
-                          noise[i, 4] * scale[4], noise[i, 5] * scale[5], Ro[i], to[i])
+        lo, hi = ch * n // CHUNKS, (ch + 1) * n // CHUNKS
+        L = np.empty(LANE_ROWS * BLOCK)
+        for b0 in range(lo, hi, BLOCK):
+            m = min(BLOCK, hi - b0)
+            for j in range(m):
+                for k in range(6):
+                    L[(12 + k) * B + j] = noise[b0 + j, k] * scale[k]
+            _exp_lanes(L, m)
+            _compose_into(R, t, b0, m, L, Ro, to)
 
 
 def _gather(R, t, idx, Ro, to):
