@@ -70,6 +70,26 @@ def test_lane_transcendentals_are_within_two_ulp_of_numpy(rng):
     np.testing.assert_allclose(cs, np.cos(x), rtol=4.5e-16, atol=2.3e-16)
 
 
+def test_ziggurat_draws_numpys_normals_and_no_more():
+    """The bulk ziggurat gives numpy's standard normals bit for bit, over sizes whose last
+    draw is often rejected (the wedge and tail tests then need draws it has not fetched), and
+    leaves the generator where numpy leaves it."""
+    for seed in range(12):
+        ours, theirs = np.random.default_rng(seed), np.random.default_rng(seed)
+        for size in (1, 1, 2, 3, 5, 17, 1000, 300_000):
+            out = np.empty(size)
+            K.standard_normal_fill(ours, out)
+            np.testing.assert_array_equal(out, theirs.standard_normal(size))
+        assert ours.bit_generator.state == theirs.bit_generator.state
+    # one normal at a time: about one call in fifty has its draw rejected and fetches more
+    ours, theirs = np.random.default_rng(99), np.random.default_rng(99)
+    one = np.empty(1)
+    for _ in range(2000):
+        K.standard_normal_fill(ours, one)
+        assert one[0] == theirs.standard_normal()
+    assert ours.bit_generator.state == theirs.bit_generator.state
+
+
 @pytest.mark.parametrize("n", COUNTS)
 def test_geometry_kernels_equal_numpy(n, rng):
     R, t, xi = hard_poses(rng, n)

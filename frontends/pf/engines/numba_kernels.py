@@ -25,6 +25,7 @@ import types
 
 import numpy as np
 from numba import njit, prange
+from numba.np.random import _constants
 
 from hybridloc.lie.geometry import NEAR_PI_COS, SMALL_ANGLE
 
@@ -109,17 +110,6 @@ def _jinv_apply(w0, w1, w2, st, ct, v0, v1, v2):
     wv = w0 * v0 + w1 * v1 + w2 * v2
     return (v0 - 0.5 * x0 + d * (w0 * wv - t2 * v0), v1 - 0.5 * x1 + d * (w1 * wv - t2 * v1),
             v2 - 0.5 * x2 + d * (w2 * wv - t2 * v2))
-
-
-@njit(inline="always", **_jit)
-def _accumulate2(acc, wi, v):
-    """``acc`` (21,) += the upper triangle of ``wi v v^T``, row by row."""
-    k = 0
-    for j in range(6):
-        wj = wi * v[j]
-        for m in range(j, 6):
-            acc[k] += wj * v[m]
-            k += 1
 
 
 @njit(inline="always", **_jit)
@@ -350,6 +340,29 @@ def _compose_into(R, t, b0, m, L, Ro, to):
             Ro[i, a, 2] = r0 * L[2 * B + j] + r1 * L[5 * B + j] + r2 * L[8 * B + j]
 
 
+@njit(fastmath={"reassoc"}, **_jit)
+def _moments_lanes(L, w, m, acc, second):
+    """``acc[21:27] +=`` the weighted sums of the tangent rows 12-17 of the lanes ``j < m``
+    (weights ``w[j]``, the block's slice: an offset index would defeat the vectorizer), and
+    where ``second``, ``acc[:21] +=`` the upper triangle of their weighted outer products, row
+    by row. Each sum over the block is a vectorized reduction (``reassoc``: the lanes' partial
+    sums, then their sum), the same for either ``second``."""
+    for k in range(6):
+        s = 0.0
+        for j in range(m):
+            s += w[j] * L[(12 + k) * B + j]
+        acc[21 + k] += s
+    if second:
+        c = 0
+        for a in range(6):
+            for b in range(a, 6):
+                s = 0.0
+                for j in range(m):
+                    s += w[j] * L[(12 + a) * B + j] * L[(12 + b) * B + j]
+                acc[c] += s
+                c += 1
+
+
 # ----------------------------------------------------------------------- elementwise kernels
 
 def _paper_motion(R, t, C, s, noise, Ro, to):
@@ -442,15 +455,16 @@ def _local_rows(Rm, tm, R, t, out):
 
 
 @njit(inline="always", **_jit)
-def _m2_lanes(W, L, m, m2, b0):
-    """``m2[b0+j] = |W L[(12 + :) * B + j]|^2`` for ``j < m``."""
+def _m2_lanes(W, L, m, m2):
+    """``m2[j] = |W e_j|^2`` for the tangent vectors ``e_j`` in rows 12-17 of the lanes
+    ``j < m`` (``m2`` the block's slice, so that its stores are contiguous)."""
     for j in range(m):
         acc = 0.0
         for r in range(6):
             z = (W[r, 0] * L[12 * B + j] + W[r, 1] * L[13 * B + j] + W[r, 2] * L[14 * B + j] +
                  W[r, 3] * L[15 * B + j] + W[r, 4] * L[16 * B + j] + W[r, 5] * L[17 * B + j])
             acc += z * z
-        m2[b0 + j] = acc
+        m2[j] = acc
 
 
 def _relative_residual(R, t, Rz, tz, W, out, m2):
@@ -466,7 +480,7 @@ def _relative_residual(R, t, Rz, tz, W, out, m2):
             for j in range(m):
                 for k in range(6):
                     out[b0 + j, k] = L[(12 + k) * B + j]
-            _m2_lanes(W, L, m, m2, b0)
+            _m2_lanes(W, L, m, m2[b0:b0 + m])
 
 
 def _relative_m2(R, t, Rz, tz, W, m2):
@@ -478,7 +492,7 @@ def _relative_m2(R, t, Rz, tz, W, m2):
             m = min(BLOCK, hi - b0)
             _fill_inv_mul_by(R, t, Rz, tz, b0, m, L)
             _log_lanes(L, m)
-            _m2_lanes(W, L, m, m2, b0)
+            _m2_lanes(W, L, m, m2[b0:b0 + m])
 
 
 def _paper_twist_m2(R, t, twz, W, rv, m2):
@@ -501,7 +515,7 @@ def _paper_twist_m2(R, t, twz, W, rv, m2):
                 for k in range(3):
                     L[(15 + k) * B + j] = L[(12 + k) * B + j] - twz[3 + k]
                 L[12 * B + j], L[13 * B + j], L[14 * B + j] = v0, v1, v2
-            _m2_lanes(W, L, m, m2, b0)
+            _m2_lanes(W, L, m, m2[b0:b0 + m])
 
 
 def _se3_log_rows(R, t, out):
@@ -561,14 +575,7 @@ def _chart_moments(Rm, tm, R, t, w, m1, m2, second):
             m = min(BLOCK, hi - b0)
             _fill_inv_mul(Rm, tm, R, t, b0, m, L)
             _log_lanes(L, m)
-            for j in range(m):
-                wi = w[b0 + j]
-                for k in range(6):
-                    acc[21 + k] += wi * L[(12 + k) * B + j]
-            if second:
-                for j in range(m):
-                    _accumulate2(acc, w[b0 + j], (L[12 * B + j], L[13 * B + j], L[14 * B + j],
-                                                  L[15 * B + j], L[16 * B + j], L[17 * B + j]))
+            _moments_lanes(L, w[b0:b0 + m], m, acc, second)
         p[ch] = acc
     s = p.sum(0)
     m1[:] = s[21:]
@@ -609,18 +616,23 @@ def _paper_moments(t, rv, w, mean, cov):
     mean[0], mean[1], mean[2] = s[0], s[1], s[2]
     mean[3], mean[4], mean[5] = math.atan2(s[3], s[6]), math.atan2(s[4], s[7]), \
         math.atan2(s[5], s[8])
-    q = np.zeros((CHUNKS, 21))
+    q = np.zeros((CHUNKS, 27))
     two_pi = 2 * math.pi
     for ch in prange(CHUNKS):
-        acc = np.zeros(21)
-        for i in range(ch * n // CHUNKS, (ch + 1) * n // CHUNKS):
-            a = rv[i, 0] - mean[3] + math.pi
-            b = rv[i, 1] - mean[4] + math.pi
-            c = rv[i, 2] - mean[5] + math.pi
-            _accumulate2(acc, w[i], (t[i, 0] - mean[0], t[i, 1] - mean[1], t[i, 2] - mean[2],
-                                     a - two_pi * math.floor(a / two_pi) - math.pi,
-                                     b - two_pi * math.floor(b / two_pi) - math.pi,
-                                     c - two_pi * math.floor(c / two_pi) - math.pi))
+        lo, hi = ch * n // CHUNKS, (ch + 1) * n // CHUNKS
+        acc = np.zeros(27)
+        L = np.empty(LANE_ROWS * BLOCK)
+        for b0 in range(lo, hi, BLOCK):
+            m = min(BLOCK, hi - b0)
+            for j in range(m):
+                for k in range(3):
+                    L[(12 + k) * B + j] = t[b0 + j, k] - mean[k]
+                    L[(15 + k) * B + j] = rv[b0 + j, k] - mean[3 + k] + math.pi
+            for j in range(m):              # the angle differences wrapped to [-pi, pi)
+                for k in range(15, 18):
+                    a = L[k * B + j]
+                    L[k * B + j] = a - two_pi * np.floor(a / two_pi) - math.pi
+            _moments_lanes(L, w[b0:b0 + m], m, acc, True)
         q[ch] = acc
     _unpack2(q.sum(0), cov)
 
@@ -678,11 +690,99 @@ def _gather(R, t, idx, Ro, to):
                     Ro[i, a, b] = R[k, a, b]
 
 
-def _standard_normal_fill(rng, out):
-    """``out[:] = rng.standard_normal(len(out))``: numpy's ziggurat on the generator's own bit
-    generator (the same numbers numpy draws, and the generator's state advances alike)."""
-    for i in range(len(out)):
-        out[i] = rng.standard_normal()
+# numpy's ziggurat (``random_standard_normal`` in numpy's distributions.c; numba's copy of its
+# tables): one 64-bit draw per normal, 8 bits for the strip, 1 for the sign, 52 for the abscissa;
+# the ~1% of draws outside a strip's box go to the wedge or tail test, which take more draws.
+_U1, _U8, _U9, _U11 = np.uint64(1), np.uint64(8), np.uint64(9), np.uint64(11)
+_UFF, _M52 = np.uint64(0xFF), np.uint64(0x000FFFFFFFFFFFFF)
+ZBLOCK = 4096
+
+
+@njit(inline="always", **_jit)
+def _unit(r):
+    """numpy's ``next_double``: the top 53 bits of a draw, in [0, 1)."""
+    return (r >> _U11) * (1.0 / 9007199254740992.0)
+
+
+@njit(**_jit)
+def _ziggurat_rejected(raw, p, x):
+    """The wedge or tail test of the draw ``raw[p]`` whose box test failed (``x`` its abscissa
+    with sign): ``(next p, value, 1)``, ``(next p, 0, 0)`` when the attempt is rejected, or
+    ``(p, 0, -1)`` when the test needs draws beyond ``raw``."""
+    r = raw[p]
+    idx = np.intp(r & _UFF)
+    rabs = (r >> _U9) & _M52
+    q = p + 1
+    if idx == 0:                                         # the tail beyond the base strip
+        while True:
+            if q + 2 > len(raw):
+                return p, 0.0, -1
+            xx = -_constants.ziggurat_nor_inv_r * np.log1p(-_unit(raw[q]))
+            yy = -np.log1p(-_unit(raw[q + 1]))
+            q += 2
+            if yy + yy > xx * xx:
+                v = _constants.ziggurat_nor_r + xx
+                return q, (-v if (rabs >> _U8) & _U1 else v), 1
+    if q + 1 > len(raw):
+        return p, 0.0, -1
+    fi = _constants.fi_double
+    if (fi[idx - 1] - fi[idx]) * _unit(raw[q]) + fi[idx] < np.exp(-0.5 * x * x):
+        return q + 1, x, 1
+    return q + 1, 0.0, 0
+
+
+@njit(**_jit)
+def _ziggurat(raw, out, q):
+    """Fill ``out[q:]`` from the draws ``raw``; returns ``(p, q)``: the draws used and the
+    outputs filled, stopping at an attempt that needs draws beyond ``raw`` (``p`` its first).
+
+    Two passes per block of draws: the box test and abscissa of every draw as one vectorized
+    loop, then the walk that keeps the accepted ones in order and runs the rejected ones'
+    tests, which shift the draws that follow (the same sequence as numpy's one loop)."""
+    xa = np.empty(ZBLOCK)
+    ok = np.empty(ZBLOCK, dtype=np.bool_)
+    wi, ki = _constants.wi_double, _constants.ki_double
+    p, nr, no = 0, len(raw), len(out)
+    while q < no and p < nr:
+        m = min(ZBLOCK, nr - p)
+        for k in range(m):
+            r = raw[p + k]
+            idx = np.intp(r & _UFF)
+            rabs = (r >> _U9) & _M52
+            x = float(np.int64(rabs)) * wi[idx]
+            xa[k] = -x if (r >> _U8) & _U1 else x
+            ok[k] = rabs < ki[idx]
+        b0, end = p, p + m
+        while p < end and q < no:
+            k = p - b0
+            if ok[k]:
+                out[q] = xa[k]
+                q += 1
+                p += 1
+                continue
+            p2, v, status = _ziggurat_rejected(raw, p, xa[k])
+            if status < 0:
+                return p, q
+            if status > 0:
+                out[q] = v
+                q += 1
+            p = p2
+    return p, q
+
+
+def standard_normal_fill(rng: np.random.Generator, out: np.ndarray) -> None:
+    """``out[:] = rng.standard_normal(len(out))``, the same numbers, and the generator's state
+    advanced alike: the raw 64-bit draws in bulk (``random_raw``), numpy's ziggurat on them
+    here. Each output takes at least one draw, so asking for as many draws as outputs remain
+    never takes one that numpy would not."""
+    bits = rng.bit_generator
+    n, q = len(out), 0
+    raw = bits.random_raw(n)
+    while True:
+        p, q = _ziggurat(raw, out, q)
+        if q == n:
+            return
+        raw = np.concatenate([raw[p:], bits.random_raw(n - q)])
 
 
 def _inverse_cdf_sorted(c, u, out):
@@ -733,12 +833,11 @@ retract_scaled_rows_k = _Kernel(_retract_scaled_rows)
 gather_k = _Kernel(_gather)
 paper_moments_k = _Kernel(_paper_moments)
 inverse_cdf_sorted = njit(**_jit)(_inverse_cdf_sorted)
-standard_normal_fill = njit(**_jit)(_standard_normal_fill)
 
 
 def _dispatchers() -> list:
     return [d for k in globals().values() if isinstance(k, _Kernel)
-            for d in (k.serial, k.parallel)] + [inverse_cdf_sorted, standard_normal_fill]
+            for d in (k.serial, k.parallel)] + [inverse_cdf_sorted, _ziggurat]
 
 
 def warm_up() -> tuple[float, int, int]:
