@@ -128,12 +128,16 @@ def _unpack2(acc, out):
 # (Cephes' atan, sin and cos, within 2 ulp of libm), so that LLVM vectorizes the loop across
 # particles (4 float64 lanes with AVX2; llvmlite's PyPI build has no SVML for libm's calls).
 # Lanes near pi (cos < NEAR_PI_COS: the axis from the symmetric part) are redone by the one-pose
-# functions after the vectorized loop. Block buffers: ``buf`` (12, BLOCK) a pose per column (the
-# rotation row major, then the translation), ``e`` (6, BLOCK) a tangent vector per column.
+# functions after the vectorized loop. A block's lanes are one flat array ``L`` of LANE_ROWS
+# rows of B: rows 0-11 a pose (the rotation row major, then the translation), rows 12-17 a
+# tangent vector ``[omega, v]``, row 18 weights; lane ``j`` of row ``r`` is ``L[r * B + j]``.
+# One flat array with constant row offsets lets LLVM prove that rows do not overlap, and the
+# vectorized loops run over the whole block (a constant trip count; the lanes past a block's
+# end hold the previous block's values and are not read back).
 
 BLOCK = 128
 B = BLOCK
-LANE_ROWS = 18      # a block's lanes, one flat array: rows 0-11 a pose, rows 12-17 a tangent vector
+LANE_ROWS = 19
 
 _AT_P = (-8.750608600031904122785e-1, -1.615753718733365076637e1, -7.500855792314704667340e1,
          -1.228866684490136173410e2, -6.485021904942025371773e1)
@@ -188,29 +192,31 @@ def _sincos(x):
 
 
 @njit(**_jit)
-def _log_lanes(L, m):
+def _log_lanes(L):
     """Rows 12-17 of the lanes ``j < m``: ``Log`` (``[omega, v]``) of the poses in rows 0-11;
     :func:`_log_sc` and :func:`_jinv_apply` as one vectorized loop, lanes near pi redone by
     those two."""
     nfix = 0
-    for j in range(m):
+    for j in range(B):
         m00, m01, m02 = L[j], L[1 * B + j], L[2 * B + j]
         m10, m11, m12 = L[3 * B + j], L[4 * B + j], L[5 * B + j]
         m20, m21, m22 = L[6 * B + j], L[7 * B + j], L[8 * B + j]
         s0 = 0.5 * (m21 - m12)
         s1 = 0.5 * (m02 - m20)
         s2 = 0.5 * (m10 - m01)
-        cos = min(max((m00 + m11 + m22 - 1) / 2, -1.0), 1.0)
+        cos = min(max((m00 + m11 + m22 - 1) * 0.5, -1.0), 1.0)
         sin = math.sqrt(s0 * s0 + s1 * s1 + s2 * s2)
         theta = _atan2_pos(sin, cos)
         r = math.sqrt(sin * sin + cos * cos)
         st, ct = sin / r, cos / r
         t2 = theta * theta
-        ratio = 1 + t2 / 6 + 7 * t2 * t2 / 360 if theta < SMALL else theta / max(sin, 1e-300)
+        small = theta < SMALL
+        ratio = 1 + t2 / 6 + 7 * t2 * t2 / 360 if small else theta / max(sin, 1e-300)
         w0, w1, w2 = ratio * s0, ratio * s1, ratio * s2
         v0, v1, v2 = L[9 * B + j], L[10 * B + j], L[11 * B + j]
         q2 = w0 * w0 + w1 * w1 + w2 * w2
         th = math.sqrt(q2)
+        # the numpy code's rounding (a cancellation near the series threshold amplifies it)
         d = 1 / 12 + q2 / 720 + q2 * q2 / 30240 if th < SMALL else \
             (1 - th * st / (2 * (1 - ct))) / q2
         x0 = w1 * v2 - w2 * v1
@@ -224,7 +230,7 @@ def _log_lanes(L, m):
         if cos < NEAR_PI_COS:
             nfix += 1
     if nfix:
-        for j in range(m):
+        for j in range(B):
             if min(max((L[j] + L[4 * B + j] + L[8 * B + j] - 1) / 2, -1.0), 1.0) < NEAR_PI_COS:
                 w0, w1, w2, st, ct = _log_sc(L[j], L[1 * B + j], L[2 * B + j], L[3 * B + j],
                                              L[4 * B + j], L[5 * B + j], L[6 * B + j], L[7 * B + j],
@@ -236,20 +242,21 @@ def _log_lanes(L, m):
 
 
 @njit(**_jit)
-def _exp_lanes(L, m):
+def _exp_lanes(L):
     """Rows 0-11 of the lanes ``j < m``: ``Exp`` of the tangent vectors in rows 12-17, :func:`_exp`
     and ``V(omega) v`` as
     one vectorized loop (the rotation row major, then ``V(omega) v``)."""
-    for j in range(m):
+    for j in range(B):
         w0, w1, w2 = L[12 * B + j], L[13 * B + j], L[14 * B + j]
         v0, v1, v2 = L[15 * B + j], L[16 * B + j], L[17 * B + j]
         t2 = w0 * w0 + w1 * w1 + w2 * w2
         theta = math.sqrt(t2)
         s, c = _sincos(theta)
         small = theta < SMALL
-        a = 1 - t2 / 6 + t2 * t2 / 120 if small else s / theta
-        b = 0.5 - t2 / 24 + t2 * t2 / 720 if small else (1 - c) / t2
-        g = 1 / 6 - t2 / 120 + t2 * t2 / 5040 if small else (theta - s) / (theta * t2)
+        inv = 1 / theta                                   # one division for the three
+        a = 1 - t2 / 6 + t2 * t2 / 120 if small else s * inv
+        b = 0.5 - t2 / 24 + t2 * t2 / 720 if small else (1 - c) * (inv * inv)
+        g = 1 / 6 - t2 / 120 + t2 * t2 / 5040 if small else (theta - s) * (inv * inv * inv)
         bxy, bxz, byz = b * w0 * w1, b * w0 * w2, b * w1 * w2
         L[j], L[1 * B + j], L[2 * B + j] = c + b * w0 * w0, bxy - a * w2, bxz + a * w1
         L[3 * B + j], L[4 * B + j], L[5 * B + j] = bxy + a * w2, c + b * w1 * w1, byz - a * w0
@@ -264,10 +271,10 @@ def _exp_lanes(L, m):
 
 
 @njit(**_jit)
-def _euler_lanes(L, m):
+def _euler_lanes(L):
     """Rows 0-8: the rotation of the paper's eq. (2) of the angles ``roll, pitch, yaw`` in rows
     12-14 (``Rz(yaw) Ry(pitch) Rx(roll)``, row major)."""
-    for j in range(m):
+    for j in range(B):
         sr, cr = _sincos(L[12 * B + j])
         sp, cp = _sincos(L[13 * B + j])
         sy, cy = _sincos(L[14 * B + j])
@@ -279,40 +286,12 @@ def _euler_lanes(L, m):
 
 
 @njit(**_jit)
-def _sincos_lanes(L, m):
+def _sincos_lanes(L):
     """Rows 0-2 and 3-5: the sines and cosines of rows 12-14."""
-    for j in range(m):
+    for j in range(B):
         L[j], L[3 * B + j] = _sincos(L[12 * B + j])
         L[B + j], L[4 * B + j] = _sincos(L[13 * B + j])
         L[2 * B + j], L[5 * B + j] = _sincos(L[14 * B + j])
-
-
-@njit(inline="always", **_jit)
-def _fill_inv_mul(Ra, ta, R, t, b0, m, L):
-    """Rows 0-11: ``a^-1 x_(b0+j)`` for a fixed pose ``a``."""
-    for j in range(m):
-        i = b0 + j
-        for c in range(3):
-            for k in range(3):
-                L[(3 * c + k) * B + j] = Ra[0, c] * R[i, 0, k] + Ra[1, c] * R[i, 1, k] + \
-                    Ra[2, c] * R[i, 2, k]
-        d0, d1, d2 = t[i, 0] - ta[0], t[i, 1] - ta[1], t[i, 2] - ta[2]
-        for c in range(3):
-            L[(9 + c) * B + j] = Ra[0, c] * d0 + Ra[1, c] * d1 + Ra[2, c] * d2
-
-
-@njit(inline="always", **_jit)
-def _fill_inv_mul_by(R, t, Rb, tb, b0, m, L):
-    """``L[(:) * B + j] = x_(b0+j)^-1 b`` for a fixed pose ``b``."""
-    for j in range(m):
-        i = b0 + j
-        for c in range(3):
-            for k in range(3):
-                L[(3 * c + k) * B + j] = R[i, 0, c] * Rb[0, k] + R[i, 1, c] * Rb[1, k] + \
-                    R[i, 2, c] * Rb[2, k]
-        d0, d1, d2 = tb[0] - t[i, 0], tb[1] - t[i, 1], tb[2] - t[i, 2]
-        for c in range(3):
-            L[(9 + c) * B + j] = R[i, 0, c] * d0 + R[i, 1, c] * d1 + R[i, 2, c] * d2
 
 
 @njit(inline="always", **_jit)
@@ -324,6 +303,66 @@ def _fill_pose(R, t, b0, m, L):
             for k in range(3):
                 L[(3 * c + k) * B + j] = R[i, c, k]
             L[(9 + c) * B + j] = t[i, c]
+
+
+@njit(**_jit)
+def _inv_mul_lanes(L, Ra, ta):
+    """Rows 0-11, in place: ``a^-1 x`` of the poses ``x`` there, for a fixed pose ``a``."""
+    a00, a01, a02, a10, a11, a12, a20, a21, a22 = (Ra[0, 0], Ra[0, 1], Ra[0, 2], Ra[1, 0],
+                                                   Ra[1, 1], Ra[1, 2], Ra[2, 0], Ra[2, 1],
+                                                   Ra[2, 2])
+    s0, s1, s2 = ta[0], ta[1], ta[2]
+    for j in range(B):
+        for k in range(3):
+            x0, x1, x2 = L[k * B + j], L[(3 + k) * B + j], L[(6 + k) * B + j]
+            L[k * B + j] = a00 * x0 + a10 * x1 + a20 * x2
+            L[(3 + k) * B + j] = a01 * x0 + a11 * x1 + a21 * x2
+            L[(6 + k) * B + j] = a02 * x0 + a12 * x1 + a22 * x2
+        d0, d1, d2 = L[9 * B + j] - s0, L[10 * B + j] - s1, L[11 * B + j] - s2
+        L[9 * B + j] = a00 * d0 + a10 * d1 + a20 * d2
+        L[10 * B + j] = a01 * d0 + a11 * d1 + a21 * d2
+        L[11 * B + j] = a02 * d0 + a12 * d1 + a22 * d2
+
+
+@njit(**_jit)
+def _mul_inv_lanes(L, Rb, tb):
+    """Rows 0-11, in place: ``x^-1 b`` of the poses ``x`` there, for a fixed pose ``b``."""
+    b00, b01, b02, b10, b11, b12, b20, b21, b22 = (Rb[0, 0], Rb[0, 1], Rb[0, 2], Rb[1, 0],
+                                                   Rb[1, 1], Rb[1, 2], Rb[2, 0], Rb[2, 1],
+                                                   Rb[2, 2])
+    s0, s1, s2 = tb[0], tb[1], tb[2]
+    for j in range(B):
+        r00, r01, r02 = L[j], L[B + j], L[2 * B + j]
+        r10, r11, r12 = L[3 * B + j], L[4 * B + j], L[5 * B + j]
+        r20, r21, r22 = L[6 * B + j], L[7 * B + j], L[8 * B + j]
+        d0, d1, d2 = s0 - L[9 * B + j], s1 - L[10 * B + j], s2 - L[11 * B + j]
+        # row c of x^T b: column c of x against the columns of b
+        L[j] = r00 * b00 + r10 * b10 + r20 * b20
+        L[B + j] = r00 * b01 + r10 * b11 + r20 * b21
+        L[2 * B + j] = r00 * b02 + r10 * b12 + r20 * b22
+        L[3 * B + j] = r01 * b00 + r11 * b10 + r21 * b20
+        L[4 * B + j] = r01 * b01 + r11 * b11 + r21 * b21
+        L[5 * B + j] = r01 * b02 + r11 * b12 + r21 * b22
+        L[6 * B + j] = r02 * b00 + r12 * b10 + r22 * b20
+        L[7 * B + j] = r02 * b01 + r12 * b11 + r22 * b21
+        L[8 * B + j] = r02 * b02 + r12 * b12 + r22 * b22
+        L[9 * B + j] = r00 * d0 + r10 * d1 + r20 * d2
+        L[10 * B + j] = r01 * d0 + r11 * d1 + r21 * d2
+        L[11 * B + j] = r02 * d0 + r12 * d1 + r22 * d2
+
+
+@njit(inline="always", **_jit)
+def _fill_inv_mul(Ra, ta, R, t, b0, m, L):
+    """Rows 0-11: ``a^-1 x_(b0+j)`` for a fixed pose ``a``."""
+    _fill_pose(R, t, b0, m, L)
+    _inv_mul_lanes(L, Ra, ta)
+
+
+@njit(inline="always", **_jit)
+def _fill_inv_mul_by(R, t, Rb, tb, b0, m, L):
+    """Rows 0-11: ``x_(b0+j)^-1 b`` for a fixed pose ``b``."""
+    _fill_pose(R, t, b0, m, L)
+    _mul_inv_lanes(L, Rb, tb)
 
 
 @njit(inline="always", **_jit)
@@ -340,25 +379,34 @@ def _compose_into(R, t, b0, m, L, Ro, to):
             Ro[i, a, 2] = r0 * L[2 * B + j] + r1 * L[5 * B + j] + r2 * L[8 * B + j]
 
 
+@njit(inline="always", **_jit)
+def _weights_row(L, w, b0, m):
+    """Row 18: the weights of the block's particles, zero past its end."""
+    for j in range(m):
+        L[18 * B + j] = w[b0 + j]
+    for j in range(m, B):
+        L[18 * B + j] = 0.0
+
+
 @njit(fastmath={"reassoc"}, **_jit)
-def _moments_lanes(L, w, m, acc, second):
-    """``acc[21:27] +=`` the weighted sums of the tangent rows 12-17 of the lanes ``j < m``
-    (weights ``w[j]``, the block's slice: an offset index would defeat the vectorizer), and
-    where ``second``, ``acc[:21] +=`` the upper triangle of their weighted outer products, row
-    by row. Each sum over the block is a vectorized reduction (``reassoc``: the lanes' partial
-    sums, then their sum), the same for either ``second``."""
+def _moments_lanes(L, acc, second):
+    """``acc[21:27] +=`` the sums of the tangent rows 12-17 weighted by row 18 (zero in the
+    lanes past a block's end), and where ``second``, ``acc[:21] +=`` the upper triangle of
+    their weighted outer products, row by row. Each sum is a vectorized reduction over the
+    whole block (``reassoc``: the lanes' partial sums, then their sum), the same for either
+    ``second``."""
     for k in range(6):
         s = 0.0
-        for j in range(m):
-            s += w[j] * L[(12 + k) * B + j]
+        for j in range(B):
+            s += L[18 * B + j] * L[(12 + k) * B + j]
         acc[21 + k] += s
     if second:
         c = 0
         for a in range(6):
             for b in range(a, 6):
                 s = 0.0
-                for j in range(m):
-                    s += w[j] * L[(12 + a) * B + j] * L[(12 + b) * B + j]
+                for j in range(B):
+                    s += L[18 * B + j] * L[(12 + a) * B + j] * L[(12 + b) * B + j]
                 acc[c] += s
                 c += 1
 
@@ -370,13 +418,13 @@ def _paper_motion(R, t, C, s, noise, Ro, to):
     n = len(t)
     for ch in prange(CHUNKS):
         lo, hi = ch * n // CHUNKS, (ch + 1) * n // CHUNKS
-        L = np.empty(LANE_ROWS * BLOCK)
+        L = np.zeros(LANE_ROWS * BLOCK)
         for b0 in range(lo, hi, BLOCK):
             m = min(BLOCK, hi - b0)
             for j in range(m):
                 for k in range(3):
                     L[(12 + k) * B + j] = C[3 + k] + noise[b0 + j, 3 + k] * s[3 + k]
-            _euler_lanes(L, m)
+            _euler_lanes(L)
             for j in range(m):
                 i = b0 + j
                 for a in range(3):
@@ -392,7 +440,7 @@ def _body_motion(R, t, UR, Ut, LT, noise, Ro, to):
     n = len(t)
     for ch in prange(CHUNKS):
         lo, hi = ch * n // CHUNKS, (ch + 1) * n // CHUNKS
-        L = np.empty(LANE_ROWS * BLOCK)
+        L = np.zeros(LANE_ROWS * BLOCK)
         for b0 in range(lo, hi, BLOCK):
             m = min(BLOCK, hi - b0)
             for j in range(m):
@@ -408,7 +456,7 @@ def _body_motion(R, t, UR, Ut, LT, noise, Ro, to):
                     x5 += g * LT[k, 5]
                 L[12 * B + j], L[13 * B + j], L[14 * B + j] = x0, x1, x2
                 L[15 * B + j], L[16 * B + j], L[17 * B + j] = x3, x4, x5
-            _exp_lanes(L, m)
+            _exp_lanes(L)
             for j in range(m):
                 i = b0 + j
                 u0, u1, u2 = L[9 * B + j], L[10 * B + j], L[11 * B + j]
@@ -429,13 +477,13 @@ def _retract_rows(R, t, xi, Ro, to):
     n = len(t)
     for ch in prange(CHUNKS):
         lo, hi = ch * n // CHUNKS, (ch + 1) * n // CHUNKS
-        L = np.empty(LANE_ROWS * BLOCK)
+        L = np.zeros(LANE_ROWS * BLOCK)
         for b0 in range(lo, hi, BLOCK):
             m = min(BLOCK, hi - b0)
             for j in range(m):
                 for k in range(6):
                     L[(12 + k) * B + j] = xi[b0 + j, k]
-            _exp_lanes(L, m)
+            _exp_lanes(L)
             _compose_into(R, t, b0, m, L, Ro, to)
 
 
@@ -444,11 +492,11 @@ def _local_rows(Rm, tm, R, t, out):
     n = len(t)
     for ch in prange(CHUNKS):
         lo, hi = ch * n // CHUNKS, (ch + 1) * n // CHUNKS
-        L = np.empty(LANE_ROWS * BLOCK)
+        L = np.zeros(LANE_ROWS * BLOCK)
         for b0 in range(lo, hi, BLOCK):
             m = min(BLOCK, hi - b0)
             _fill_inv_mul(Rm, tm, R, t, b0, m, L)
-            _log_lanes(L, m)
+            _log_lanes(L)
             for j in range(m):
                 for k in range(6):
                     out[b0 + j, k] = L[(12 + k) * B + j]
@@ -472,11 +520,11 @@ def _relative_residual(R, t, Rz, tz, W, out, m2):
     n = len(t)
     for ch in prange(CHUNKS):
         lo, hi = ch * n // CHUNKS, (ch + 1) * n // CHUNKS
-        L = np.empty(LANE_ROWS * BLOCK)
+        L = np.zeros(LANE_ROWS * BLOCK)
         for b0 in range(lo, hi, BLOCK):
             m = min(BLOCK, hi - b0)
             _fill_inv_mul_by(R, t, Rz, tz, b0, m, L)
-            _log_lanes(L, m)
+            _log_lanes(L)
             for j in range(m):
                 for k in range(6):
                     out[b0 + j, k] = L[(12 + k) * B + j]
@@ -487,11 +535,11 @@ def _relative_m2(R, t, Rz, tz, W, m2):
     n = len(t)
     for ch in prange(CHUNKS):
         lo, hi = ch * n // CHUNKS, (ch + 1) * n // CHUNKS
-        L = np.empty(LANE_ROWS * BLOCK)
+        L = np.zeros(LANE_ROWS * BLOCK)
         for b0 in range(lo, hi, BLOCK):
             m = min(BLOCK, hi - b0)
             _fill_inv_mul_by(R, t, Rz, tz, b0, m, L)
-            _log_lanes(L, m)
+            _log_lanes(L)
             _m2_lanes(W, L, m, m2[b0:b0 + m])
 
 
@@ -502,11 +550,11 @@ def _paper_twist_m2(R, t, twz, W, rv, m2):
     n = len(t)
     for ch in prange(CHUNKS):
         lo, hi = ch * n // CHUNKS, (ch + 1) * n // CHUNKS
-        L = np.empty(LANE_ROWS * BLOCK)
+        L = np.zeros(LANE_ROWS * BLOCK)
         for b0 in range(lo, hi, BLOCK):
             m = min(BLOCK, hi - b0)
             _fill_pose(R, t, b0, m, L)
-            _log_lanes(L, m)
+            _log_lanes(L)
             for j in range(m):
                 for k in range(3):
                     rv[b0 + j, k] = L[(12 + k) * B + j]
@@ -523,11 +571,11 @@ def _se3_log_rows(R, t, out):
     n = len(t)
     for ch in prange(CHUNKS):
         lo, hi = ch * n // CHUNKS, (ch + 1) * n // CHUNKS
-        L = np.empty(LANE_ROWS * BLOCK)
+        L = np.zeros(LANE_ROWS * BLOCK)
         for b0 in range(lo, hi, BLOCK):
             m = min(BLOCK, hi - b0)
             _fill_pose(R, t, b0, m, L)
-            _log_lanes(L, m)
+            _log_lanes(L)
             for j in range(m):
                 for k in range(6):
                     out[b0 + j, k] = L[(12 + k) * B + j]
@@ -553,7 +601,7 @@ def _so3_log_rows(R, out):
                 for c in range(3):
                     for k in range(3):
                         L[(3 * c + k) * B + j] = R[b0 + j, c, k]
-            _log_lanes(L, m)
+            _log_lanes(L)
             for j in range(m):
                 for k in range(3):
                     out[b0 + j, k] = L[(12 + k) * B + j]
@@ -570,12 +618,13 @@ def _chart_moments(Rm, tm, R, t, w, m1, m2, second):
     for ch in prange(CHUNKS):
         lo, hi = ch * n // CHUNKS, (ch + 1) * n // CHUNKS
         acc = np.zeros(27)
-        L = np.empty(LANE_ROWS * BLOCK)
+        L = np.zeros(LANE_ROWS * BLOCK)
         for b0 in range(lo, hi, BLOCK):
             m = min(BLOCK, hi - b0)
             _fill_inv_mul(Rm, tm, R, t, b0, m, L)
-            _log_lanes(L, m)
-            _moments_lanes(L, w[b0:b0 + m], m, acc, second)
+            _log_lanes(L)
+            _weights_row(L, w, b0, m)
+            _moments_lanes(L, acc, second)
         p[ch] = acc
     s = p.sum(0)
     m1[:] = s[21:]
@@ -590,14 +639,14 @@ def _paper_moments(t, rv, w, mean, cov):
     p = np.zeros((CHUNKS, 9))
     for ch in prange(CHUNKS):
         lo, hi = ch * n // CHUNKS, (ch + 1) * n // CHUNKS
-        L = np.empty(LANE_ROWS * BLOCK)
+        L = np.zeros(LANE_ROWS * BLOCK)
         s0 = s1 = s2 = a0 = a1 = a2 = b0_ = b1 = b2 = 0.0
         for b0 in range(lo, hi, BLOCK):
             m = min(BLOCK, hi - b0)
             for j in range(m):
                 for k in range(3):
                     L[(12 + k) * B + j] = rv[b0 + j, k]
-            _sincos_lanes(L, m)
+            _sincos_lanes(L)
             for j in range(m):
                 i = b0 + j
                 wi = w[i]
@@ -621,18 +670,19 @@ def _paper_moments(t, rv, w, mean, cov):
     for ch in prange(CHUNKS):
         lo, hi = ch * n // CHUNKS, (ch + 1) * n // CHUNKS
         acc = np.zeros(27)
-        L = np.empty(LANE_ROWS * BLOCK)
+        L = np.zeros(LANE_ROWS * BLOCK)
         for b0 in range(lo, hi, BLOCK):
             m = min(BLOCK, hi - b0)
             for j in range(m):
                 for k in range(3):
                     L[(12 + k) * B + j] = t[b0 + j, k] - mean[k]
                     L[(15 + k) * B + j] = rv[b0 + j, k] - mean[3 + k] + math.pi
-            for j in range(m):              # the angle differences wrapped to [-pi, pi)
+            for j in range(B):              # the angle differences wrapped to [-pi, pi)
                 for k in range(15, 18):
                     a = L[k * B + j]
                     L[k * B + j] = a - two_pi * np.floor(a / two_pi) - math.pi
-            _moments_lanes(L, w[b0:b0 + m], m, acc, True)
+            _weights_row(L, w, b0, m)
+            _moments_lanes(L, acc, True)
         q[ch] = acc
     _unpack2(q.sum(0), cov)
 
@@ -646,11 +696,11 @@ def _local_rows_range(Rm, tm, R, t, out, lo, hi):
         first, last = ch * n // CHUNKS, (ch + 1) * n // CHUNKS
         a = np.full(6, np.inf)
         b = np.full(6, -np.inf)
-        L = np.empty(LANE_ROWS * BLOCK)
+        L = np.zeros(LANE_ROWS * BLOCK)
         for b0 in range(first, last, BLOCK):
             m = min(BLOCK, last - b0)
             _fill_inv_mul(Rm, tm, R, t, b0, m, L)
-            _log_lanes(L, m)
+            _log_lanes(L)
             for j in range(m):
                 for k in range(6):
                     out[b0 + j, k] = L[(12 + k) * B + j]
@@ -668,13 +718,13 @@ def _retract_scaled_rows(R, t, noise, scale, Ro, to):
     n = len(t)
     for ch in prange(CHUNKS):
         lo, hi = ch * n // CHUNKS, (ch + 1) * n // CHUNKS
-        L = np.empty(LANE_ROWS * BLOCK)
+        L = np.zeros(LANE_ROWS * BLOCK)
         for b0 in range(lo, hi, BLOCK):
             m = min(BLOCK, hi - b0)
             for j in range(m):
                 for k in range(6):
                     L[(12 + k) * B + j] = noise[b0 + j, k] * scale[k]
-            _exp_lanes(L, m)
+            _exp_lanes(L)
             _compose_into(R, t, b0, m, L, Ro, to)
 
 
