@@ -498,3 +498,22 @@ def test_karcher_estimate_is_the_converged_mean(spread, rng):
     bound = max(1e-11, 10 * spread ** 2 * KARCHER_TOL)
     np.testing.assert_allclose(G.local_coordinates(Rm, tm, Re, te), 0, atol=bound)
     np.testing.assert_allclose(cov, P, atol=10 * KARCHER_TOL * np.abs(P).max())
+
+
+def test_normalized_weights_have_no_subnormals(rng):
+    """A weight below the smallest normal float becomes zero (subnormal operands slow every
+    sum over the particles); every other weight, the sum and n_eff are those of the plain
+    formula, bit for bit."""
+    from hybridloc.frontends.pf.weights import Weights
+
+    log = rng.uniform(-760, 0, 5000)
+    log[0] = 0.0
+    plain = np.exp(log - log.max())
+    plain /= plain.sum()
+    assert ((plain > 0) & (plain < np.finfo(float).tiny)).any()      # the case exists
+    w = Weights(log).w
+    normal = plain >= np.finfo(float).tiny
+    np.testing.assert_array_equal(w[normal], plain[normal])
+    assert (w[~normal] == 0).all()
+    assert w.sum() == plain.sum()
+    assert Weights(log).n_eff == 1.0 / (plain * plain).sum()

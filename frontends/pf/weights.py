@@ -39,9 +39,13 @@ class Weights:
 
     @cached_property
     def w(self) -> Any:
-        """The normalized weights (sum 1)."""
-        w = namespace(self.log).exp(self.log - self.log.max())
-        return w / w.sum()
+        """The normalized weights (sum 1), those below the smallest normal float set to zero:
+        such a weight changes no sum it is added to, and subnormal operands make every product
+        and sum over the particles that meets them many times slower on x86."""
+        xp = namespace(self.log)
+        w = xp.exp(self.log - self.log.max())
+        w = w / w.sum()
+        return xp.where(w < xp.finfo(w.dtype).tiny, 0.0, w)
 
     @cached_property
     def n_eff(self) -> float:

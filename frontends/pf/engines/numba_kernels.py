@@ -746,6 +746,7 @@ def _gather(R, t, idx, Ro, to):
 _U1, _U8, _U9, _U11 = np.uint64(1), np.uint64(8), np.uint64(9), np.uint64(11)
 _UFF, _M52 = np.uint64(0xFF), np.uint64(0x000FFFFFFFFFFFFF)
 ZBLOCK = 4096
+RAW_CHUNK = 1 << 15        # draws fetched at a time (256 KB)
 
 
 @njit(inline="always", **_jit)
@@ -822,17 +823,18 @@ def _ziggurat(raw, out, q):
 
 def standard_normal_fill(rng: np.random.Generator, out: np.ndarray) -> None:
     """``out[:] = rng.standard_normal(len(out))``, the same numbers, and the generator's state
-    advanced alike: the raw 64-bit draws in bulk (``random_raw``), numpy's ziggurat on them
-    here. Each output takes at least one draw, so asking for as many draws as outputs remain
-    never takes one that numpy would not."""
+    advanced alike: the raw 64-bit draws in bulk (``random_raw``, in chunks that stay in the
+    cache), numpy's ziggurat on them here. Each output takes at least one draw, so asking for
+    as many draws as outputs remain never takes one that numpy would not."""
     bits = rng.bit_generator
     n, q = len(out), 0
-    raw = bits.random_raw(n)
+    raw = bits.random_raw(min(n, RAW_CHUNK))
     while True:
         p, q = _ziggurat(raw, out, q)
         if q == n:
             return
-        raw = np.concatenate([raw[p:], bits.random_raw(n - q)])
+        more = bits.random_raw(min(n - q, RAW_CHUNK))
+        raw = np.concatenate([raw[p:], more]) if p < len(raw) else more
 
 
 def _inverse_cdf_sorted(c, u, out):
