@@ -1,0 +1,80 @@
+"""The numba engine's kernels of an earlier commit against today's, alternated in one process:
+ms per filter step (``pf_throughput.py``'s scene and timing) for both presets, and the ratio
+today / earlier (this machine's speed drifts between runs by up to 1.5x, so only a ratio within
+one run is a measurement).
+
+    python benchmarks/pf_kernels_ab.py [--ref 2b170cc] [--particles 100000] [--reps 4]
+
+The earlier ``frontends/pf/engines/numba_kernels.py`` is read with ``git show REF:...`` and
+loaded as a module of its own (compiled here, not cached); everything else (the filter, the
+weights, the random numbers' order) is today's, so the ratio is the kernels' alone. Both
+kernel sets give the same runs to rounding (``tests/test_numba_engine.py`` holds each against
+numpy).
+Not smoke-tested in CI: compiling a second set of kernels takes about a minute.
+"""
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+import numpy as np
+from pf_throughput import scene, time_filter
+
+from hybridloc.frontends.pf.engines import numba_kernels
+from hybridloc.frontends.pf.engines.ops import ops_for
+from hybridloc.frontends.pf.filter import preset
+
+KERNELS = "frontends/pf/engines/numba_kernels.py"
+
+
+def load_kernels(ref: str, folder: Path):
+    """The kernels module as it was at ``ref`` (numba's disk cache off for it)."""
+    root = Path(__file__).resolve().parents[1]
+    try:
+        src = subprocess.run(["git", "show", f"{ref}:{KERNELS}"], cwd=root, check=True,
+                             capture_output=True, text=True).stdout
+    except (OSError, subprocess.CalledProcessError) as e:
+        raise SystemExit(f"git show {ref}:{KERNELS} failed: {e}") from None
+    path = folder / "numba_kernels_ref.py"
+    path.write_text(src.replace("cache=True, ", ""))
+    spec = importlib.util.spec_from_file_location("numba_kernels_ref", path)
+    assert spec is not None and spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module
+    spec.loader.exec_module(module)
+    return module                     # compiled as called (the warm-up steps of each timing)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--ref", default="2b170cc", help="the earlier commit (default: the "
+                    "nineteenth session's start)")
+    ap.add_argument("--particles", type=int, default=100_000)
+    ap.add_argument("--reps", type=int, default=4)
+    ap.add_argument("--steps", type=int, default=12)
+    a = ap.parse_args()
+    ops = ops_for("numba")
+    with tempfile.TemporaryDirectory() as tmp:
+        earlier = load_kernels(a.ref, Path(tmp))
+        z, motions = scene(a.steps, np.random.default_rng(0))
+        ms: dict[tuple[str, str], list[float]] = {}
+        for _ in range(a.reps):
+            for label, kernels in ((a.ref, earlier), ("today", numba_kernels)):
+                ops.k = kernels
+                for name in ("paper", "default"):
+                    cfg = preset(name, engine="numba", n_particles=a.particles)
+                    ms.setdefault((name, label), []).append(time_filter(cfg, z, motions))
+        ops.k = numba_kernels
+    print(f"{a.particles} particles, {a.reps} alternations of {a.steps - 2} timed steps")
+    print(f"{'preset':8s} {a.ref + ' ms':>14s} {'today ms':>14s} {'ratio (median)':>15s}")
+    for name in ("paper", "default"):
+        old, new = np.median(ms[(name, a.ref)]), np.median(ms[(name, "today")])
+        print(f"{name:8s} {old:14.2f} {new:14.2f} {new / old:15.3f}")
+
+
+if __name__ == "__main__":
+    main()
