@@ -837,14 +837,20 @@ def standard_normal_fill(rng: np.random.Generator, out: np.ndarray) -> None:
         raw = np.concatenate([raw[p:], more]) if p < len(raw) else more
 
 
-def _inverse_cdf_sorted(c, u, out):
-    """``out[j]``: the first k with ``u[j] < c[k]`` for sorted ``u`` (one merge pass; the same
-    indices as ``np.searchsorted(c, u, side="right")`` clipped to the last bin)."""
+def _systematic_indices(w, r, out):
+    """Low-variance resampling's indices in one pass: ``out[j]`` is the first ``k`` with
+    ``(r + j) / n < cumsum(w)[k]``, the cumulative sum's last entry taken as 1 (``n =
+    len(out)``): the indices of ``np.searchsorted(c, u, side="right")`` clipped to the last
+    bin, from the same sums in the same order, without the arrays ``c`` and ``u``."""
+    n = len(out)
+    last = len(w) - 1
     k = 0
-    last = len(c) - 1
-    for j in range(len(u)):
-        while k < last and c[k] <= u[j]:
+    c = w[0] if last > 0 else 1.0
+    for j in range(n):
+        u = (r + j) / n
+        while k < last and c <= u:
             k += 1
+            c = c + w[k] if k < last else 1.0
         out[j] = k
 
 
@@ -884,12 +890,12 @@ local_rows_range_k = _Kernel(_local_rows_range)
 retract_scaled_rows_k = _Kernel(_retract_scaled_rows)
 gather_k = _Kernel(_gather)
 paper_moments_k = _Kernel(_paper_moments)
-inverse_cdf_sorted = njit(**_jit)(_inverse_cdf_sorted)
+systematic_indices = njit(**_jit)(_systematic_indices)
 
 
 def _dispatchers() -> list:
     return [d for k in globals().values() if isinstance(k, _Kernel)
-            for d in (k.serial, k.parallel)] + [inverse_cdf_sorted, _ziggurat]
+            for d in (k.serial, k.parallel)] + [systematic_indices, _ziggurat]
 
 
 def warm_up() -> tuple[float, int, int]:
@@ -939,7 +945,7 @@ def warm_up() -> tuple[float, int, int]:
                 f(R, t, np.zeros(n, dtype=np.int64), Ro, to)
             else:
                 f(t, rv, w, np.empty(6), np.empty((6, 6)))
-    inverse_cdf_sorted(np.cumsum(w), (np.arange(n) + 0.5) / n, np.empty(n, dtype=np.int64))
+    systematic_indices(w, 0.5, np.empty(n, dtype=np.int64))
     standard_normal_fill(np.random.default_rng(0), np.empty(n))
     ds = _dispatchers()
     compiled = sum(sum(d.stats.cache_misses.values()) - before[id(d)] for d in ds)

@@ -305,12 +305,10 @@ class NumbaOps:
         return self.systematic if RESAMPLERS[name] is systematic else RESAMPLERS[name]
 
     def systematic(self, weights, n: int, rng):
-        """:func:`.resampling.systematic` (the same draw, the same indices) by one merge pass."""
-        c = np.cumsum(weights)
-        c[-1] = 1.0
-        u = (rng.random() + np.arange(n)) / n
+        """:func:`.resampling.systematic` (the same draw, the same indices) by one merge pass
+        that sums the weights as it goes."""
         out = np.empty(n, dtype=np.int64)
-        self.k.inverse_cdf_sorted(c, u, out)
+        self.k.systematic_indices(_c(weights), rng.random(), out)
         return out
 
 
