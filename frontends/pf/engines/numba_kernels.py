@@ -305,12 +305,16 @@ def _fill_pose(R, t, b0, m, L):
             L[(9 + c) * B + j] = t[i, c]
 
 
+@njit(inline="always", **_jit)
+def _entries(M):
+    """The 9 entries of a 3x3 matrix, row major."""
+    return (M[0, 0], M[0, 1], M[0, 2], M[1, 0], M[1, 1], M[1, 2], M[2, 0], M[2, 1], M[2, 2])
+
+
 @njit(**_jit)
 def _inv_mul_lanes(L, Ra, ta):
     """Rows 0-11, in place: ``a^-1 x`` of the poses ``x`` there, for a fixed pose ``a``."""
-    a00, a01, a02, a10, a11, a12, a20, a21, a22 = (Ra[0, 0], Ra[0, 1], Ra[0, 2], Ra[1, 0],
-                                                   Ra[1, 1], Ra[1, 2], Ra[2, 0], Ra[2, 1],
-                                                   Ra[2, 2])
+    a00, a01, a02, a10, a11, a12, a20, a21, a22 = _entries(Ra)   # held in registers
     s0, s1, s2 = ta[0], ta[1], ta[2]
     for j in range(B):
         for k in range(3):
@@ -327,9 +331,7 @@ def _inv_mul_lanes(L, Ra, ta):
 @njit(**_jit)
 def _mul_inv_lanes(L, Rb, tb):
     """Rows 0-11, in place: ``x^-1 b`` of the poses ``x`` there, for a fixed pose ``b``."""
-    b00, b01, b02, b10, b11, b12, b20, b21, b22 = (Rb[0, 0], Rb[0, 1], Rb[0, 2], Rb[1, 0],
-                                                   Rb[1, 1], Rb[1, 2], Rb[2, 0], Rb[2, 1],
-                                                   Rb[2, 2])
+    b00, b01, b02, b10, b11, b12, b20, b21, b22 = _entries(Rb)
     s0, s1, s2 = tb[0], tb[1], tb[2]
     for j in range(B):
         r00, r01, r02 = L[j], L[B + j], L[2 * B + j]
@@ -380,6 +382,20 @@ def _compose_into(R, t, b0, m, L, Ro, to):
 
 
 @njit(inline="always", **_jit)
+def _chunk(ch, n):
+    """The particles ``[lo, hi)`` of chunk ``ch`` of :data:`CHUNKS`."""
+    return ch * n // CHUNKS, (ch + 1) * n // CHUNKS
+
+
+@njit(inline="always", **_jit)
+def _store_tangents(L, out, b0, m):
+    """``out[b0 + j] =`` the tangent vector in rows 12-17 of lane ``j``, for ``j < m``."""
+    for j in range(m):
+        for k in range(6):
+            out[b0 + j, k] = L[(12 + k) * B + j]
+
+
+@njit(inline="always", **_jit)
 def _weights_row(L, w, b0, m):
     """Row 18: the weights of the block's particles, zero past its end."""
     for j in range(m):
@@ -417,7 +433,7 @@ def _paper_motion(R, t, C, s, noise, Ro, to):
     """The paper's eq. (3): ``c = C + s noise_i``, ``R_i eq2(c[3:])``, ``t_i + c[:3]``."""
     n = len(t)
     for ch in prange(CHUNKS):
-        lo, hi = ch * n // CHUNKS, (ch + 1) * n // CHUNKS
+        lo, hi = _chunk(ch, n)
         L = np.zeros(LANE_ROWS * BLOCK)
         for b0 in range(lo, hi, BLOCK):
             m = min(BLOCK, hi - b0)
@@ -439,7 +455,7 @@ def _body_motion(R, t, UR, Ut, LT, noise, Ro, to):
     """``x U Exp(L noise_i)`` per particle (motion.apply_body_motion); ``LT = L^T``."""
     n = len(t)
     for ch in prange(CHUNKS):
-        lo, hi = ch * n // CHUNKS, (ch + 1) * n // CHUNKS
+        lo, hi = _chunk(ch, n)
         L = np.zeros(LANE_ROWS * BLOCK)
         for b0 in range(lo, hi, BLOCK):
             m = min(BLOCK, hi - b0)
@@ -476,7 +492,7 @@ def _retract_rows(R, t, xi, Ro, to):
     """``(Ro, to)[i] = x_i Exp(xi_i)``."""
     n = len(t)
     for ch in prange(CHUNKS):
-        lo, hi = ch * n // CHUNKS, (ch + 1) * n // CHUNKS
+        lo, hi = _chunk(ch, n)
         L = np.zeros(LANE_ROWS * BLOCK)
         for b0 in range(lo, hi, BLOCK):
             m = min(BLOCK, hi - b0)
@@ -491,15 +507,13 @@ def _local_rows(Rm, tm, R, t, out):
     """``out[i] = Log(m^-1 x_i)``."""
     n = len(t)
     for ch in prange(CHUNKS):
-        lo, hi = ch * n // CHUNKS, (ch + 1) * n // CHUNKS
+        lo, hi = _chunk(ch, n)
         L = np.zeros(LANE_ROWS * BLOCK)
         for b0 in range(lo, hi, BLOCK):
             m = min(BLOCK, hi - b0)
             _fill_inv_mul(Rm, tm, R, t, b0, m, L)
             _log_lanes(L)
-            for j in range(m):
-                for k in range(6):
-                    out[b0 + j, k] = L[(12 + k) * B + j]
+            _store_tangents(L, out, b0, m)
 
 
 @njit(inline="always", **_jit)
@@ -519,22 +533,20 @@ def _relative_residual(R, t, Rz, tz, W, out, m2):
     """``out[i] = Log(x_i^-1 z)`` and its squared Mahalanobis norm under the whitening ``W``."""
     n = len(t)
     for ch in prange(CHUNKS):
-        lo, hi = ch * n // CHUNKS, (ch + 1) * n // CHUNKS
+        lo, hi = _chunk(ch, n)
         L = np.zeros(LANE_ROWS * BLOCK)
         for b0 in range(lo, hi, BLOCK):
             m = min(BLOCK, hi - b0)
             _fill_inv_mul_by(R, t, Rz, tz, b0, m, L)
             _log_lanes(L)
-            for j in range(m):
-                for k in range(6):
-                    out[b0 + j, k] = L[(12 + k) * B + j]
+            _store_tangents(L, out, b0, m)
             _m2_lanes(W, L, m, m2[b0:b0 + m])
 
 
 def _relative_m2(R, t, Rz, tz, W, m2):
     n = len(t)
     for ch in prange(CHUNKS):
-        lo, hi = ch * n // CHUNKS, (ch + 1) * n // CHUNKS
+        lo, hi = _chunk(ch, n)
         L = np.zeros(LANE_ROWS * BLOCK)
         for b0 in range(lo, hi, BLOCK):
             m = min(BLOCK, hi - b0)
@@ -549,7 +561,7 @@ def _paper_twist_m2(R, t, twz, W, rv, m2):
     estimate's eq. 7 reuses them)."""
     n = len(t)
     for ch in prange(CHUNKS):
-        lo, hi = ch * n // CHUNKS, (ch + 1) * n // CHUNKS
+        lo, hi = _chunk(ch, n)
         L = np.zeros(LANE_ROWS * BLOCK)
         for b0 in range(lo, hi, BLOCK):
             m = min(BLOCK, hi - b0)
@@ -570,15 +582,13 @@ def _se3_log_rows(R, t, out):
     """``out[i] = Log(x_i)``, gtsam's ``[omega, v]``."""
     n = len(t)
     for ch in prange(CHUNKS):
-        lo, hi = ch * n // CHUNKS, (ch + 1) * n // CHUNKS
+        lo, hi = _chunk(ch, n)
         L = np.zeros(LANE_ROWS * BLOCK)
         for b0 in range(lo, hi, BLOCK):
             m = min(BLOCK, hi - b0)
             _fill_pose(R, t, b0, m, L)
             _log_lanes(L)
-            for j in range(m):
-                for k in range(6):
-                    out[b0 + j, k] = L[(12 + k) * B + j]
+            _store_tangents(L, out, b0, m)
 
 
 def _so3_exp_rows(w, out):
@@ -593,7 +603,7 @@ def _so3_exp_rows(w, out):
 def _so3_log_rows(R, out):
     n = len(R)
     for ch in prange(CHUNKS):
-        lo, hi = ch * n // CHUNKS, (ch + 1) * n // CHUNKS
+        lo, hi = _chunk(ch, n)
         L = np.zeros(LANE_ROWS * BLOCK)                      # the translation rows stay zero
         for b0 in range(lo, hi, BLOCK):
             m = min(BLOCK, hi - b0)
@@ -616,7 +626,7 @@ def _chart_moments(Rm, tm, R, t, w, m1, m2, second):
     n = len(t)
     p = np.zeros((CHUNKS, 27))
     for ch in prange(CHUNKS):
-        lo, hi = ch * n // CHUNKS, (ch + 1) * n // CHUNKS
+        lo, hi = _chunk(ch, n)
         acc = np.zeros(27)
         L = np.zeros(LANE_ROWS * BLOCK)
         for b0 in range(lo, hi, BLOCK):
@@ -638,7 +648,7 @@ def _paper_moments(t, rv, w, mean, cov):
     n = len(t)
     p = np.zeros((CHUNKS, 9))
     for ch in prange(CHUNKS):
-        lo, hi = ch * n // CHUNKS, (ch + 1) * n // CHUNKS
+        lo, hi = _chunk(ch, n)
         L = np.zeros(LANE_ROWS * BLOCK)
         s0 = s1 = s2 = a0 = a1 = a2 = b0_ = b1 = b2 = 0.0
         for b0 in range(lo, hi, BLOCK):
@@ -668,7 +678,7 @@ def _paper_moments(t, rv, w, mean, cov):
     q = np.zeros((CHUNKS, 27))
     two_pi = 2 * math.pi
     for ch in prange(CHUNKS):
-        lo, hi = ch * n // CHUNKS, (ch + 1) * n // CHUNKS
+        lo, hi = _chunk(ch, n)
         acc = np.zeros(27)
         L = np.zeros(LANE_ROWS * BLOCK)
         for b0 in range(lo, hi, BLOCK):
@@ -693,7 +703,7 @@ def _local_rows_range(Rm, tm, R, t, out, lo, hi):
     plo = np.full((CHUNKS, 6), np.inf)
     phi = np.full((CHUNKS, 6), -np.inf)
     for ch in prange(CHUNKS):
-        first, last = ch * n // CHUNKS, (ch + 1) * n // CHUNKS
+        first, last = _chunk(ch, n)
         a = np.full(6, np.inf)
         b = np.full(6, -np.inf)
         L = np.zeros(LANE_ROWS * BLOCK)
@@ -701,9 +711,9 @@ def _local_rows_range(Rm, tm, R, t, out, lo, hi):
             m = min(BLOCK, last - b0)
             _fill_inv_mul(Rm, tm, R, t, b0, m, L)
             _log_lanes(L)
+            _store_tangents(L, out, b0, m)
             for j in range(m):
                 for k in range(6):
-                    out[b0 + j, k] = L[(12 + k) * B + j]
                     a[k] = min(a[k], L[(12 + k) * B + j])
                     b[k] = max(b[k], L[(12 + k) * B + j])
         plo[ch] = a
@@ -717,7 +727,7 @@ def _retract_scaled_rows(R, t, noise, scale, Ro, to):
     """``(Ro, to)[i] = x_i Exp(noise_i * scale)`` (per-axis scale): roughening's jitter."""
     n = len(t)
     for ch in prange(CHUNKS):
-        lo, hi = ch * n // CHUNKS, (ch + 1) * n // CHUNKS
+        lo, hi = _chunk(ch, n)
         L = np.zeros(LANE_ROWS * BLOCK)
         for b0 in range(lo, hi, BLOCK):
             m = min(BLOCK, hi - b0)
