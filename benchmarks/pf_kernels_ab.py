@@ -46,6 +46,12 @@ def load_kernels(ref: str, folder: Path):
     module = importlib.util.module_from_spec(spec)
     sys.modules[spec.name] = module
     spec.loader.exec_module(module)
+    if not hasattr(module, "systematic_indices"):       # before that kernel: its two passes
+        def systematic_indices(w, r, out):
+            c = np.cumsum(w)
+            c[-1] = 1.0
+            module.inverse_cdf_sorted(c, (r + np.arange(len(out))) / len(out), out)
+        module.systematic_indices = systematic_indices
     return module                     # compiled as called (the warm-up steps of each timing)
 
 
