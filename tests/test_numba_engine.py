@@ -70,6 +70,27 @@ def test_lane_transcendentals_are_within_two_ulp_of_numpy(rng):
     np.testing.assert_allclose(cs, np.cos(x), rtol=4.5e-16, atol=2.3e-16)
 
 
+def test_pcg64_lanes_draw_numpys_raw_stream():
+    """The lanes' PCG64 draws are numpy's ``random_raw`` bit for bit, at counts around the
+    lane and chunk boundaries, and leave the generator where numpy leaves it, a buffered 32-bit
+    half included."""
+    for seed in range(6):
+        for n in (K.PARALLEL_MIN, K.PARALLEL_MIN + 1, 5 * K.PCG_LANES * K.PCG_CHUNKS + 3,
+                  100_003):
+            ours, theirs = np.random.default_rng(seed), np.random.default_rng(seed)
+            for g in (ours, theirs):
+                g.integers(0, 1000, size=seed % 2, dtype=np.int32)   # a buffered half or not
+            np.testing.assert_array_equal(K.raw_draws(ours.bit_generator, n),
+                                          theirs.bit_generator.random_raw(n))
+            assert ours.bit_generator.state == theirs.bit_generator.state
+            assert ours.integers(0, 1000, dtype=np.int32) == theirs.integers(0, 1000,
+                                                                             dtype=np.int32)
+    other = np.random.Generator(np.random.Philox(3))       # not PCG64: numpy's own draws
+    np.testing.assert_array_equal(K.raw_draws(other.bit_generator, 5000),
+                                  np.random.Generator(np.random.Philox(3)).bit_generator
+                                  .random_raw(5000))
+
+
 def test_ziggurat_draws_numpys_normals_and_no_more():
     """The bulk ziggurat gives numpy's standard normals bit for bit, over sizes whose last
     draw is often rejected (the wedge and tail tests then need draws it has not fetched), and
