@@ -194,7 +194,7 @@ def _sincos(x):
 
 @njit(**_jit)
 def _log_lanes(L):
-    """Rows 12-17 of the lanes ``j < m``: ``Log`` (``[omega, v]``) of the poses in rows 0-11;
+    """Rows 12-17 of every lane: ``Log`` (``[omega, v]``) of the pose in rows 0-11;
     :func:`_log_sc` and :func:`_jinv_apply` as one vectorized loop, lanes near pi redone by
     those two."""
     nfix = 0
@@ -232,7 +232,7 @@ def _log_lanes(L):
             nfix += 1
     if nfix:
         for j in range(B):
-            if min(max((L[j] + L[4 * B + j] + L[8 * B + j] - 1) / 2, -1.0), 1.0) < NEAR_PI_COS:
+            if min(max((L[j] + L[4 * B + j] + L[8 * B + j] - 1) * 0.5, -1.0), 1.0) < NEAR_PI_COS:
                 w0, w1, w2, st, ct = _log_sc(L[j], L[1 * B + j], L[2 * B + j], L[3 * B + j],
                                              L[4 * B + j], L[5 * B + j], L[6 * B + j], L[7 * B + j],
                                              L[8 * B + j])
@@ -244,9 +244,8 @@ def _log_lanes(L):
 
 @njit(**_jit)
 def _exp_lanes(L):
-    """Rows 0-11 of the lanes ``j < m``: ``Exp`` of the tangent vectors in rows 12-17, :func:`_exp`
-    and ``V(omega) v`` as
-    one vectorized loop (the rotation row major, then ``V(omega) v``)."""
+    """Rows 0-11 of every lane: ``Exp`` of the tangent vector ``[omega, v]`` in rows 12-17 (the
+    rotation row major, then ``V(omega) v``), :func:`_exp` as one vectorized loop."""
     for j in range(B):
         w0, w1, w2 = L[12 * B + j], L[13 * B + j], L[14 * B + j]
         v0, v1, v2 = L[15 * B + j], L[16 * B + j], L[17 * B + j]
@@ -296,14 +295,21 @@ def _sincos_lanes(L):
 
 
 @njit(inline="always", **_jit)
-def _fill_pose(R, t, b0, m, L):
-    """``L[(:) * B + j] = x_(b0+j)``."""
+def _fill_rotation(R, b0, m, L):
+    """Rows 0-8 of lanes ``j < m``: the rotation ``R[b0 + j]``, row major."""
     for j in range(m):
-        i = b0 + j
         for c in range(3):
             for k in range(3):
-                L[(3 * c + k) * B + j] = R[i, c, k]
-            L[(9 + c) * B + j] = t[i, c]
+                L[(3 * c + k) * B + j] = R[b0 + j, c, k]
+
+
+@njit(inline="always", **_jit)
+def _fill_pose(R, t, b0, m, L):
+    """Rows 0-11 of lanes ``j < m``: the pose ``x_(b0+j)``."""
+    _fill_rotation(R, b0, m, L)
+    for j in range(m):
+        for c in range(3):
+            L[(9 + c) * B + j] = t[b0 + j, c]
 
 
 @njit(inline="always", **_jit)
@@ -369,17 +375,23 @@ def _fill_inv_mul_by(R, t, Rb, tb, b0, m, L):
 
 
 @njit(inline="always", **_jit)
+def _row_times_lane(Ro, i, a, r0, r1, r2, L, j):
+    """``Ro[i, a] = (r0, r1, r2) E``, ``E`` the rotation in rows 0-8 of lane ``j``."""
+    Ro[i, a, 0] = r0 * L[j] + r1 * L[3 * B + j] + r2 * L[6 * B + j]
+    Ro[i, a, 1] = r0 * L[1 * B + j] + r1 * L[4 * B + j] + r2 * L[7 * B + j]
+    Ro[i, a, 2] = r0 * L[2 * B + j] + r1 * L[5 * B + j] + r2 * L[8 * B + j]
+
+
+@njit(inline="always", **_jit)
 def _compose_into(R, t, b0, m, L, Ro, to):
-    """``(Ro, to)[b0+j] = x_(b0+j) L[(:) * B + j]`` ."""
+    """``(Ro, to)[b0+j] = x_(b0+j) E_j``, ``E_j`` the pose in rows 0-11 of lane ``j < m``."""
     for j in range(m):
         i = b0 + j
         u0, u1, u2 = L[9 * B + j], L[10 * B + j], L[11 * B + j]
         for a in range(3):
             r0, r1, r2 = R[i, a, 0], R[i, a, 1], R[i, a, 2]
             to[i, a] = r0 * u0 + r1 * u1 + r2 * u2 + t[i, a]
-            Ro[i, a, 0] = r0 * L[j] + r1 * L[3 * B + j] + r2 * L[6 * B + j]
-            Ro[i, a, 1] = r0 * L[1 * B + j] + r1 * L[4 * B + j] + r2 * L[7 * B + j]
-            Ro[i, a, 2] = r0 * L[2 * B + j] + r1 * L[5 * B + j] + r2 * L[8 * B + j]
+            _row_times_lane(Ro, i, a, r0, r1, r2, L, j)
 
 
 @njit(inline="always", **_jit)
@@ -445,10 +457,7 @@ def _paper_motion(R, t, C, s, noise, Ro, to):
             for j in range(m):
                 i = b0 + j
                 for a in range(3):
-                    x0, x1, x2 = R[i, a, 0], R[i, a, 1], R[i, a, 2]
-                    Ro[i, a, 0] = x0 * L[j] + x1 * L[3 * B + j] + x2 * L[6 * B + j]
-                    Ro[i, a, 1] = x0 * L[1 * B + j] + x1 * L[4 * B + j] + x2 * L[7 * B + j]
-                    Ro[i, a, 2] = x0 * L[2 * B + j] + x1 * L[5 * B + j] + x2 * L[8 * B + j]
+                    _row_times_lane(Ro, i, a, R[i, a, 0], R[i, a, 1], R[i, a, 2], L, j)
                     to[i, a] = t[i, a] + (C[a] + noise[i, a] * s[a])
 
 
@@ -484,9 +493,7 @@ def _body_motion(R, t, UR, Ut, LT, noise, Ro, to):
                     r2 = R[i, a, 0] * UR[0, 2] + R[i, a, 1] * UR[1, 2] + R[i, a, 2] * UR[2, 2]
                     ta = R[i, a, 0] * Ut[0] + R[i, a, 1] * Ut[1] + R[i, a, 2] * Ut[2] + t[i, a]
                     to[i, a] = r0 * u0 + r1 * u1 + r2 * u2 + ta
-                    Ro[i, a, 0] = r0 * L[j] + r1 * L[3 * B + j] + r2 * L[6 * B + j]
-                    Ro[i, a, 1] = r0 * L[1 * B + j] + r1 * L[4 * B + j] + r2 * L[7 * B + j]
-                    Ro[i, a, 2] = r0 * L[2 * B + j] + r1 * L[5 * B + j] + r2 * L[8 * B + j]
+                    _row_times_lane(Ro, i, a, r0, r1, r2, L, j)
 
 
 def _retract_rows(R, t, xi, Ro, to):
@@ -595,7 +602,8 @@ def _se3_log_rows(R, t, out):
 def _so3_exp_rows(w, out):
     n = len(w)
     for ch in prange(CHUNKS):
-        for i in range(ch * n // CHUNKS, (ch + 1) * n // CHUNKS):
+        lo, hi = _chunk(ch, n)
+        for i in range(lo, hi):
             e = _exp(w[i, 0], w[i, 1], w[i, 2])
             for a in range(3):
                 out[i, a, 0], out[i, a, 1], out[i, a, 2] = e[3 * a], e[3 * a + 1], e[3 * a + 2]
@@ -608,10 +616,7 @@ def _so3_log_rows(R, out):
         L = np.zeros(LANE_ROWS * BLOCK)                      # the translation rows stay zero
         for b0 in range(lo, hi, BLOCK):
             m = min(BLOCK, hi - b0)
-            for j in range(m):
-                for c in range(3):
-                    for k in range(3):
-                        L[(3 * c + k) * B + j] = R[b0 + j, c, k]
+            _fill_rotation(R, b0, m, L)
             _log_lanes(L)
             for j in range(m):
                 for k in range(3):
@@ -743,7 +748,8 @@ def _gather(R, t, idx, Ro, to):
     """``Ro[i], to[i] = R[idx[i]], t[idx[i]]`` (resampling's copy)."""
     n = len(idx)
     for ch in prange(CHUNKS):
-        for i in range(ch * n // CHUNKS, (ch + 1) * n // CHUNKS):
+        lo, hi = _chunk(ch, n)
+        for i in range(lo, hi):
             k = idx[i]
             for a in range(3):
                 to[i, a] = t[k, a]
@@ -923,8 +929,7 @@ def raw_draws(bits: np.random.BitGenerator, n: int) -> np.ndarray:
         scratch.advance(int(bounds[c]))
         starts[c] = _halves(scratch.state["state"]["state"])
     out = np.empty(n, dtype=np.uint64)
-    pcg64_chunks_k(n, starts, bounds, np.array(_halves(inc), dtype=np.uint64),
-                   _lane_jump(inc), out)
+    pcg64_chunks(starts, bounds, np.array(_halves(inc), dtype=np.uint64), _lane_jump(inc), out)
     bits.advance(n)                     # numpy's own jump; it clears the buffered 32-bit half
     after = bits.state
     after["has_uint32"], after["uinteger"] = state["has_uint32"], state["uinteger"]
@@ -1000,14 +1005,15 @@ chart_moments_k = _Kernel(_chart_moments)
 local_rows_range_k = _Kernel(_local_rows_range)
 retract_scaled_rows_k = _Kernel(_retract_scaled_rows)
 gather_k = _Kernel(_gather)
-pcg64_chunks_k = _Kernel(_pcg64_chunks)
+pcg64_chunks = _compiled(_pcg64_chunks, True)   # called from PARALLEL_MIN draws up
 paper_moments_k = _Kernel(_paper_moments)
 systematic_indices = njit(**_jit)(_systematic_indices)
 
 
 def _dispatchers() -> list:
     return [d for k in globals().values() if isinstance(k, _Kernel)
-            for d in (k.serial, k.parallel)] + [systematic_indices, _ziggurat]
+            for d in (k.serial, k.parallel)] + [systematic_indices, _ziggurat,
+                                                     pcg64_chunks]
 
 
 def warm_up() -> tuple[float, int, int]:
@@ -1025,7 +1031,7 @@ def warm_up() -> tuple[float, int, int]:
     for k in (paper_motion_k, body_motion_k, retract_rows_k, local_rows_k, relative_residual_k,
               relative_m2_k, paper_twist_m2_k, so3_log_rows_k, se3_log_rows_k, so3_exp_rows_k,
               chart_moments_k, paper_moments_k, local_rows_range_k,
-              retract_scaled_rows_k, gather_k, pcg64_chunks_k):
+              retract_scaled_rows_k, gather_k):
         for f in (k.serial, k.parallel):
             if k is paper_motion_k:
                 f(R, t, z6, np.full(6, 1e-3), noise, Ro, to)
@@ -1055,12 +1061,11 @@ def warm_up() -> tuple[float, int, int]:
                 f(R, t, noise, np.ones(6), Ro, to)
             elif k is gather_k:
                 f(R, t, np.zeros(n, dtype=np.int64), Ro, to)
-            elif k is pcg64_chunks_k:
-                u = np.zeros(4, dtype=np.uint64)
-                f(u.reshape(2, 2), np.array([0, 2, 4]), u[:2], u, np.empty(n, dtype=np.uint64))
             else:
                 f(t, rv, w, np.empty(6), np.empty((6, 6)))
     systematic_indices(w, 0.5, np.empty(n, dtype=np.int64))
+    u = np.zeros(4, dtype=np.uint64)
+    pcg64_chunks(u.reshape(2, 2), np.array([0, 2, 4]), u[:2], u, np.empty(n, dtype=np.uint64))
     standard_normal_fill(np.random.default_rng(0), np.empty(n))
     ds = _dispatchers()
     compiled = sum(sum(d.stats.cache_misses.values()) - before[id(d)] for d in ds)
