@@ -7,7 +7,9 @@ one run is a measurement).
 
 The earlier ``frontends/pf/engines/numba_kernels.py`` is read with ``git show REF:...`` and
 loaded as a module of its own (compiled here, not cached); everything else (the filter, the
-weights, the random numbers' order) is today's, so the ratio is the kernels' alone. Both
+random numbers' order) is today's, so the ratio is the kernels' alone. The weights go with
+the kernels: where the earlier module has no weight kernels (before the twentieth session),
+its runs use numpy's :class:`Weights`. Both
 kernel sets give the same runs to rounding (``tests/test_numba_engine.py`` holds each against
 numpy).
 Not smoke-tested in CI: compiling a second set of kernels takes about a minute.
@@ -25,8 +27,9 @@ import numpy as np
 from pf_throughput import scene, time_filter
 
 from hybridloc.frontends.pf.engines import numba_kernels
-from hybridloc.frontends.pf.engines.ops import ops_for
+from hybridloc.frontends.pf.engines.ops import NumbaWeights, ops_for
 from hybridloc.frontends.pf.filter import preset
+from hybridloc.frontends.pf.weights import Weights
 
 KERNELS = "frontends/pf/engines/numba_kernels.py"
 
@@ -71,10 +74,12 @@ def main() -> None:
         for _ in range(a.reps):
             for label, kernels in ((a.ref, earlier), ("today", numba_kernels)):
                 ops.k = kernels
+                ops.weights = NumbaWeights if hasattr(kernels, "reweigh_k") else Weights
                 for name in ("paper", "default"):
                     cfg = preset(name, engine="numba", n_particles=a.particles)
                     ms.setdefault((name, label), []).append(time_filter(cfg, z, motions))
         ops.k = numba_kernels
+        ops.weights = NumbaWeights
     print(f"{a.particles} particles, {a.reps} alternations of {a.steps - 2} timed steps")
     print(f"{'preset':8s} {a.ref + ' ms':>14s} {'today ms':>14s} {'ratio (median)':>15s}")
     for name in ("paper", "default"):

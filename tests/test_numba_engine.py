@@ -23,6 +23,7 @@ from hybridloc.frontends.pf.motion import (  # noqa: E402
     apply_paper_motion,
 )
 from hybridloc.frontends.pf.resampling import systematic  # noqa: E402
+from hybridloc.frontends.pf.weights import Weights  # noqa: E402
 from hybridloc.io.trajectory import read_npy  # noqa: E402
 from hybridloc.lie import geometry as G  # noqa: E402
 from hybridloc.lie import means  # noqa: E402
@@ -94,7 +95,23 @@ def test_pcg64_lanes_draw_numpys_raw_stream():
 def test_ziggurat_draws_numpys_normals_and_no_more():
     """The bulk ziggurat gives numpy's standard normals bit for bit, over sizes whose last
     draw is often rejected (the wedge and tail tests then need draws it has not fetched), and
-    leaves the generator where numpy leaves it."""
+    leaves the generator where numpy leaves it. Its blocks are walked in parallel and
+    stitched; the seeds below include blocks that the true walk enters past their first
+    draw (the stitch walks those again), counted here so that the case is known to run."""
+    entered_late = 0
+    for seed in range(12):
+        raw = np.random.default_rng(seed).bit_generator.random_raw(K.RAW_CHUNK)
+        nb = -(-len(raw) // K.ZBLOCK)
+        xa, cnt, end = np.empty(len(raw)), np.empty(nb, np.int64), np.empty(nb, np.int64)
+        K.ziggurat_blocks(raw, xa, cnt, end)
+        entered_late += int(np.sum(end[:-1] != K.ZBLOCK * np.arange(1, nb)))
+        out = np.empty(len(raw))
+        p, q = K._ziggurat(raw, out, 0)
+        theirs = np.random.default_rng(seed)
+        np.testing.assert_array_equal(out[:q], theirs.standard_normal(q))
+        used = np.random.default_rng(seed).bit_generator.advance(p)   # p draws, numpy's too
+        assert theirs.bit_generator.state["state"] == used.state["state"]
+    assert entered_late > 0
     for seed in range(12):
         ours, theirs = np.random.default_rng(seed), np.random.default_rng(seed)
         for size in (1, 1, 2, 3, 5, 17, 1000, 300_000):
@@ -224,6 +241,41 @@ def test_motion_and_resampling_kernels_draw_numpys_numbers(n, rng):
     resample = ops.resampler("systematic")
     np.testing.assert_array_equal(resample(w, n, np.random.default_rng(8)),
                                   systematic(w, n, np.random.default_rng(8)))
+
+
+def assert_weights_equal(a, b):
+    """Two weight sets equal to rounding: the same dead (-inf) particles, log-weights within
+    1e-12 relative, normalized weights within 1e-15 of their sum, the same n_eff."""
+    np.testing.assert_array_equal(np.isfinite(b.log), np.isfinite(a.log))
+    live = np.isfinite(a.log)
+    np.testing.assert_allclose(b.log[live], a.log[live], rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(b.w, a.w, rtol=0, atol=1e-15)
+    np.testing.assert_array_equal(b.w == 0, a.w == 0)
+    assert b.n_eff == pytest.approx(a.n_eff, rel=1e-12)
+
+
+@pytest.mark.parametrize("n", COUNTS)
+@pytest.mark.parametrize("spread", [0.1, 30.0, 300.0])
+def test_weight_kernels_equal_numpy(n, spread, rng):
+    """The fused reweighting against :class:`Weights`' numpy formulas, from mild to weights
+    that underflow in the linear product, in its quotient and in log-sum-exp alike."""
+    log = rng.normal(scale=spread, size=n)
+    log[::7] = -np.inf                               # particles already dead stay dead
+    log -= np.log(np.exp(log - log.max()).sum()) + log.max()
+    ll = -rng.uniform(0, 3 * spread, n)
+    A, B = Weights(log), O.NumbaWeights(log)
+    assert_weights_equal(A, B)
+    for beta in (1.0, 0.25):
+        assert_weights_equal(A.times(ll, beta), B.times(ll, beta))
+        assert B.ess_of(ll, beta) == pytest.approx(A.ess_of(ll, beta), rel=1e-12)
+    a, b = A.times_linear(ll), B.times_linear(ll)
+    assert_weights_equal(a, b)
+    assert isinstance(b, O.NumbaWeights) and isinstance(b.times(ll), O.NumbaWeights)
+    assert A.times_linear(np.full(n, -2000.0)) is None        # every weight underflows
+    assert B.times_linear(np.full(n, -2000.0)) is None
+    ll[3] = 800.0                                    # exp(ll) overflows: numpy's sum is inf
+    with np.errstate(over="ignore", invalid="ignore"):
+        assert A.times_linear(ll) is None and B.times_linear(ll) is None
 
 
 def floor_run(floor_dir, cfg, seed, motion="oracle"):

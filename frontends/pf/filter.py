@@ -190,7 +190,7 @@ class ParticleFilter:
         # the particle set: arrays of the engine (numpy or torch); R is None until initialized
         self.R: Any = None
         self.t: Any = None
-        self.W: Weights = Weights.uniform(1, self._like)
+        self.W: Weights = self.ops.weights.uniform(1, self._like)
         self.w_slow: float | None = None
         self.w_fast: float | None = None
         self._frame = 0
@@ -235,7 +235,8 @@ class ParticleFilter:
         if len(R) != self.n or len(t) != self.n or (logw is not None and len(logw) != self.n):
             raise ConfigError(f"set_particles: {len(R)} poses for a filter of {self.n} particles")
         self.R, self.t = R, t
-        self.W = Weights.uniform(self.n, self._like) if logw is None else Weights(logw)
+        self.W = (self.ops.weights.uniform(self.n, self._like) if logw is None
+                  else self.ops.weights(logw))
 
     def initialize(self, R0: np.ndarray, t0: np.ndarray, cov: np.ndarray | None = None) -> None:
         """Particles around ``(R0, t0)``. ``uniform``: each translation component within
@@ -249,14 +250,14 @@ class ParticleFilter:
             L = like_of(np.linalg.cholesky(c.init_cov_scale * cov).T, like)
             xi = self.rng.normal(size=(self.n, 6)) @ L
             self.R, self.t = retract(like_of(R0, like), like_of(t0, like), xi)
-            self.W = Weights.uniform(self.n, like)
+            self.W = self.ops.weights.uniform(self.n, like)
             return
         a = np.radians(c.init_rotation_deg)
         rpy = self.rng.uniform(-a, a, size=(self.n, 3))
         dt = self.rng.uniform(-c.init_translation, c.init_translation, size=(self.n, 3))
         self.R = like_of(R0, like) @ euler_zyx_to_matrix(rpy)
         self.t = like_of(t0, like) + dt
-        self.W = Weights.uniform(self.n, like)
+        self.W = self.ops.weights.uniform(self.n, like)
 
     def _inject_around(self, R_z, t_z, cov, count: int) -> None:
         """Replace ``count`` random particles by draws ``z Exp(xi)``, ``xi ~ N(0, cov)``
@@ -266,7 +267,7 @@ class ParticleFilter:
         R, t = copy(self.R), copy(self.t)            # new arrays: the cached so3_log is stale
         R[idx], t[idx] = retract(R_z, t_z, xi)
         self.R, self.t = R, t
-        self.W = Weights.uniform(self.n, self._like)
+        self.W = self.ops.weights.uniform(self.n, self._like)
 
     # ---------------------------------------------------------------------- steps
     def predict(self, motion: MotionInput) -> None:
@@ -419,7 +420,7 @@ class ParticleFilter:
         """Draw N particles by the configured scheme; roughen when asked; weights reset."""
         idx = self.resampler(self.weights, self.n, self.rng)
         self.R, self.t = self.ops.take(self.R, self.t, idx)
-        self.W = Weights.uniform(self.n, self._like)
+        self.W = self.ops.weights.uniform(self.n, self._like)
         k = self.config.roughening
         if k > 0:
             # Gordon et al.: jitter of std K * (spread per tangent axis) * N^(-1/6), in the chart

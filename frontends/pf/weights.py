@@ -2,7 +2,8 @@
 each computed in one place and at most once per weight set.
 
 Log-weights are an array of the filter's engine (numpy or torch); a :class:`Weights` object is
-never changed in place: every reweighting makes a new one.
+never changed in place: every reweighting makes a new one, of its own class (an engine may
+subclass it with fused kernels: :class:`hybridloc.frontends.pf.engines.ops.NumbaWeights`).
 
 .. math::
     \\tilde w_i = \\exp(\\ell_i - \\max_j \\ell_j), \\quad w_i = \\tilde w_i / \\sum_j \\tilde w_j,
@@ -56,7 +57,7 @@ class Weights:
     def times(self, ll: Any, beta: float = 1.0) -> "Weights":
         """Multiplied by ``exp(beta * ll)`` (log-likelihoods ``ll``), normalized in log space
         (log-sum-exp: no underflow)."""
-        return Weights(normalized_log(self.log + beta * ll))
+        return type(self)(normalized_log(self.log + beta * ll))
 
     def times_linear(self, ll: Any) -> "Weights | None":
         """The paper's linear form: ``w exp(ll) / sum(w exp(ll))``; None when that sum is 0 or
@@ -67,9 +68,9 @@ class Weights:
         if not (s > 0 and np.isfinite(s)):
             return None
         with np.errstate(divide="ignore"):
-            return Weights(xp.log(w / s))
+            return type(self)(xp.log(w / s))
 
     def ess_of(self, ll: Any, beta: float) -> float:
         """n_eff of :meth:`times` ``(ll, beta)`` without keeping it (progressive correction's
         search)."""
-        return Weights(self.log + beta * ll).n_eff
+        return type(self)(self.log + beta * ll).n_eff

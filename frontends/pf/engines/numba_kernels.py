@@ -757,6 +757,115 @@ def _gather(R, t, idx, Ro, to):
                     Ro[i, a, b] = R[k, a, b]
 
 
+# ------------------------------------------------------------------------------- weights
+TINY = float(np.finfo(np.float64).tiny)
+
+
+LOG_TINY = math.log(TINY)                 # exp below it is subnormal or 0
+LOG_HUGE = math.log(np.finfo(np.float64).max)
+
+
+@njit(inline="always", **_jit)
+def _linear_p(a, b):
+    """``(exp(a) exp(b), exact)``: ``exp(a + b)`` where every factor and the product are normal
+    floats, else the product itself, as numpy computes it (``exact``), so that a weight that
+    underflows or overflows there does so here."""
+    c = a + b
+    if a < LOG_TINY or b < LOG_TINY or c < LOG_TINY or b > LOG_HUGE or a > LOG_HUGE:
+        return np.exp(a) * np.exp(b), True
+    return np.exp(c), False
+
+
+def _reweigh(log, ll, beta, linear, out_log, out_w):
+    """The particles' log-weights times ``exp(beta ll)``, normalized: ``out_log`` the new
+    log-weights, ``out_w`` the normalized weights (those below the smallest normal float set
+    to zero, as :attr:`hybridloc.frontends.pf.weights.Weights.w`); returns ``(s, sum w^2)``.
+
+    ``linear`` (the paper's form, ``beta`` 1): ``p_i = exp(log_i) exp(ll_i)`` (:func:`_linear_p`),
+    ``s = sum p``, ``out_log_i = log(p_i / s)`` (as ``log_i + ll_i - log s`` where ``p_i`` and
+    ``p_i / s`` are normal floats, ``-inf`` where the quotient is 0); when ``s`` is 0 or not
+    finite nothing is written. Else log-sum-exp: ``a_i = log_i + beta ll_i``, ``p_i = exp(a_i -
+    max a)``, ``out_log_i = a_i - (max a + log s)``. Either way ``w_i = p_i / s``, which is
+    ``exp(out_log_i)`` to rounding."""
+    n = len(log)
+    m = 0.0
+    if not linear:
+        mx = np.full(CHUNKS, -np.inf)
+        for ch in prange(CHUNKS):
+            lo, hi = _chunk(ch, n)
+            v = -np.inf
+            for i in range(lo, hi):
+                v = max(v, log[i] + beta * ll[i])
+            mx[ch] = v
+        m = mx.max()
+    p = np.zeros(CHUNKS)
+    for ch in prange(CHUNKS):
+        lo, hi = _chunk(ch, n)
+        acc = 0.0
+        for i in range(lo, hi):
+            q = _linear_p(log[i], ll[i])[0] if linear else np.exp(log[i] + beta * ll[i] - m)
+            out_w[i] = q
+            acc += q
+        p[ch] = acc
+    s = p.sum()
+    if not (s > 0.0 and s < np.inf):
+        return s, 0.0
+    ls = np.log(s)
+    for ch in prange(CHUNKS):
+        lo, hi = _chunk(ch, n)
+        acc = 0.0
+        for i in range(lo, hi):
+            q = out_w[i]
+            if linear:
+                v = log[i] + ll[i] - ls
+                if _linear_p(log[i], ll[i])[1] or v < LOG_TINY:   # numpy's rounding there
+                    r = q / s
+                    v = np.log(r) if r > 0.0 else -np.inf
+            else:
+                v = log[i] + beta * ll[i] - (m + ls)
+            out_log[i] = v
+            r = q / s
+            r = 0.0 if r < TINY else r
+            out_w[i] = r
+            acc += r * r
+        p[ch] = acc
+    return s, p.sum()
+
+
+def _normalized_weights(log, out):
+    """``out_i = exp(log_i - max log) / sum``, those below the smallest normal float set to
+    zero (:attr:`hybridloc.frontends.pf.weights.Weights.w`); returns ``sum out_i^2``."""
+    n = len(log)
+    mx = np.full(CHUNKS, -np.inf)
+    for ch in prange(CHUNKS):
+        lo, hi = _chunk(ch, n)
+        m = -np.inf
+        for i in range(lo, hi):
+            m = max(m, log[i])
+        mx[ch] = m
+    m = mx.max()
+    p = np.zeros(CHUNKS)
+    for ch in prange(CHUNKS):
+        lo, hi = _chunk(ch, n)
+        acc = 0.0
+        for i in range(lo, hi):
+            e = np.exp(log[i] - m)
+            out[i] = e
+            acc += e
+        p[ch] = acc
+    s = p.sum()
+    for ch in prange(CHUNKS):
+        lo, hi = _chunk(ch, n)
+        acc = 0.0
+        for i in range(lo, hi):
+            v = out[i] / s
+            v = 0.0 if v < TINY else v
+            out[i] = v
+            acc += v * v
+        p[ch] = acc
+    return p.sum()
+
+
 # numpy's ziggurat (``random_standard_normal`` in numpy's distributions.c; numba's copy of its
 # tables): one 64-bit draw per normal, 8 bits for the strip, 1 for the sign, 52 for the abscissa;
 # the ~1% of draws outside a strip's box go to the wedge or tail test, which take more draws.
@@ -799,43 +908,108 @@ def _ziggurat_rejected(raw, p, x):
     return q + 1, 0.0, 0
 
 
-@njit(**_jit)
-def _ziggurat(raw, out, q):
-    """Fill ``out[q:]`` from the draws ``raw``; returns ``(p, q)``: the draws used and the
-    outputs filled, stopping at an attempt that needs draws beyond ``raw`` (``p`` its first).
+@njit(inline="always", **_jit)
+def _box(r):
+    """The draw ``r``'s strip-box test: ``(abscissa with sign, accepted)``."""
+    idx = np.intp(r & _UFF)
+    rabs = (r >> _U9) & _M52
+    x = float(np.int64(rabs)) * _constants.wi_double[idx]
+    return (-x if (r >> _U8) & _U1 else x), rabs < _constants.ki_double[idx]
 
-    Two passes per block of draws: the box test and abscissa of every draw as one vectorized
-    loop, then the walk that keeps the accepted ones in order and runs the rejected ones'
-    tests, which shift the draws that follow (the same sequence as numpy's one loop)."""
-    xa = np.empty(ZBLOCK)
-    ok = np.empty(ZBLOCK, dtype=np.bool_)
-    wi, ki = _constants.wi_double, _constants.ki_double
-    p, nr, no = 0, len(raw), len(out)
-    while q < no and p < nr:
-        m = min(ZBLOCK, nr - p)
-        for k in range(m):
-            r = raw[p + k]
-            idx = np.intp(r & _UFF)
-            rabs = (r >> _U9) & _M52
-            x = float(np.int64(rabs)) * wi[idx]
-            xa[k] = -x if (r >> _U8) & _U1 else x
-            ok[k] = rabs < ki[idx]
-        b0, end = p, p + m
-        while p < end and q < no:
-            k = p - b0
-            if ok[k]:
-                out[q] = xa[k]
+
+@njit(**_jit)
+def _walk(raw, p, hi, out, q, qmax):
+    """numpy's loop over the attempts that start at ``p, ...`` below ``hi``, filling
+    ``out[q:qmax]``: ``(p, q, status)``, status -1 at an attempt that needs draws beyond
+    ``raw`` (``p`` its first draw), else 0."""
+    while p < hi and q < qmax:
+        x, ok = _box(raw[p])
+        if ok:
+            out[q] = x
+            q += 1
+            p += 1
+            continue
+        p2, v, status = _ziggurat_rejected(raw, p, x)
+        if status < 0:
+            return p, q, -1
+        if status > 0:
+            out[q] = v
+            q += 1
+        p = p2
+    return p, q, 0
+
+
+def _ziggurat_blocks(raw, xa, cnt, end):
+    """Each block of :data:`ZBLOCK` draws walked on its own as if an attempt started at its
+    first draw: the box tests as one vectorized loop into ``xa``, then the walk that keeps the
+    accepted values and runs the rejected ones' tests, compacting the block's outputs to its
+    start (``xa[b0:b0 + cnt[b]]``); ``end[b]`` the first draw after its last attempt (-1 when
+    an attempt needs draws beyond ``raw``)."""
+    nr = len(raw)
+    for b in prange(len(cnt)):
+        b0 = b * ZBLOCK
+        b1 = min(nr, b0 + ZBLOCK)
+        rb, xb = raw[b0:b1], xa[b0:b1]
+        ok = np.empty(b1 - b0, dtype=np.bool_)
+        for k in range(b1 - b0):
+            xb[k], ok[k] = _box(rb[k])
+        p, q, status = b0, b0, 0
+        while p < b1:
+            if ok[p - b0]:
+                xa[q] = xa[p]                 # q <= p: the compaction reads ahead of it
                 q += 1
                 p += 1
                 continue
-            p2, v, status = _ziggurat_rejected(raw, p, xa[k])
-            if status < 0:
-                return p, q
-            if status > 0:
-                out[q] = v
+            p2, v, st = _ziggurat_rejected(raw, p, xa[p])
+            if st < 0:
+                status = -1
+                break
+            if st > 0:
+                xa[q] = v
                 q += 1
             p = p2
+        cnt[b] = q - b0
+        end[b] = p if status == 0 else -1
+
+
+@njit(**_jit)
+def _stitch(raw, xa, cnt, end, out, q):
+    """The true walk through the blocks: a block that the walk enters at its first draw has
+    its outputs already (copied); one it enters later (the last attempt before it took draws
+    of it, about one block in a hundred), or whose outputs would pass ``out``'s end, or that
+    ran out of draws, is walked again from where the walk is. Returns ``(p, q)`` as
+    :func:`_ziggurat`."""
+    nr, no, p = len(raw), len(out), 0
+    for b in range(len(cnt)):
+        if q >= no:
+            break
+        b0 = b * ZBLOCK
+        c = cnt[b]
+        if p == b0 and end[b] >= 0 and c <= no - q:
+            out[q:q + c] = xa[b0:b0 + c]
+            q += c
+            p = end[b]
+            continue
+        p, q, status = _walk(raw, p, min(nr, b0 + ZBLOCK), out, q, no)
+        if status < 0:
+            break
     return p, q
+
+
+def _ziggurat(raw: np.ndarray, out: np.ndarray, q: int) -> tuple[int, int]:
+    """Fill ``out[q:]`` from the draws ``raw``; returns ``(p, q)``: the draws used and the
+    outputs filled, stopping at an attempt that needs draws beyond ``raw`` (``p`` its first).
+    numpy's one loop, in blocks walked in parallel and then stitched (:func:`_stitch`): the
+    same outputs from the same draws. Fewer draws than :data:`PARALLEL_MIN`: one serial walk."""
+    nr = len(raw)
+    if nr < PARALLEL_MIN:
+        p, q, _ = _walk(raw, 0, nr, out, q, len(out))
+        return p, q
+    nb = -(-nr // ZBLOCK)
+    xa = np.empty(nr)
+    cnt, end = np.empty(nb, dtype=np.int64), np.empty(nb, dtype=np.int64)
+    ziggurat_blocks(raw, xa, cnt, end)
+    return _stitch(raw, xa, cnt, end, out, q)
 
 
 # numpy's PCG64 (XSL-RR 128/64: ``s <- M s + inc`` mod 2^128, then the output of the new
@@ -1006,14 +1180,17 @@ local_rows_range_k = _Kernel(_local_rows_range)
 retract_scaled_rows_k = _Kernel(_retract_scaled_rows)
 gather_k = _Kernel(_gather)
 pcg64_chunks = _compiled(_pcg64_chunks, True)   # called from PARALLEL_MIN draws up
+ziggurat_blocks = _compiled(_ziggurat_blocks, True)
 paper_moments_k = _Kernel(_paper_moments)
 systematic_indices = njit(**_jit)(_systematic_indices)
+reweigh_k = _Kernel(_reweigh)
+normalized_weights_k = _Kernel(_normalized_weights)
 
 
 def _dispatchers() -> list:
     return [d for k in globals().values() if isinstance(k, _Kernel)
-            for d in (k.serial, k.parallel)] + [systematic_indices, _ziggurat,
-                                                     pcg64_chunks]
+            for d in (k.serial, k.parallel)] + [systematic_indices, _walk, _stitch,
+                                                     ziggurat_blocks, pcg64_chunks]
 
 
 def warm_up() -> tuple[float, int, int]:
@@ -1031,7 +1208,7 @@ def warm_up() -> tuple[float, int, int]:
     for k in (paper_motion_k, body_motion_k, retract_rows_k, local_rows_k, relative_residual_k,
               relative_m2_k, paper_twist_m2_k, so3_log_rows_k, se3_log_rows_k, so3_exp_rows_k,
               chart_moments_k, paper_moments_k, local_rows_range_k,
-              retract_scaled_rows_k, gather_k):
+              retract_scaled_rows_k, gather_k, reweigh_k, normalized_weights_k):
         for f in (k.serial, k.parallel):
             if k is paper_motion_k:
                 f(R, t, z6, np.full(6, 1e-3), noise, Ro, to)
@@ -1061,12 +1238,16 @@ def warm_up() -> tuple[float, int, int]:
                 f(R, t, noise, np.ones(6), Ro, to)
             elif k is gather_k:
                 f(R, t, np.zeros(n, dtype=np.int64), Ro, to)
+            elif k is reweigh_k:
+                f(np.log(w), np.zeros(n), 1.0, True, np.empty(n), np.empty(n))
+            elif k is normalized_weights_k:
+                f(np.log(w), np.empty(n))
             else:
                 f(t, rv, w, np.empty(6), np.empty((6, 6)))
     systematic_indices(w, 0.5, np.empty(n, dtype=np.int64))
     u = np.zeros(4, dtype=np.uint64)
     pcg64_chunks(u.reshape(2, 2), np.array([0, 2, 4]), u[:2], u, np.empty(n, dtype=np.uint64))
-    standard_normal_fill(np.random.default_rng(0), np.empty(n))
+    standard_normal_fill(np.random.default_rng(0), np.empty(PARALLEL_MIN))   # both walks
     ds = _dispatchers()
     compiled = sum(sum(d.stats.cache_misses.values()) - before[id(d)] for d in ds)
     return time.perf_counter() - t0, compiled, len(ds) - compiled

@@ -18,6 +18,7 @@ import importlib.util
 import logging
 import sys
 import threading
+from functools import cached_property
 
 import numpy as np
 
@@ -25,6 +26,7 @@ from hybridloc.errors import ConfigError
 from hybridloc.frontends.pf.likelihood import LIKELIHOODS, mahalanobis2, whitening
 from hybridloc.frontends.pf.motion import apply_body_motion, apply_paper_motion, paper_noise_std
 from hybridloc.frontends.pf.resampling import RESAMPLERS, systematic
+from hybridloc.frontends.pf.weights import Weights
 from hybridloc.lie.arrays import amax, amin
 from hybridloc.lie.geometry import local_coordinates, retract, so3_log
 from hybridloc.lie.means import karcher_mean, paper_mean_cov, paper_mean_pose, sample_cov_in_chart
@@ -36,6 +38,7 @@ class ArrayOps:
     """numpy or torch arrays: the library's vectorized functions as they are."""
 
     fuses_rotvec = False         # the filter hands the paper-twist likelihood its rotvecs
+    weights = Weights
     apply_paper_motion = staticmethod(apply_paper_motion)
     apply_body_motion = staticmethod(apply_body_motion)
     local_coordinates = staticmethod(local_coordinates)
@@ -100,6 +103,44 @@ def _normalized(n: int, weights) -> np.ndarray:
     return np.full(n, 1.0 / n) if weights is None else _c(weights / weights.sum())
 
 
+class NumbaWeights(Weights):
+    """:class:`Weights` on numpy float64 arrays with fused kernels: a reweighting gives the
+    new log-weights, the normalized weights and ``n_eff`` in one parallel kernel (one ``exp``
+    per particle, against numpy's three or four passes of transcendentals), the normalized
+    weights of any other set in another. The same formulas, sums in fixed chunks: equal to
+    numpy to rounding. Below :data:`~.numba_kernels.PARALLEL_MIN` particles the serial kernels."""
+
+    @cached_property
+    def w(self) -> np.ndarray:
+        log = _c(self.log)
+        out = np.empty(len(log))
+        s2 = _kernels().normalized_weights_k(len(log), log, out)
+        self.__dict__["n_eff"] = float(1.0 / s2)
+        return out
+
+    def _reweighed(self, ll, beta: float, linear: bool) -> "NumbaWeights | None":
+        log = _c(self.log)
+        n = len(log)
+        out_log, out_w = np.empty(n), np.empty(n)
+        s, s2 = _kernels().reweigh_k(n, log, _c(ll), float(beta), linear, out_log, out_w)
+        if not (s > 0 and np.isfinite(s)):
+            return None
+        W = NumbaWeights(out_log)
+        W.__dict__["w"], W.__dict__["n_eff"] = out_w, float(1.0 / s2)
+        return W
+
+    def times(self, ll, beta: float = 1.0) -> "NumbaWeights":
+        W = self._reweighed(ll, beta, False)
+        return super().times(ll, beta) if W is None else W     # an infinite ll: numpy's answer
+
+    def times_linear(self, ll) -> "NumbaWeights | None":
+        return self._reweighed(ll, 1.0, True)
+
+    def ess_of(self, ll, beta: float) -> float:
+        W = self._reweighed(ll, beta, False)
+        return super().ess_of(ll, beta) if W is None else W.n_eff
+
+
 class BufferPool:
     """Large float64 arrays handed out again once nothing else refers to them.
 
@@ -131,6 +172,7 @@ class NumbaOps:
     """numpy float64 arrays, fused numba kernels (see :mod:`.numba_kernels`)."""
 
     fuses_rotvec = True          # the paper-twist kernel computes the rotvecs on the way
+    weights = NumbaWeights
 
     def __init__(self) -> None:
         self.k = _kernels()
