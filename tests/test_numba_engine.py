@@ -162,8 +162,8 @@ def test_geometry_kernels_equal_numpy(n, rng):
 @pytest.mark.parametrize("name", ["paper-twist", "relative", "student-t"])
 @pytest.mark.parametrize("n", COUNTS)
 def test_likelihood_kernels_equal_numpy(name, n, rng):
-    R, t, _ = hard_poses(rng, n)
-    R, t = R[n // 3: 2 * n // 3].copy(), t[n // 3: 2 * n // 3].copy()   # generic angles
+    R, t, _ = hard_poses(rng, 3 * n)
+    R, t = R[n: 2 * n].copy(), t[n: 2 * n].copy()     # n generic angles: both compilations
     Rz, tz = G.se3_exp(rng.normal(scale=0.3, size=6))
     A = rng.normal(size=(6, 6))
     cov = A @ A.T / 6 + 0.1 * np.eye(6)                    # a full covariance

@@ -832,6 +832,17 @@ def _reweigh(log, ll, beta, linear, out_log, out_w):
     return s, p.sum()
 
 
+def _student_t_ll(m2, dof, out):
+    """``out_i = -(dof + 6) / 2 log1p(m2_i / dof)`` (:func:`~..likelihood.relative_student_t`
+    from the squared Mahalanobis norms; libm's ``log1p``, as numpy's)."""
+    n = len(m2)
+    c = -0.5 * (dof + 6)
+    for ch in prange(CHUNKS):
+        lo, hi = _chunk(ch, n)
+        for i in range(lo, hi):
+            out[i] = c * np.log1p(m2[i] / dof)
+
+
 def _normalized_weights(log, out):
     """``out_i = exp(log_i - max log) / sum``, those below the smallest normal float set to
     zero (:attr:`hybridloc.frontends.pf.weights.Weights.w`); returns ``sum out_i^2``."""
@@ -1185,6 +1196,7 @@ paper_moments_k = _Kernel(_paper_moments)
 systematic_indices = njit(**_jit)(_systematic_indices)
 reweigh_k = _Kernel(_reweigh)
 normalized_weights_k = _Kernel(_normalized_weights)
+student_t_ll_k = _Kernel(_student_t_ll)
 
 
 def _dispatchers() -> list:
@@ -1208,7 +1220,8 @@ def warm_up() -> tuple[float, int, int]:
     for k in (paper_motion_k, body_motion_k, retract_rows_k, local_rows_k, relative_residual_k,
               relative_m2_k, paper_twist_m2_k, so3_log_rows_k, se3_log_rows_k, so3_exp_rows_k,
               chart_moments_k, paper_moments_k, local_rows_range_k,
-              retract_scaled_rows_k, gather_k, reweigh_k, normalized_weights_k):
+              retract_scaled_rows_k, gather_k, reweigh_k, normalized_weights_k,
+              student_t_ll_k):
         for f in (k.serial, k.parallel):
             if k is paper_motion_k:
                 f(R, t, z6, np.full(6, 1e-3), noise, Ro, to)
@@ -1242,6 +1255,8 @@ def warm_up() -> tuple[float, int, int]:
                 f(np.log(w), np.zeros(n), 1.0, True, np.empty(n), np.empty(n))
             elif k is normalized_weights_k:
                 f(np.log(w), np.empty(n))
+            elif k is student_t_ll_k:
+                f(np.zeros(n), 4.0, np.empty(n))
             else:
                 f(t, rv, w, np.empty(6), np.empty((6, 6)))
     systematic_indices(w, 0.5, np.empty(n, dtype=np.int64))

@@ -255,6 +255,10 @@ class NumbaOps:
         if name != "paper-twist" and m2 is None:
             m2 = np.empty(n)
             self.k.relative_m2_k(n, R, t, _c(R_z), _c(t_z), _c(whitening(cov)), m2)
+        if name == "student-t":
+            ll = np.empty(n)
+            self.k.student_t_ll_k(n, _c(m2), float(dof), ll)
+            return ll, None
         return LIKELIHOODS[name](R, t, R_z, t_z, cov, dof=dof, omega=omega, m2=m2), None
 
     def residual_m2(self, R, t, R_z, t_z, cov):
