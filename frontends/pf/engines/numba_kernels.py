@@ -883,7 +883,7 @@ def _normalized_weights(log, out):
 _U1, _U8, _U9, _U11 = np.uint64(1), np.uint64(8), np.uint64(9), np.uint64(11)
 _UFF, _M52 = np.uint64(0xFF), np.uint64(0x000FFFFFFFFFFFFF)
 ZBLOCK = 4096
-RAW_CHUNK = 1 << 17        # draws fetched at a time (1 MB)
+RAW_CHUNK = 1 << 18        # draws fetched at a time (2 MB; 4-7% faster than 1 MB, 8 MB 2x slower)
 
 
 @njit(inline="always", **_jit)
