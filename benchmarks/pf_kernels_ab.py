@@ -55,6 +55,10 @@ def load_kernels(ref: str, folder: Path):
             c[-1] = 1.0
             module.inverse_cdf_sorted(c, (r + np.arange(len(out))) / len(out), out)
         module.systematic_indices = systematic_indices
+    if not hasattr(module, "student_t_ll_k"):           # before that kernel: numpy's formula
+        def student_t_ll_k(n, m2, dof, out):
+            out[:] = -0.5 * (dof + 6) * np.log1p(m2 / dof)
+        module.student_t_ll_k = student_t_ll_k
     return module                     # compiled as called (the warm-up steps of each timing)
 
 

@@ -843,40 +843,6 @@ def _student_t_ll(m2, dof, out):
             out[i] = c * np.log1p(m2[i] / dof)
 
 
-def _normalized_weights(log, out):
-    """``out_i = exp(log_i - max log) / sum``, those below the smallest normal float set to
-    zero (:attr:`hybridloc.frontends.pf.weights.Weights.w`); returns ``sum out_i^2``."""
-    n = len(log)
-    mx = np.full(CHUNKS, -np.inf)
-    for ch in prange(CHUNKS):
-        lo, hi = _chunk(ch, n)
-        m = -np.inf
-        for i in range(lo, hi):
-            m = max(m, log[i])
-        mx[ch] = m
-    m = mx.max()
-    p = np.zeros(CHUNKS)
-    for ch in prange(CHUNKS):
-        lo, hi = _chunk(ch, n)
-        acc = 0.0
-        for i in range(lo, hi):
-            e = np.exp(log[i] - m)
-            out[i] = e
-            acc += e
-        p[ch] = acc
-    s = p.sum()
-    for ch in prange(CHUNKS):
-        lo, hi = _chunk(ch, n)
-        acc = 0.0
-        for i in range(lo, hi):
-            v = out[i] / s
-            v = 0.0 if v < TINY else v
-            out[i] = v
-            acc += v * v
-        p[ch] = acc
-    return p.sum()
-
-
 # numpy's ziggurat (``random_standard_normal`` in numpy's distributions.c; numba's copy of its
 # tables): one 64-bit draw per normal, 8 bits for the strip, 1 for the sign, 52 for the abscissa;
 # the ~1% of draws outside a strip's box go to the wedge or tail test, which take more draws.
@@ -1195,7 +1161,6 @@ ziggurat_blocks = _compiled(_ziggurat_blocks, True)
 paper_moments_k = _Kernel(_paper_moments)
 systematic_indices = njit(**_jit)(_systematic_indices)
 reweigh_k = _Kernel(_reweigh)
-normalized_weights_k = _Kernel(_normalized_weights)
 student_t_ll_k = _Kernel(_student_t_ll)
 
 
@@ -1220,8 +1185,7 @@ def warm_up() -> tuple[float, int, int]:
     for k in (paper_motion_k, body_motion_k, retract_rows_k, local_rows_k, relative_residual_k,
               relative_m2_k, paper_twist_m2_k, so3_log_rows_k, se3_log_rows_k, so3_exp_rows_k,
               chart_moments_k, paper_moments_k, local_rows_range_k,
-              retract_scaled_rows_k, gather_k, reweigh_k, normalized_weights_k,
-              student_t_ll_k):
+              retract_scaled_rows_k, gather_k, reweigh_k, student_t_ll_k):
         for f in (k.serial, k.parallel):
             if k is paper_motion_k:
                 f(R, t, z6, np.full(6, 1e-3), noise, Ro, to)
@@ -1253,8 +1217,6 @@ def warm_up() -> tuple[float, int, int]:
                 f(R, t, np.zeros(n, dtype=np.int64), Ro, to)
             elif k is reweigh_k:
                 f(np.log(w), np.zeros(n), 1.0, True, np.empty(n), np.empty(n))
-            elif k is normalized_weights_k:
-                f(np.log(w), np.empty(n))
             elif k is student_t_ll_k:
                 f(np.zeros(n), 4.0, np.empty(n))
             else:

@@ -104,19 +104,21 @@ def _normalized(n: int, weights) -> np.ndarray:
 
 
 class NumbaWeights(Weights):
-    """:class:`Weights` on numpy float64 arrays with fused kernels: a reweighting gives the
+    """:class:`Weights` on numpy float64 arrays with a fused kernel: a reweighting gives the
     new log-weights, the normalized weights and ``n_eff`` in one parallel kernel (one ``exp``
-    per particle, against numpy's three or four passes of transcendentals), the normalized
-    weights of any other set in another. The same formulas, sums in fixed chunks: equal to
-    numpy to rounding. Below :data:`~.numba_kernels.PARALLEL_MIN` particles the serial kernels."""
+    per particle, against numpy's three or four passes of transcendentals); the normalized
+    weights of any other set are the same kernel's with ``beta = 0``. The same formulas, sums
+    in fixed chunks: equal to numpy to rounding. Below :data:`~.numba_kernels.PARALLEL_MIN`
+    particles the serial kernel."""
 
     @cached_property
     def w(self) -> np.ndarray:
-        log = _c(self.log)
-        out = np.empty(len(log))
-        s2 = _kernels().normalized_weights_k(len(log), log, out)
-        self.__dict__["n_eff"] = float(1.0 / s2)
-        return out
+        n = len(self.log)
+        W = self._reweighed(np.zeros(n), 0.0, False)        # exp(log - max) / sum
+        if W is None:                                       # no finite weight: numpy's NaNs
+            return super().w
+        self.__dict__["n_eff"] = W.n_eff
+        return W.w
 
     def _reweighed(self, ll, beta: float, linear: bool) -> "NumbaWeights | None":
         log = _c(self.log)
