@@ -243,6 +243,22 @@ def test_motion_and_resampling_kernels_draw_numpys_numbers(n, rng):
                                   systematic(w, n, np.random.default_rng(8)))
 
 
+@pytest.mark.parametrize("nw,n", [(1, 1), (1, 7), (3, 40), (40, 3), (5000, 5000), (20000, 7000)])
+def test_systematic_indices_equal_numpy(nw, n, rng):
+    """Systematic resampling's indices, the outputs in parallel chunks: numpy's for any
+    number of weights and outputs, peaked weights and zero ones included."""
+    w = rng.random(nw) ** 12
+    w[::5] = 0.0
+    w = w / w.sum() if w.sum() > 0 else np.full(nw, 1.0 / nw)
+    out = np.empty(n, dtype=np.int64)
+    for r in (0.0, 0.37, 1 - 1e-12):
+        K.systematic_indices(w, r, out)
+        c = np.cumsum(w)
+        c[-1] = 1.0
+        ref = np.minimum(np.searchsorted(c, (r + np.arange(n)) / n, side="right"), nw - 1)
+        np.testing.assert_array_equal(out, ref)
+
+
 def assert_weights_equal(a, b):
     """Two weight sets equal to rounding: the same dead (-inf) particles, log-weights within
     1e-12 relative, normalized weights within 1e-15 of their sum, the same n_eff."""

@@ -1104,21 +1104,44 @@ def standard_normal_fill(rng: np.random.Generator, out: np.ndarray) -> None:
         raw = np.concatenate([raw[p:], more]) if p < len(raw) else more
 
 
-def _systematic_indices(w, r, out):
-    """Low-variance resampling's indices in one pass: ``out[j]`` is the first ``k`` with
-    ``(r + j) / n < cumsum(w)[k]``, the cumulative sum's last entry taken as 1 (``n =
-    len(out)``): the indices of ``np.searchsorted(c, u, side="right")`` clipped to the last
-    bin, from the same sums in the same order, without the arrays ``c`` and ``u``."""
-    n = len(out)
-    last = len(w) - 1
-    k = 0
-    c = w[0] if last > 0 else 1.0
-    for j in range(n):
-        u = (r + j) / n
-        while k < last and c <= u:
-            k += 1
-            c = c + w[k] if k < last else 1.0
-        out[j] = k
+def _systematic_indices(w, r, c, out):
+    """Low-variance resampling's indices: ``out[j]`` is the first ``k`` with ``(r + j) / n <
+    c[k]``, ``c`` the cumulative sum of ``w`` (filled here, sequentially, as numpy's
+    ``cumsum``) with its last entry taken as 1 (``n = len(out)``): the indices of
+    ``np.searchsorted(c, u, side="right")`` clipped to the last bin. The sum runs in order on
+    one thread; the outputs in :data:`CHUNKS` chunks, each starting from a binary search of
+    its first ``u``, then merging (the same comparisons, so the same indices)."""
+    n, nw = len(out), len(w)
+    last = nw - 1
+    acc = 0.0
+    for k in range(nw):
+        acc += w[k]
+        c[k] = acc
+    c[last] = 1.0
+    for ch in prange(CHUNKS):
+        j0, j1 = _chunk(ch, n)
+        if j0 >= j1:
+            continue
+        u = (r + j0) / n
+        lo, hi = 0, last                      # the first k with c[k] > u lies in [lo, hi]
+        while lo < hi:
+            mid = (lo + hi) // 2
+            if c[mid] <= u:
+                lo = mid + 1
+            else:
+                hi = mid
+        k = lo
+        for j in range(j0, j1):
+            u = (r + j) / n
+            while k < last and c[k] <= u:
+                k += 1
+            out[j] = k
+
+
+def systematic_indices(w: np.ndarray, r: float, out: np.ndarray) -> None:
+    """:func:`_systematic_indices` (its cumulative sums in a scratch array); ``w`` float64
+    contiguous, ``out`` int64."""
+    systematic_indices_k(len(out), w, r, np.empty(len(w)), out)
 
 
 def _compiled(fn, parallel: bool):
@@ -1159,14 +1182,14 @@ gather_k = _Kernel(_gather)
 pcg64_chunks = _compiled(_pcg64_chunks, True)   # called from PARALLEL_MIN draws up
 ziggurat_blocks = _compiled(_ziggurat_blocks, True)
 paper_moments_k = _Kernel(_paper_moments)
-systematic_indices = njit(**_jit)(_systematic_indices)
+systematic_indices_k = _Kernel(_systematic_indices)
 reweigh_k = _Kernel(_reweigh)
 student_t_ll_k = _Kernel(_student_t_ll)
 
 
 def _dispatchers() -> list:
     return [d for k in globals().values() if isinstance(k, _Kernel)
-            for d in (k.serial, k.parallel)] + [systematic_indices, _walk, _stitch,
+            for d in (k.serial, k.parallel)] + [_walk, _stitch,
                                                      ziggurat_blocks, pcg64_chunks]
 
 
@@ -1185,7 +1208,7 @@ def warm_up() -> tuple[float, int, int]:
     for k in (paper_motion_k, body_motion_k, retract_rows_k, local_rows_k, relative_residual_k,
               relative_m2_k, paper_twist_m2_k, so3_log_rows_k, se3_log_rows_k, so3_exp_rows_k,
               chart_moments_k, paper_moments_k, local_rows_range_k,
-              retract_scaled_rows_k, gather_k, reweigh_k, student_t_ll_k):
+              retract_scaled_rows_k, gather_k, reweigh_k, student_t_ll_k, systematic_indices_k):
         for f in (k.serial, k.parallel):
             if k is paper_motion_k:
                 f(R, t, z6, np.full(6, 1e-3), noise, Ro, to)
@@ -1219,9 +1242,10 @@ def warm_up() -> tuple[float, int, int]:
                 f(np.log(w), np.zeros(n), 1.0, True, np.empty(n), np.empty(n))
             elif k is student_t_ll_k:
                 f(np.zeros(n), 4.0, np.empty(n))
+            elif k is systematic_indices_k:
+                f(w, 0.5, np.empty(n), np.empty(n, dtype=np.int64))
             else:
                 f(t, rv, w, np.empty(6), np.empty((6, 6)))
-    systematic_indices(w, 0.5, np.empty(n, dtype=np.int64))
     u = np.zeros(4, dtype=np.uint64)
     pcg64_chunks(u.reshape(2, 2), np.array([0, 2, 4]), u[:2], u, np.empty(n, dtype=np.uint64))
     standard_normal_fill(np.random.default_rng(0), np.empty(PARALLEL_MIN))   # both walks
