@@ -1195,9 +1195,14 @@ def _dispatchers() -> list:
 
 def warm_up() -> tuple[float, int, int]:
     """Compile (or load from numba's on-disk cache) every kernel, serial and parallel, for the
-    float64 C-contiguous arrays the engine passes; returns ``(seconds, compiled, loaded)``."""
+    float64 C-contiguous arrays the engine passes; returns ``(seconds, compilations, kernels
+    that compiled nothing)``."""
     t0 = time.perf_counter()
-    before = {id(d): sum(d.stats.cache_misses.values()) for d in _dispatchers()}
+
+    def misses(d) -> int:
+        return sum(d.stats.cache_misses.values())
+
+    before = {id(d): misses(d) for d in _dispatchers()}
     n = 4
     R = np.tile(np.eye(3), (n, 1, 1))
     t = np.zeros((n, 3))
@@ -1250,5 +1255,6 @@ def warm_up() -> tuple[float, int, int]:
     pcg64_chunks(u.reshape(2, 2), np.array([0, 2, 4]), u[:2], u, np.empty(n, dtype=np.uint64))
     standard_normal_fill(np.random.default_rng(0), np.empty(PARALLEL_MIN))   # both walks
     ds = _dispatchers()
-    compiled = sum(sum(d.stats.cache_misses.values()) - before[id(d)] for d in ds)
-    return time.perf_counter() - t0, compiled, len(ds) - compiled
+    compiled = sum(misses(d) - before[id(d)] for d in ds)     # a kernel may compile twice
+    ready = sum(misses(d) == before[id(d)] for d in ds)       # loaded, or in memory already
+    return time.perf_counter() - t0, compiled, ready

@@ -184,11 +184,11 @@ class NumbaOps:
 
     def warm_up(self) -> None:
         """Compile or load every kernel now, announcing a compilation (the first run after
-        installing or upgrading: about 30 s on 2 cores; numba caches the machine code on disk,
+        installing or upgrading: about a minute on 2 cores; numba caches the machine code on disk,
         so later processes load it in well under a second, silently)."""
         announce = threading.Timer(1.0, log.info, (
             "particle filter engine numba: compiling its kernels (once after installing or "
-            "upgrading, about 30 s on 2 cores; cached for later runs) ...",))
+            "upgrading, about a minute on 2 cores; cached for later runs) ...",))
         announce.daemon = True
         announce.start()
         try:
