@@ -15,7 +15,8 @@ the unfused stream's mean world-frame error over the query frames (its bias, whi
 motion can see) and the running mean of its raw errors along the ground-truth chain
 (``running_mean_error``, the simplest causal estimator with exact motion). ``--train-seed``
 trains another model (the spread over training seeds is the one that matters here: one sequence,
-one bias per model).
+one bias per model). ``--motions vo-rgbd,oracle`` runs only those motions (comma-separated, of
+the four; an odometry no chosen motion needs is not computed).
 """
 from __future__ import annotations
 
@@ -31,6 +32,8 @@ from hybridloc.frontends.cnn.descriptor import NetConfig
 from hybridloc.frontends.cnn.source import CNNConfig, CNNMeasurements
 from hybridloc.frontends.cnn.training import TrainConfig, train
 from hybridloc.io.files import write_json
+
+MOTIONS = ("constant-velocity", "vo-rgbd", "vo-mono", "oracle")
 
 
 def bounds(stream) -> dict:
@@ -61,14 +64,20 @@ def main() -> None:
     ap.add_argument("--train-seed", type=int, default=TrainConfig().seed)
     ap.add_argument("--vo-tracker", default=MotionConfig().vo_tracker, choices=["klt", "sift"],
                     help="the RGB-D odometry's points ([motion] vo_tracker)")
+    ap.add_argument("--motions", default=",".join(MOTIONS),
+                    help=f"comma-separated, of {', '.join(MOTIONS)} (default: all four)")
     a = ap.parse_args()
+    motions = [m.strip() for m in a.motions.split(",") if m.strip()]
+    if not motions or any(m not in MOTIONS for m in motions):
+        ap.error(f"--motions {a.motions!r}: a comma-separated list of {', '.join(MOTIONS)}")
+    odometry = tuple(m[3:] for m in MOTIONS if m in motions and m.startswith("vo-"))
     model = a.model or a.out / "model"
     hist = None if a.model else \
         train(a.data, model, NetConfig(), TrainConfig(epochs=a.epochs, seed=a.train_seed),
               resume=False, fraction=(0.0, a.train_fraction))["history"]
     stream = CNNMeasurements(a.data, model, CNNConfig(cov_calibration=a.cnn_cov_calibration),
                              progress=True,
-                             fraction=(a.train_fraction, 1.0), odometry=("rgbd", "mono"),
+                             fraction=(a.train_fraction, 1.0), odometry=odometry or None,
                              vo_tracker=a.vo_tracker).load()
     info = stream.info
     summary = {"train_history": hist, "frames": info["frames"],
@@ -77,10 +86,11 @@ def main() -> None:
                "failure_reasons": info["failure_reasons"],
                "cnn_ms_per_frame": info["cnn_ms_per_frame"], "motions": {}}
     extra = {f"cnn_{k}": v for k, v in info["cnn_ms_per_frame"].items()}
-    summary["vo"] = info["vo"]
-    summary["vo_mono"] = info["vo_mono"]
-    extra["vo"] = info["vo"]["ms_per_frame"]
-    for motion in ("constant-velocity", "vo-rgbd", "vo-mono", "oracle"):
+    summary["vo"] = info.get("vo_rgbd")
+    summary["vo_mono"] = info.get("vo_mono")
+    if "vo" in info:
+        extra["vo"] = info["vo"]["ms_per_frame"]
+    for motion in motions:
         cfg = RunConfig(InputConfig(images=str(a.data), model=str(model)),
                         MotionConfig(motion, rot_std=0.3, trans_std=0.2,
                                      vo_tracker=a.vo_tracker), FilterConfig("cnn", {}),

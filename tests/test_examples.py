@@ -54,9 +54,13 @@ def test_ablation():
 
 @pytest.mark.slow
 def test_cnn_real_tum(tmp_path):
+    # one motion of the four (the loop over them is the same for each): the RGB-D odometry's,
+    # whose folder the bias check reads; the monocular odometry is then not computed
     out = run("examples/cnn_real_tum.py", str(shared("tum_fr1_rpy_10hz")), "--out", str(tmp_path),
-              "--train-fraction", "0.9", "--epochs", "1", "--runs", "1")
+              "--train-fraction", "0.9", "--epochs", "1", "--runs", "1", "--motions", "vo-rgbd")
     assert "recall@1" in out and (tmp_path / "summary.json").exists()
+    s = json.loads((tmp_path / "summary.json").read_text())
+    assert list(s["motions"]) == ["vo-rgbd"] and s["vo"] and s["vo_mono"] is None
     out = run("examples/query_bias_check.py", str(tmp_path / "model"), str(tmp_path / "vo-rgbd"),
               "--frames", "8")
     query = out.splitlines()[-1].split()
