@@ -759,21 +759,22 @@ def _gather(R, t, idx, Ro, to):
 
 # ------------------------------------------------------------------------------- weights
 TINY = float(np.finfo(np.float64).tiny)
-
-
 LOG_TINY = math.log(TINY)                 # exp below it is subnormal or 0
 LOG_HUGE = math.log(np.finfo(np.float64).max)
 
 
 @njit(inline="always", **_jit)
+def _linear_exact(a, b):
+    """Whether ``exp(a) exp(b)`` must be computed as numpy does: a factor or the product is
+    not a normal float (it underflows or overflows there)."""
+    return a < LOG_TINY or b < LOG_TINY or a + b < LOG_TINY or a > LOG_HUGE or b > LOG_HUGE
+
+
+@njit(inline="always", **_jit)
 def _linear_p(a, b):
-    """``(exp(a) exp(b), exact)``: ``exp(a + b)`` where every factor and the product are normal
-    floats, else the product itself, as numpy computes it (``exact``), so that a weight that
-    underflows or overflows there does so here."""
-    c = a + b
-    if a < LOG_TINY or b < LOG_TINY or c < LOG_TINY or b > LOG_HUGE or a > LOG_HUGE:
-        return np.exp(a) * np.exp(b), True
-    return np.exp(c), False
+    """``exp(a) exp(b)``: as ``exp(a + b)`` where :func:`_linear_exact` allows, else the
+    product itself, so that a weight that underflows or overflows there does so here."""
+    return np.exp(a) * np.exp(b) if _linear_exact(a, b) else np.exp(a + b)
 
 
 def _reweigh(log, ll, beta, linear, out_log, out_w):
@@ -803,7 +804,7 @@ def _reweigh(log, ll, beta, linear, out_log, out_w):
         lo, hi = _chunk(ch, n)
         acc = 0.0
         for i in range(lo, hi):
-            q = _linear_p(log[i], ll[i])[0] if linear else np.exp(log[i] + beta * ll[i] - m)
+            q = _linear_p(log[i], ll[i]) if linear else np.exp(log[i] + beta * ll[i] - m)
             out_w[i] = q
             acc += q
         p[ch] = acc
@@ -818,7 +819,7 @@ def _reweigh(log, ll, beta, linear, out_log, out_w):
             q = out_w[i]
             if linear:
                 v = log[i] + ll[i] - ls
-                if _linear_p(log[i], ll[i])[1] or v < LOG_TINY:   # numpy's rounding there
+                if _linear_exact(log[i], ll[i]) or v < LOG_TINY:   # numpy's rounding there
                     r = q / s
                     v = np.log(r) if r > 0.0 else -np.inf
             else:
