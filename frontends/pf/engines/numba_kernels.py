@@ -575,13 +575,14 @@ def _paper_twist_m2(R, t, twz, W, rv, m2):
             m = min(BLOCK, hi - b0)
             _fill_pose(R, t, b0, m, L)
             _log_lanes(L)
+            rb = rv[b0:b0 + m]
             for j in range(m):
-                for k in range(3):
-                    rv[b0 + j, k] = L[(12 + k) * B + j]
-                # to the paper's [v, omega] order, less the measurement's twist
+                rb[j, 0], rb[j, 1], rb[j, 2] = L[12 * B + j], L[13 * B + j], L[14 * B + j]
+            for j in range(B):    # to the paper's [v, omega] order less the twist, every lane
                 v0, v1, v2 = L[15 * B + j] - twz[0], L[16 * B + j] - twz[1], L[17 * B + j] - twz[2]
-                for k in range(3):
-                    L[(15 + k) * B + j] = L[(12 + k) * B + j] - twz[3 + k]
+                L[15 * B + j] = L[12 * B + j] - twz[3]
+                L[16 * B + j] = L[13 * B + j] - twz[4]
+                L[17 * B + j] = L[14 * B + j] - twz[5]
                 L[12 * B + j], L[13 * B + j], L[14 * B + j] = v0, v1, v2
             _m2_lanes(W, L, m, m2[b0:b0 + m])
 
@@ -951,20 +952,22 @@ def _ziggurat_blocks(raw, xa, cnt, end):
 
 
 @njit(**_jit)
-def _stitch(raw, xa, cnt, end, out, q):
+def _stitch(raw, xa, cnt, end, out, q, dst):
     """The true walk through the blocks: a block that the walk enters at its first draw has
-    its outputs already (copied); one it enters later (the last attempt before it took draws
-    of it, about one block in a hundred), or whose outputs would pass ``out``'s end, or that
-    ran out of draws, is walked again from where the walk is. Returns ``(p, q)`` as
+    its outputs already, to be copied to ``out[dst[b]:]`` (:func:`_copy_blocks`); one it
+    enters later (the last attempt before it took draws of it, about one block in a hundred),
+    or whose outputs would pass ``out``'s end, or that ran out of draws, is walked again from
+    where the walk is, into ``out`` (``dst[b] = -1``). Returns ``(p, q)`` as
     :func:`_ziggurat`."""
     nr, no, p = len(raw), len(out), 0
+    dst[:] = -1
     for b in range(len(cnt)):
         if q >= no:
             break
         b0 = b * ZBLOCK
         c = cnt[b]
         if p == b0 and end[b] >= 0 and c <= no - q:
-            out[q:q + c] = xa[b0:b0 + c]
+            dst[b] = q
             q += c
             p = end[b]
             continue
@@ -974,20 +977,32 @@ def _stitch(raw, xa, cnt, end, out, q):
     return p, q
 
 
+def _copy_blocks(xa, cnt, dst, out):
+    """``out[dst[b]:dst[b] + cnt[b]] = `` block ``b``'s outputs, where ``dst[b] >= 0``."""
+    for b in prange(len(cnt)):
+        d = dst[b]
+        if d >= 0:
+            b0 = b * ZBLOCK
+            out[d:d + cnt[b]] = xa[b0:b0 + cnt[b]]
+
+
 def _ziggurat(raw: np.ndarray, out: np.ndarray, q: int) -> tuple[int, int]:
     """Fill ``out[q:]`` from the draws ``raw``; returns ``(p, q)``: the draws used and the
     outputs filled, stopping at an attempt that needs draws beyond ``raw`` (``p`` its first).
-    numpy's one loop, in blocks walked in parallel and then stitched (:func:`_stitch`): the
-    same outputs from the same draws. Fewer draws than :data:`PARALLEL_MIN`: one serial walk."""
+    numpy's one loop, in blocks walked in parallel, then stitched (:func:`_stitch`) and
+    copied in parallel: the same outputs from the same draws. Fewer draws than
+    :data:`PARALLEL_MIN`: one serial walk."""
     nr = len(raw)
     if nr < PARALLEL_MIN:
         p, q, _ = _walk(raw, 0, nr, out, q, len(out))
         return p, q
     nb = -(-nr // ZBLOCK)
     xa = np.empty(nr)
-    cnt, end = np.empty(nb, dtype=np.int64), np.empty(nb, dtype=np.int64)
+    cnt, end, dst = (np.empty(nb, dtype=np.int64) for _ in range(3))
     ziggurat_blocks(raw, xa, cnt, end)
-    return _stitch(raw, xa, cnt, end, out, q)
+    p, q = _stitch(raw, xa, cnt, end, out, q, dst)
+    copy_blocks(xa, cnt, dst, out)
+    return p, q
 
 
 # numpy's PCG64 (XSL-RR 128/64: ``s <- M s + inc`` mod 2^128, then the output of the new
@@ -1182,6 +1197,7 @@ retract_scaled_rows_k = _Kernel(_retract_scaled_rows)
 gather_k = _Kernel(_gather)
 pcg64_chunks = _compiled(_pcg64_chunks, True)   # called from PARALLEL_MIN draws up
 ziggurat_blocks = _compiled(_ziggurat_blocks, True)
+copy_blocks = _compiled(_copy_blocks, True)
 paper_moments_k = _Kernel(_paper_moments)
 systematic_indices_k = _Kernel(_systematic_indices)
 reweigh_k = _Kernel(_reweigh)
@@ -1190,8 +1206,8 @@ student_t_ll_k = _Kernel(_student_t_ll)
 
 def _dispatchers() -> list:
     return [d for k in globals().values() if isinstance(k, _Kernel)
-            for d in (k.serial, k.parallel)] + [_walk, _stitch,
-                                                     ziggurat_blocks, pcg64_chunks]
+            for d in (k.serial, k.parallel)] + [_walk, _stitch, ziggurat_blocks,
+                                                     copy_blocks, pcg64_chunks]
 
 
 def warm_up() -> tuple[float, int, int]:
