@@ -817,16 +817,14 @@ def _reweigh(log, ll, beta, linear, out_log, out_w):
         lo, hi = _chunk(ch, n)
         acc = 0.0
         for i in range(lo, hi):
-            q = out_w[i]
+            r = out_w[i] / s
             if linear:
                 v = log[i] + ll[i] - ls
                 if _linear_exact(log[i], ll[i]) or v < LOG_TINY:   # numpy's rounding there
-                    r = q / s
                     v = np.log(r) if r > 0.0 else -np.inf
             else:
                 v = log[i] + beta * ll[i] - (m + ls)
             out_log[i] = v
-            r = q / s
             r = 0.0 if r < TINY else r
             out_w[i] = r
             acc += r * r
