@@ -96,6 +96,11 @@ def main() -> None:
                     help="the dense search on the images halved until at most this wide")
     ap.add_argument("--dense-points", type=float, default=VOConfig().dense_points,
                     help="the fraction of pixels the dense search's depth term samples")
+    ap.add_argument("--dense-iters", nargs="+",
+                    default=[",".join(map(str, VOConfig().dense_iters))],
+                    help="the dense search's iterations per pyramid level, finest first "
+                         "(VOConfig.dense_iters), comma-separated; several variants are "
+                         "measured one after another on the same frames")
     ap.add_argument("--trackers", default="klt,sift",
                     help="the feature trackers to compare (VOConfig.tracker), comma-separated")
     a = ap.parse_args()
@@ -103,12 +108,16 @@ def main() -> None:
     print(f"{'folder':<22}{'estimator':<20}{'pairs':>6}{'fails':>6}{'t med mm':>9}{'t p90':>8}"
           f"{'R med deg':>10}{'R p90':>7}{'NEES':>7}{'NEES med':>9}{'ms/frame':>9}"
           f"{'p50 ms':>7}{'w/ read':>8}")
-    for folder, tracker in ((f, tr) for f in a.folders for tr in trackers):
+    variants = [tuple(int(i) for i in v.split(",")) for v in a.dense_iters]
+    for folder, tracker, iters in ((f, tr, it) for f in a.folders for tr in trackers
+                                   for it in variants):
         fw = {"feature_width": a.feature_width, "tracker": tracker,
-              "dense_width": a.dense_width, "dense_points": a.dense_points}
+              "dense_width": a.dense_width, "dense_points": a.dense_points,
+              "dense_iters": iters}
         train, query = split(folder, a.split)
         cal = calibrate_floor(train, VOConfig(**fw))
-        print(f"{folder.name}, tracker {tracker}: floor learned on {cal.pairs} training pairs: "
+        print(f"{folder.name}, tracker {tracker}, dense iterations {iters}: floor learned on "
+              f"{cal.pairs} training pairs: "
               f"{cal.floor_rad:.4f} rad, {cal.floor_m * 1e3:.2f} mm, scale {cal.cov_scale:.2f} "
               f"(training NEES "
               f"{cal.nees_fit:.1f} -> {cal.nees_calibrated:.1f})")
@@ -117,7 +126,7 @@ def main() -> None:
         for name, cfg, dense_only in ((f"{tracker}", None, False),
                                       ("dense (cv2.Odometry)", VOConfig(**fw), True),
                                       (f"{tracker} + dense", VOConfig(**floor), False)):
-            if dense_only and tracker != trackers[0]:
+            if dense_only and tracker != trackers[0] and len(variants) == 1:
                 continue                     # the same with every tracker
             if cfg is None:
                 if tracker == "klt":

@@ -22,6 +22,7 @@ from hybridloc.frontends.vo.rgbd import (
     calibrate_floor,
     failed_result,
     fit_covariance,
+    iter_counts_arg,
 )
 from hybridloc.io.datasets import read_tum_rgbd
 from hybridloc.lie import geometry as G
@@ -63,6 +64,40 @@ def test_fit_covariance_matches_a_monte_carlo_of_the_fit(rng):
     e = np.array(errs)
     nees = np.mean([x @ np.linalg.solve(pred, x) for x in e])
     assert 4.5 < nees < 7.5                               # 6 for a consistent covariance
+
+
+def test_fit_covariance_jacobians_against_central_differences(rng):
+    """The closed-form Jacobians of fit_covariance against central differences of gtsam's
+    retraction (x * Exp(d)) and of a step along each viewing ray, assembled by the dense
+    formula: the same covariance to 1e-8, for any rotation and intrinsics."""
+    def project(K, Xw, R, t):
+        P = (Xw - t) @ R
+        return P[:, :2] / P[:, 2:] * np.array([K[0, 0], K[1, 1]]) + K[:2, 2]
+
+    for trial in range(3):
+        K = np.array([[300.0 + 40 * trial, 0, 160], [0, 310.0, 120], [0, 0, 1]])
+        n = 200
+        uv0 = rng.uniform([10, 10], [310, 230], (n, 2))
+        z = rng.uniform(0.8, 4.0, n)
+        X = np.c_[(uv0 - K[:2, 2]) / K[0, 0] * z[:, None], z]
+        R, t = G.se3_exp(rng.normal(0, [0.3, 0.3, 0.3, 0.1, 0.1, 0.1]))
+        uv = project(K, X, R, t) + rng.normal(0, 0.7, (n, 2))
+        J = np.empty((n, 2, 6))
+        for i in range(6):
+            d = np.zeros(6)
+            d[i] = 1e-6
+            J[:, :, i] = (project(K, X, *G.retract(R, t, d))
+                          - project(K, X, *G.retract(R, t, -d))) / 2e-6
+        r0 = project(K, X, R, t) - uv
+        sigma2 = max(float((r0 ** 2).sum()) / (2 * n - 6), 0.25)
+        ray = X / X[:, 2:]
+        Jz = (project(K, X + 1e-4 * ray, R, t) - project(K, X - 1e-4 * ray, R, t)) / 2e-4
+        C = sigma2 * np.eye(2) + ((DEPTH_NOISE * z ** 2) ** 2)[:, None, None] \
+            * Jz[:, :, None] * Jz[:, None, :]
+        info = np.einsum("nai,nab,nbj->ij", J, np.linalg.inv(C), J)
+        ref = np.linalg.inv(info)
+        got = fit_covariance(K, X, uv, R, t)
+        assert np.abs(got - ref).max() < 1e-8 * np.abs(ref).max()
 
 
 def test_rendered_odometry_against_exact_ground_truth(rendered):
@@ -120,7 +155,9 @@ def test_klt_poses_are_kept_only_where_the_dense_search_confirms_them(rendered, 
                 assert dense is not None
                 if r.method == "features":
                     e = G.local_coordinates(r.R, r.t, *dense)
-                    assert e @ np.linalg.solve(2 * r.cov, e) <= gate
+                    gate_cov = 2 * VOConfig().confirm_covariance(r.fit_cov)
+                    assert np.allclose(gate_cov, 2 * r.cov)      # uncalibrated: the same
+                    assert e @ np.linalg.solve(gate_cov, e) <= gate
                 else:
                     assert np.array_equal(r.R, dense[0]) and np.array_equal(r.t, dense[1])
         if k:
@@ -147,11 +184,84 @@ def test_klt_poses_are_kept_only_where_the_dense_search_confirms_them(rendered, 
             assert a.tracker == "sift" and np.array_equal(a.R, b.R) and np.array_equal(a.t, b.t)
 
 
+def test_the_confirmation_gate_never_takes_a_covariance_scaled_below_the_fit(rendered):
+    """A cov_scale below 1 (learned where the fit is conservative) changes what is stated, not
+    which KLT poses the dense search confirms: the same poses and paths as with scale 1, the
+    covariances scaled. Above 1, or with a floor, the gate widens with the stated covariance."""
+    fit = np.diag([1e-6] * 3 + [4e-6] * 3)
+    floor = np.diag([0.01 ** 2] * 3 + [0.002 ** 2] * 3)
+    assert np.allclose(VOConfig(cov_scale=0.2).confirm_covariance(fit), fit)
+    assert np.allclose(VOConfig(cov_scale=3.0).confirm_covariance(fit), 3 * fit)
+    assert np.allclose(VOConfig(cov_scale=0.2, floor_rad=0.01, floor_m=0.002)
+                       .confirm_covariance(fit), fit + floor)
+    ds = read_tum_rgbd(rendered / "query")
+    one, small = RGBDOdometry(ds.camera), RGBDOdometry(ds.camera, VOConfig(cov_scale=0.01))
+    paths = set()
+    for k in range(len(ds)):
+        a, b = one.step(ds.gray(k), ds.depth(k)), small.step(ds.gray(k), ds.depth(k))
+        if a is None:
+            continue
+        paths.add((a.method, a.tracker))
+        assert (a.method, a.tracker) == (b.method, b.tracker)
+        assert np.array_equal(a.R, b.R) and np.array_equal(a.t, b.t)
+        assert np.allclose(b.cov, 0.01 * a.cov, rtol=1e-12, atol=0)
+    assert ("dense", "klt") in paths
+
+
+@pytest.fixture(scope="module")
+def slow_loop(tmp_path_factory):
+    """A small room walked slowly enough (120 frames a loop) for the dense search to converge
+    on every pair: 160x120, so the search runs on four levels of the frames themselves."""
+    out = tmp_path_factory.mktemp("vo_slow")
+    synthesize(out, SynthConfig(frames=120, seed=2, width=160, height=120), progress=False)
+    return out
+
+
+def test_dense_iteration_counts_reach_opencv(slow_loop):
+    """OpenCV 5.1's setter reads the counts only from an n x n array (iter_counts_arg): each
+    length comes back from getIterCounts as given; OpenCV's own counts, set this way, give
+    its default search's pose bit for bit, and fewer counts a different pose near it."""
+    for counts in ((7, 7, 7, 10), (3, 4, 5, 10), (2, 7), (5,), (1, 2, 3, 4, 5)):
+        st = cv2.OdometrySettings()
+        st.setIterCounts(iter_counts_arg(counts))
+        assert st.getIterCounts().ravel().tolist() == list(counts)
+    ds = read_tum_rgbd(slow_loop / "query")
+    default = RGBDOdometry(ds.camera)
+    poses = {}
+    for it in ((7, 7, 7, 10), (2, 3, 5, 10)):
+        vo = RGBDOdometry(ds.camera, VOConfig(dense_iters=it))
+        st = cv2.OdometrySettings()                      # OpenCV's settings as they come,
+        Kd = vo.K.copy()                                 # but for the camera and depths
+        Kd[:2] /= 2 ** vo.dense_levels
+        st.setCameraMatrix(Kd.astype(np.float32))
+        st.setMinDepth(0.1)
+        st.setMaxDepth(8.0)
+        default.dense = cv2.Odometry(cv2.OdometryType_RGB_DEPTH, st, cv2.OdometryAlgoType_COMMON)
+        out = []
+        for k in range(1, 6):
+            pair = [(ds.gray(j), np.where((ds.depth(j) >= 0.1) & (ds.depth(j) <= 8.0),
+                                          ds.depth(j), 0).astype(np.float32)) for j in (k - 1, k)]
+            ours, ref = vo._dense(*pair[0], *pair[1]), default._dense(*pair[0], *pair[1])
+            if ours is not None:
+                out.append(ours)
+            if it == (7, 7, 7, 10):
+                assert (ours is None) == (ref is None)
+                if ours is not None:
+                    assert np.array_equal(ours[0], ref[0]) and np.array_equal(ours[1], ref[1])
+        poses[it] = out
+    assert poses[(7, 7, 7, 10)] and len(poses[(2, 3, 5, 10)]) == len(poses[(7, 7, 7, 10)])
+    for (Ra, ta), (Rb, tb) in zip(poses[(7, 7, 7, 10)], poses[(2, 3, 5, 10)]):
+        assert not np.array_equal(ta, tb) and np.linalg.norm(ta - tb) < 0.01
+        assert G.rotation_angle(Ra.T @ Rb) < np.radians(0.5)
+
+
 def test_bad_vo_settings_are_refused():
     from hybridloc.errors import ConfigError
     for kw in ({"tracker": "orb"}, {"klt_corners": 5}, {"klt_fb_px": 0.0},
                {"dense_width": 8}, {"tracker": "klt", "dense": False},
-               {"klt_confirm_gate": 0.0}, {"dense_points": 0.0}, {"dense_points": 1.5}):
+               {"klt_confirm_gate": 0.0}, {"dense_points": 0.0}, {"dense_points": 1.5},
+               {"dense_iters": ()}, {"dense_iters": (7, 0, 7)}, {"dense_iters": (7.0, 7)},
+               {"dense_iters": (1,) * 9}):
         with pytest.raises(ConfigError, match="VOConfig"):
             VOConfig(**kw)
     from hybridloc.app import config as C

@@ -44,7 +44,7 @@ from hybridloc.errors import ConfigError, InputError
 from hybridloc.frontends.cnn.locator import pyramid_levels, sift_keypoints
 from hybridloc.frontends.vo.result import FAILED_SIGMAS, VOResult, failed_result  # noqa: F401
 from hybridloc.io.camera import Camera
-from hybridloc.lie.geometry import between, local_coordinates, retract
+from hybridloc.lie.geometry import between, local_coordinates
 from hybridloc.numerics import bisect_decreasing, robust_std
 
 
@@ -67,11 +67,15 @@ class VOConfig:
     halved alike (at 640x480 it costs 2.6x less, 0.4 mm more median error on TUM).
     ``dense_points``: the fraction of a level's pixels the dense search's depth (ICP) term
     samples (OpenCV's ``maxPointsPart``, 0.07 as it comes).
+    ``dense_iters``: the dense search's Gauss-Newton iterations per pyramid level, the finest
+    level first (OpenCV's order; its length is the number of levels, ``(7, 7, 7, 10)`` as it
+    comes). An iteration at the finest level costs about four at the next: the search has no
+    convergence test, so its time follows these counts.
     ``tracker``: ``klt`` (the default: corners tracked by Lucas-Kanade and kept where the
     dense search confirms the pose, the SIFT path elsewhere; needs ``dense``) or ``sift``:
     ``klt_confirm_gate``, the largest ``e^T (2 C)^-1 e`` of the difference ``e`` between the
-    KLT and dense poses, ``C`` the stated (calibrated) covariance of each (chi-square's 0.999
-    quantile);
+    KLT and dense poses, ``C`` the stated covariance (:meth:`confirm_covariance`: the
+    calibrated one, never scaled below the fit's own) of each (chi-square's 0.999 quantile);
     ``klt_corners`` at most, ``klt_window`` px square, ``klt_levels`` pyramid levels above the
     image, ``klt_fb_px`` the largest forward-backward distance of a kept track."""
 
@@ -89,6 +93,7 @@ class VOConfig:
     feature_width: int = 320
     dense_width: int = 320
     dense_points: float = 0.07
+    dense_iters: tuple[int, ...] = (7, 7, 7, 10)
     tracker: str = "klt"
     klt_corners: int = 500
     klt_window: int = 15
@@ -109,6 +114,10 @@ class VOConfig:
         if not 0 < self.dense_points <= 1:
             raise ConfigError(f"VOConfig.dense_points must be in (0, 1], got "
                               f"{self.dense_points!r}")
+        if not (1 <= len(self.dense_iters) <= 8
+                and all(isinstance(i, int) and i >= 1 for i in self.dense_iters)):
+            raise ConfigError(f"VOConfig.dense_iters must be 1 to 8 counts >= 1 (one per "
+                              f"pyramid level, the finest first), got {self.dense_iters!r}")
         if not self.klt_confirm_gate > 0:
             raise ConfigError(f"VOConfig.klt_confirm_gate must be > 0, got "
                               f"{self.klt_confirm_gate!r}")
@@ -117,6 +126,15 @@ class VOConfig:
         """The covariance a pose is stated with: the fit's (6x6, gtsam chart) scaled by
         ``cov_scale`` plus the floor per rotation and translation axis."""
         return self.cov_scale * fit + np.diag([self.floor_rad ** 2] * 3 + [self.floor_m ** 2] * 3)
+
+    def confirm_covariance(self, fit: np.ndarray) -> np.ndarray:
+        """The covariance the KLT confirmation gate takes for a pose: the stated one, but never
+        scaled below the fit's own. A ``cov_scale`` below 1 is learned on what the odometry
+        outputs, mostly dense poses that are more accurate than the KLT pose being checked:
+        taken into the gate, it rejected correct KLT poses (sub-millimetre from the dense
+        pose) on a fifth to a third of the rendered pairs, which then paid for SIFT."""
+        return max(1.0, self.cov_scale) * fit + \
+            np.diag([self.floor_rad ** 2] * 3 + [self.floor_m ** 2] * 3)
 
 
 TRACKERS = ("klt", "sift")
@@ -150,37 +168,56 @@ DEPTH_NOISE = 1.425e-3
 MIN_PIXEL_SIGMA = 0.5
 
 
-def fit_covariance(K: np.ndarray, X: np.ndarray, uv: np.ndarray, R: np.ndarray, t: np.ndarray,
-                   eps: float = 1e-6) -> np.ndarray:
+def fit_covariance(K: np.ndarray, X: np.ndarray, uv: np.ndarray, R: np.ndarray, t: np.ndarray
+                   ) -> np.ndarray:
     """Covariance (gtsam chart, 6x6) of the relative pose ``U = (R, t)`` (camera k in k-1)
     fitted to points ``X`` (N, 3, camera k-1, back-projected from depth) seen at undistorted
     pixels ``uv`` (N, 2) in frame k, by weighted least squares: each residual's covariance is
     ``sigma_px^2 I`` (the residuals' own variance, at least :data:`MIN_PIXEL_SIGMA`) plus its
     point's depth noise along the viewing ray (:data:`DEPTH_NOISE`) carried through the
-    projection; ``cov = (sum_i J_i^T W_i J_i)^-1``, J by central differences."""
-    def project(Xw: np.ndarray, Rk: np.ndarray, tk: np.ndarray) -> np.ndarray:
-        return _project(K, (Xw - tk) @ Rk)        # camera k: U^-1 X = R^T (X - t)
-    r0 = project(X, R, t) - uv
-    n = len(r0)
+    projection; ``cov = (sum_i J_i^T W_i J_i)^-1``. The Jacobians are closed-form: with
+    ``P = U^-1 X`` and ``U <- U Exp([w, v])``, ``dP = hat(P) dw - dv`` (tested against central
+    differences of the retraction)."""
+    P = (X - t) @ R                               # camera k: U^-1 X = R^T (X - t)
+    n = len(P)
+    x, y, z = P[:, 0], P[:, 1], P[:, 2]
+    fx, fy = K[0, 0], K[1, 1]
+    r0 = np.c_[fx * x / z + K[0, 2], fy * y / z + K[1, 2]] - uv
+    # d pixel / d P, (N, 2, 3)
+    A = np.zeros((n, 2, 3))
+    A[:, 0, 0] = fx / z
+    A[:, 0, 2] = -fx * x / z ** 2
+    A[:, 1, 1] = fy / z
+    A[:, 1, 2] = -fy * y / z ** 2
     J = np.empty((n, 2, 6))
-    for i in range(6):
-        d = np.zeros(6)
-        d[i] = eps
-        Rp, tp = retract(R, t, d)
-        Rm, tm = retract(R, t, -d)
-        J[:, :, i] = (project(X, Rp, tp) - project(X, Rm, tm)) / (2 * eps)
+    # A @ hat(P): column j of hat(P) is P x e_j
+    J[:, :, 0] = A[:, :, 1] * z[:, None] - A[:, :, 2] * y[:, None]
+    J[:, :, 1] = A[:, :, 2] * x[:, None] - A[:, :, 0] * z[:, None]
+    J[:, :, 2] = A[:, :, 0] * y[:, None] - A[:, :, 1] * x[:, None]
+    J[:, :, 3:] = -A
     sigma2 = max(float((r0 * r0).sum()) / max(1, 2 * n - 6), MIN_PIXEL_SIGMA ** 2)
-    # depth noise of each point along its ray, through the projection (finite differences)
-    z = X[:, 2:3]
-    ray = X / z
-    dz = 1e-4
-    Jz = (project(X + dz * ray, R, t) - project(X - dz * ray, R, t)) / (2 * dz)   # (N, 2)
-    sz2 = (DEPTH_NOISE * z[:, 0] ** 2) ** 2
-    C = sigma2 * np.eye(2)[None] + sz2[:, None, None] * Jz[:, :, None] * Jz[:, None, :]
-    W = np.linalg.inv(C)
-    info = np.einsum("nai,nab,nbj->ij", J, W, J)
+    # depth noise of each point along its ray (X / z0 in camera k-1, R^T X / z0 in camera k),
+    # through the projection: q = sigma_z * A R^T ray, C = sigma2 I + q q^T
+    z0 = X[:, 2]
+    q = np.einsum("nab,nb->na", A, (X / z0[:, None]) @ R)
+    q *= (DEPTH_NOISE * z0 ** 2)[:, None]
+    # W = C^-1 by Sherman-Morrison: (I - q q^T / (sigma2 + |q|^2)) / sigma2
+    WJ = (J - q[:, :, None] * (np.einsum("na,nai->ni", q, J)
+                               / (sigma2 + (q * q).sum(1))[:, None])[:, None, :]) / sigma2
+    info = J.reshape(-1, 6).T @ WJ.reshape(-1, 6)
     cov = np.linalg.inv(info)
     return 0.5 * (cov + cov.T)
+
+
+def iter_counts_arg(counts: tuple[int, ...]) -> np.ndarray:
+    """``counts`` as ``cv2.OdometrySettings.setIterCounts`` of OpenCV 5.1 reads them: it takes
+    the number of levels from the array's columns and level i's count from the first element
+    of row i (a 4x1 array sets one level, a 1x4 one reads past its end), so an n x n int32
+    array with the counts in its first column gives exactly ``counts``."""
+    n = len(counts)
+    a = np.zeros((n, n), np.int32)
+    a[:, 0] = counts
+    return a
 
 
 class RGBDOdometry:
@@ -208,6 +245,7 @@ class RGBDOdometry:
             st.setMinDepth(config.min_depth)
             st.setMaxDepth(config.max_depth)
             st.setMaxPointsPart(config.dense_points)
+            st.setIterCounts(iter_counts_arg(config.dense_iters))
             self.dense = cv2.Odometry(cv2.OdometryType_RGB_DEPTH, st,
                                       cv2.OdometryAlgoType_COMMON)
         #: the previous frame: [gray, depth, SIFT keypoints, descriptors] (None until needed)
@@ -374,7 +412,8 @@ class RGBDOdometry:
             return None if tracker == "klt" else res
         Rd, td = dense
         e = local_coordinates(R, t, Rd, td)
-        if tracker == "klt" and float(e @ np.linalg.solve(2.0 * cov, e)) > c.klt_confirm_gate:
+        gate_cov = 2.0 * c.confirm_covariance(fit)
+        if tracker == "klt" and float(e @ np.linalg.solve(gate_cov, e)) > c.klt_confirm_gate:
             return None
         # the gate asks whether the dense search found the feature fit's basin: under
         # the fit's own covariance (the calibration changes what is stated, not this)
