@@ -46,10 +46,10 @@ def build_graph(g: GraphInput, robust: str = "none", threshold: float = HUBER_TH
     check_motion_factors(motion_factors, cv_acc)
     graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
     events: dict[int, list[Event]] = {}
-    previous = None
+    previous, anchored = None, True
     for k in range(len(g)):
-        factors, guess, ev, velocity = frame_graph(g, k, previous, robust, threshold,
-                                                   motion_factors, cv_acc, reanchor)
+        factors, guess, ev, velocity, anchored = frame_graph(
+            g, k, previous, robust, threshold, motion_factors, cv_acc, reanchor, anchored)
         for f in factors:
             graph.add(f)
         if ev:

@@ -383,15 +383,19 @@ REANCHOR_SIGMAS = (np.pi, 100.0)
 
 
 def frame_graph(g, k: int, previous, robust: str, threshold: float, motion_factors: str,
-                cv_acc: tuple[float, float], reanchor: bool
-                ) -> tuple[list, "gtsam.Pose3", list[Event], np.ndarray | None]:
+                cv_acc: tuple[float, float], reanchor: bool, anchored: bool = True
+                ) -> tuple[list, "gtsam.Pose3", list[Event], np.ndarray | None, bool]:
     """Frame k's factors (:func:`frame_factors`), its initial value (:func:`initial_guess`
-    from ``previous``, the estimate of frame k-1), events, and the initial value of its
-    velocity ``V(k)`` (``wnoa``; None for the other motion factors): a frame with neither a
-    prior nor a motion factor gets a weak prior (:data:`REANCHOR_SIGMAS`) at its guess when
-    ``reanchor``, else :class:`BackendError` names it. The one rule both smoothers follow."""
+    from ``previous``, the estimate of frame k-1), events, the initial value of its
+    velocity ``V(k)`` (``wnoa``; None for the other motion factors), and whether frame k's
+    estimate is anchored: tied to some prior through its own or an unbroken chain of motion
+    factors (``anchored``: whether ``previous`` is). A frame with neither a prior nor a motion
+    factor gets a weak prior (:data:`REANCHOR_SIGMAS`) at its guess when ``reanchor``, else
+    :class:`BackendError` names it; its estimate, and the chain from it, is not anchored until
+    a prior joins. The one rule both smoothers follow."""
     factors, linked = frame_factors(g, k, robust, threshold, motion_factors, cv_acc)
-    guess = initial_guess(g, k, previous if linked else None)
+    guess = initial_guess(g, k, previous if linked else None,
+                          gross_check=linked and anchored)
     velocity = wnoa_velocity_guess(g, k, previous, guess) if motion_factors == "wnoa" else None
     events: list[Event] = []
     if not g.valid[k] and not linked:
@@ -402,7 +406,7 @@ def frame_graph(g, k: int, previous, robust: str, threshold: float, motion_facto
         factors.append(gtsam.PriorFactorPose3(X(k), guess,
                                               gtsam.noiseModel.Diagonal.Sigmas(sig)))
         events.append(Event(EventKind.REANCHORED))
-    return factors, guess, events, velocity
+    return factors, guess, events, velocity, bool(g.valid[k]) or (linked and anchored)
 
 
 #: A prior further than this (squared Mahalanobis distance under its own covariance: 100
@@ -413,15 +417,20 @@ def frame_graph(g, k: int, previous, robust: str, threshold: float, motion_facto
 GROSS_GUESS = 1e4
 
 
-def initial_guess(g: GraphInput, k: int, previous) -> "gtsam.Pose3":
-    """Frame k's initial value: its prior (unless a gross failure, :data:`GROSS_GUESS`), else
-    the previous estimate moved by the motion."""
+def initial_guess(g: GraphInput, k: int, previous, gross_check: bool = True) -> "gtsam.Pose3":
+    """Frame k's initial value: its prior (unless a gross failure, :data:`GROSS_GUESS`, judged
+    against the previous estimate moved by the motion when ``gross_check``), else that
+    prediction. ``gross_check`` is off where the previous estimate is tied to no prior (a
+    re-anchored frame sits at an arbitrary guess): judged against it, a sound prior 120 deg
+    from the identity was taken for a failure, the frame linearized at the arbitrary guess,
+    and the robust kernel's weight on its prior fell until gtsam called the system
+    indeterminate (a rendered room's run whose first frame had no prior)."""
     m = g.motions[k]
     pred = previous.compose(to_pose3(m.R, m.t)) if previous is not None and m is not None \
         else None
     if g.valid[k]:
         z = to_pose3(g.priors.R[k], g.priors.t[k])
-        if pred is not None:
+        if pred is not None and gross_check:
             d = pred.localCoordinates(z)
             try:
                 far = float(d @ np.linalg.solve(g.prior_covs[k], d)) > GROSS_GUESS

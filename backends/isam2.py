@@ -131,6 +131,8 @@ class SlidingWindowISAM2:
         self.buffer = GraphBuffer()
         self._in_window: list[int] = []
         self._previous: gtsam.Pose3 | None = None
+        #: whether the previous estimate is tied to a prior (frame_graph)
+        self._anchored = True
 
     def _clock(self, k: int) -> float:
         return float(k) if self.config.lag_frames is not None else \
@@ -148,9 +150,9 @@ class SlidingWindowISAM2:
         c = self.config
         g = self.buffer
         k = g.append(R, t, cov, valid, motion, timestamp, segment)
-        factors, guess, events, velocity = frame_graph(
+        factors, guess, events, velocity, anchored = frame_graph(
             g, k, self._previous, c.robust, c.robust_threshold, c.motion_factors,
-            (c.cv_acc_rot, c.cv_acc_trans), c.reanchor)
+            (c.cv_acc_rot, c.cv_acc_trans), c.reanchor, self._anchored)
         graph = gtsam.NonlinearFactorGraph()
         for f in factors:
             graph.add(f)
@@ -177,6 +179,7 @@ class SlidingWindowISAM2:
                                frame=k) from None
         self._in_window.append(k)
         self._previous = causal.pose
+        self._anchored = anchored
         return ISAM2Step(causal, finalized, events)
 
     def finish(self) -> list[FrameEstimate]:

@@ -214,6 +214,65 @@ def test_a_gross_prior_on_a_tight_chain_is_weighed_from_the_prediction(rng, monk
     assert bad > 1.0
 
 
+def test_a_stream_whose_first_frame_has_no_prior_starts_from_its_first_prior(rng):
+    """Frame 0 without a prior is re-anchored at an arbitrary guess (the identity). A sound
+    prior on frame 1, 120 deg and 2 m from there, must not be judged a gross failure against
+    that guess moved by the motion: linearized there, the robust kernel's weight on the prior
+    fell (a rendered room's run: until gtsam called the system indeterminate; here: frame 1's
+    causal estimate 3 cm from its prior). The batch smoother reaches, and iSAM2 comes near,
+    the optimum of the same factors found by gtsam's LM started from the ground truth."""
+    from hybridloc.backends.batch import BatchConfig
+    from hybridloc.backends.factors import REANCHOR_SIGMAS
+    n = 12
+    gt, g = chain(rng, n)
+    far = gtsam.Pose3(gtsam.Rot3.Rodrigues(np.array([-1.5, 1.1, -0.8]) * 2.1 / 2.05),
+                      np.array([1.45, 0.21, 1.42]))
+    T = [far.compose(G.to_pose3(gt.R[k], gt.t[k])) for k in range(n)]
+    gt = Trajectory(gt.timestamps, np.array([p.rotation().matrix() for p in T]),
+                    np.array([p.translation() for p in T]))
+    # a CNN prior's: from 0.7 mm (rotation and translation mixed) to 4 cm
+    Q = np.linalg.qr(rng.normal(size=(6, 6)))[0]
+    P = (Q * np.logspace(np.log10(4.7e-7), np.log10(1.6e-3), 6)) @ Q.T
+    zR, zt = G.retract(gt.R, gt.t, rng.multivariate_normal(np.zeros(6), P, n))
+    tight = np.diag([3e-5 ** 2] * 3 + [5e-4 ** 2] * 3)     # RGB-D odometry's, within MAX_STIFFNESS
+    motions = [None] + [motion_from_poses(gt.R[k - 1], gt.t[k - 1], gt.R[k], gt.t[k], tight)
+                        for k in range(1, n)]
+    valid = np.ones(n, dtype=bool)
+    valid[0] = False
+    g = GraphInput(Trajectory(gt.timestamps, zR, zt), np.tile(P, (n, 1, 1)), motions,
+                   valid)
+    ref_graph, ref_values = gtsam.NonlinearFactorGraph(), gtsam.Values()
+    huber = gtsam.noiseModel.mEstimator.Huber.Create(1.345)
+    ref_graph.add(gtsam.PriorFactorPose3(X(0), gtsam.Pose3(), gtsam.noiseModel.Diagonal.Sigmas(
+        np.r_[[REANCHOR_SIGMAS[0]] * 3, [REANCHOR_SIGMAS[1]] * 3])))     # as re-anchored
+    for k in range(n):
+        ref_values.insert(X(k), T[k])
+        if valid[k]:
+            ref_graph.add(gtsam.PriorFactorPose3(X(k), G.to_pose3(zR[k], zt[k]),
+                          gtsam.noiseModel.Robust.Create(
+                              huber, gtsam.noiseModel.Gaussian.Covariance(P))))
+        if k:
+            ref_graph.add(gtsam.BetweenFactorPose3(
+                X(k - 1), X(k), T[k - 1].between(T[k]),
+                gtsam.noiseModel.Gaussian.Covariance(tight)))
+    lm = gtsam.LevenbergMarquardtParams()
+    lm.setRelativeErrorTol(1e-12)
+    lm.setAbsoluteErrorTol(1e-12)
+    ref = gtsam.LevenbergMarquardtOptimizer(ref_graph, ref_values, lm).optimize()
+    batch = BatchSmoother(BatchConfig(robust="huber", covariances=False)).run(g).streams[
+        "batch"].trajectory
+    smooth = SlidingWindowISAM2(ISAM2Config(lag_frames=30, robust="huber")).run(g).streams
+    lagged, causal = smooth["isam2_lagged"].trajectory, smooth["isam2_causal"].trajectory
+    for k in range(n):
+        opt = ref.atPose3(X(k)).translation()
+        assert np.linalg.norm(batch.t[k] - opt) < 1e-5
+        # iSAM2 relinearizes frame 0 from 2 rad away in a few updates: near, not at, the optimum
+        assert np.linalg.norm(lagged.t[k] - opt) < 1e-3
+    # frame 1's causal optimum (frame 0 free but for the weak re-anchor) is its prior; judged
+    # a failure and linearized at the arbitrary guess, one update left it 3 cm off
+    assert np.linalg.norm(causal.t[1] - zt[1]) < 1e-3
+
+
 def test_bad_input(rng):
     gt, g = chain(rng, 10)
     covs = g.prior_covs.copy()
