@@ -10,6 +10,7 @@ import numpy as np
 
 from hybridloc.backends.factors import (
     BackendResult,
+    ChainAnchors,
     EstimateStream,
     GraphInput,
     V,
@@ -41,15 +42,18 @@ class BatchConfig:
 def build_graph(g: GraphInput, robust: str = "none", threshold: float = HUBER_THRESHOLD,
                 reanchor: bool = True, motion_factors: str = "between",
                 cv_acc: tuple[float, float] = (CV_ACC_ROT, CV_ACC_TRANS)
-                ) -> tuple["gtsam.NonlinearFactorGraph", "gtsam.Values", dict[int, list[Event]]]:
-    """All frames' factors and initial values in one graph."""
+                ) -> tuple["gtsam.NonlinearFactorGraph", "gtsam.Values", dict[int, list[Event]],
+                           np.ndarray]:
+    """All frames' factors and initial values in one graph, with the events and which
+    frames are anchored (:class:`ChainAnchors`)."""
     check_motion_factors(motion_factors, cv_acc)
     graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
     events: dict[int, list[Event]] = {}
-    previous, anchored = None, True
+    previous, anchors = None, ChainAnchors()
     for k in range(len(g)):
-        factors, guess, ev, velocity, anchored = frame_graph(
-            g, k, previous, robust, threshold, motion_factors, cv_acc, reanchor, anchored)
+        factors, guess, ev, velocity, linked = frame_graph(
+            g, k, previous, robust, threshold, motion_factors, cv_acc, reanchor, anchors.last)
+        anchors.add(g.valid[k], linked)
         for f in factors:
             graph.add(f)
         if ev:
@@ -58,7 +62,7 @@ def build_graph(g: GraphInput, robust: str = "none", threshold: float = HUBER_TH
         if velocity is not None:
             values.insert(V(k), velocity)
         previous = guess
-    return graph, values, events
+    return graph, values, events, anchors.mask()
 
 
 class BatchSmoother:
@@ -73,7 +77,7 @@ class BatchSmoother:
     def run(self, g: GraphInput, progress: bool = False) -> BackendResult:
         c = self.config
         t0 = time.perf_counter()
-        graph, values, events = build_graph(g, c.robust, c.robust_threshold, c.reanchor,
+        graph, values, events, anchored = build_graph(g, c.robust, c.robust_threshold, c.reanchor,
                                             c.motion_factors, (c.cv_acc_rot, c.cv_acc_trans))
         p = gtsam.LevenbergMarquardtParams()
         p.setMaxIterations(c.max_iterations)
@@ -90,5 +94,6 @@ class BatchSmoother:
             raise BackendError(f"batch optimization could not solve: {indeterminate_hint(e)}"
                                ) from None
         secs = np.full(len(g), (time.perf_counter() - t0) / max(1, len(g)))
-        return BackendResult({"batch": EstimateStream(poses_to_trajectory(poses, g.priors), covs)},
-                             secs, events)
+        return BackendResult({"batch": EstimateStream(
+            poses_to_trajectory(poses, g.priors), covs, None if anchored.all() else anchored)},
+            secs, events)

@@ -386,13 +386,12 @@ def frame_graph(g, k: int, previous, robust: str, threshold: float, motion_facto
                 cv_acc: tuple[float, float], reanchor: bool, anchored: bool = True
                 ) -> tuple[list, "gtsam.Pose3", list[Event], np.ndarray | None, bool]:
     """Frame k's factors (:func:`frame_factors`), its initial value (:func:`initial_guess`
-    from ``previous``, the estimate of frame k-1), events, the initial value of its
-    velocity ``V(k)`` (``wnoa``; None for the other motion factors), and whether frame k's
-    estimate is anchored: tied to some prior through its own or an unbroken chain of motion
-    factors (``anchored``: whether ``previous`` is). A frame with neither a prior nor a motion
-    factor gets a weak prior (:data:`REANCHOR_SIGMAS`) at its guess when ``reanchor``, else
-    :class:`BackendError` names it; its estimate, and the chain from it, is not anchored until
-    a prior joins. The one rule both smoothers follow."""
+    from ``previous``, the estimate of frame k-1: judged against for a gross failure only
+    where ``anchored``, :class:`ChainAnchors`), events, the initial value of its velocity
+    ``V(k)`` (``wnoa``; None for the other motion factors), and whether a motion factor links
+    it to the frames before. A frame with neither a prior nor a motion factor gets a weak
+    prior (:data:`REANCHOR_SIGMAS`) at its guess when ``reanchor``, else :class:`BackendError`
+    names it. The one rule both smoothers follow."""
     factors, linked = frame_factors(g, k, robust, threshold, motion_factors, cv_acc)
     guess = initial_guess(g, k, previous if linked else None,
                           gross_check=linked and anchored)
@@ -406,7 +405,47 @@ def frame_graph(g, k: int, previous, robust: str, threshold: float, motion_facto
         factors.append(gtsam.PriorFactorPose3(X(k), guess,
                                               gtsam.noiseModel.Diagonal.Sigmas(sig)))
         events.append(Event(EventKind.REANCHORED))
-    return factors, guess, events, velocity, bool(g.valid[k]) or (linked and anchored)
+    return factors, guess, events, velocity, linked
+
+
+class ChainAnchors:
+    """Which frames' estimates are anchored: tied to some prior, their own or one along an
+    unbroken chain of motion factors. Until its chain's first prior, a frame's estimate is
+    where a weak re-anchoring prior put an arbitrary guess (the identity at a stream's start):
+    no estimate, and the smoothers leave it out of their streams (a stream whose first
+    frames had no measurement reported the identity there, 2 m from the camera). Streaming:
+    :meth:`add` per frame; ``anchors[j]``: whether frame j is anchored by now."""
+
+    def __init__(self) -> None:
+        self._flags: list[bool] = []
+        self._open: list[int] = []       # the current chain's frames, while it has no prior
+
+    def add(self, valid: bool, linked: bool) -> bool:
+        """The next frame (its prior's ``valid``, ``linked`` to the one before); returns
+        whether it is anchored."""
+        k = len(self._flags)
+        if not linked:
+            self._open = []
+        anchored = bool(valid) or (linked and k > 0 and self._flags[k - 1])
+        self._flags.append(anchored)
+        if anchored:
+            for j in self._open:
+                self._flags[j] = True
+            self._open = []
+        else:
+            self._open.append(k)
+        return anchored
+
+    def __getitem__(self, j: int) -> bool:
+        return self._flags[j]
+
+    @property
+    def last(self) -> bool:
+        """Whether the last frame added is anchored (True before any)."""
+        return self._flags[-1] if self._flags else True
+
+    def mask(self) -> np.ndarray:
+        return np.array(self._flags, dtype=bool)
 
 
 #: A prior further than this (squared Mahalanobis distance under its own covariance: 100

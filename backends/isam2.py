@@ -30,6 +30,7 @@ from tqdm import tqdm
 
 from hybridloc.backends.factors import (
     BackendResult,
+    ChainAnchors,
     GraphBuffer,
     GraphInput,
     V,
@@ -95,6 +96,9 @@ class FrameEstimate:
     frame: int
     pose: "gtsam.Pose3"
     cov: np.ndarray
+    #: tied to some prior (:class:`~hybridloc.backends.factors.ChainAnchors`); where not, the
+    #: pose is an arbitrary re-anchoring guess, no estimate
+    anchored: bool = True
 
 
 @dataclass
@@ -131,8 +135,7 @@ class SlidingWindowISAM2:
         self.buffer = GraphBuffer()
         self._in_window: list[int] = []
         self._previous: gtsam.Pose3 | None = None
-        #: whether the previous estimate is tied to a prior (frame_graph)
-        self._anchored = True
+        self._anchors = ChainAnchors()
 
     def _clock(self, k: int) -> float:
         return float(k) if self.config.lag_frames is not None else \
@@ -141,7 +144,7 @@ class SlidingWindowISAM2:
     def _estimate(self, est: "gtsam.Values", j: int) -> FrameEstimate:
         cov = self.smoother.marginalCovariance(X(j)) if self.config.covariances else \
             np.full((6, 6), np.nan)
-        return FrameEstimate(j, est.atPose3(X(j)), np.asarray(cov))
+        return FrameEstimate(j, est.atPose3(X(j)), np.asarray(cov), self._anchors[j])
 
     def add(self, R: np.ndarray, t: np.ndarray, cov: np.ndarray, valid: bool, motion,
             timestamp: float, segment: int) -> ISAM2Step:
@@ -150,9 +153,9 @@ class SlidingWindowISAM2:
         c = self.config
         g = self.buffer
         k = g.append(R, t, cov, valid, motion, timestamp, segment)
-        factors, guess, events, velocity, anchored = frame_graph(
+        factors, guess, events, velocity, linked = frame_graph(
             g, k, self._previous, c.robust, c.robust_threshold, c.motion_factors,
-            (c.cv_acc_rot, c.cv_acc_trans), c.reanchor, self._anchored)
+            (c.cv_acc_rot, c.cv_acc_trans), c.reanchor, self._anchors.last)
         graph = gtsam.NonlinearFactorGraph()
         for f in factors:
             graph.add(f)
@@ -171,6 +174,7 @@ class SlidingWindowISAM2:
             est = self.smoother.calculateEstimate()
             finalized = [self._estimate(est, j) for j in leaving]
             self._in_window = [j for j in self._in_window if j not in leaving]
+        self._anchors.add(g.valid[k], linked)
         try:
             self.smoother.update(graph, values, stamps)
             causal = self._estimate(self.smoother.calculateEstimate(), k)
@@ -179,7 +183,6 @@ class SlidingWindowISAM2:
                                frame=k) from None
         self._in_window.append(k)
         self._previous = causal.pose
-        self._anchored = anchored
         return ISAM2Step(causal, finalized, events)
 
     def finish(self) -> list[FrameEstimate]:
@@ -202,6 +205,7 @@ class SlidingWindowISAM2:
         causal_cov = np.full((n, 6, 6), np.nan)
         lagged: list = [None] * n
         lagged_cov = np.full((n, 6, 6), np.nan)
+        causal_ok, lagged_ok = np.ones(n, dtype=bool), np.ones(n, dtype=bool)
         secs = np.zeros(n)
         events: dict[int, list[Event]] = {}
         it = range(n)
@@ -211,18 +215,27 @@ class SlidingWindowISAM2:
             t0 = time.perf_counter()
             step = self.add(*GraphBuffer.frame_of(g, k))
             causal[k], causal_cov[k] = step.causal.pose, step.causal.cov
+            causal_ok[k] = step.causal.anchored
             for e in step.finalized:
                 lagged[e.frame], lagged_cov[e.frame] = e.pose, e.cov
+                lagged_ok[e.frame] = e.anchored
             if step.events:
                 events[k] = step.events
             secs[k] = time.perf_counter() - t0
         smoothed, smoothed_cov = list(lagged), lagged_cov.copy()
+        smoothed_ok = lagged_ok.copy()
         for e in self.finish():
             smoothed[e.frame] = lagged[e.frame] = e.pose
             smoothed_cov[e.frame] = lagged_cov[e.frame] = e.cov
+            smoothed_ok[e.frame] = lagged_ok[e.frame] = e.anchored
         like = g.priors
+
+        def stream(poses: list, covs: np.ndarray, ok: np.ndarray) -> EstimateStream:
+            return EstimateStream(poses_to_trajectory(poses, like), covs,
+                                  None if ok.all() else ok)
+
         return BackendResult({
-            "isam2_causal": EstimateStream(poses_to_trajectory(causal, like), causal_cov),
-            "isam2_lagged": EstimateStream(poses_to_trajectory(lagged, like), lagged_cov),
-            "isam2_smoothed": EstimateStream(poses_to_trajectory(smoothed, like), smoothed_cov),
+            "isam2_causal": stream(causal, causal_cov, causal_ok),
+            "isam2_lagged": stream(lagged, lagged_cov, lagged_ok),
+            "isam2_smoothed": stream(smoothed, smoothed_cov, smoothed_ok),
         }, secs, events)

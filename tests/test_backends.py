@@ -262,6 +262,10 @@ def test_a_stream_whose_first_frame_has_no_prior_starts_from_its_first_prior(rng
     batch = BatchSmoother(BatchConfig(robust="huber", covariances=False)).run(g).streams[
         "batch"].trajectory
     smooth = SlidingWindowISAM2(ISAM2Config(lag_frames=30, robust="huber")).run(g).streams
+    # frame 0's causal estimate was the re-anchoring guess (no prior yet): left out; once
+    # frame 1's prior arrived through the motion, frame 0 is estimated (lagged, batch)
+    assert smooth["isam2_causal"].valid.tolist() == [False] + [True] * (n - 1)
+    assert smooth["isam2_lagged"].valid is None and smooth["isam2_smoothed"].valid is None
     lagged, causal = smooth["isam2_lagged"].trajectory, smooth["isam2_causal"].trajectory
     for k in range(n):
         opt = ref.atPose3(X(k)).translation()
@@ -271,6 +275,32 @@ def test_a_stream_whose_first_frame_has_no_prior_starts_from_its_first_prior(rng
     # frame 1's causal optimum (frame 0 free but for the weak re-anchor) is its prior; judged
     # a failure and linearized at the arbitrary guess, one update left it 3 cm off
     assert np.linalg.norm(causal.t[1] - zt[1]) < 1e-3
+
+
+def test_frames_tied_to_no_prior_are_left_out_of_every_stream(rng):
+    """Frames 0-1 with neither a prior nor a motion into frame 1 (a segment's first frames
+    before its first measurement): frame 0 is tied to no prior ever, frame 1 is once frame
+    2's prior arrives through the motion into 2. Each stream leaves out what it does not tie
+    to a prior; the rest equals a run on the frames from 1 on with frame 1 re-anchored."""
+    gt, g = chain(rng, 20)
+    valid = np.ones(20, dtype=bool)
+    valid[:2] = False
+    motions = list(g.motions)
+    motions[1] = None
+    gi = GraphInput(g.priors, g.prior_covs, motions, valid)
+    smooth = SlidingWindowISAM2(ISAM2Config(lag_frames=5)).run(gi).streams
+    assert smooth["isam2_causal"].valid.tolist() == [False, False] + [True] * 18
+    for name in ("isam2_lagged", "isam2_smoothed"):
+        assert smooth[name].valid.tolist() == [False] + [True] * 19
+    batch = BatchSmoother().run(gi).streams["batch"]
+    assert batch.valid.tolist() == [False] + [True] * 19
+    # frame 0 is an island: dropping it changes no other frame's estimate
+    sub = GraphInput(g.priors.subset(np.arange(1, 20)), g.prior_covs[1:], motions[1:],
+                     valid[1:])
+    ref = BatchSmoother().run(sub).streams["batch"].trajectory
+    assert np.allclose(batch.trajectory.t[1:], ref.t, atol=1e-7)
+    ev = batch.evaluated()
+    assert len(ev) == 19 and np.allclose(ev.t, ref.t, atol=1e-7)
 
 
 def test_bad_input(rng):

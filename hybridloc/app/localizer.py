@@ -479,11 +479,15 @@ class Localizer:
         rec = self.recorder
         s = b.add(R, t, cov, valid, self.motions[j], rec.timestamps[j], rec.segments[j])
         name = b.backend_name
-        out.setdefault(f"{name}_causal", []).append(_pose_estimate(s.causal,
-                                                                   self._shared(s.causal.frame)))
-        if s.finalized:
+        # a frame not tied to any prior yet (its segment's first frames before a measurement)
+        # has no estimate: the smoother holds an arbitrary re-anchoring guess there
+        if getattr(s.causal, "anchored", True):
+            out.setdefault(f"{name}_causal", []).append(
+                _pose_estimate(s.causal, self._shared(s.causal.frame)))
+        final = [f for f in s.finalized if getattr(f, "anchored", True)]
+        if final:
             out.setdefault(f"{name}_lagged", []).extend(_pose_estimate(f, self._shared(f.frame))
-                                                        for f in s.finalized)
+                                                        for f in final)
         if s.events:
             self.events.setdefault(name, {})[j] = list(s.events)
 
@@ -498,7 +502,7 @@ class Localizer:
             name = b.backend_name
             if len(self.filter_estimates) == 0:
                 continue
-            final = b.finish()
+            final = [f for f in b.finish() if getattr(f, "anchored", True)]
             if final:
                 out.setdefault(f"{name}_lagged", []).extend(_pose_estimate(f, self._shared(f.frame))
                                                             for f in final)
@@ -523,6 +527,8 @@ class Localizer:
                 self.offline_seconds[ob.backend_name] = time.perf_counter() - t0
                 for sname, s in r.streams.items():
                     for k in range(len(s.trajectory)):
+                        if s.valid is not None and not s.valid[k]:
+                            continue                 # no estimate there (not anchored)
                         shared = self._shared(k)
                         cov = s.covs[k] if shared is None else s.covs[k] + shared
                         self.recorder.add(sname, PoseEstimate(k, s.trajectory.R[k],
