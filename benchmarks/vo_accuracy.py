@@ -7,6 +7,7 @@ depth, PnP), dense (``cv2.Odometry`` RGB_DEPTH alone, as it comes) and the two t
 tracks confirmed by the dense search, the default; SIFT with the dense pose where it agrees).
 
     python benchmarks/vo_accuracy.py FOLDER [FOLDER ...] [--frames 100] [--trackers klt,sift]
+        [--dense-iters 7,7,7,10 ...] [--dense-points 0.07 ...]
 
 FOLDER: a ``hybridloc synth`` output (the covariance floor is learned on its ``train`` folder,
 measured on ``query``) or a TUM RGB-D folder with depth such as
@@ -94,8 +95,10 @@ def main() -> None:
                          "VOConfig's)")
     ap.add_argument("--dense-width", type=int, default=VOConfig().dense_width,
                     help="the dense search on the images halved until at most this wide")
-    ap.add_argument("--dense-points", type=float, default=VOConfig().dense_points,
-                    help="the fraction of pixels the dense search's depth term samples")
+    ap.add_argument("--dense-points", type=float, nargs="+", default=[VOConfig().dense_points],
+                    help="the fraction of pixels the dense search's depth term samples "
+                         "(VOConfig.dense_points); several values are measured one after "
+                         "another on the same frames")
     ap.add_argument("--dense-iters", nargs="+",
                     default=[",".join(map(str, VOConfig().dense_iters))],
                     help="the dense search's iterations per pyramid level, finest first "
@@ -108,15 +111,17 @@ def main() -> None:
     print(f"{'folder':<22}{'estimator':<20}{'pairs':>6}{'fails':>6}{'t med mm':>9}{'t p90':>8}"
           f"{'R med deg':>10}{'R p90':>7}{'NEES':>7}{'NEES med':>9}{'ms/frame':>9}"
           f"{'p50 ms':>7}{'w/ read':>8}")
-    variants = [tuple(int(i) for i in v.split(",")) for v in a.dense_iters]
-    for folder, tracker, iters in ((f, tr, it) for f in a.folders for tr in trackers
-                                   for it in variants):
+    variants = [(tuple(int(i) for i in v.split(",")), pts) for v in a.dense_iters
+                for pts in a.dense_points]
+    for folder, tracker, (iters, pts) in ((f, tr, v) for f in a.folders for tr in trackers
+                                          for v in variants):
         fw = {"feature_width": a.feature_width, "tracker": tracker,
-              "dense_width": a.dense_width, "dense_points": a.dense_points,
+              "dense_width": a.dense_width, "dense_points": pts,
               "dense_iters": iters}
         train, query = split(folder, a.split)
         cal = calibrate_floor(train, VOConfig(**fw))
-        print(f"{folder.name}, tracker {tracker}, dense iterations {iters}: floor learned on "
+        print(f"{folder.name}, tracker {tracker}, dense iterations {iters}, points {pts}: "
+              f"floor learned on "
               f"{cal.pairs} training pairs: "
               f"{cal.floor_rad:.4f} rad, {cal.floor_m * 1e3:.2f} mm, scale {cal.cov_scale:.2f} "
               f"(training NEES "
