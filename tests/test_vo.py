@@ -374,7 +374,9 @@ def test_live_localizer_with_odometry_equals_the_offline_run(rendered, model):
     assert all("vo" in r.latency_ms for r in steps)
     for name in ("pf", "isam2_causal", "isam2_lagged"):
         assert np.array_equal(live[name].trajectory.t, offline.streams[name].trajectory.t), name
-        assert np.array_equal(live[name].covs, offline.streams[name].covs), name
+        # a frame a stream does not estimate (before its first prior) has NaN in both
+        assert np.array_equal(live[name].covs, offline.streams[name].covs, equal_nan=True), name
+        assert np.array_equal(live[name].valid, offline.streams[name].valid), name
     with pytest.raises(InputError, match="frame 1: RGB-D odometry needs an image and its depth"):
         loc2 = Localizer.from_config(cfg, seed=2)
         loc2.step(Frame(ts[0], image=ds.image(0), depth=ds.depth(0)))
