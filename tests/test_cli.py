@@ -173,6 +173,46 @@ def test_evaluate_several_estimates_equals_the_run(floor_dir, tmp_path, capsys):
     assert "| pf | 50 |" in capsys.readouterr().out
 
 
+def test_a_stream_with_unestimated_frames_is_written_and_read_back_alike(floor_dir, tmp_path):
+    """A stream that leaves frames 0-2 out (a graph stream before its first prior): its TUM
+    file and its sidecar covariances hold the same 47 frames (the sidecar held all 50 before,
+    and evaluate refused it), and evaluate over them gives the ANEES computed here with gtsam
+    (``Pose3.localCoordinates`` of the estimate to the truth, under each covariance)."""
+    from types import SimpleNamespace
+
+    import gtsam
+
+    from hybridloc.app.experiment import write_run
+    from hybridloc.io.streams import EstimateStream
+    from hybridloc.io.trajectory import Trajectory, read_npy, write_tum
+    gt = read_npy(floor_dir / "groundtruth.npy")
+    est = read_npy(floor_dir / "fused.npy")
+    est = Trajectory(gt.timestamps, est.R, est.t)
+    rng = np.random.default_rng(3)
+    A = rng.normal(size=(len(gt), 6, 6))
+    covs = 1e-3 * (A @ A.transpose(0, 2, 1) + np.eye(6))
+    covs[:3] = np.nan                                   # no estimate there
+    valid = np.arange(len(gt)) >= 3
+    write_tum(tmp_path / "gt.txt", gt)
+    d = write_run(tmp_path, 0, SimpleNamespace(streams={"isam2_causal": EstimateStream(
+        est, covs, valid)}))
+    lines = [ln for ln in (d / "isam2_causal.txt").read_text().splitlines()
+             if not ln.startswith("#")]
+    written = np.load(d / "isam2_causal_cov.npy")
+    assert len(lines) == 47 and written.shape == (47, 6, 6)
+    assert np.array_equal(written, covs[3:])
+    assert main(["evaluate", "--estimate", str(d / "isam2_causal.txt"), "--groundtruth",
+                 str(tmp_path / "gt.txt"), "--json", str(tmp_path / "e.json"), "--quiet"]) == 0
+    res = json.loads((tmp_path / "e.json").read_text())          # one estimate: its doc
+    nees = []
+    for k in range(3, len(gt)):
+        e = gtsam.Pose3(gtsam.Rot3(est.R[k]), est.t[k]).localCoordinates(
+            gtsam.Pose3(gtsam.Rot3(gt.R[k]), gt.t[k]))
+        nees.append(e @ np.linalg.solve(covs[k], e))
+    assert res["n_frames"] == 47 and res["covariances"].endswith("isam2_causal_cov.npy")
+    assert res["nees"]["anees"] == pytest.approx(np.mean(nees), rel=1e-4)
+
+
 def test_demo_fast(tmp_path):
     out = tmp_path / "d"
     assert main(["demo", "--out", str(out), "--frames", "60", "--runs", "1", "--quiet",

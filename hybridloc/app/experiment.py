@@ -4,8 +4,10 @@ Output folder (every file written atomically; see docs/METRICS.md for the JSON s
 
     config.toml                 the configuration as run
     groundtruth.txt             TUM, the frames of the stream
-    run_000/<stream>.txt        each estimate stream of run 0 as a TUM trajectory (evo reads it)
-    run_000/<stream>_cov.npy    its (N, 6, 6) covariances (gtsam chart), where it has them
+    run_000/<stream>.txt        each estimate stream of run 0 as a TUM trajectory (evo reads it):
+                                the frames the stream estimates
+    run_000/<stream>_cov.npy    their (N, 6, 6) covariances (gtsam chart), in the file's order,
+                                where it has them
     metrics.json                statistics per run and stream, Table 1 rows, timings
     report.md                   tables and the figures below
     errors_per_frame.png  trajectory_3d.png  trajectory_top.png  trajectory_zoom.png
@@ -163,9 +165,12 @@ def _save_npy(array: np.ndarray, f) -> None:
 def write_run(out: Path, k: int, r: PipelineResult) -> Path:
     d = out / f"run_{k:03d}"
     for name, s in r.streams.items():
+        # the covariances of the poses written, in their order (a stream that leaves frames
+        # out writes neither their poses nor their covariances)
         write_tum(d / f"{name}.txt", s.evaluated())
-        if s.covs is not None:
-            atomic_write(d / f"{name}_cov.npy", partial(_save_npy, s.covs), binary=True)
+        covs = s.evaluated_covs()
+        if covs is not None:
+            atomic_write(d / f"{name}_cov.npy", partial(_save_npy, covs), binary=True)
     return d
 
 
