@@ -223,11 +223,10 @@ class SlidingWindowISAM2:
                 events[k] = step.events
             secs[k] = time.perf_counter() - t0
         smoothed, smoothed_cov = list(lagged), lagged_cov.copy()
-        smoothed_ok = lagged_ok.copy()
         for e in self.finish():
             smoothed[e.frame] = lagged[e.frame] = e.pose
             smoothed_cov[e.frame] = lagged_cov[e.frame] = e.cov
-            smoothed_ok[e.frame] = lagged_ok[e.frame] = e.anchored
+            lagged_ok[e.frame] = e.anchored      # the smoothed stream estimates the same frames
         like = g.priors
 
         def stream(poses: list, covs: np.ndarray, ok: np.ndarray) -> EstimateStream:
@@ -237,5 +236,5 @@ class SlidingWindowISAM2:
         return BackendResult({
             "isam2_causal": stream(causal, causal_cov, causal_ok),
             "isam2_lagged": stream(lagged, lagged_cov, lagged_ok),
-            "isam2_smoothed": stream(smoothed, smoothed_cov, smoothed_ok),
+            "isam2_smoothed": stream(smoothed, smoothed_cov, lagged_ok),
         }, secs, events)

@@ -143,6 +143,13 @@ class OfflineBackend(Protocol):
     def run(self, g: GraphInput, progress: bool = False): ...
 
 
+def _anchored(f: FrameEstimate) -> bool:
+    """Whether a smoother's estimate is one: tied to some prior (``FrameEstimate.anchored``;
+    a backend without the field estimates every frame). Before its chain's first prior the
+    smoother holds an arbitrary re-anchoring guess, which no stream reports."""
+    return getattr(f, "anchored", True)
+
+
 def _pose_estimate(f: FrameEstimate, shared: np.ndarray | None = None) -> PoseEstimate:
     """A smoother's estimate (gtsam ``Pose3``) as a :class:`PoseEstimate`, ``shared`` (6x6,
     the error its segment's measurements share) added to its covariance."""
@@ -479,12 +486,10 @@ class Localizer:
         rec = self.recorder
         s = b.add(R, t, cov, valid, self.motions[j], rec.timestamps[j], rec.segments[j])
         name = b.backend_name
-        # a frame not tied to any prior yet (its segment's first frames before a measurement)
-        # has no estimate: the smoother holds an arbitrary re-anchoring guess there
-        if getattr(s.causal, "anchored", True):
+        if _anchored(s.causal):
             out.setdefault(f"{name}_causal", []).append(
                 _pose_estimate(s.causal, self._shared(s.causal.frame)))
-        final = [f for f in s.finalized if getattr(f, "anchored", True)]
+        final = [f for f in s.finalized if _anchored(f)]
         if final:
             out.setdefault(f"{name}_lagged", []).extend(_pose_estimate(f, self._shared(f.frame))
                                                         for f in final)
@@ -502,7 +507,7 @@ class Localizer:
             name = b.backend_name
             if len(self.filter_estimates) == 0:
                 continue
-            final = [f for f in b.finish() if getattr(f, "anchored", True)]
+            final = [f for f in b.finish() if _anchored(f)]
             if final:
                 out.setdefault(f"{name}_lagged", []).extend(_pose_estimate(f, self._shared(f.frame))
                                                             for f in final)
