@@ -7,7 +7,7 @@ depth, PnP), dense (``cv2.Odometry`` RGB_DEPTH alone, as it comes) and the two t
 tracks confirmed by the dense search, the default; SIFT with the dense pose where it agrees).
 
     python benchmarks/vo_accuracy.py FOLDER [FOLDER ...] [--frames 100] [--trackers klt,sift]
-        [--dense-iters 7,7,7,10 ...] [--dense-points 0.07 ...]
+        [--dense-iters 7,7,7,10 ...] [--dense-points 0.07 ...] [--dense-first none 2,3,5,10 ...]
 
 FOLDER: a ``hybridloc synth`` output (the covariance floor is learned on its ``train`` folder,
 measured on ``query``) or a TUM RGB-D folder with depth such as
@@ -104,6 +104,10 @@ def main() -> None:
                     help="the dense search's iterations per pyramid level, finest first "
                          "(VOConfig.dense_iters), comma-separated; several variants are "
                          "measured one after another on the same frames")
+    ap.add_argument("--dense-first", nargs="+", default=["none"],
+                    help="the cascade's cheaper counts searched first (VOConfig.dense_first), "
+                         "comma-separated, or none; several variants are measured one after "
+                         "another on the same frames")
     ap.add_argument("--trackers", default="klt,sift",
                     help="the feature trackers to compare (VOConfig.tracker), comma-separated")
     a = ap.parse_args()
@@ -111,16 +115,20 @@ def main() -> None:
     print(f"{'folder':<22}{'estimator':<20}{'pairs':>6}{'fails':>6}{'t med mm':>9}{'t p90':>8}"
           f"{'R med deg':>10}{'R p90':>7}{'NEES':>7}{'NEES med':>9}{'ms/frame':>9}"
           f"{'p50 ms':>7}{'w/ read':>8}")
-    variants = [(tuple(int(i) for i in v.split(",")), pts) for v in a.dense_iters
-                for pts in a.dense_points]
-    for folder, tracker, (iters, pts) in ((f, tr, v) for f in a.folders for tr in trackers
-                                          for v in variants):
+    def counts(v: str) -> tuple[int, ...] | None:
+        return None if v == "none" else tuple(int(i) for i in v.split(","))
+
+    variants = [(counts(v), pts, counts(first)) for v in a.dense_iters
+                for pts in a.dense_points for first in a.dense_first]
+    for folder, tracker, (iters, pts, first) in ((f, tr, v) for f in a.folders
+                                                 for tr in trackers for v in variants):
         fw = {"feature_width": a.feature_width, "tracker": tracker,
               "dense_width": a.dense_width, "dense_points": pts,
-              "dense_iters": iters}
+              "dense_iters": iters, "dense_first": first}
         train, query = split(folder, a.split)
         cal = calibrate_floor(train, VOConfig(**fw))
-        print(f"{folder.name}, tracker {tracker}, dense iterations {iters}, points {pts}: "
+        print(f"{folder.name}, tracker {tracker}, dense iterations {iters}, points {pts}, "
+              f"first {first}: "
               f"floor learned on "
               f"{cal.pairs} training pairs: "
               f"{cal.floor_rad:.4f} rad, {cal.floor_m * 1e3:.2f} mm, scale {cal.cov_scale:.2f} "

@@ -22,6 +22,7 @@ import numpy as np
 from hybridloc import Frame, Localizer
 from hybridloc.app.config import BackendConfig, FilterConfig, InputConfig, MotionConfig, RunConfig
 from hybridloc.app.localizer import latency_summary
+from hybridloc.cli.run import parse_counts
 from hybridloc.evaluation.metrics import frame_errors
 from hybridloc.frontends.cnn.descriptor import NetConfig
 from hybridloc.frontends.cnn.training import TrainConfig, frame_range, train
@@ -68,6 +69,9 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--vo-tracker", default=MotionConfig().vo_tracker, choices=["klt", "sift"],
                     help="the RGB-D odometry's points ([motion] vo_tracker)")
+    ap.add_argument("--vo-dense-first", default=None, metavar="N,N,...|none",
+                    help="the odometry's cheaper dense search first ([motion] vo_dense_first; "
+                         "default 2,3,5,10, none: one search)")
     ap.add_argument("--motion", default=None, help="vo (RGB-D odometry; the default where the "
                     "folder has depth) or constant-velocity")
     a = ap.parse_args()
@@ -81,7 +85,9 @@ def main() -> None:
     motion = a.motion or ("vo" if all(f.depth is not None for f in ds.frames) else
                           "constant-velocity")
     cfg = RunConfig(InputConfig(model=str(model)),
-                    MotionConfig(motion, rot_std=0.3, trans_std=0.2, vo_tracker=a.vo_tracker),
+                    MotionConfig(motion, rot_std=0.3, trans_std=0.2, vo_tracker=a.vo_tracker,
+                                 **({} if a.vo_dense_first is None else
+                                    {"vo_dense_first": parse_counts(a.vo_dense_first)})),
                     FilterConfig("cnn", {}), BackendConfig(["isam2"], lag_frames=10), 1, a.seed)
     loc = Localizer.from_config(cfg, frame_interval=float(np.median(np.diff(ts))))
     res = replay(loc, ds, a.speed, not a.no_drop)

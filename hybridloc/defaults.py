@@ -22,3 +22,8 @@ CV_ACC_TRANS = 0.15
 #: Below this log value ``exp`` gives at most float64's smallest subnormal (about e^-744.4):
 #: no usable weight; the filter treats a likelihood whose largest value lies below as underflow.
 FLOAT64_LOG_UNDERFLOW = -745.0
+#: The RGB-D odometry's cheaper dense search, iterations per pyramid level (finest first), run
+#: before OpenCV's (7, 7, 7, 10), which then run only where its pose does not confirm the KLT
+#: pose: the cheapest counts keeping the odometry's targets on rendered rooms 0-2 (chosen there,
+#: reported on the other rooms, the demo's fast loops and TUM: docs/PERFORMANCE.md).
+VO_DENSE_FIRST = (2, 3, 5, 10)

@@ -39,6 +39,7 @@ def live_and_offline_image_run(query: Path, model: Path, motion: str, odometry, 
         InputConfig,
         MotionConfig,
         RunConfig,
+        dense_first,
         resolve,
     )
     from hybridloc.app.pipeline import run_pipeline
@@ -52,7 +53,8 @@ def live_and_offline_image_run(query: Path, model: Path, motion: str, odometry, 
     # the CNN's settings of the run configuration, as `hybridloc run` takes them (its
     # covariance calibration included: the live localizer applies the same)
     stream = CNNMeasurements(query, model, cnn_settings(cfg.input), odometry=odometry,
-                             vo_tracker=cfg.motion.vo_tracker).load()
+                             vo_tracker=cfg.motion.vo_tracker,
+                             vo_dense_first=dense_first(cfg.motion)).load()
     offline = run_pipeline(stream, make_motion(cfg.motion, stream), make_frontend(cfg),
                            make_backends(cfg), seed=seed, priors=cfg.backend.priors,
                            prior_model=prior_model(cfg.backend))

@@ -130,10 +130,11 @@ def test_klt_poses_are_kept_only_where_the_dense_search_confirms_them(rendered, 
     results are SIFT's, exactly."""
     ds = read_tum_rgbd(rendered / "query")
     gt = ds.poses()
-    odo = {name: RGBDOdometry(ds.camera, VOConfig(**kw)) for name, kw in
+    one = {"dense_first": None}        # one search; the cascade: test_the_dense_cascade_...
+    odo = {name: RGBDOdometry(ds.camera, VOConfig(**kw, **one)) for name, kw in
            (("klt", {}), ("sift", {"tracker": "sift"}),
             ("none", {"tracker": "klt", "klt_fb_px": 1e-12}))}
-    ref = RGBDOdometry(ds.camera)
+    ref = RGBDOdometry(ds.camera, VOConfig(**one))
     gate = VOConfig().klt_confirm_gate
     err: dict[str, list] = {name: [] for name in odo}
     res: dict[str, list] = {name: [] for name in odo}
@@ -177,7 +178,8 @@ def test_klt_poses_are_kept_only_where_the_dense_search_confirms_them(rendered, 
         assert r.tracker == "sift" and np.array_equal(r.R, s_.R) and np.array_equal(r.t, s_.t)
     # the dense search fails everywhere: nothing confirms a KLT pose
     monkeypatch.setattr(RGBDOdometry, "_dense", lambda self, *a: None)
-    klt, sift = RGBDOdometry(ds.camera), RGBDOdometry(ds.camera, VOConfig(tracker="sift"))
+    klt, sift = RGBDOdometry(ds.camera, VOConfig(**one)), \
+        RGBDOdometry(ds.camera, VOConfig(tracker="sift", **one))
     for k in range(8):
         a, b = klt.step(ds.gray(k), ds.depth(k)), sift.step(ds.gray(k), ds.depth(k))
         if a is not None:
@@ -255,18 +257,65 @@ def test_dense_iteration_counts_reach_opencv(slow_loop):
         assert G.rotation_angle(Ra.T @ Rb) < np.radians(0.5)
 
 
+def test_the_dense_cascade_ends_each_pair_as_one_of_its_two_searches_would(rendered):
+    """With ``dense_first`` (the default) the full search runs only where the cheaper one does
+    not confirm the KLT pose. A pair where it did not run ends exactly as an odometry with the
+    cheaper counts alone; a pair where it ran ends exactly as OpenCV's counts alone (the
+    default of ``dense_iters``). On this loop (8 cm per frame) both happen."""
+    ds = read_tum_rgbd(rendered / "query")
+    cheap = VOConfig().dense_first
+    assert cheap is not None and cheap != VOConfig().dense_iters
+    cascade = RGBDOdometry(ds.camera)
+    alone = {"first": RGBDOdometry(ds.camera, VOConfig(dense_iters=cheap, dense_first=None)),
+             "full": RGBDOdometry(ds.camera, VOConfig(dense_first=None))}
+    runs = []
+    full_search = cascade._dense
+
+    def counted(*a, **kw):
+        runs.append(kw.get("odometry", a[4] if len(a) > 4 else None) is None)
+        return full_search(*a, **kw)
+
+    cascade._dense = counted                       # type: ignore[method-assign]
+    ended = {"first": 0, "full": 0}
+    for k in range(len(ds)):
+        g, d = ds.gray(k), ds.depth(k)
+        runs.clear()
+        r = cascade.step(g, d)
+        refs = {name: vo.step(g, d) for name, vo in alone.items()}
+        if r is None:
+            continue
+        which = "full" if any(runs) else "first"
+        assert runs.count(False) == 1 and runs.count(True) <= 1
+        ref = refs[which]
+        assert (r.method, r.tracker, r.ok) == (ref.method, ref.tracker, ref.ok)
+        assert np.array_equal(r.R, ref.R) and np.array_equal(r.t, ref.t)
+        assert np.array_equal(r.cov, ref.cov)
+        ended[which] += 1
+    assert ended["first"] > 0 and ended["full"] > 0
+
+
 def test_bad_vo_settings_are_refused():
     from hybridloc.errors import ConfigError
     for kw in ({"tracker": "orb"}, {"klt_corners": 5}, {"klt_fb_px": 0.0},
                {"dense_width": 8}, {"tracker": "klt", "dense": False},
                {"klt_confirm_gate": 0.0}, {"dense_points": 0.0}, {"dense_points": 1.5},
                {"dense_iters": ()}, {"dense_iters": (7, 0, 7)}, {"dense_iters": (7.0, 7)},
-               {"dense_iters": (1,) * 9}):
+               {"dense_iters": (1,) * 9}, {"dense_first": ()}, {"dense_first": (2, 0)},
+               {"dense_first": [2, 3]}):
         with pytest.raises(ConfigError, match="VOConfig"):
             VOConfig(**kw)
     from hybridloc.app import config as C
     with pytest.raises(ConfigError, match=r"\[motion\] vo_tracker = 'orb': expected klt or sift"):
         C.check(C.from_dict({"motion": {"source": "vo", "vo_tracker": "orb"}}))
+    for bad in ([2, 0], [1] * 9, [2.5], "2,3"):
+        with pytest.raises(ConfigError, match=r"\[motion\] vo_dense_first"):
+            C.check(C.from_dict({"motion": {"source": "vo", "vo_dense_first": bad}}))
+    assert C.dense_first(C.MotionConfig()) == VOConfig().dense_first
+    assert C.dense_first(C.MotionConfig(vo_dense_first=[])) is None
+    from hybridloc.cli.run import parse_counts
+    assert parse_counts("none") == [] and parse_counts("2,3,5") == [2, 3, 5]
+    with pytest.raises(ConfigError, match="--vo-dense-first '2,x'"):
+        parse_counts("2,x")
 
 
 def test_dense_search_on_its_thread_gives_what_it_gives_inline(rendered):
@@ -274,7 +323,7 @@ def test_dense_search_on_its_thread_gives_what_it_gives_inline(rendered):
     for that pair (called here directly, on this thread) where the pair is ``dense``, and the
     features' fit otherwise; the features' fit equals a features-only odometry's."""
     ds = read_tum_rgbd(rendered / "query")
-    sift = VOConfig(tracker="sift")
+    sift = VOConfig(tracker="sift", dense_first=None)
     vo, feats = RGBDOdometry(ds.camera, sift), \
         RGBDOdometry(ds.camera, VOConfig(tracker="sift", dense=False))
     ref = RGBDOdometry(ds.camera, sift)
@@ -405,15 +454,29 @@ def test_vo_motion_through_the_cli(rendered, model, tmp_path):
         np.diff(gt.t, axis=0), axis=1).sum()          # under 10% of the path length
     assert main(["run", "--measurements", str(rendered / "query" / "groundtruth.txt"),
                  "--motion", "vo", "--out", str(tmp_path / "bad"), "--quiet"]) == 2
-    # --vo-tracker reaches the odometry: SIFT matches on every pair, recorded
+    # --vo-tracker and --vo-dense-first reach the odometry: SIFT matches on every pair, one
+    # dense search (the SIFT path then keeps the poses of OpenCV's counts), both recorded
+    assert "vo_dense_first = [2, 3, 5, 10]" in (out / "config.toml").read_text()
     sift = tmp_path / "sift"
     assert main(["run", "--images", str(rendered / "query"), "--model", str(model), "--motion",
-                 "vo", "--vo-tracker", "sift", "--backend", "isam2", "--out", str(sift),
-                 "--quiet"]) == 0
+                 "vo", "--vo-tracker", "sift", "--vo-dense-first", "none", "--backend", "isam2",
+                 "--out", str(sift), "--quiet"]) == 0
     info = json.loads((sift / "metrics.json").read_text())["info"]["vo"]
     assert info["tracker"] == "sift" and info["trackers"]["klt"] == 0 \
         and info["trackers"]["sift"] == pairs
     assert 'vo_tracker = "sift"' in (sift / "config.toml").read_text()
+    assert "vo_dense_first = []" in (sift / "config.toml").read_text()
+    ds = read_tum_rgbd(rendered / "query")
+    one = RGBDOdometry(ds.camera, VOConfig(tracker="sift", dense_first=None))
+    ours = read_tum(sift / "run_000" / "vo.txt")
+    steps = [one.step(ds.gray(k), ds.depth(k)) for k in range(3)][1:]
+    for k, r in enumerate(steps, start=1):         # the chain's first two motions
+        assert r is not None and r.ok
+        U = G.between(ours.R[k - 1], ours.t[k - 1], ours.R[k], ours.t[k])
+        assert np.allclose(U[0], r.R, atol=1e-9) and np.allclose(U[1], r.t, atol=1e-9)
+    assert main(["run", "--images", str(rendered / "query"), "--model", str(model), "--motion",
+                 "vo", "--vo-dense-first", "2,x", "--out", str(tmp_path / "bad2"),
+                 "--quiet"]) == 2
 
 
 def test_a_missing_depth_frame_is_named(rendered, model, tmp_path, capsys):

@@ -357,8 +357,10 @@ class CNNMeasurements:
     #: ``auto`` (RGB-D where every frame has depth, monocular where none has), or several of
     #: them (a tuple: the stream's ``odometries``, its ``odometry`` the first)
     odometry: bool | str | tuple[str, ...] | None = None
-    #: the RGB-D odometry's points (``VOConfig.tracker``)
+    #: the RGB-D odometry's points (``VOConfig.tracker``) and its cheaper dense search first
+    #: (``VOConfig.dense_first``)
     vo_tracker: str = VOConfig().tracker
+    vo_dense_first: tuple[int, ...] | None = VOConfig().dense_first
 
     def load(self) -> MeasurementStream:
         ds = read_tum_rgbd(self.images)
@@ -407,7 +409,8 @@ class CNNMeasurements:
                 continue
             if kind == "rgbd":
                 odometries[kind], info[f"vo_{kind}"] = rgbd_odometry(
-                    ds, loc.train, self.progress, VOConfig(tracker=self.vo_tracker))
+                    ds, loc.train, self.progress, VOConfig(tracker=self.vo_tracker,
+                                                          dense_first=self.vo_dense_first))
             else:
                 odometries[kind], info[f"vo_{kind}"] = mono_odometry(ds, loc.train, self.progress)
             if odo is None:

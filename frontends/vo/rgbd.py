@@ -16,7 +16,9 @@ Two estimators, measured against each other (``benchmarks/vo_accuracy.py``):
   as with ``tracker = "sift"``.
 * **dense**: OpenCV 5's ``cv2.Odometry`` (``RGB_DEPTH``: photometric and ICP terms, coarse to
   fine). Sub-millimetre where it converges, but it starts from the identity and fails or
-  converges to a wrong pose on larger motions.
+  converges to a wrong pose on larger motions. It has no convergence test, so its cost
+  follows its iteration counts: a cheaper search runs first, and OpenCV's counts only where
+  the cheaper pose does not confirm the KLT pose (``VOConfig.dense_first``).
 
 :class:`RGBDOdometry` runs both and keeps the dense pose only where it converged and agrees
 with the feature pose (a chi-square gate under the feature fit's covariance): the feature pose
@@ -39,7 +41,7 @@ from dataclasses import dataclass, replace
 import cv2
 import numpy as np
 
-from hybridloc.defaults import CHI2_6DOF_95, CHI2_6DOF_999
+from hybridloc.defaults import CHI2_6DOF_95, CHI2_6DOF_999, VO_DENSE_FIRST
 from hybridloc.errors import ConfigError, InputError
 from hybridloc.frontends.cnn.locator import pyramid_levels, sift_keypoints
 from hybridloc.frontends.vo.result import FAILED_SIGMAS, VOResult, failed_result  # noqa: F401
@@ -71,6 +73,11 @@ class VOConfig:
     level first (OpenCV's order; its length is the number of levels, ``(7, 7, 7, 10)`` as it
     comes). An iteration at the finest level costs about four at the next: the search has no
     convergence test, so its time follows these counts.
+    ``dense_first``: cheaper counts (the same form) searched first, or None (one search): the
+    full ``dense_iters`` search then runs only where their pose does not confirm the KLT pose,
+    to give it a second chance; the dense pose a pair keeps (where it agrees, ``agree_gate``)
+    is that of the last search run, also for the SIFT path. The default,
+    ``hybridloc.defaults.VO_DENSE_FIRST``, costs about half of ``dense_iters``' search.
     ``tracker``: ``klt`` (the default: corners tracked by Lucas-Kanade and kept where the
     dense search confirms the pose, the SIFT path elsewhere; needs ``dense``) or ``sift``:
     ``klt_confirm_gate``, the largest ``e^T (2 C)^-1 e`` of the difference ``e`` between the
@@ -94,6 +101,7 @@ class VOConfig:
     dense_width: int = 320
     dense_points: float = 0.07
     dense_iters: tuple[int, ...] = (7, 7, 7, 10)
+    dense_first: tuple[int, ...] | None = VO_DENSE_FIRST
     tracker: str = "klt"
     klt_corners: int = 500
     klt_window: int = 15
@@ -114,10 +122,14 @@ class VOConfig:
         if not 0 < self.dense_points <= 1:
             raise ConfigError(f"VOConfig.dense_points must be in (0, 1], got "
                               f"{self.dense_points!r}")
-        if not (1 <= len(self.dense_iters) <= 8
-                and all(isinstance(i, int) and i >= 1 for i in self.dense_iters)):
-            raise ConfigError(f"VOConfig.dense_iters must be 1 to 8 counts >= 1 (one per "
-                              f"pyramid level, the finest first), got {self.dense_iters!r}")
+        for name in ("dense_iters", "dense_first"):
+            it = getattr(self, name)
+            if name == "dense_first" and it is None:
+                continue
+            if not (isinstance(it, tuple) and 1 <= len(it) <= 8
+                    and all(isinstance(i, int) and i >= 1 for i in it)):
+                raise ConfigError(f"VOConfig.{name} must be 1 to 8 counts >= 1 (one per "
+                                  f"pyramid level, the finest first), got {it!r}")
         if not self.klt_confirm_gate > 0:
             raise ConfigError(f"VOConfig.klt_confirm_gate must be > 0, got "
                               f"{self.klt_confirm_gate!r}")
@@ -237,22 +249,30 @@ class RGBDOdometry:
         self._thread = ThreadPoolExecutor(1, "hybridloc-dense-vo") if config.dense else None
         self.dense = None
         self.dense_levels = pyramid_levels(camera.width, config.dense_width)
+        #: the cheaper search of the cascade (``dense_first``), None without one
+        self.dense_first = None
         if config.dense:
-            st = cv2.OdometrySettings()
-            Kd = self.K.copy()
-            Kd[:2] /= 2 ** self.dense_levels     # pyrDown's pixel i is the full image's 2i
-            st.setCameraMatrix(Kd.astype(np.float32))
-            st.setMinDepth(config.min_depth)
-            st.setMaxDepth(config.max_depth)
-            st.setMaxPointsPart(config.dense_points)
-            st.setIterCounts(iter_counts_arg(config.dense_iters))
-            self.dense = cv2.Odometry(cv2.OdometryType_RGB_DEPTH, st,
-                                      cv2.OdometryAlgoType_COMMON)
+            self.dense = self._odometry(config.dense_iters)
+            if config.dense_first is not None:
+                self.dense_first = self._odometry(config.dense_first)
         #: the previous frame: [gray, depth, SIFT keypoints, descriptors] (None until needed)
         self._prev: list | None = None
         #: whether the last pair took the SIFT path (KLT tracker: its next frame's keypoints
         #: are extracted beside the dense search)
         self._sift_last = False
+
+    def _odometry(self, iters: tuple[int, ...]):
+        """``cv2.Odometry`` (RGB_DEPTH) on the dense search's pyramid level, ``iters`` per level."""
+        c = self.cfg
+        st = cv2.OdometrySettings()
+        Kd = self.K.copy()
+        Kd[:2] /= 2 ** self.dense_levels     # pyrDown's pixel i is the full image's 2i
+        st.setCameraMatrix(Kd.astype(np.float32))
+        st.setMinDepth(c.min_depth)
+        st.setMaxDepth(c.max_depth)
+        st.setMaxPointsPart(c.dense_points)
+        st.setIterCounts(iter_counts_arg(iters))
+        return cv2.Odometry(cv2.OdometryType_RGB_DEPTH, st, cv2.OdometryAlgoType_COMMON)
 
     def reset(self) -> None:
         """Forget the previous frame (a new segment starts)."""
@@ -275,7 +295,7 @@ class RGBDOdometry:
         prev = self._prev
         # the dense search needs only the two images: it runs on its own thread meanwhile
         dense = None if prev is None or self._thread is None else \
-            self._thread.submit(self._dense, prev[0], prev[1], gray, depth)
+            _DensePair(self, self._thread, (prev[0], prev[1], gray, depth))
         # a frame's SIFT keypoints are extracted at most once: with the KLT tracker when first
         # needed, or here, beside the dense search, while the last pair needed them (the SIFT
         # path decides in runs of fast motion); the keypoints, so the poses, are the same
@@ -340,8 +360,7 @@ class RGBDOdometry:
             return self._estimate_features(a, b, dense_job)
         finally:
             if dense_job is not None:
-                # never leave it running: cancelled if not started, else waited for
-                dense_job.cancel() or dense_job.result()
+                dense_job.close()
 
     def _estimate_features(self, a: list, b: list, dense_job) -> VOResult:
         g0, d0 = a[0], a[1]
@@ -407,32 +426,79 @@ class RGBDOdometry:
                                  "matrix is singular)")
         cov = c.stated_covariance(fit)
         res = VOResult(True, R, t, cov, "features", len(X), fit_cov=fit, tracker=tracker)
-        dense = None if dense_job is None else dense_job.result()
-        if dense is None:
+        if dense_job is None:
             return None if tracker == "klt" else res
-        Rd, td = dense
-        e = local_coordinates(R, t, Rd, td)
         gate_cov = 2.0 * c.confirm_covariance(fit)
-        if tracker == "klt" and float(e @ np.linalg.solve(gate_cov, e)) > c.klt_confirm_gate:
-            return None
+
+        def mahalanobis2(d: tuple[np.ndarray, np.ndarray], cov: np.ndarray) -> float:
+            e = local_coordinates(R, t, *d)
+            return float(e @ np.linalg.solve(cov, e))
+
+        if tracker == "klt":
+            # confirmed by the first search, or else by the full one (the cascade's)
+            dense = dense_job.first()
+            if dense_job.cascade and (dense is None
+                                      or mahalanobis2(dense, gate_cov) > c.klt_confirm_gate):
+                dense = dense_job.full()
+            if dense is None or mahalanobis2(dense, gate_cov) > c.klt_confirm_gate:
+                return None
+        else:
+            dense = dense_job.latest()
+            if dense is None:
+                return res
         # the gate asks whether the dense search found the feature fit's basin: under
         # the fit's own covariance (the calibration changes what is stated, not this)
-        if float(e @ np.linalg.solve(fit, e)) <= c.agree_gate:
-            res = VOResult(True, Rd, td, cov, "dense", len(X), fit_cov=fit, tracker=tracker)
+        if mahalanobis2(dense, fit) <= c.agree_gate:
+            res = VOResult(True, *dense, cov, "dense", len(X), fit_cov=fit, tracker=tracker)
         return res
 
-    def _dense(self, g0, d0, g1, d1) -> tuple[np.ndarray, np.ndarray] | None:
-        """``cv2.Odometry``'s relative pose (camera k in k-1), or None where it failed."""
-        assert self.dense is not None
+    def _dense(self, g0, d0, g1, d1, odometry=None) -> tuple[np.ndarray, np.ndarray] | None:
+        """``cv2.Odometry``'s relative pose (camera k in k-1), or None where it failed; the full
+        search unless ``odometry`` names another (the cascade's cheaper one)."""
+        odometry = self.dense if odometry is None else odometry
+        assert odometry is not None
         for _ in range(self.dense_levels):
             g0, g1 = cv2.pyrDown(g0), cv2.pyrDown(g1)
             d0, d1 = d0[::2, ::2], d1[::2, ::2]
-        ok, Rt = self.dense.compute(np.ascontiguousarray(d0), g0, np.ascontiguousarray(d1), g1)
+        ok, Rt = odometry.compute(np.ascontiguousarray(d0), g0, np.ascontiguousarray(d1), g1)
         if not ok or Rt is None or not np.isfinite(Rt).all():
             return None
         # cv2.Odometry's Rt maps frame k-1's points into frame k: U is its inverse
         Rk, tk = Rt[:3, :3].astype(np.float64), Rt[:3, 3].astype(np.float64)
         return Rk.T, -Rk.T @ tk
+
+
+class _DensePair:
+    """The dense search of one frame pair, begun on the odometry's thread when the pair
+    arrives: the cascade's cheaper search where ``dense_first`` is set, else the full one. The
+    full search's pose is computed at most once, when first asked for."""
+
+    def __init__(self, vo: RGBDOdometry, pool: ThreadPoolExecutor, images: tuple) -> None:
+        self.vo, self.images = vo, images
+        self.cascade = vo.dense_first is not None
+        g0, d0, g1, d1 = images
+        self._job = pool.submit(vo._dense, g0, d0, g1, d1, vo.dense_first)
+        self._full: list = []
+
+    def first(self) -> tuple[np.ndarray, np.ndarray] | None:
+        """The first search's pose (the full search's without a cascade)."""
+        return self._job.result()
+
+    def full(self) -> tuple[np.ndarray, np.ndarray] | None:
+        """The full ``dense_iters`` search's pose."""
+        if not self.cascade:
+            return self.first()
+        if not self._full:
+            self._full.append(self.vo._dense(*self.images))
+        return self._full[0]
+
+    def latest(self) -> tuple[np.ndarray, np.ndarray] | None:
+        """The pose of the last search run: the full one's if it ran, else the first's."""
+        return self._full[0] if self._full else self.first()
+
+    def close(self) -> None:
+        """Never leave the search running: cancelled if not started, else waited for."""
+        self._job.cancel() or self._job.result()
 
 
 @dataclass(frozen=True)

@@ -27,7 +27,13 @@ from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any
 
-from hybridloc.defaults import CV_ACC_ROT, CV_ACC_TRANS, HUBER_THRESHOLD, PRIOR_GATE_QUANTILE
+from hybridloc.defaults import (
+    CV_ACC_ROT,
+    CV_ACC_TRANS,
+    HUBER_THRESHOLD,
+    PRIOR_GATE_QUANTILE,
+    VO_DENSE_FIRST,
+)
 from hybridloc.errors import ConfigError
 from hybridloc.frontends.pf.filter import PFConfig
 from hybridloc.io.files import check_regular_file
@@ -100,7 +106,10 @@ class MotionConfig:
     :func:`hybridloc.app.sources.odometry_on_frames`). ``vo_tracker``: the points of the RGB-D
     odometry (``vo``, ``vo-rgbd``): ``klt`` (corners tracked by Lucas-Kanade, kept where the
     dense search confirms the pose, SIFT matches elsewhere) or ``sift`` (SIFT matches on every
-    pair); see :class:`hybridloc.frontends.vo.rgbd.VOConfig`."""
+    pair); see :class:`hybridloc.frontends.vo.rgbd.VOConfig`. ``vo_dense_first``: the RGB-D
+    odometry's cheaper dense search, iterations per pyramid level (finest first), run before
+    OpenCV's counts, which then run only where its pose does not confirm the KLT pose; ``[]``:
+    one search (``VOConfig.dense_first``)."""
 
     source: str = "oracle"
     noise_fraction: float = 0.05
@@ -115,6 +124,12 @@ class MotionConfig:
     odometry_scale: str = "metric"
     odometry_align_frames: int = 30
     vo_tracker: str = "klt"
+    vo_dense_first: list[int] = field(default_factory=lambda: list(VO_DENSE_FIRST))
+
+
+def dense_first(motion: MotionConfig) -> tuple[int, ...] | None:
+    """``[motion] vo_dense_first`` as ``VOConfig.dense_first`` (``[]``: None, one search)."""
+    return tuple(motion.vo_dense_first) or None
 
 
 @dataclass
@@ -358,6 +373,9 @@ def _check_ranges(cfg: "RunConfig") -> None:
         ("motion", "oracle_factor_std", m.oracle_factor_std,
          _non_negative(m.oracle_factor_std), ">= 0"),
         ("motion", "vo_tracker", m.vo_tracker, m.vo_tracker in ("klt", "sift"), "klt or sift"),
+        ("motion", "vo_dense_first", m.vo_dense_first,
+         len(m.vo_dense_first) <= 8 and all(i >= 1 for i in m.vo_dense_first),
+         "at most 8 counts >= 1 (one per pyramid level, the finest first), or [] for one search"),
         ("input", "feed", i.feed, i.feed in ("fused", "unfused"), "fused or unfused"),
         ("input", "cnn_candidates", i.cnn_candidates, i.cnn_candidates >= 1, ">= 1"),
         ("input", "cnn_feature_width", i.cnn_feature_width, i.cnn_feature_width >= 16, ">= 16"),

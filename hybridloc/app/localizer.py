@@ -29,7 +29,7 @@ from typing import TYPE_CHECKING, Protocol, Sequence, runtime_checkable
 
 import numpy as np
 
-from hybridloc.app.config import RunConfig, resolve
+from hybridloc.app.config import RunConfig, dense_first, resolve
 from hybridloc.app.registry import make_backends, make_filter_config, prior_model
 from hybridloc.app.sources import VO_SOURCES, cnn_settings, motion_source, vo_kind
 from hybridloc.backends.factors import GraphInput
@@ -286,7 +286,8 @@ class Localizer:
                 odometry, _ = calibrated_mono(cnn.train, cnn.train.camera)
             else:
                 odometry, _ = calibrated_odometry(cnn.train, cnn.train.camera,
-                                                  VOConfig(tracker=cfg.motion.vo_tracker))
+                                                  VOConfig(tracker=cfg.motion.vo_tracker,
+                                                           dense_first=dense_first(cfg.motion)))
             cv = motion_source(replace(cfg.motion, source="constant-velocity"), frame_interval)
             assert isinstance(cv, ConstantVelocityMotion)
             motion = VisualOdometryMotion([], cv)

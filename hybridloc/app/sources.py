@@ -14,7 +14,7 @@ from typing import Iterable
 
 import numpy as np
 
-from hybridloc.app.config import InputConfig, MotionConfig, RunConfig
+from hybridloc.app.config import InputConfig, MotionConfig, RunConfig, dense_first
 from hybridloc.errors import ConfigError, InputError
 from hybridloc.evaluation.metrics import umeyama
 from hybridloc.extras import require_extra
@@ -329,7 +329,8 @@ def load_stream(cfg: RunConfig, device: str = "cpu", progress: bool = True
                              max_unmatched=cfg.input.max_unmatched,
                              odometry=vo_kind(cfg.motion.source)
                              if cfg.motion.source in VO_SOURCES else None,
-                             vo_tracker=cfg.motion.vo_tracker).load()
+                             vo_tracker=cfg.motion.vo_tracker,
+                             vo_dense_first=dense_first(cfg.motion)).load()
     extra = {f"cnn_{k}": v for k, v in stream.info["cnn_ms_per_frame"].items()}
     if "vo" in stream.info:
         extra["vo"] = stream.info["vo"]["ms_per_frame"]

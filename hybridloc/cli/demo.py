@@ -81,7 +81,8 @@ def image_stream(out: Path, frames: int, seed: int, progress: bool, cfg: C.RunCo
     cnn = cnn_settings(cfg.input)
     stream = CNNMeasurements(out / "data" / "query", out / "model", cnn,
                              progress=progress, odometry=True,
-                             vo_tracker=cfg.motion.vo_tracker).load()
+                             vo_tracker=cfg.motion.vo_tracker,
+                             vo_dense_first=C.dense_first(cfg.motion)).load()
     log.info("localized %d query frames in %.1f s", len(stream), time.perf_counter() - t2)
     stream.info.update(train_history=hist, render_seconds=t1 - t0, train_seconds=t2 - t1)
     return stream

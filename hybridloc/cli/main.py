@@ -88,6 +88,11 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--vo-tracker", choices=["klt", "sift"],
                    help="the RGB-D odometry's points: klt (Lucas-Kanade tracks kept where the "
                         "dense search confirms them, SIFT elsewhere; the default) or sift")
+    r.add_argument("--vo-dense-first", metavar="N,N,...|none",
+                   help="the RGB-D odometry's cheaper dense search, iterations per pyramid "
+                        "level (finest first), run before OpenCV's 7,7,7,10, which then run "
+                        "only where its pose does not confirm the KLT pose (default 2,3,5,10; "
+                        "none: one search)")
     r.add_argument("--motion-rot-std", type=float, help="constant-velocity/odometry rotation "
                    "noise, rad per sqrt(s)")
     r.add_argument("--motion-trans-std", type=float, help="constant-velocity/odometry "

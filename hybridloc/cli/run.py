@@ -56,7 +56,19 @@ PARSED_FLAGS = {
     "backend": ("backend", lambda text: {"names": [b.strip() for b in text.split(",")
                                                    if b.strip()]}),
     "cv_acc": ("backend", parse_cv_acc),
+    "vo_dense_first": ("motion", lambda text: {"vo_dense_first": parse_counts(text)}),
 }
+
+
+def parse_counts(text: str) -> list[int]:
+    """``--vo-dense-first``: comma-separated iteration counts, or ``none`` (``[]``)."""
+    if text.strip().lower() == "none":
+        return []
+    try:
+        return [int(v) for v in text.split(",")]
+    except ValueError:
+        raise ConfigError(f"--vo-dense-first {text!r}: expected comma-separated integers "
+                          "(one per pyramid level, the finest first) or none") from None
 
 
 def image_motion(folder: str, source: str | None = None) -> str:
