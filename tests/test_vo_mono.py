@@ -258,7 +258,7 @@ def test_vo_mono_through_the_cli(rendered, model, tmp_path):
     table = subprocess.run([sys.executable, str(script), str(out)], capture_output=True,
                            text=True, check=True).stdout
     row = next(ln for ln in table.splitlines() if "| vo-mono |" in ln)
-    assert row.count("|") == 9 and row.endswith("| - |")
+    assert row.count("|") == 12 and row.endswith("| - |")
 
 
 def test_vo_on_a_folder_without_depth_is_monocular(rendered, model, tmp_path):
