@@ -70,11 +70,14 @@ class MeasurementPriors:
     ``consensus``: the gate trusts the filter, which is wrong where it settled on a burst of
     wrong measurements (a sequence that starts with them): then every right measurement after
     the burst is gated out until the filter comes round. So a gated measurement is let in when
-    more of the earlier measurements of its motion chain, each carried to its frame along the
-    chain, agree with it (the same gate under the two frames' error covariances plus the
-    chain's) than with the filter's estimate, and at least one does: the measurements outvote
-    the filter (:func:`consensus_votes`). ``None``: every earlier measurement of the chain
-    votes (a wrong burst is let in only once it outnumbers everything measured before it);
+    it and the earlier measurements of its motion chain that agree with it (each carried to its
+    frame along the chain; the same gate under the two frames' error covariances plus the
+    chain's) outnumber the earlier ones that agree with the filter's estimate, and at least
+    one earlier one does: the measurements outvote the filter (:func:`consensus_votes`). The
+    measurement counts on its side as the filter's earlier measurements count on the filter's:
+    a segment whose first measurement alone is wrong is let in at its third frame, where two
+    right measurements stand against one. ``None``: every earlier measurement of the chain
+    votes (a wrong burst is let in once it, with its newest, outnumbers everything before it);
     N: the last N frames' (a burst of N/2 frames outvotes the filter); 0: none (the filter
     decides alone).
 

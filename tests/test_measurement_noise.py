@@ -396,3 +396,49 @@ def test_the_shared_fraction_defaults_to_the_chosen_value_with_measurement_prior
     cfg = C.resolve(RunConfig(C.InputConfig(fused="x.npy")))          # oracle motion
     assert f"prior_shared = {PRIOR_SHARED}" in C.dumps(cfg)
     assert not C.is_resolved(RunConfig())
+
+
+def test_a_wrong_first_measurement_is_outvoted_at_the_third_frame():
+    """A segment whose first measurement alone is 0.4 m off: the filter starts on it and gates
+    frame 1's right measurement (one earlier measurement against one: undecided). At frame 2
+    the new measurement and frame 1's stand against frame 0's, two to one, and it is let in;
+    counting only the earlier ones (one to one) it stayed out until frame 3. The causal stream
+    leaves the wrong start a frame sooner (its mean error lower), within 5 mm of the
+    earlier-only rule's where that one has caught up."""
+    from hybridloc.app import localizer as L
+    from hybridloc.app.pipeline import run_pipeline
+    from hybridloc.frontends.pf.filter import ParticleFilterFrontend, preset
+    from hybridloc.io.streams import MeasurementStream
+    gt, meas, _ = relocalizer_stream(60, 0.8, seed=3)
+    R, t = retract(meas.R[:1], meas.t[:1], np.array([[0, 0, 0, 0.4, 0.0, 0.0]]))
+    meas.R[:1], meas.t[:1] = R, t
+    n = len(gt)
+    base = np.tile(np.diag([0.01 ** 2] * 3 + [0.02 ** 2] * 3), (n, 1, 1))
+    stream = MeasurementStream(meas, np.ones(n, bool), base, gt)
+    Li = np.diag(1 / np.sqrt(np.diag(base[0])))
+    W = Li @ SIGMA @ Li
+
+    def run():
+        model = MeasurementPriors(0.5 * (W + W.T), 5.0)
+        r = run_pipeline(stream, OracleMotion(gt, factor_std=3e-5),
+                         ParticleFilterFrontend(preset("default", n_particles=500)),
+                         [SlidingWindowISAM2(ISAM2Config(lag_frames=10, robust="huber"))],
+                         seed=0, priors="measurement", prior_model=model)
+        ev = {j: e[0].kind.value for j, e in r.events.get("priors", {}).items()}
+        err = np.linalg.norm(r.streams["isam2_causal"].trajectory.t - gt.t, axis=1)
+        return ev, err
+
+    ev, err = run()
+    # the earlier-only rule: one vote fewer on the measurement's side (votes_z > votes_filter)
+    votes = L.consensus_votes
+    L.consensus_votes = lambda *a: (lambda v: (v[0], v[1] + (v[0] >= 1)))(votes(*a))
+    try:
+        ev_old, err_old = run()
+    finally:
+        L.consensus_votes = votes
+    assert ev[1] == ev_old[1] == "prior-gated"
+    assert ev[2] == "prior-consensus" and ev_old[2] == "prior-gated"
+    assert ev_old[3] == "prior-consensus"
+    assert err[2] < 0.6 * err_old[2] and err[3] < 0.6 * err_old[3]
+    assert err.mean() < err_old.mean() and np.all(err[4:] <= err_old[4:] + 5e-3)
+    assert err[:2].min() > 0.3 and err[20:].max() < 0.05

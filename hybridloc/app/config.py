@@ -156,8 +156,9 @@ class BackendConfig:
     is left out when its squared Mahalanobis distance from the filter's estimate exceeds this
     quantile of chi-square with 6 dof (under the filter's covariance plus one frame's error
     covariance); 1 gates nothing. ``prior_consensus``: a measurement the gate leaves out is
-    let in when more of the earlier measurements of its segment, carried to its frame along
-    the motion chain, agree with it than with the filter's estimate (the filter settled on a
+    let in when it and the earlier measurements of its segment that agree with it (carried to
+    its frame along the motion chain) outnumber those that agree with the filter's estimate,
+    at least one earlier one agreeing (the filter settled on a
     wrong start; see :class:`~hybridloc.backends.measurement_noise.MeasurementPriors`):
     ``all`` (the default), all of them vote; N, the last N frames'; 0, none.
     ``prior_shared``: beta >= 0, the fraction of one frame's error covariance that the frames of

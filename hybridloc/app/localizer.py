@@ -449,10 +449,11 @@ class Localizer:
         return self._chains[j]
 
     def _outvotes_filter(self, j: int, z: tuple, e) -> bool:
-        """Whether frame j's gated measurement ``z = (R, t, frame_cov)`` is let in: more of the
+        """Whether frame j's gated measurement ``z = (R, t, frame_cov)`` is let in: the
         earlier measurements of its motion chain (every one, or the last
-        ``prior_model.consensus`` frames'), carried to frame j along the chain, agree with it
-        than with the filter's estimate (see ``MeasurementPriors``)."""
+        ``prior_model.consensus`` frames'), carried to frame j along the chain, that agree with
+        it, with ``z`` itself, outnumber those that agree with the filter's estimate, and at
+        least one does (see ``MeasurementPriors``)."""
         window = self.prior_model.consensus
         if window == 0:
             return False
@@ -471,7 +472,9 @@ class Localizer:
             (Sj - np.array([c[3] for c in Ci]))
         votes_z, votes_filter = consensus_votes(z, (e.R, e.t, e.cov), (Rm, tm, cov),
                                                 self.prior_model.gate)
-        return votes_z >= 1 and votes_z > votes_filter
+        # each side counts the measurements behind it: the filter's earlier ones that agree
+        # with it, and z with the earlier ones that agree with z
+        return votes_z >= 1 and votes_z + 1 > votes_filter
 
     def _shared(self, frame: int) -> np.ndarray | None:
         """What the graph streams add to frame ``frame``'s covariance: the error its segment's
