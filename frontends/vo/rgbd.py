@@ -414,8 +414,9 @@ class RGBDOdometry:
     def _result(self, R: np.ndarray, t: np.ndarray, X: np.ndarray, uv: np.ndarray, dense_job,
                 tracker: str = "sift") -> VOResult | None:
         """The feature pose with its covariance, or the dense pose where it agrees. For a KLT
-        pose (``tracker``), None unless the dense search converged and its pose lies
-        within ``klt_confirm_gate`` of the feature pose under twice the stated covariance."""
+        pose (``tracker``), None unless the dense search (the cascade's cheaper one, or else
+        the full one) converged and its pose lies within ``klt_confirm_gate`` of the feature
+        pose under twice the stated covariance. ``dense_job``: the pair's :class:`_DensePair`."""
         c = self.cfg
         try:
             fit = fit_covariance(self.K, X, uv, R, t)
