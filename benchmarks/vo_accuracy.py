@@ -22,6 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
+from hybridloc.cli.run import parse_counts
 from hybridloc.frontends.cnn.training import frame_range
 from hybridloc.frontends.vo.rgbd import RGBDOdometry, VOConfig, calibrate_floor
 from hybridloc.io.datasets import read_tum_rgbd
@@ -116,7 +117,7 @@ def main() -> None:
           f"{'R med deg':>10}{'R p90':>7}{'NEES':>7}{'NEES med':>9}{'ms/frame':>9}"
           f"{'p50 ms':>7}{'w/ read':>8}")
     def counts(v: str) -> tuple[int, ...] | None:
-        return None if v == "none" else tuple(int(i) for i in v.split(","))
+        return tuple(parse_counts(v)) or None
 
     variants = [(counts(v), pts, counts(first)) for v in a.dense_iters
                 for pts in a.dense_points for first in a.dense_first]

@@ -435,13 +435,17 @@ class RGBDOdometry:
             e = local_coordinates(R, t, *d)
             return float(e @ np.linalg.solve(cov, e))
 
+        def confirms(d: tuple[np.ndarray, np.ndarray] | None) -> bool:
+            return d is not None and mahalanobis2(d, gate_cov) <= c.klt_confirm_gate
+
         if tracker == "klt":
             # confirmed by the first search, or else by the full one (the cascade's)
             dense = dense_job.first()
-            if dense_job.cascade and (dense is None
-                                      or mahalanobis2(dense, gate_cov) > c.klt_confirm_gate):
+            confirmed = confirms(dense)
+            if not confirmed and dense_job.cascade:
                 dense = dense_job.full()
-            if dense is None or mahalanobis2(dense, gate_cov) > c.klt_confirm_gate:
+                confirmed = confirms(dense)
+            if not confirmed:
                 return None
         else:
             dense = dense_job.latest()
