@@ -21,6 +21,7 @@ import importlib.util
 import subprocess
 import sys
 import tempfile
+from functools import partial
 from pathlib import Path
 
 import numpy as np
@@ -59,7 +60,25 @@ def load_kernels(ref: str, folder: Path):
         def student_t_ll_k(n, m2, dof, out):
             out[:] = -0.5 * (dof + 6) * np.log1p(m2 / dof)
         module.student_t_ll_k = student_t_ll_k
+    if not hasattr(module, "local_range_at_k"):         # before the fused resampling copy
+        module.take_roughened = _gather_then_roughen
     return module                     # compiled as called (the warm-up steps of each timing)
+
+
+def _gather_then_roughen(ops, R, t, idx, k: float, rng):
+    """Resampling with roughening as the kernels before the twenty-fourth session ran it: the
+    copy (``gather_k``), then the spread over every copied particle (``local_rows_range_k``)
+    and the jitter (``retract_scaled_rows_k``)."""
+    R, t = ops.take(R, t, idx)
+    n = len(t)
+    xi, lo, hi = ops.empty((n, 6)), np.empty(6), np.empty(6)
+    ops.k.local_rows_range_k(n, np.ascontiguousarray(R[0]), np.ascontiguousarray(t[0]), R, t,
+                             xi, lo, hi)
+    noise = ops.normal(rng, (n, 6))
+    Ro, to = ops.empty((n, 3, 3)), ops.empty((n, 3))
+    ops.k.retract_scaled_rows_k(n, R, t, noise, np.ascontiguousarray(k * (hi - lo) *
+                                                                      n ** (-1 / 6)), Ro, to)
+    return Ro, to
 
 
 def main() -> None:
@@ -79,11 +98,16 @@ def main() -> None:
             for label, kernels in ((a.ref, earlier), ("today", numba_kernels)):
                 ops.k = kernels
                 ops.weights = NumbaWeights if hasattr(kernels, "reweigh_k") else Weights
+                if hasattr(kernels, "take_roughened"):
+                    ops.take_roughened = partial(kernels.take_roughened, ops)
+                else:
+                    ops.__dict__.pop("take_roughened", None)
                 for name in ("paper", "default"):
                     cfg = preset(name, engine="numba", n_particles=a.particles)
                     ms.setdefault((name, label), []).append(time_filter(cfg, z, motions))
         ops.k = numba_kernels
         ops.weights = NumbaWeights
+        ops.__dict__.pop("take_roughened", None)
     print(f"{a.particles} particles, {a.reps} alternations of {a.steps - 2} timed steps")
     print(f"{'preset':8s} {a.ref + ' ms':>14s} {'today ms':>14s} {'ratio (median)':>15s}")
     for name in ("paper", "default"):

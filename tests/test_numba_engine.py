@@ -243,6 +243,32 @@ def test_motion_and_resampling_kernels_draw_numpys_numbers(n, rng):
                                   systematic(w, n, np.random.default_rng(8)))
 
 
+@pytest.mark.parametrize("n", COUNTS)
+def test_resampling_with_roughening_draws_numpys_particles(n, rng):
+    """The copy and the jitter in one pass, their spread over each picked particle once: the
+    numpy engine's particles (gathered, then roughened) from the same generator state, for
+    sorted indices (systematic) and shuffled ones (repeats apart), and the state after."""
+    R0, t0 = G.se3_exp(rng.normal(scale=0.5, size=6))
+    R, t = G.retract(R0, t0, rng.normal(scale=[0.05] * 3 + [0.2] * 3, size=(n, 6)))
+    R, t = np.ascontiguousarray(R), np.ascontiguousarray(t)
+    ops = O.ops_for("numba")
+    w = rng.random(n) ** 8
+    idx = systematic(w / w.sum(), n, np.random.default_rng(3))
+    assert len(np.unique(idx)) < 0.8 * n                    # repeats to leave out
+    for order in (idx, rng.permutation(idx)):
+        g1, g2 = np.random.default_rng(9), np.random.default_rng(9)
+        Ra, ta = ops.take_roughened(R, t, order, 0.1, g1)
+        Rb, tb = O.ArrayOps.take_roughened(R, t, order, 0.1, g2)
+        np.testing.assert_allclose(Ra, Rb, atol=1e-13)
+        np.testing.assert_allclose(ta, tb, atol=1e-13)
+        assert g1.random() == g2.random()
+        xi = G.local_coordinates(R[order[0]], t[order[0]], R[order], t[order])
+        moved = G.local_coordinates(R[order[0]], t[order[0]], Ra, ta) - xi
+        spread = xi.max(0) - xi.min(0)
+        assert (0 < np.abs(moved).max(0)).all()                  # jittered on every axis,
+        assert (np.abs(moved).max(0) < 0.5 * spread).all()       # by a fraction of the spread
+
+
 @pytest.mark.parametrize("nw,n", [(1, 1), (1, 7), (3, 40), (40, 3), (5000, 5000), (20000, 7000)])
 def test_systematic_indices_equal_numpy(nw, n, rng):
     """Systematic resampling's indices, the outputs in parallel chunks: numpy's for any

@@ -419,12 +419,13 @@ class ParticleFilter:
     def resample(self) -> None:
         """Draw N particles by the configured scheme; roughen when asked; weights reset."""
         idx = self.resampler(self.weights, self.n, self.rng)
-        self.R, self.t = self.ops.take(self.R, self.t, idx)
-        self.W = self.ops.weights.uniform(self.n, self._like)
         k = self.config.roughening
         if k > 0:
             # Gordon et al.: jitter of std K * (spread per tangent axis) * N^(-1/6), in the chart
-            self.R, self.t = self.ops.roughen(self.R, self.t, k, self.rng)
+            self.R, self.t = self.ops.take_roughened(self.R, self.t, idx, k, self.rng)
+        else:
+            self.R, self.t = self.ops.take(self.R, self.t, idx)
+        self.W = self.ops.weights.uniform(self.n, self._like)
 
     def _check_recovery(self, measurement, cov, motion: MotionInput | None) -> bool:
         """Count consecutive measurements outside the gate around the last estimate, predicted

@@ -243,6 +243,35 @@ def _log_lanes(L):
 
 
 @njit(**_jit)
+def _so3_log_lanes(L):
+    """Rows 12-14 of every lane: ``Log`` of the rotation in rows 0-8, the rotation part of
+    :func:`_log_lanes` alone (the same bits)."""
+    nfix = 0
+    for j in range(B):
+        m00, m01, m02 = L[j], L[1 * B + j], L[2 * B + j]
+        m10, m11, m12 = L[3 * B + j], L[4 * B + j], L[5 * B + j]
+        m20, m21, m22 = L[6 * B + j], L[7 * B + j], L[8 * B + j]
+        s0 = 0.5 * (m21 - m12)
+        s1 = 0.5 * (m02 - m20)
+        s2 = 0.5 * (m10 - m01)
+        cos = min(max((m00 + m11 + m22 - 1) * 0.5, -1.0), 1.0)
+        sin = math.sqrt(s0 * s0 + s1 * s1 + s2 * s2)
+        theta = _atan2_pos(sin, cos)
+        t2 = theta * theta
+        ratio = 1 + t2 / 6 + 7 * t2 * t2 / 360 if theta < SMALL else theta / max(sin, 1e-300)
+        L[12 * B + j], L[13 * B + j], L[14 * B + j] = ratio * s0, ratio * s1, ratio * s2
+        if cos < NEAR_PI_COS:
+            nfix += 1
+    if nfix:
+        for j in range(B):
+            if min(max((L[j] + L[4 * B + j] + L[8 * B + j] - 1) * 0.5, -1.0), 1.0) < NEAR_PI_COS:
+                w0, w1, w2, _, _ = _log_sc(L[j], L[1 * B + j], L[2 * B + j], L[3 * B + j],
+                                           L[4 * B + j], L[5 * B + j], L[6 * B + j],
+                                           L[7 * B + j], L[8 * B + j])
+                L[12 * B + j], L[13 * B + j], L[14 * B + j] = w0, w1, w2
+
+
+@njit(**_jit)
 def _exp_lanes(L):
     """Rows 0-11 of every lane: ``Exp`` of the tangent vector ``[omega, v]`` in rows 12-17 (the
     rotation row major, then ``V(omega) v``), :func:`_exp` as one vectorized loop."""
@@ -391,6 +420,30 @@ def _compose_into(R, t, b0, m, L, Ro, to):
         for a in range(3):
             r0, r1, r2 = R[i, a, 0], R[i, a, 1], R[i, a, 2]
             to[i, a] = r0 * u0 + r1 * u1 + r2 * u2 + t[i, a]
+            _row_times_lane(Ro, i, a, r0, r1, r2, L, j)
+
+
+@njit(inline="always", **_jit)
+def _fill_pose_at(R, t, idx, b0, m, L):
+    """Rows 0-11 of lanes ``j < m``: the pose ``x_(idx[b0+j])``."""
+    for j in range(m):
+        s = idx[b0 + j]
+        for c in range(3):
+            for k in range(3):
+                L[(3 * c + k) * B + j] = R[s, c, k]
+            L[(9 + c) * B + j] = t[s, c]
+
+
+@njit(inline="always", **_jit)
+def _compose_into_at(R, t, idx, b0, m, L, Ro, to):
+    """``(Ro, to)[b0+j] = x_(idx[b0+j]) E_j``: :func:`_compose_into` from gathered rows."""
+    for j in range(m):
+        i = b0 + j
+        s = idx[i]
+        u0, u1, u2 = L[9 * B + j], L[10 * B + j], L[11 * B + j]
+        for a in range(3):
+            r0, r1, r2 = R[s, a, 0], R[s, a, 1], R[s, a, 2]
+            to[i, a] = r0 * u0 + r1 * u1 + r2 * u2 + t[s, a]
             _row_times_lane(Ro, i, a, r0, r1, r2, L, j)
 
 
@@ -614,11 +667,11 @@ def _so3_log_rows(R, out):
     n = len(R)
     for ch in prange(CHUNKS):
         lo, hi = _chunk(ch, n)
-        L = np.zeros(LANE_ROWS * BLOCK)                      # the translation rows stay zero
+        L = np.zeros(LANE_ROWS * BLOCK)
         for b0 in range(lo, hi, BLOCK):
             m = min(BLOCK, hi - b0)
             _fill_rotation(R, b0, m, L)
-            _log_lanes(L)
+            _so3_log_lanes(L)
             for j in range(m):
                 for k in range(3):
                     out[b0 + j, k] = L[(12 + k) * B + j]
@@ -704,9 +757,16 @@ def _paper_moments(t, rv, w, mean, cov):
     _unpack2(q.sum(0), cov)
 
 
-def _local_rows_range(Rm, tm, R, t, out, lo, hi):
-    """:func:`_local_rows` and the smallest and largest value of each of the 6 columns."""
-    n = len(t)
+def _local_range_at(Rm, tm, R, t, idx, sel, lo, hi):
+    """The smallest and largest value of each of the 6 components of ``Log(m^-1 x_s)`` over
+    the particles ``s`` in ``idx`` (roughening's spread over the resampled set). A particle
+    listed twice changes neither, so repeats next to each other are left out first (into the
+    scratch array ``sel``): after resampling, about half of the sorted indices."""
+    n = 0
+    for i in range(len(idx)):
+        if i == 0 or idx[i] != idx[i - 1]:
+            sel[n] = idx[i]
+            n += 1
     plo = np.full((CHUNKS, 6), np.inf)
     phi = np.full((CHUNKS, 6), -np.inf)
     for ch in prange(CHUNKS):
@@ -716,9 +776,9 @@ def _local_rows_range(Rm, tm, R, t, out, lo, hi):
         L = np.zeros(LANE_ROWS * BLOCK)
         for b0 in range(first, last, BLOCK):
             m = min(BLOCK, last - b0)
-            _fill_inv_mul(Rm, tm, R, t, b0, m, L)
+            _fill_pose_at(R, t, sel, b0, m, L)
+            _inv_mul_lanes(L, Rm, tm)
             _log_lanes(L)
-            _store_tangents(L, out, b0, m)
             for j in range(m):
                 for k in range(6):
                     a[k] = min(a[k], L[(12 + k) * B + j])
@@ -730,9 +790,10 @@ def _local_rows_range(Rm, tm, R, t, out, lo, hi):
         hi[j] = phi[:, j].max()
 
 
-def _retract_scaled_rows(R, t, noise, scale, Ro, to):
-    """``(Ro, to)[i] = x_i Exp(noise_i * scale)`` (per-axis scale): roughening's jitter."""
-    n = len(t)
+def _retract_scaled_at(R, t, idx, noise, scale, Ro, to):
+    """``(Ro, to)[i] = x_(idx[i]) Exp(noise_i * scale)`` (per-axis scale): resampling's copy
+    and roughening's jitter in one pass, without the copy's array."""
+    n = len(idx)
     for ch in prange(CHUNKS):
         lo, hi = _chunk(ch, n)
         L = np.zeros(LANE_ROWS * BLOCK)
@@ -742,7 +803,7 @@ def _retract_scaled_rows(R, t, noise, scale, Ro, to):
                 for k in range(6):
                     L[(12 + k) * B + j] = noise[b0 + j, k] * scale[k]
             _exp_lanes(L)
-            _compose_into(R, t, b0, m, L, Ro, to)
+            _compose_into_at(R, t, idx, b0, m, L, Ro, to)
 
 
 def _gather(R, t, idx, Ro, to):
@@ -1190,8 +1251,8 @@ so3_log_rows_k = _Kernel(_so3_log_rows)
 se3_log_rows_k = _Kernel(_se3_log_rows)
 so3_exp_rows_k = _Kernel(_so3_exp_rows)
 chart_moments_k = _Kernel(_chart_moments)
-local_rows_range_k = _Kernel(_local_rows_range)
-retract_scaled_rows_k = _Kernel(_retract_scaled_rows)
+local_range_at_k = _Kernel(_local_range_at)
+retract_scaled_at_k = _Kernel(_retract_scaled_at)
 gather_k = _Kernel(_gather)
 pcg64_chunks = _compiled(_pcg64_chunks, True)   # called from PARALLEL_MIN draws up
 ziggurat_blocks = _compiled(_ziggurat_blocks, True)
@@ -1227,8 +1288,8 @@ def warm_up() -> tuple[float, int, int]:
     rv, m2, out6 = np.empty((n, 3)), np.empty(n), np.empty((n, 6))
     for k in (paper_motion_k, body_motion_k, retract_rows_k, local_rows_k, relative_residual_k,
               relative_m2_k, paper_twist_m2_k, so3_log_rows_k, se3_log_rows_k, so3_exp_rows_k,
-              chart_moments_k, paper_moments_k, local_rows_range_k,
-              retract_scaled_rows_k, gather_k, reweigh_k, student_t_ll_k, systematic_indices_k):
+              chart_moments_k, paper_moments_k, local_range_at_k,
+              retract_scaled_at_k, gather_k, reweigh_k, student_t_ll_k, systematic_indices_k):
         for f in (k.serial, k.parallel):
             if k is paper_motion_k:
                 f(R, t, z6, np.full(6, 1e-3), noise, Ro, to)
@@ -1252,10 +1313,11 @@ def warm_up() -> tuple[float, int, int]:
                 f(rv, R.copy())
             elif k is chart_moments_k:
                 f(I3, z3, R, t, w, np.empty(6), np.zeros((6, 6)), True)
-            elif k is local_rows_range_k:
-                f(I3, z3, R, t, out6, np.empty(6), np.empty(6))
-            elif k is retract_scaled_rows_k:
-                f(R, t, noise, np.ones(6), Ro, to)
+            elif k is local_range_at_k:
+                f(I3, z3, R, t, np.zeros(n, dtype=np.int64), np.empty(n, dtype=np.int64),
+                  np.empty(6), np.empty(6))
+            elif k is retract_scaled_at_k:
+                f(R, t, np.zeros(n, dtype=np.int64), noise, np.ones(6), Ro, to)
             elif k is gather_k:
                 f(R, t, np.zeros(n, dtype=np.int64), Ro, to)
             elif k is reweigh_k:

@@ -84,6 +84,11 @@ class ArrayOps:
         jitter = ArrayOps.normal(rng, xi.shape) * (k * spread * n ** (-1 / 6))
         return retract(R, t, jitter)
 
+    @classmethod
+    def take_roughened(cls, R, t, idx, k: float, rng):
+        """:meth:`roughen` of the particles at ``idx`` (resampling with roughening)."""
+        return cls.roughen(*cls.take(R, t, idx), k, rng)
+
 
 def _kernels():
     try:
@@ -327,15 +332,20 @@ class NumbaOps:
         self.k.chart_moments_k(len(t), _c(Rm), _c(tm), R, t, w, m1, np.zeros((6, 6)), False)
         return m1
 
-    def roughen(self, R, t, k: float, rng):
-        """:meth:`ArrayOps.roughen` in two fused passes (local coordinates with their range;
-        the scaled jitter with the retraction)."""
-        n = len(t)
-        xi, lo, hi = self.empty((n, 6)), np.empty(6), np.empty(6)
-        self.k.local_rows_range_k(n, _c(R[0]), _c(t[0]), R, t, xi, lo, hi)
+    def take_roughened(self, R, t, idx, k: float, rng):
+        """:meth:`ArrayOps.take_roughened` in two fused passes: the spread over the particles
+        that ``idx`` picks, each once (after resampling about half are repeats), and the copy
+        with its scaled jitter. The same numbers: the spread is a minimum and a maximum."""
+        n = len(idx)
+        idx = np.ascontiguousarray(idx, dtype=np.int64)
+        lo, hi = np.empty(6), np.empty(6)
+        i0 = int(idx[0])
+        self.k.local_range_at_k(n, _c(R[i0]), _c(t[i0]), R, t, idx, np.empty(n, dtype=np.int64),
+                                lo, hi)
         noise = self.normal(rng, (n, 6))
         Ro, to = self.empty((n, 3, 3)), self.empty((n, 3))
-        self.k.retract_scaled_rows_k(n, R, t, noise, _c(k * (hi - lo) * n ** (-1 / 6)), Ro, to)
+        self.k.retract_scaled_at_k(n, R, t, idx, noise, _c(k * (hi - lo) * n ** (-1 / 6)), Ro,
+                                   to)
         return Ro, to
 
     def sample_cov_in_chart(self, R_mu, t_mu, R, t, weights=None):
