@@ -87,7 +87,8 @@ class ArrayOps:
     @classmethod
     def take_roughened(cls, R, t, idx, k: float, rng):
         """:meth:`roughen` of the particles at ``idx`` (resampling with roughening)."""
-        return cls.roughen(*cls.take(R, t, idx), k, rng)
+        Rs, ts = cls.take(R, t, idx)
+        return cls.roughen(Rs, ts, k, rng)
 
 
 def _kernels():
