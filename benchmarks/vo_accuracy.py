@@ -105,10 +105,12 @@ def main() -> None:
                     help="the dense search's iterations per pyramid level, finest first "
                          "(VOConfig.dense_iters), comma-separated; several variants are "
                          "measured one after another on the same frames")
-    ap.add_argument("--dense-first", nargs="+", default=["none"],
-                    help="the cascade's cheaper counts searched first (VOConfig.dense_first), "
-                         "comma-separated, or none; several variants are measured one after "
-                         "another on the same frames")
+    first = VOConfig().dense_first
+    ap.add_argument("--dense-first", nargs="+",
+                    default=[",".join(map(str, first)) if first else "none"],
+                    help="the cascade's cheaper counts searched first (VOConfig.dense_first, "
+                         "the library's default unless given), comma-separated, or none; "
+                         "several variants are measured one after another on the same frames")
     ap.add_argument("--trackers", default="klt,sift",
                     help="the feature trackers to compare (VOConfig.tracker), comma-separated")
     a = ap.parse_args()

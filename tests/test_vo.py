@@ -177,7 +177,7 @@ def test_klt_poses_are_kept_only_where_the_dense_search_confirms_them(rendered, 
     for r, s_ in zip(res["none"], res["sift"]):
         assert r.tracker == "sift" and np.array_equal(r.R, s_.R) and np.array_equal(r.t, s_.t)
     # the dense search fails everywhere: nothing confirms a KLT pose
-    monkeypatch.setattr(RGBDOdometry, "_dense", lambda self, *a: None)
+    monkeypatch.setattr(RGBDOdometry, "_dense_prepared", lambda self, *a: None)
     klt, sift = RGBDOdometry(ds.camera, VOConfig(**one)), \
         RGBDOdometry(ds.camera, VOConfig(tracker="sift", **one))
     for k in range(8):
@@ -269,13 +269,13 @@ def test_the_dense_cascade_ends_each_pair_as_one_of_its_two_searches_would(rende
     alone = {"first": RGBDOdometry(ds.camera, VOConfig(dense_iters=cheap, dense_first=None)),
              "full": RGBDOdometry(ds.camera, VOConfig(dense_first=None))}
     runs = []
-    full_search = cascade._dense
+    full_search = cascade._dense_prepared
 
     def counted(*a, **kw):
-        runs.append(kw.get("odometry", a[4] if len(a) > 4 else None) is None)
+        runs.append(kw.get("odometry", a[2] if len(a) > 2 else None) is None)
         return full_search(*a, **kw)
 
-    cascade._dense = counted                       # type: ignore[method-assign]
+    cascade._dense_prepared = counted              # type: ignore[method-assign]
     ended = {"first": 0, "full": 0}
     for k in range(len(ds)):
         g, d = ds.gray(k), ds.depth(k)
@@ -319,9 +319,10 @@ def test_bad_vo_settings_are_refused():
 
 
 def test_dense_search_on_its_thread_gives_what_it_gives_inline(rendered):
-    """The dense search runs beside the features: a pair's pose is cv2.Odometry's own result
-    for that pair (called here directly, on this thread) where the pair is ``dense``, and the
-    features' fit otherwise; the features' fit equals a features-only odometry's."""
+    """The dense search runs beside the features, each frame's pyramids prepared once for its
+    two pairs: a pair's pose is cv2.Odometry's own result for that pair from its two images
+    (called here directly, on this thread) where the pair is ``dense``, and the features' fit
+    otherwise; the features' fit equals a features-only odometry's."""
     ds = read_tum_rgbd(rendered / "query")
     sift = VOConfig(tracker="sift", dense_first=None)
     vo, feats = RGBDOdometry(ds.camera, sift), \

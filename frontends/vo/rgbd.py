@@ -255,7 +255,8 @@ class RGBDOdometry:
             self.dense = self._odometry(config.dense_iters)
             if config.dense_first is not None:
                 self.dense_first = self._odometry(config.dense_first)
-        #: the previous frame: [gray, depth, SIFT keypoints, descriptors] (None until needed)
+        #: the previous frame: [gray, depth, SIFT keypoints, descriptors] (None until needed),
+        #: and its dense search frame (a future of :meth:`_prepare`; None without the search)
         self._prev: list | None = None
         #: whether the last pair took the SIFT path (KLT tracker: its next frame's keypoints
         #: are extracted beside the dense search)
@@ -293,15 +294,19 @@ class RGBDOdometry:
         depth = np.where((depth >= self.cfg.min_depth) & (depth <= self.cfg.max_depth),
                          depth, 0).astype(np.float32)
         prev = self._prev
-        # the dense search needs only the two images: it runs on its own thread meanwhile
-        dense = None if prev is None or self._thread is None else \
-            _DensePair(self, self._thread, (prev[0], prev[1], gray, depth))
+        # the dense search needs only the two images: it runs on its own thread meanwhile, each
+        # frame's pyramids prepared there once for the two pairs (and searches) it is part of
+        cur: list = [gray, depth, None, None, None]
+        dense = None
+        if self._thread is not None:
+            cur[4] = self._thread.submit(self._prepare, gray, depth)
+            if prev is not None:
+                dense = _DensePair(self, self._thread, (prev[4], cur[4]))
         # a frame's SIFT keypoints are extracted at most once: with the KLT tracker when first
         # needed, or here, beside the dense search, while the last pair needed them (the SIFT
         # path decides in runs of fast motion); the keypoints, so the poses, are the same
-        cur: list = [gray, depth, None, None]
         if self.cfg.tracker == "sift" or self._sift_last:
-            cur[2:] = sift_keypoints(gray, self.sift, self.levels)
+            cur[2:4] = sift_keypoints(gray, self.sift, self.levels)
         self._prev = cur
         if prev is None:
             return None
@@ -312,7 +317,7 @@ class RGBDOdometry:
 
     def _sift(self, frame: list) -> tuple[np.ndarray, np.ndarray | None]:
         if frame[2] is None:
-            frame[2:] = sift_keypoints(frame[0], self.sift, self.levels)
+            frame[2:4] = sift_keypoints(frame[0], self.sift, self.levels)
         return frame[2], frame[3]
 
     def _tracks(self, g0: np.ndarray, d0: np.ndarray, g1: np.ndarray
@@ -457,15 +462,42 @@ class RGBDOdometry:
             res = VOResult(True, *dense, cov, "dense", len(X), fit_cov=fit, tracker=tracker)
         return res
 
+    def _level(self, g: np.ndarray, d: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """A frame's grey image and depth on the dense search's pyramid level."""
+        for _ in range(self.dense_levels):
+            g, d = cv2.pyrDown(g), d[::2, ::2]
+        return g, np.ascontiguousarray(d)
+
     def _dense(self, g0, d0, g1, d1, odometry=None) -> tuple[np.ndarray, np.ndarray] | None:
         """``cv2.Odometry``'s relative pose (camera k in k-1), or None where it failed; the full
-        search unless ``odometry`` names another (the cascade's cheaper one)."""
+        search unless ``odometry`` names another (the cascade's cheaper one). One pair from its
+        images; a stream reuses each frame's prepared pyramids (:meth:`_dense_prepared`, the
+        same poses bit for bit)."""
         odometry = self.dense if odometry is None else odometry
         assert odometry is not None
-        for _ in range(self.dense_levels):
-            g0, g1 = cv2.pyrDown(g0), cv2.pyrDown(g1)
-            d0, d1 = d0[::2, ::2], d1[::2, ::2]
-        ok, Rt = odometry.compute(np.ascontiguousarray(d0), g0, np.ascontiguousarray(d1), g1)
+        (g0, d0), (g1, d1) = self._level(g0, d0), self._level(g1, d1)
+        ok, Rt = odometry.compute(d0, g0, d1, g1)
+        return self._dense_pose(ok, Rt)
+
+    def _prepare(self, g: np.ndarray, d: np.ndarray):
+        """The frame as a ``cv2.OdometryFrame`` with its pyramids, as source and as destination
+        of a search. Both searches of the cascade share it: they differ in iteration counts
+        only, not in what a frame's preparation computes."""
+        assert self.dense is not None
+        g, d = self._level(g, d)
+        frame = cv2.OdometryFrame(depth=d, image=g)
+        self.dense.prepareFrame(frame)
+        return frame
+
+    def _dense_prepared(self, f0, f1, odometry=None) -> tuple[np.ndarray, np.ndarray] | None:
+        """:meth:`_dense` of two frames of :meth:`_prepare`."""
+        odometry = self.dense if odometry is None else odometry
+        assert odometry is not None
+        ok, Rt = odometry.compute(f0, f1)
+        return self._dense_pose(ok, Rt)
+
+    @staticmethod
+    def _dense_pose(ok: bool, Rt) -> tuple[np.ndarray, np.ndarray] | None:
         if not ok or Rt is None or not np.isfinite(Rt).all():
             return None
         # cv2.Odometry's Rt maps frame k-1's points into frame k: U is its inverse
@@ -478,12 +510,19 @@ class _DensePair:
     arrives: the cascade's cheaper search where ``dense_first`` is set, else the full one. The
     full search's pose is computed at most once, when first asked for."""
 
-    def __init__(self, vo: RGBDOdometry, pool: ThreadPoolExecutor, images: tuple) -> None:
-        self.vo, self.images = vo, images
+    def __init__(self, vo: RGBDOdometry, pool: ThreadPoolExecutor, frames: tuple) -> None:
+        """``frames``: the futures of the two frames' :meth:`RGBDOdometry._prepare`."""
+        self.vo = vo
         self.cascade = vo.dense_first is not None
-        g0, d0, g1, d1 = images
-        self._job = pool.submit(vo._dense, g0, d0, g1, d1, vo.dense_first)
+        # the frames' preparations were submitted to the same one-thread pool before this
+        # job, so they are done when it starts
+        self._frames = frames
+        self._job = pool.submit(self._search, vo.dense_first)
         self._full: list = []
+
+    def _search(self, odometry=None) -> tuple[np.ndarray, np.ndarray] | None:
+        f0, f1 = (f.result() for f in self._frames)
+        return self.vo._dense_prepared(f0, f1, odometry)
 
     def first(self) -> tuple[np.ndarray, np.ndarray] | None:
         """The first search's pose (the full search's without a cascade)."""
@@ -494,7 +533,7 @@ class _DensePair:
         if not self.cascade:
             return self.first()
         if not self._full:
-            self._full.append(self.vo._dense(*self.images))
+            self._full.append(self._search())
         return self._full[0]
 
     def latest(self) -> tuple[np.ndarray, np.ndarray] | None:
