@@ -256,7 +256,8 @@ class RGBDOdometry:
             if config.dense_first is not None:
                 self.dense_first = self._odometry(config.dense_first)
         #: the previous frame: [gray, depth, SIFT keypoints, descriptors] (None until needed),
-        #: and its dense search frame (a future of :meth:`_prepare`; None without the search)
+        #: its dense search frame (a future of :meth:`_prepare`; None without the search) and
+        #: its KLT corners (a future of :meth:`_corners`; None where computed when needed)
         self._prev: list | None = None
         #: whether the last pair took the SIFT path (KLT tracker: its next frame's keypoints
         #: are extracted beside the dense search)
@@ -296,12 +297,16 @@ class RGBDOdometry:
         prev = self._prev
         # the dense search needs only the two images: it runs on its own thread meanwhile, each
         # frame's pyramids prepared there once for the two pairs (and searches) it is part of
-        cur: list = [gray, depth, None, None, None]
+        cur: list = [gray, depth, None, None, None, None]
         dense = None
         if self._thread is not None:
             cur[4] = self._thread.submit(self._prepare, gray, depth)
             if prev is not None:
                 dense = _DensePair(self, self._thread, (prev[4], cur[4]))
+            if self.cfg.tracker == "klt":
+                # this frame's corners are tracked from at the next pair: found on the
+                # odometry's thread after this pair's search, while this thread tracks
+                cur[5] = self._thread.submit(self._corners, gray, depth)
         # a frame's SIFT keypoints are extracted at most once: with the KLT tracker when first
         # needed, or here, beside the dense search, while the last pair needed them (the SIFT
         # path decides in runs of fast motion); the keypoints, so the poses, are the same
@@ -320,25 +325,35 @@ class RGBDOdometry:
             frame[2:4] = sift_keypoints(frame[0], self.sift, self.levels)
         return frame[2], frame[3]
 
-    def _tracks(self, g0: np.ndarray, d0: np.ndarray, g1: np.ndarray
-                ) -> tuple[np.ndarray, np.ndarray]:
+    def _corners(self, g: np.ndarray, d: np.ndarray) -> np.ndarray | None:
+        """Shi-Tomasi corners of a frame where it has depth, (N, 1, 2) float32, or None."""
+        c = self.cfg
+        p = cv2.goodFeaturesToTrack(g, c.klt_corners, 0.01, 5, mask=(d > 0).astype(np.uint8),
+                                    blockSize=5)
+        return None if p is None else p.astype(np.float32)
+
+    def _tracks(self, g0: np.ndarray, d0: np.ndarray, g1: np.ndarray,
+                p0: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
         """Shi-Tomasi corners of frame k-1 with depth (N, 2) and where pyramidal Lucas-Kanade
         finds them in frame k (N, 2), full-image pixels, the tracks that return to within
-        ``klt_fb_px`` when tracked back."""
+        ``klt_fb_px`` when tracked back. ``p0``: frame k-1's :meth:`_corners` (None: found
+        here). Only the corners tracked forward are tracked back (Lucas-Kanade tracks each
+        point on its own: the same tracks as tracking all of them back)."""
         c = self.cfg
-        p0 = cv2.goodFeaturesToTrack(g0, c.klt_corners, 0.01, 5, mask=(d0 > 0).astype(np.uint8),
-                                     blockSize=5)
+        p0 = self._corners(g0, d0) if p0 is None else p0
         if p0 is None or len(p0) < c.min_inliers:
             return np.zeros((0, 2)), np.zeros((0, 2))
-        p0 = p0.astype(np.float32)
         win = (c.klt_window, c.klt_window)
         crit = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 30, 0.01)
         p1, st, _ = cv2.calcOpticalFlowPyrLK(g0, g1, p0, None, winSize=win,
                                              maxLevel=c.klt_levels, criteria=crit)
-        pb, stb, _ = cv2.calcOpticalFlowPyrLK(g1, g0, p1, None, winSize=win,
-                                              maxLevel=c.klt_levels, criteria=crit)
-        ok = (st[:, 0] == 1) & (stb[:, 0] == 1) & \
-            (np.linalg.norm(pb[:, 0] - p0[:, 0], axis=1) < c.klt_fb_px)
+        ok = st[:, 0] == 1
+        if ok.any():
+            pb, stb, _ = cv2.calcOpticalFlowPyrLK(g1, g0, np.ascontiguousarray(p1[ok]), None,
+                                                  winSize=win, maxLevel=c.klt_levels,
+                                                  criteria=crit)
+            ok[ok] = (stb[:, 0] == 1) & \
+                (np.linalg.norm(pb[:, 0] - p0[ok, 0], axis=1) < c.klt_fb_px)
         h, w = g1.shape[:2]
         q = p1[:, 0]
         ok &= (q[:, 0] >= 0) & (q[:, 0] <= w - 1) & (q[:, 1] >= 0) & (q[:, 1] <= h - 1)
@@ -374,7 +389,7 @@ class RGBDOdometry:
         if not (d0 > 0).any():
             return failed_result("no valid depth in the previous frame")
         if c.tracker == "klt":
-            p0, p1 = self._tracks(g0, d0, g1)
+            p0, p1 = self._tracks(g0, d0, g1, None if a[5] is None else a[5].result())
             if len(p0) >= c.min_inliers:
                 klt = self._pnp(p0, p1, d0)
                 if not isinstance(klt, str):
