@@ -210,6 +210,37 @@ def test_the_confirmation_gate_never_takes_a_covariance_scaled_below_the_fit(ren
     assert ("dense", "klt") in paths
 
 
+def test_klt_tracks_are_lucas_kanade_forward_and_back(rendered):
+    """The tracks are OpenCV's Lucas-Kanade of every corner forward and every result back,
+    kept where both converged, the return lies within ``klt_fb_px`` and the track in the image;
+    the odometry tracks back only the corners tracked forward (the same tracks). On this loop
+    (8 cm per frame) some corners fail forward, so the subset is a real one."""
+    ds = read_tum_rgbd(rendered / "query")
+    vo, c = RGBDOdometry(ds.camera), VOConfig()
+    win = (c.klt_window, c.klt_window)
+    crit = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 30, 0.01)
+    lost = 0
+    for k in range(1, 12):
+        g0, g1 = ds.gray(k - 1), ds.gray(k)
+        d0 = np.where((ds.depth(k - 1) >= 0.1) & (ds.depth(k - 1) <= 8.0), ds.depth(k - 1), 0)
+        p0 = cv2.goodFeaturesToTrack(g0, c.klt_corners, 0.01, 5, mask=(d0 > 0).astype(np.uint8),
+                                     blockSize=5).astype(np.float32)
+        p1, st, _ = cv2.calcOpticalFlowPyrLK(g0, g1, p0, None, winSize=win,
+                                             maxLevel=c.klt_levels, criteria=crit)
+        pb, stb, _ = cv2.calcOpticalFlowPyrLK(g1, g0, p1, None, winSize=win,
+                                              maxLevel=c.klt_levels, criteria=crit)
+        q = p1[:, 0]
+        ok = (st[:, 0] == 1) & (stb[:, 0] == 1) & \
+            (np.linalg.norm(pb[:, 0] - p0[:, 0], axis=1) < c.klt_fb_px) & \
+            (q[:, 0] >= 0) & (q[:, 0] <= g1.shape[1] - 1) & (q[:, 1] >= 0) & \
+            (q[:, 1] <= g1.shape[0] - 1)
+        lost += int((st[:, 0] == 0).sum())
+        a, b = vo._tracks(g0, d0.astype(np.float32), g1)
+        assert np.array_equal(a, p0[ok, 0].astype(np.float64))
+        assert np.array_equal(b, q[ok].astype(np.float64))
+    assert lost > 0
+
+
 @pytest.fixture(scope="module")
 def slow_loop(tmp_path_factory):
     """A small room walked slowly enough (120 frames a loop) for the dense search to converge
