@@ -106,6 +106,19 @@ def test_retrieval_nearest_and_diverse(rendered):
         for j in c:
             if i != j:
                 assert not similar_poses(P.R[i], P.t[i], P.R[j], P.t[j], 1.6, 40.0)
+    # the greedy rule itself: in order of descriptor distance, each frame kept unless similar
+    # to one kept before (or excluded); tight limits, so that several candidates exist
+    for query, ex in ((desc[5], None), (desc[20] + 0.1, np.arange(len(P)) % 3 == 0)):
+        for deg, dist in ((40.0, 1.6), (5.0, 0.1)):
+            ref: list[int] = []
+            for i in np.argsort(np.linalg.norm(desc - query, axis=1)):
+                if (ex is None or not ex[i]) and all(
+                        not similar_poses(P.R[i], P.t[i], P.R[j], P.t[j], dist, deg)
+                        for j in ref):
+                    ref.append(int(i))
+            got = db.candidates(query, k=5, min_deg=deg, min_dist=dist, exclude=ex)
+            assert got == ref[:5]
+    assert len(db.candidates(desc[5], k=5, min_deg=5.0, min_dist=0.1)) == 5
     with pytest.raises(InputError, match="empty"):
         Database(np.zeros((0, 128)), Trajectory(np.zeros(0), np.zeros((0, 3, 3)), np.zeros((0, 3))))
 

@@ -50,14 +50,17 @@ class Database:
         one kept before by at least ``min_deg`` degrees or ``min_dist`` m (diverse places);
         ``exclude``: a mask of database frames never to return (held-out frames)."""
         order = np.argsort(self.distances(q)[0])
-        if exclude is not None:
-            order = order[~exclude[order]]
+        # frames still allowed: not excluded, and not similar to any kept so far (one
+        # vectorized test per kept frame, not one per frame passed over)
+        free = np.ones(len(order), dtype=bool) if exclude is None else ~np.asarray(exclude)
         kept: list[int] = []
         P = self.poses
-        for i in order:
-            if all(not similar_poses(P.R[i], P.t[i], P.R[j], P.t[j], min_dist, min_deg)
-                   for j in kept):
-                kept.append(int(i))
-                if len(kept) == k:
-                    break
+        while len(kept) < k:
+            left = order[free[order]]
+            if not len(left):
+                break
+            i = int(left[0])
+            kept.append(i)
+            free &= ~similar_poses(P.R, P.t, P.R[i], P.t[i], min_dist, min_deg)
+            free[i] = False
         return kept
