@@ -192,6 +192,41 @@ def _sincos(x):
     return (-s if x < 0 else s), c
 
 
+@njit(inline="always", **_jit)
+def _rotation_log_lane(L, j):
+    """The rotation vector of lane ``j``'s rotation (rows 0-8) and the sine and cosine of its
+    angle as :func:`_log_sc` has them before normalizing (``cos`` clipped to [-1, 1]); the
+    near-pi branch is left to :func:`_near_pi_lanes`."""
+    m00, m01, m02 = L[j], L[1 * B + j], L[2 * B + j]
+    m10, m11, m12 = L[3 * B + j], L[4 * B + j], L[5 * B + j]
+    m20, m21, m22 = L[6 * B + j], L[7 * B + j], L[8 * B + j]
+    s0 = 0.5 * (m21 - m12)
+    s1 = 0.5 * (m02 - m20)
+    s2 = 0.5 * (m10 - m01)
+    cos = min(max((m00 + m11 + m22 - 1) * 0.5, -1.0), 1.0)
+    sin = math.sqrt(s0 * s0 + s1 * s1 + s2 * s2)
+    theta = _atan2_pos(sin, cos)
+    t2 = theta * theta
+    ratio = 1 + t2 / 6 + 7 * t2 * t2 / 360 if theta < SMALL else theta / max(sin, 1e-300)
+    return ratio * s0, ratio * s1, ratio * s2, sin, cos
+
+
+@njit(inline="always", **_jit)
+def _near_pi_lanes(L, translation):
+    """Rows 12-14 (and 15-17 where ``translation``) of the lanes whose rotation lies near pi,
+    redone by the one-pose formulas (:func:`_log_sc`, :func:`_jinv_apply`)."""
+    for j in range(B):
+        if min(max((L[j] + L[4 * B + j] + L[8 * B + j] - 1) * 0.5, -1.0), 1.0) < NEAR_PI_COS:
+            w0, w1, w2, st, ct = _log_sc(L[j], L[1 * B + j], L[2 * B + j], L[3 * B + j],
+                                         L[4 * B + j], L[5 * B + j], L[6 * B + j], L[7 * B + j],
+                                         L[8 * B + j])
+            L[12 * B + j], L[13 * B + j], L[14 * B + j] = w0, w1, w2
+            if translation:
+                v0, v1, v2 = _jinv_apply(w0, w1, w2, st, ct, L[9 * B + j], L[10 * B + j],
+                                         L[11 * B + j])
+                L[15 * B + j], L[16 * B + j], L[17 * B + j] = v0, v1, v2
+
+
 @njit(**_jit)
 def _log_lanes(L):
     """Rows 12-17 of every lane: ``Log`` (``[omega, v]``) of the pose in rows 0-11;
@@ -199,21 +234,9 @@ def _log_lanes(L):
     those two."""
     nfix = 0
     for j in range(B):
-        m00, m01, m02 = L[j], L[1 * B + j], L[2 * B + j]
-        m10, m11, m12 = L[3 * B + j], L[4 * B + j], L[5 * B + j]
-        m20, m21, m22 = L[6 * B + j], L[7 * B + j], L[8 * B + j]
-        s0 = 0.5 * (m21 - m12)
-        s1 = 0.5 * (m02 - m20)
-        s2 = 0.5 * (m10 - m01)
-        cos = min(max((m00 + m11 + m22 - 1) * 0.5, -1.0), 1.0)
-        sin = math.sqrt(s0 * s0 + s1 * s1 + s2 * s2)
-        theta = _atan2_pos(sin, cos)
+        w0, w1, w2, sin, cos = _rotation_log_lane(L, j)
         r = math.sqrt(sin * sin + cos * cos)
         st, ct = sin / r, cos / r
-        t2 = theta * theta
-        small = theta < SMALL
-        ratio = 1 + t2 / 6 + 7 * t2 * t2 / 360 if small else theta / max(sin, 1e-300)
-        w0, w1, w2 = ratio * s0, ratio * s1, ratio * s2
         v0, v1, v2 = L[9 * B + j], L[10 * B + j], L[11 * B + j]
         q2 = w0 * w0 + w1 * w1 + w2 * w2
         th = math.sqrt(q2)
@@ -231,15 +254,7 @@ def _log_lanes(L):
         if cos < NEAR_PI_COS:
             nfix += 1
     if nfix:
-        for j in range(B):
-            if min(max((L[j] + L[4 * B + j] + L[8 * B + j] - 1) * 0.5, -1.0), 1.0) < NEAR_PI_COS:
-                w0, w1, w2, st, ct = _log_sc(L[j], L[1 * B + j], L[2 * B + j], L[3 * B + j],
-                                             L[4 * B + j], L[5 * B + j], L[6 * B + j], L[7 * B + j],
-                                             L[8 * B + j])
-                v0, v1, v2 = _jinv_apply(w0, w1, w2, st, ct, L[9 * B + j], L[10 * B + j],
-                                         L[11 * B + j])
-                for k, x in enumerate((w0, w1, w2, v0, v1, v2)):
-                    L[(12 + k) * B + j] = x
+        _near_pi_lanes(L, True)
 
 
 @njit(**_jit)
@@ -248,27 +263,12 @@ def _so3_log_lanes(L):
     :func:`_log_lanes` alone (the same bits)."""
     nfix = 0
     for j in range(B):
-        m00, m01, m02 = L[j], L[1 * B + j], L[2 * B + j]
-        m10, m11, m12 = L[3 * B + j], L[4 * B + j], L[5 * B + j]
-        m20, m21, m22 = L[6 * B + j], L[7 * B + j], L[8 * B + j]
-        s0 = 0.5 * (m21 - m12)
-        s1 = 0.5 * (m02 - m20)
-        s2 = 0.5 * (m10 - m01)
-        cos = min(max((m00 + m11 + m22 - 1) * 0.5, -1.0), 1.0)
-        sin = math.sqrt(s0 * s0 + s1 * s1 + s2 * s2)
-        theta = _atan2_pos(sin, cos)
-        t2 = theta * theta
-        ratio = 1 + t2 / 6 + 7 * t2 * t2 / 360 if theta < SMALL else theta / max(sin, 1e-300)
-        L[12 * B + j], L[13 * B + j], L[14 * B + j] = ratio * s0, ratio * s1, ratio * s2
+        w0, w1, w2, _, cos = _rotation_log_lane(L, j)
+        L[12 * B + j], L[13 * B + j], L[14 * B + j] = w0, w1, w2
         if cos < NEAR_PI_COS:
             nfix += 1
     if nfix:
-        for j in range(B):
-            if min(max((L[j] + L[4 * B + j] + L[8 * B + j] - 1) * 0.5, -1.0), 1.0) < NEAR_PI_COS:
-                w0, w1, w2, _, _ = _log_sc(L[j], L[1 * B + j], L[2 * B + j], L[3 * B + j],
-                                           L[4 * B + j], L[5 * B + j], L[6 * B + j],
-                                           L[7 * B + j], L[8 * B + j])
-                L[12 * B + j], L[13 * B + j], L[14 * B + j] = w0, w1, w2
+        _near_pi_lanes(L, False)
 
 
 @njit(**_jit)
