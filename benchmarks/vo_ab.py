@@ -1,0 +1,92 @@
+"""The RGB-D odometry of an earlier commit against today's, alternated in one process on the
+same frames: ms per frame of ``RGBDOdometry.step`` (images in memory, the default
+``VOConfig``), the ratio of the medians today / earlier, and whether every pair's pose,
+covariance, method and tracker are equal between the two (this machine's speed drifts between
+runs, so only a ratio within one run is a measurement).
+
+    python benchmarks/vo_ab.py FOLDER [FOLDER ...] [--ref 9ea1b1c] [--frames 100] [--reps 3]
+
+FOLDER: a TUM RGB-D folder with depth (a ``hybridloc synth`` output's ``query`` folder, or
+``../shared/data/tum_fr1_rpy_10hz``); its first ``--frames`` frames are used. The earlier
+``frontends/vo/rgbd.py`` is read with ``git show REF:...`` and loaded as a module of its own;
+everything it imports is today's.
+Not smoke-tested in CI (it needs the repository's history).
+"""
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from hybridloc.frontends.vo import rgbd as today
+from hybridloc.io.datasets import read_tum_rgbd
+
+MODULE = "frontends/vo/rgbd.py"
+
+
+def load_module(ref: str, folder: Path):
+    """``frontends/vo/rgbd.py`` as it was at ``ref``."""
+    root = Path(__file__).resolve().parents[1]
+    try:
+        src = subprocess.run(["git", "show", f"{ref}:{MODULE}"], cwd=root, check=True,
+                             capture_output=True, text=True).stdout
+    except (OSError, subprocess.CalledProcessError) as e:
+        raise SystemExit(f"git show {ref}:{MODULE} failed: {e}") from None
+    path = folder / "rgbd_ref.py"
+    path.write_text(src)
+    spec = importlib.util.spec_from_file_location("rgbd_ref", path)
+    assert spec is not None and spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module          # dataclasses look their module up there
+    spec.loader.exec_module(module)
+    return module
+
+
+def same(a, b) -> bool:
+    """Two odometry results equal to the bit (both None for a stream's first frame)."""
+    if a is None or b is None:
+        return a is None and b is None
+    return (a.ok, a.method, a.tracker) == (b.ok, b.method, b.tracker) and \
+        np.array_equal(a.R, b.R) and np.array_equal(a.t, b.t) and np.array_equal(a.cov, b.cov)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("folders", nargs="+", type=Path)
+    ap.add_argument("--ref", default="9ea1b1c", help="the earlier commit (default: the "
+                    "twenty-fourth session's start)")
+    ap.add_argument("--frames", type=int, default=100)
+    ap.add_argument("--reps", type=int, default=3)
+    a = ap.parse_args()
+    with tempfile.TemporaryDirectory() as tmp:
+        earlier = load_module(a.ref, Path(tmp))
+        print(f"{'folder':<20}{a.ref + ' ms/frame':>28}{'today ms/frame':>28}"
+              f"{'ratio of medians':>18}  equal")
+        for folder in a.folders:
+            ds = read_tum_rgbd(folder)
+            frames = [(ds.gray(i), ds.depth(i)) for i in range(min(a.frames, len(ds)))]
+            ms: dict[str, list[float]] = {"earlier": [], "today": []}
+            equal = True
+            for _ in range(a.reps):
+                out = {}
+                for name, mod in (("earlier", earlier), ("today", today)):
+                    vo = mod.RGBDOdometry(ds.camera, mod.VOConfig())
+                    t0 = time.perf_counter()
+                    out[name] = [vo.step(g, d) for g, d in frames]
+                    ms[name].append((time.perf_counter() - t0) / len(frames) * 1e3)
+                equal &= all(same(x, y) for x, y in zip(out["earlier"], out["today"]))
+            name = folder.parent.name if folder.name == "query" else folder.name
+            fmt = " ".join(f"{v:.1f}" for v in ms["earlier"]), \
+                " ".join(f"{v:.1f}" for v in ms["today"])
+            ratio = np.median(ms["today"]) / np.median(ms["earlier"])
+            print(f"{name:<20}{fmt[0]:>28}{fmt[1]:>28}{ratio:>18.3f}  {equal}", flush=True)
+
+
+if __name__ == "__main__":
+    main()
