@@ -66,8 +66,8 @@ def main() -> None:
     a = ap.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
         earlier = load_module(a.ref, Path(tmp))
-        print(f"{'folder':<20}{a.ref + ' ms/frame':>28}{'today ms/frame':>28}"
-              f"{'ratio of medians':>18}  equal")
+        print(f"{'folder':<20}{a.ref + ' median':>16}{'today median':>14}"
+              f"{'ratio of medians':>18}  equal  (every repetition: {a.ref}; today)")
         for folder in a.folders:
             ds = read_tum_rgbd(folder)
             frames = [(ds.gray(i), ds.depth(i)) for i in range(min(a.frames, len(ds)))]
@@ -84,8 +84,9 @@ def main() -> None:
             name = folder.parent.name if folder.name == "query" else folder.name
             fmt = " ".join(f"{v:.1f}" for v in ms["earlier"]), \
                 " ".join(f"{v:.1f}" for v in ms["today"])
-            ratio = np.median(ms["today"]) / np.median(ms["earlier"])
-            print(f"{name:<20}{fmt[0]:>28}{fmt[1]:>28}{ratio:>18.3f}  {equal}", flush=True)
+            m0, m1 = np.median(ms["earlier"]), np.median(ms["today"])
+            print(f"{name:<20}{m0:>16.2f}{m1:>14.2f}{m1 / m0:>18.3f}  {str(equal):5s}  "
+                  f"({fmt[0]}; {fmt[1]})", flush=True)
 
 
 if __name__ == "__main__":
