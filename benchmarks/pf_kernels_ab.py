@@ -17,14 +17,12 @@ Not smoke-tested in CI: compiling a second set of kernels takes about a minute.
 from __future__ import annotations
 
 import argparse
-import importlib.util
-import subprocess
-import sys
 import tempfile
 from functools import partial
 from pathlib import Path
 
 import numpy as np
+from git_ref import load_at
 from pf_throughput import scene, time_filter
 
 from hybridloc.frontends.pf.engines import numba_kernels
@@ -37,19 +35,8 @@ KERNELS = "frontends/pf/engines/numba_kernels.py"
 
 def load_kernels(ref: str, folder: Path):
     """The kernels module as it was at ``ref`` (numba's disk cache off for it)."""
-    root = Path(__file__).resolve().parents[1]
-    try:
-        src = subprocess.run(["git", "show", f"{ref}:{KERNELS}"], cwd=root, check=True,
-                             capture_output=True, text=True).stdout
-    except (OSError, subprocess.CalledProcessError) as e:
-        raise SystemExit(f"git show {ref}:{KERNELS} failed: {e}") from None
-    path = folder / "numba_kernels_ref.py"
-    path.write_text(src.replace("cache=True, ", ""))
-    spec = importlib.util.spec_from_file_location("numba_kernels_ref", path)
-    assert spec is not None and spec.loader is not None
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module
-    spec.loader.exec_module(module)
+    module = load_at(ref, KERNELS, "numba_kernels_ref", folder,
+                     lambda src: src.replace("cache=True, ", ""))
     if not hasattr(module, "systematic_indices"):       # before that kernel: its two passes
         def systematic_indices(w, r, out):
             c = np.cumsum(w)

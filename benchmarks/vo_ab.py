@@ -15,37 +15,17 @@ Not smoke-tested in CI (it needs the repository's history).
 from __future__ import annotations
 
 import argparse
-import importlib.util
-import subprocess
-import sys
 import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
+from git_ref import load_at
 
 from hybridloc.frontends.vo import rgbd as today
 from hybridloc.io.datasets import read_tum_rgbd
 
 MODULE = "frontends/vo/rgbd.py"
-
-
-def load_module(ref: str, folder: Path):
-    """``frontends/vo/rgbd.py`` as it was at ``ref``."""
-    root = Path(__file__).resolve().parents[1]
-    try:
-        src = subprocess.run(["git", "show", f"{ref}:{MODULE}"], cwd=root, check=True,
-                             capture_output=True, text=True).stdout
-    except (OSError, subprocess.CalledProcessError) as e:
-        raise SystemExit(f"git show {ref}:{MODULE} failed: {e}") from None
-    path = folder / "rgbd_ref.py"
-    path.write_text(src)
-    spec = importlib.util.spec_from_file_location("rgbd_ref", path)
-    assert spec is not None and spec.loader is not None
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module          # dataclasses look their module up there
-    spec.loader.exec_module(module)
-    return module
 
 
 def same(a, b) -> bool:
@@ -65,7 +45,7 @@ def main() -> None:
     ap.add_argument("--reps", type=int, default=3)
     a = ap.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
-        earlier = load_module(a.ref, Path(tmp))
+        earlier = load_at(a.ref, MODULE, "rgbd_ref", Path(tmp))
         print(f"{'folder':<20}{a.ref + ' median':>16}{'today median':>14}"
               f"{'ratio of medians':>18}  equal  (every repetition: {a.ref}; today)")
         for folder in a.folders:

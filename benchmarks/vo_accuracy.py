@@ -105,9 +105,9 @@ def main() -> None:
                     help="the dense search's iterations per pyramid level, finest first "
                          "(VOConfig.dense_iters), comma-separated; several variants are "
                          "measured one after another on the same frames")
-    first = VOConfig().dense_first
+    default_first = VOConfig().dense_first
     ap.add_argument("--dense-first", nargs="+",
-                    default=[",".join(map(str, first)) if first else "none"],
+                    default=[",".join(map(str, default_first)) if default_first else "none"],
                     help="the cascade's cheaper counts searched first (VOConfig.dense_first, "
                          "the library's default unless given), comma-separated, or none; "
                          "several variants are measured one after another on the same frames")
