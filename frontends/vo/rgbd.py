@@ -35,7 +35,7 @@ training frames (:func:`calibrate_floor`).
 from __future__ import annotations
 
 import time
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, replace
 
 import cv2
@@ -255,10 +255,8 @@ class RGBDOdometry:
             self.dense = self._odometry(config.dense_iters)
             if config.dense_first is not None:
                 self.dense_first = self._odometry(config.dense_first)
-        #: the previous frame: [gray, depth, SIFT keypoints, descriptors] (None until needed),
-        #: its dense search frame (a future of :meth:`_prepare`; None without the search) and
-        #: its KLT corners (a future of :meth:`_corners`; None where computed when needed)
-        self._prev: list | None = None
+        #: the previous frame (None at a stream's or segment's start)
+        self._prev: _Frame | None = None
         #: whether the last pair took the SIFT path (KLT tracker: its next frame's keypoints
         #: are extracted beside the dense search)
         self._sift_last = False
@@ -297,21 +295,21 @@ class RGBDOdometry:
         prev = self._prev
         # the dense search needs only the two images: it runs on its own thread meanwhile, each
         # frame's pyramids prepared there once for the two pairs (and searches) it is part of
-        cur: list = [gray, depth, None, None, None, None]
+        cur = _Frame(gray, depth)
         dense = None
         if self._thread is not None:
-            cur[4] = self._thread.submit(self._prepare, gray, depth)
+            cur.dense = self._thread.submit(self._prepare, gray, depth)
             if prev is not None:
-                dense = _DensePair(self, self._thread, (prev[4], cur[4]))
+                dense = _DensePair(self, self._thread, (prev.dense, cur.dense))
             if self.cfg.tracker == "klt":
                 # this frame's corners are tracked from at the next pair: found on the
                 # odometry's thread after this pair's search, while this thread tracks
-                cur[5] = self._thread.submit(self._corners, gray, depth)
+                cur.corners = self._thread.submit(self._corners, gray, depth)
         # a frame's SIFT keypoints are extracted at most once: with the KLT tracker when first
         # needed, or here, beside the dense search, while the last pair needed them (the SIFT
         # path decides in runs of fast motion); the keypoints, so the poses, are the same
         if self.cfg.tracker == "sift" or self._sift_last:
-            cur[2:4] = sift_keypoints(gray, self.sift, self.levels)
+            cur.keypoints, cur.descriptors = sift_keypoints(gray, self.sift, self.levels)
         self._prev = cur
         if prev is None:
             return None
@@ -320,10 +318,11 @@ class RGBDOdometry:
         res.ms = (time.perf_counter() - t0) * 1e3
         return res
 
-    def _sift(self, frame: list) -> tuple[np.ndarray, np.ndarray | None]:
-        if frame[2] is None:
-            frame[2:4] = sift_keypoints(frame[0], self.sift, self.levels)
-        return frame[2], frame[3]
+    def _sift(self, frame: _Frame) -> tuple[np.ndarray, np.ndarray | None]:
+        if frame.keypoints is None:
+            frame.keypoints, frame.descriptors = sift_keypoints(frame.gray, self.sift,
+                                                                self.levels)
+        return frame.keypoints, frame.descriptors
 
     def _corners(self, g: np.ndarray, d: np.ndarray) -> np.ndarray | None:
         """Shi-Tomasi corners of a frame where it has depth, (N, 1, 2) float32, or None."""
@@ -375,21 +374,21 @@ class RGBDOdometry:
         X[z <= 0] = np.nan
         return uv, X
 
-    def _estimate(self, a: list, b: list, dense_job=None) -> VOResult:
+    def _estimate(self, a: _Frame, b: _Frame, dense_job=None) -> VOResult:
         try:
             return self._estimate_features(a, b, dense_job)
         finally:
             if dense_job is not None:
                 dense_job.close()
 
-    def _estimate_features(self, a: list, b: list, dense_job) -> VOResult:
-        g0, d0 = a[0], a[1]
-        g1 = b[0]
+    def _estimate_features(self, a: _Frame, b: _Frame, dense_job) -> VOResult:
+        g0, d0 = a.gray, a.depth
+        g1 = b.gray
         c = self.cfg
         if not (d0 > 0).any():
             return failed_result("no valid depth in the previous frame")
         if c.tracker == "klt":
-            p0, p1 = self._tracks(g0, d0, g1, None if a[5] is None else a[5].result())
+            p0, p1 = self._tracks(g0, d0, g1, None if a.corners is None else a.corners.result())
             if len(p0) >= c.min_inliers:
                 klt = self._pnp(p0, p1, d0)
                 if not isinstance(klt, str):
@@ -518,6 +517,21 @@ class RGBDOdometry:
         # cv2.Odometry's Rt maps frame k-1's points into frame k: U is its inverse
         Rk, tk = Rt[:3, :3].astype(np.float64), Rt[:3, 3].astype(np.float64)
         return Rk.T, -Rk.T @ tk
+
+
+@dataclass
+class _Frame:
+    """A frame of :class:`RGBDOdometry`'s stream: its grey image and depth (the depth range
+    applied), its SIFT keypoints and descriptors (None until needed), its dense search frame
+    (a future of :meth:`RGBDOdometry._prepare`; None without the search) and its KLT corners (a
+    future of :meth:`RGBDOdometry._corners`; None where they are found when needed)."""
+
+    gray: np.ndarray
+    depth: np.ndarray
+    keypoints: np.ndarray | None = None
+    descriptors: np.ndarray | None = None
+    dense: Future | None = None
+    corners: Future | None = None
 
 
 class _DensePair:
