@@ -20,7 +20,8 @@ from pathlib import Path
 import numpy as np
 
 from hybridloc.app.config import load as load_config
-from hybridloc.io.trajectory import read_tum
+from hybridloc.evaluation.metrics import translation_error
+from hybridloc.io.trajectory import associate, read_tum
 
 #: issue 15's RGB-D targets: (ratio name, bound)
 RGBD_TARGETS = {"causal_mean": 0.6, "causal_median": 0.8, "lagged_mean": 0.4, "worst": 0.5}
@@ -31,9 +32,9 @@ def worst_frame(folder: Path, run: int) -> tuple[int, bool]:
     whether it is the first frame that stream estimates."""
     gt = read_tum(folder / "groundtruth.txt")
     u = read_tum(folder / f"run_{run:03d}" / "cnn_unfused.txt")
-    idx = np.searchsorted(gt.timestamps, u.timestamps)
-    k = int(np.argmax(np.linalg.norm(u.t - gt.t[idx], axis=1)))
-    return int(idx[k]), k == 0
+    i, j = associate(u.timestamps, gt.timestamps)
+    k = int(np.argmax(translation_error(u.t[i], gt.t[j])))
+    return int(j[k]), int(i[k]) == 0
 
 
 def ratios(folder: Path) -> dict:
