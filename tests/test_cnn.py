@@ -159,6 +159,27 @@ def test_locator_recovers_rendered_pose_with_exact_keyframes(rendered):
     assert good >= 0.7 * tried, (good, tried)
 
 
+def test_locator_refinement_in_numpy_is_gtsams(rendered):
+    """On rendered query frames the default refinement (the graph on its Schur complement)
+    gives gtsam's pose (within 0.05 of its standard deviation: both stop at gtsam's
+    tolerances) and covariance (to 1%), frame by frame."""
+    train, query, _ = rendered
+    P, Q = train.poses(), query.poses()
+    a = GeometricLocator(P, train.gray, train.camera, LocatorConfig())
+    b = GeometricLocator(P, train.gray, train.camera, LocatorConfig(refine="gtsam"))
+    compared = 0
+    for k in range(1, len(query), 3):
+        r = int(np.argmin(np.linalg.norm(P.t - Q.t[k], axis=1)))
+        ra, rb = a.locate(query.gray(k), r), b.locate(query.gray(k), r)
+        assert ra.ok == rb.ok
+        if ra.ok:
+            e = G.local_coordinates(rb.R, rb.t, ra.R, ra.t)
+            assert float(np.sqrt(e @ np.linalg.solve(rb.cov, e))) < 0.05
+            np.testing.assert_allclose(ra.cov, rb.cov, rtol=1e-2, atol=1e-2 * np.abs(rb.cov).max())
+            compared += 1
+    assert compared >= 5
+
+
 def test_failing_locator_says_so(rendered):
     train, _, _ = rendered
     blank = np.full((240, 320), 128, np.uint8)

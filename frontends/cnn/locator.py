@@ -14,10 +14,13 @@
    keyframes' known poses (linear multi-view DLT, so the points are metric); points with a mean
    reprojection error of 5 px or more, or behind a keyframe, are dropped.
 4. The query pose: ``solvePnPRansac`` from the retrieved frame's pose, then refinement of the
-   reprojection error with a Huber loss (1 px): gtsam projection factors with the points as
-   variables held by priors from their triangulation (``refine="gtsam"``), or OpenCV's
-   Levenberg-Marquardt (``refine="opencv"``). The covariance is gtsam's marginal of the pose at
-   the result, in gtsam's [rotation, translation] body chart.
+   reprojection error with a Huber loss (1 px): projection factors with the points as
+   variables held by priors from their triangulation, solved by Levenberg-Marquardt on the
+   pose's Schur complement (``refine="schur"``, :mod:`.refinement`) or as the same graph in
+   gtsam (``refine="gtsam"``, the reference it is tested against), or OpenCV's
+   Levenberg-Marquardt for the pose alone (``refine="opencv"``). The covariance is the pose's
+   marginal in that graph at the result (gtsam's ``Marginals``), in gtsam's [rotation,
+   translation] body chart.
 
 Poses are camera-to-world, camera frame as TUM/gtsam (x right, y down, z forward).
 """
@@ -34,6 +37,7 @@ import gtsam
 import numpy as np
 
 from hybridloc.errors import ConfigError
+from hybridloc.frontends.cnn.refinement import point_sigmas, refine_pose
 from hybridloc.io.camera import Camera
 from hybridloc.io.trajectory import Trajectory
 from hybridloc.lie.geometry import from_pose3, inverse, rotation_angle, to_pose3
@@ -44,6 +48,10 @@ STAGES = ("matching", "triangulation", "refinement")
 #: ``LocatorConfig.pnp_minimal``: the solver of PnP RANSAC's samples (and of its final fit).
 PNP_MINIMAL = {"ap3p": cv2.SOLVEPNP_AP3P, "iterative": cv2.SOLVEPNP_ITERATIVE}
 FUNDAMENTAL = ("usac", "ransac")
+#: ``LocatorConfig.refine``: the graph solved on its Schur complement in numpy
+#: (:mod:`.refinement`), the same graph in gtsam (the reference), or OpenCV's LM for the pose
+#: with the covariance of the graph at its result.
+REFINE = ("schur", "gtsam", "opencv")
 
 
 @dataclass(frozen=True)
@@ -68,7 +76,7 @@ class LocatorConfig:
     pnp_px: float = 3.0
     min_points: int = 12
     huber_px: float = 1.0
-    refine: str = "gtsam"
+    refine: str = "schur"
     require_retrieved: bool = True
     feature_width: int = 320
     fundamental: str = "usac"
@@ -78,7 +86,8 @@ class LocatorConfig:
         if self.feature_width < 16:
             raise ConfigError(f"feature_width must be at least 16 pixels, got "
                               f"{self.feature_width}")
-        for name, allowed in (("fundamental", FUNDAMENTAL), ("pnp_minimal", PNP_MINIMAL)):
+        for name, allowed in (("fundamental", FUNDAMENTAL), ("pnp_minimal", PNP_MINIMAL),
+                              ("refine", REFINE)):
             if getattr(self, name) not in allowed:
                 raise ConfigError(f"{name} must be one of {', '.join(allowed)}, got "
                                   f"{getattr(self, name)!r}")
@@ -399,15 +408,21 @@ class GeometricLocator:
         Rcw = cv2.Rodrigues(rvec)[0]
         R, t = inverse(Rcw, tvec.ravel())
         try:
-            R, t, cov = self._gtsam(X, uv, tri_err, R, t, optimize=cfg.refine == "gtsam")
+            if cfg.refine == "gtsam":
+                R, t, cov = self._gtsam(X, uv, tri_err, R, t)
+            else:           # the same graph on its Schur complement; "opencv": its covariance
+                R, t, cov = refine_pose(X, uv, point_sigmas(X, tri_err, R, t, cam.fx), R, t,
+                                        (cam.fx, cam.fy, cam.cx, cam.cy), cfg.huber_px,
+                                        optimize=cfg.refine == "schur")
         except RuntimeError as e:
             return LocatorResult(False, reason=f"refinement failed: {e}")
         return LocatorResult(True, R, t, cov, n_inliers=len(inl))
 
-    def _gtsam(self, X, uv, tri_err, R, t, optimize: bool):
+    def _gtsam(self, X, uv, tri_err, R, t):
         """Huber (``huber_px``) projection factors on the pose and points held by triangulation
-        priors; optimized with LM when ``optimize``; returns the pose and its marginal
-        covariance."""
+        priors (:func:`.refinement.point_sigmas`), optimized by gtsam's Levenberg-Marquardt;
+        returns the pose and its marginal covariance (``refine = "gtsam"``, the reference of
+        :func:`.refinement.refine_pose`)."""
         cam = self.camera
         K = gtsam.Cal3_S2(cam.fx, cam.fy, 0.0, cam.cx, cam.cy)
         huber = gtsam.noiseModel.Robust.Create(
@@ -417,19 +432,16 @@ class GeometricLocator:
         xk = gtsam.symbol("x", 0)
         pose = to_pose3(R, t)
         values.insert(xk, pose)
-        depth = (X - t) @ R[:, 2]
+        sigmas = point_sigmas(X, tri_err, R, t, cam.fx)
         for i, (Xi, m) in enumerate(zip(X, uv)):
             lk = gtsam.symbol("l", i)
             graph.add(gtsam.GenericProjectionFactorCal3_S2(gtsam.Point2(*m), huber, xk, lk, K))
-            # lateral uncertainty of a triangulated point: its reprojection error at its depth
-            s = max(float(tri_err[i]), 0.5) * max(float(depth[i]), 0.1) / cam.fx
             graph.add(gtsam.PriorFactorPoint3(lk, gtsam.Point3(*Xi),
-                                              gtsam.noiseModel.Isotropic.Sigma(3, 2.0 * s)))
+                                              gtsam.noiseModel.Isotropic.Sigma(3, sigmas[i])))
             values.insert(lk, gtsam.Point3(*Xi))
-        if optimize:
-            p = gtsam.LevenbergMarquardtParams()
-            p.setMaxIterations(30)
-            values = gtsam.LevenbergMarquardtOptimizer(graph, values, p).optimize()
+        p = gtsam.LevenbergMarquardtParams()
+        p.setMaxIterations(30)
+        values = gtsam.LevenbergMarquardtOptimizer(graph, values, p).optimize()
         cov = gtsam.Marginals(graph, values).marginalCovariance(xk)
         Rr, tr = from_pose3(values.atPose3(xk))
         return Rr, tr, 0.5 * (cov + cov.T)
