@@ -93,7 +93,10 @@ def _cost(loss: np.ndarray, L: np.ndarray, X: np.ndarray, inv_var: np.ndarray) -
     return float(loss.sum() + 0.5 * (((L - X) ** 2).sum(1) * inv_var).sum())
 
 
-def _normal_equations(r, w, Jx, Jl, L, X, inv_var):
+Blocks = tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]
+
+
+def _normal_equations(r, w, Jx, Jl, L, X, inv_var) -> Blocks:
     """The Gauss-Newton blocks with the Huber weights: pose ``Hxx`` (6x6), ``gx``; per point
     ``Hxl`` (N, 6, 3), ``Hll`` (N, 3, 3), ``gl`` (N, 3) (gradient of the cost)."""
     n = len(L)
@@ -108,9 +111,10 @@ def _normal_equations(r, w, Jx, Jl, L, X, inv_var):
     return Hxx, gx, Hxl, Hll, gl
 
 
-def _schur(Hxx, gx, Hxl, Hll, gl, lam: float):
-    """The pose's damped Schur complement ``S`` and right-hand side ``b`` (``S dx = -b``), and
-    the points' damped inverse blocks."""
+def _schur(blocks: Blocks, lam: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The pose's damped Schur complement ``S`` and right-hand side ``b`` (``S dx = -b``) of
+    the normal equations' ``blocks``, and the points' damped inverse blocks."""
+    Hxx, gx, Hxl, Hll, gl = blocks
     Hinv = np.linalg.inv(Hll + lam * np.eye(3)) if lam else np.linalg.inv(Hll)
     HxlHinv = Hxl @ Hinv                                   # (N, 6, 3)
     S = Hxx - (HxlHinv.transpose(1, 0, 2).reshape(6, -1) @
@@ -146,7 +150,7 @@ def refine_pose(X: np.ndarray, uv: np.ndarray, sigmas: np.ndarray, R: np.ndarray
             blocks = _normal_equations(r, w, Jx, Jl, L, X, inv_var)
             improved = False
             while lam <= LAMBDA_MAX:
-                S, b, Hinv = _schur(*blocks, lam)
+                S, b, Hinv = _schur(blocks, lam)
                 try:
                     dx = -np.linalg.solve(S, b)
                 except np.linalg.LinAlgError:
@@ -170,7 +174,7 @@ def refine_pose(X: np.ndarray, uv: np.ndarray, sigmas: np.ndarray, R: np.ndarray
             r, w, loss, Jx, Jl = _terms(R, t, L, uv, K, huber, True)
             if decrease <= absolute_tol or decrease <= relative_tol * (cost + decrease):
                 break
-    S, _, _ = _schur(*_normal_equations(r, w, Jx, Jl, L, X, inv_var), 0.0)
+    S, _, _ = _schur(_normal_equations(r, w, Jx, Jl, L, X, inv_var), 0.0)
     S = 0.5 * (S + S.T)
     try:
         C = np.linalg.cholesky(S)
