@@ -308,3 +308,24 @@ def test_essential_constraint_jacobians_match_central_differences():
             vm.update(key, v.atPose3(key).retract(-d))
             num[:, col + i] = (f.unwhitenedError(vp) - f.unwhitenedError(vm)) / 2e-6
     assert np.allclose(A, num, atol=1e-5)
+
+
+def test_sampson_jacobian_matches_central_differences():
+    """The refinement's analytic Jacobian of the Sampson distances on gtsam's EssentialMatrix
+    chart against central differences of the distances through ``EssentialMatrix.retract``,
+    at a generic pose and at a near-sideways direction."""
+    from hybridloc.frontends.vo.mono import sampson_distances, sampson_jacobian
+    rng = np.random.default_rng(3)
+    va = np.c_[rng.uniform(-0.5, 0.5, size=(80, 2)), np.ones(80)]
+    for w, d in ((np.array([0.05, -0.1, 0.02]), np.array([0.3, -0.2, 0.9])),
+                 (np.array([0.0, 0.2, 0.0]), np.array([1.0, 0.01, 0.02]))):
+        R = G.so3_exp(w)
+        d = d / np.linalg.norm(d)
+        E = gtsam.EssentialMatrix(gtsam.Rot3(R), gtsam.Unit3(d))
+        vb = np.c_[rng.uniform(-0.5, 0.5, size=(80, 2)), np.ones(80)]
+        J = sampson_jacobian(va, vb, E, 300.0)
+        num = np.stack([(sampson_distances(va, vb, E.retract(1e-6 * e).matrix(), 300.0) -
+                         sampson_distances(va, vb, E.retract(-1e-6 * e).matrix(), 300.0)) / 2e-6
+                        for e in np.eye(5)], axis=1)
+        assert J.shape == (80, 5)
+        np.testing.assert_allclose(J, num, rtol=1e-6, atol=1e-6 * np.abs(num).max())

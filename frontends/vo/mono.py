@@ -41,7 +41,7 @@ from hybridloc.frontends.vo.rgbd import (
     ratio_matches,
 )
 from hybridloc.io.camera import Camera
-from hybridloc.lie.geometry import between, so3_log, to_essential
+from hybridloc.lie.geometry import between, hat, so3_log, to_essential
 from hybridloc.numerics import bisect_decreasing, robust_std
 
 
@@ -88,6 +88,39 @@ def sampson_distances(va: np.ndarray, vb: np.ndarray, M: np.ndarray, focal: floa
     la, lb = vb @ M.T, va @ M                     # epipolar lines of the other view
     den = np.sqrt(la[:, 0] ** 2 + la[:, 1] ** 2 + lb[:, 0] ** 2 + lb[:, 1] ** 2)
     return focal * np.einsum("ni,ni->n", va, la) / np.maximum(den, 1e-12)
+
+
+def essential_matrix_derivatives(E: "gtsam.EssentialMatrix") -> np.ndarray:
+    """``dM/dxi`` (5, 3, 3) of the matrix ``M = [d]x R`` of ``E.retract(xi)`` at ``xi = 0``
+    (gtsam's chart: ``R Exp(omega)``, the direction moved along its ``Unit3`` basis ``B``):
+    ``[d]x R [e_i]x`` for the rotation axes, ``[B_j]x R`` for the direction's."""
+    R = np.asarray(E.rotation().matrix())
+    d = np.asarray(E.direction().point3())
+    B = np.asarray(E.direction().basis())
+    dM = np.empty((5, 3, 3))
+    dxR = hat(d) @ R
+    dM[:3] = dxR @ hat(np.eye(3))                 # [d]x R [e_i]x
+    dM[3:] = hat(B.T) @ R                         # [B_j]x R
+    return dM
+
+
+def sampson_jacobian(va: np.ndarray, vb: np.ndarray, E: "gtsam.EssentialMatrix", focal: float
+                     ) -> np.ndarray:
+    """The Jacobian (N, 5) of :func:`sampson_distances` of the matches ``va, vb``
+    (homogeneous normalized points) with respect to gtsam's ``EssentialMatrix`` chart at
+    ``E``: the quotient rule through ``va^T M vb`` and the four epipolar-line components,
+    with :func:`essential_matrix_derivatives`."""
+    M = E.matrix()
+    dM = essential_matrix_derivatives(E)
+    la, lb = M @ vb.T, M.T @ va.T                  # (3, N): M vb, M^T va per match
+    num = np.einsum("in,in->n", va.T, la)
+    den2 = la[0] ** 2 + la[1] ** 2 + lb[0] ** 2 + lb[1] ** 2
+    den = np.sqrt(np.maximum(den2, 1e-24))
+    dla = (dM.reshape(15, 3) @ vb.T).reshape(5, 3, -1)          # dM_i vb
+    dlb = (dM.transpose(0, 2, 1).reshape(15, 3) @ va.T).reshape(5, 3, -1)   # dM_i^T va
+    dnum = (dla * va.T[None]).sum(1)                             # va^T dM_i vb, (5, N)
+    dden2 = 2.0 * (la[0] * dla[:, 0] + la[1] * dla[:, 1] + lb[0] * dlb[:, 0] + lb[1] * dlb[:, 1])
+    return (focal * (dnum / den - 0.5 * (num / den ** 3) * dden2)).T
 
 
 def _bearings(n: np.ndarray) -> np.ndarray:
@@ -341,8 +374,7 @@ class MonoOdometry:
         """Levenberg-Marquardt on the inliers' Sampson distances (px) over gtsam's
         ``EssentialMatrix`` chart: ``(R, d, cov5, sampson)`` (the residuals in px at the
         optimum) with ``cov5 = sigma^2 (J^T J)^-1`` (``sigma^2`` the residuals' variance, at
-        least :data:`MIN_PIXEL_SIGMA` squared; J by the chain rule through the matrix's
-        central differences), or None where the
+        least :data:`MIN_PIXEL_SIGMA` squared; J :func:`sampson_jacobian`), or None where the
         fit is degenerate (its information singular: no parallax).
 
         Written here rather than as gtsam ``EssentialMatrixFactor`` s: those minimize the
@@ -356,25 +388,7 @@ class MonoOdometry:
             return sampson_distances(va, vb, E.matrix(), f)
 
         def jacobian(E: "gtsam.EssentialMatrix") -> np.ndarray:
-            # the chain rule: dM/dxi (3x3 per chart axis, central differences of the matrix,
-            # independent of the matches) into the Sampson distance's derivative per match
-            M = E.matrix()
-            la, lb = vb @ M.T, va @ M
-            num = np.einsum("ni,ni->n", va, la)
-            den2 = la[:, 0] ** 2 + la[:, 1] ** 2 + lb[:, 0] ** 2 + lb[:, 1] ** 2
-            den = np.sqrt(np.maximum(den2, 1e-24))
-            h = 1e-7
-            cols = []
-            for i in range(5):
-                step = np.zeros(5)
-                step[i] = h
-                dM = (E.retract(step).matrix() - E.retract(-step).matrix()) / (2 * h)
-                dla, dlb = vb @ dM.T, va @ dM
-                dnum = np.einsum("ni,ni->n", va, dla)
-                dden2 = 2 * (la[:, 0] * dla[:, 0] + la[:, 1] * dla[:, 1]
-                             + lb[:, 0] * dlb[:, 0] + lb[:, 1] * dlb[:, 1])
-                cols.append(f * (dnum / den - 0.5 * num * dden2 / den ** 3))
-            return np.stack(cols, axis=1)
+            return sampson_jacobian(va, vb, E, f)
 
         E = to_essential(R, d)
         r = residuals(E)
