@@ -39,7 +39,7 @@ VARIANTS = [
     ("select inliers", {"select": "inliers"}, {}),
     ("select first", {"select": "first"}, {}),
     ("refine opencv", {}, {"refine": "opencv"}),
-    ("refine schur", {}, {"refine": "schur"}),
+    ("refine gtsam", {}, {"refine": "gtsam"}),
 ]
 
 
