@@ -9,7 +9,7 @@ import pytest
 
 from hybridloc.errors import ConfigError
 from hybridloc.frontends.cnn.locator import LocatorConfig
-from hybridloc.frontends.cnn.refinement import point_sigmas, refine_pose
+from hybridloc.frontends.cnn.refinement import gtsam_graph, point_sigmas, refine_pose
 from hybridloc.lie import geometry as G
 
 K = (300.0, 310.0, 160.0, 120.0)
@@ -37,21 +37,10 @@ def scene(seed: int, n: int = 120, outliers: int = 10):
 
 
 def gtsam_refine(X, uv, tri_err, R, t, optimize=True, tight=True):
-    """The locator's gtsam graph (``GeometricLocator._gtsam``), optimized to convergence."""
-    fx, fy, cx, cy = K
-    cal = gtsam.Cal3_S2(fx, fy, 0.0, cx, cy)
-    huber = gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(HUBER),
-                                           gtsam.noiseModel.Isotropic.Sigma(2, 1.0))
-    graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
-    xk = gtsam.symbol("x", 0)
-    values.insert(xk, G.to_pose3(R, t))
-    sig = point_sigmas(X, tri_err, R, t, fx)
-    for i, (Xi, m) in enumerate(zip(X, uv)):
-        lk = gtsam.symbol("l", i)
-        graph.add(gtsam.GenericProjectionFactorCal3_S2(gtsam.Point2(*m), huber, xk, lk, cal))
-        graph.add(gtsam.PriorFactorPoint3(lk, gtsam.Point3(*Xi),
-                                          gtsam.noiseModel.Isotropic.Sigma(3, sig[i])))
-        values.insert(lk, gtsam.Point3(*Xi))
+    """The locator's gtsam graph (``refine = "gtsam"``), optimized by gtsam (to convergence
+    where ``tight``), and gtsam's marginal covariance of the pose."""
+    graph, values, xk = gtsam_graph(X, uv, point_sigmas(X, tri_err, R, t, K[0]), R, t, K,
+                                    HUBER)
     if optimize:
         p = gtsam.LevenbergMarquardtParams()
         p.setMaxIterations(200)

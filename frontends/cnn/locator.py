@@ -37,10 +37,10 @@ import gtsam
 import numpy as np
 
 from hybridloc.errors import ConfigError
-from hybridloc.frontends.cnn.refinement import point_sigmas, refine_pose
+from hybridloc.frontends.cnn.refinement import gtsam_graph, point_sigmas, refine_pose
 from hybridloc.io.camera import Camera
 from hybridloc.io.trajectory import Trajectory
-from hybridloc.lie.geometry import from_pose3, inverse, rotation_angle, to_pose3
+from hybridloc.lie.geometry import from_pose3, inverse, rotation_angle
 
 STAGES = ("matching", "triangulation", "refinement")
 
@@ -424,21 +424,8 @@ class GeometricLocator:
         returns the pose and its marginal covariance (``refine = "gtsam"``, the reference of
         :func:`.refinement.refine_pose`)."""
         cam = self.camera
-        K = gtsam.Cal3_S2(cam.fx, cam.fy, 0.0, cam.cx, cam.cy)
-        huber = gtsam.noiseModel.Robust.Create(
-            gtsam.noiseModel.mEstimator.Huber.Create(self.cfg.huber_px),
-            gtsam.noiseModel.Isotropic.Sigma(2, 1.0))
-        graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
-        xk = gtsam.symbol("x", 0)
-        pose = to_pose3(R, t)
-        values.insert(xk, pose)
-        sigmas = point_sigmas(X, tri_err, R, t, cam.fx)
-        for i, (Xi, m) in enumerate(zip(X, uv)):
-            lk = gtsam.symbol("l", i)
-            graph.add(gtsam.GenericProjectionFactorCal3_S2(gtsam.Point2(*m), huber, xk, lk, K))
-            graph.add(gtsam.PriorFactorPoint3(lk, gtsam.Point3(*Xi),
-                                              gtsam.noiseModel.Isotropic.Sigma(3, sigmas[i])))
-            values.insert(lk, gtsam.Point3(*Xi))
+        graph, values, xk = gtsam_graph(X, uv, point_sigmas(X, tri_err, R, t, cam.fx), R, t,
+                                        (cam.fx, cam.fy, cam.cx, cam.cy), self.cfg.huber_px)
         p = gtsam.LevenbergMarquardtParams()
         p.setMaxIterations(30)
         values = gtsam.LevenbergMarquardtOptimizer(graph, values, p).optimize()

@@ -21,9 +21,10 @@ gtsam's chart ``[rotation, translation]``, body frame (``x Exp(xi)``); pixels un
 """
 from __future__ import annotations
 
+import gtsam
 import numpy as np
 
-from hybridloc.lie.geometry import so3_exp
+from hybridloc.lie.geometry import so3_exp, to_pose3
 
 #: Levenberg-Marquardt's damping: gtsam's initial lambda and factor, and the largest lambda
 #: before a step that does not lower the cost ends the search.
@@ -41,6 +42,27 @@ def point_sigmas(X: np.ndarray, tri_err: np.ndarray, R: np.ndarray, t: np.ndarra
     camera ``(R, t)`` (at least 0.1 m), over the focal length ``fx``."""
     depth = (X - t) @ R[:, 2]
     return 2.0 * np.maximum(tri_err, 0.5) * np.maximum(depth, 0.1) / fx
+
+
+def gtsam_graph(X: np.ndarray, uv: np.ndarray, sigmas: np.ndarray, R: np.ndarray,
+                t: np.ndarray, K: tuple[float, float, float, float], huber: float
+                ) -> tuple["gtsam.NonlinearFactorGraph", "gtsam.Values", int]:
+    """The same problem as gtsam's factor graph (the reference of :func:`refine_pose`, and the
+    locator's ``refine = "gtsam"``): ``(graph, values at the start, the pose's key)``, the
+    points' keys ``l0, l1, ...``."""
+    cal = gtsam.Cal3_S2(K[0], K[1], 0.0, K[2], K[3])
+    noise = gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(huber),
+                                           gtsam.noiseModel.Isotropic.Sigma(2, 1.0))
+    graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
+    xk = gtsam.symbol("x", 0)
+    values.insert(xk, to_pose3(R, t))
+    for i, (Xi, m) in enumerate(zip(X, uv)):
+        lk = gtsam.symbol("l", i)
+        graph.add(gtsam.GenericProjectionFactorCal3_S2(gtsam.Point2(*m), noise, xk, lk, cal))
+        graph.add(gtsam.PriorFactorPoint3(lk, gtsam.Point3(*Xi),
+                                          gtsam.noiseModel.Isotropic.Sigma(3, float(sigmas[i]))))
+        values.insert(lk, gtsam.Point3(*Xi))
+    return graph, values, xk
 
 
 def _terms(R, t, L, uv, K, huber, jacobians: bool):
@@ -186,4 +208,4 @@ def refine_pose(X: np.ndarray, uv: np.ndarray, sigmas: np.ndarray, R: np.ndarray
     return R, t, 0.5 * (cov + cov.T)
 
 
-__all__ = ["point_sigmas", "refine_pose"]
+__all__ = ["gtsam_graph", "point_sigmas", "refine_pose"]
