@@ -27,3 +27,7 @@ FLOAT64_LOG_UNDERFLOW = -745.0
 #: pose: the cheapest counts keeping the odometry's targets on rendered rooms 0-2 (chosen there,
 #: reported on the other rooms, the demo's fast loops and TUM: docs/PERFORMANCE.md).
 VO_DENSE_FIRST = (2, 3, 5, 10)
+#: The CNN locator's refinements (``LocatorConfig.refine``, ``[input] cnn_refine``), the
+#: default first: its graph of the pose and the triangulated points on the pose's Schur
+#: complement, the same graph in gtsam's optimizer, OpenCV's LM for the pose alone.
+CNN_REFINE = ("schur", "gtsam", "opencv")

@@ -443,10 +443,11 @@ def test_train_and_run_images_cli(rendered, tmp_path):
     # without --preset an --images run takes the cnn preset
     out2 = tmp_path / "run2"
     assert main(["run", "--images", str(syn / "query"), "--model", str(model), "--backend",
-                 "none", "--cnn-select", "first", "--cnn-candidates", "2", "--out", str(out2),
-                 "--quiet"]) == 0
+                 "none", "--cnn-select", "first", "--cnn-candidates", "2", "--cnn-refine",
+                 "gtsam", "--out", str(out2), "--quiet"]) == 0
     toml = (out2 / "config.toml").read_text()
     assert 'preset = "cnn"' in toml and 'cnn_select = "first"' in toml
+    assert 'cnn_refine = "gtsam"' in toml
     # no --motion on a folder with depth: RGB-D odometry, whose default graph takes measurement
     # priors; 18 measured frames are too few to measure their error model: the posteriors, as
     # config.toml records
@@ -454,6 +455,7 @@ def test_train_and_run_images_cli(rendered, tmp_path):
     assert "cnn_candidates = 2" in toml
     assert 'cnn_select = "fuse"' in (out / "config.toml").read_text()
     assert "cnn_feature_width = 320" in (out / "config.toml").read_text()
+    assert 'cnn_refine = "schur"' in (out / "config.toml").read_text()
     assert main(["run", "--images", str(syn / "query"), "--model", str(model), "--backend",
                  "none", "--cnn-feature-width", "8", "--out", str(tmp_path / "bad"),
                  "--quiet"]) == 2

@@ -129,3 +129,15 @@ def test_too_few_points_raise_and_the_setting_is_checked():
         refine_pose(X, uv, sig, R0, t0, K, HUBER)
     with pytest.raises(ConfigError, match="refine"):
         LocatorConfig(refine="ceres")
+
+
+def test_run_configuration_chooses_and_checks_the_refinement():
+    """``[input] cnn_refine`` reaches the locator's settings, and an unknown one is refused
+    naming the field."""
+    from hybridloc.app.config import from_dict
+    from hybridloc.app.sources import cnn_settings
+    cfg = from_dict({"input": {"cnn_refine": "gtsam"}})
+    assert cnn_settings(cfg.input).locator.refine == "gtsam"
+    assert cnn_settings(from_dict({}).input).locator.refine == "schur"
+    with pytest.raises(ConfigError, match="cnn_refine"):
+        from_dict({"input": {"cnn_refine": "ceres"}})

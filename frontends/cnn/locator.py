@@ -36,6 +36,7 @@ import cv2
 import gtsam
 import numpy as np
 
+from hybridloc.defaults import CNN_REFINE
 from hybridloc.errors import ConfigError
 from hybridloc.frontends.cnn.refinement import gtsam_graph, point_sigmas, refine_pose
 from hybridloc.io.camera import Camera
@@ -51,7 +52,7 @@ FUNDAMENTAL = ("usac", "ransac")
 #: ``LocatorConfig.refine``: the graph solved on its Schur complement in numpy
 #: (:mod:`.refinement`), the same graph in gtsam (the reference), or OpenCV's LM for the pose
 #: with the covariance of the graph at its result.
-REFINE = ("schur", "gtsam", "opencv")
+REFINE = CNN_REFINE
 
 
 @dataclass(frozen=True)
@@ -76,7 +77,7 @@ class LocatorConfig:
     pnp_px: float = 3.0
     min_points: int = 12
     huber_px: float = 1.0
-    refine: str = "schur"
+    refine: str = CNN_REFINE[0]
     require_retrieved: bool = True
     feature_width: int = 320
     fundamental: str = "usac"

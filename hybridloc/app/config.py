@@ -28,6 +28,7 @@ from pathlib import Path
 from typing import Any
 
 from hybridloc.defaults import (
+    CNN_REFINE,
     CV_ACC_ROT,
     CV_ACC_TRANS,
     HUBER_THRESHOLD,
@@ -53,6 +54,10 @@ class InputConfig:
     unfused pose comes from them (:class:`hybridloc.frontends.cnn.source.CNNConfig`);
     ``cnn_feature_width``: SIFT runs on the query and database images halved until they are at
     most this many pixels wide (:class:`hybridloc.frontends.cnn.locator.LocatorConfig`);
+    ``cnn_refine``: how the locator refines its pose: ``schur`` (the default: its graph of the
+    pose and the triangulated points on the pose's Schur complement), ``gtsam`` (the same graph
+    in gtsam's optimizer, the reference) or ``opencv`` (OpenCV's Levenberg-Marquardt for the
+    pose, the graph's covariance at it);
     ``cnn_cov_calibration``: ``floor`` (the default), ``none`` or ``scale``: the unfused
     covariance with a floor per axis learned on held-out training frames, as the locator's fit
     gives it, or scaled (:mod:`hybridloc.frontends.cnn.calibration`; the floor is zero where
@@ -76,6 +81,7 @@ class InputConfig:
     cnn_candidates: int = 5
     cnn_select: str = "fuse"
     cnn_feature_width: int = 320
+    cnn_refine: str = CNN_REFINE[0]
     cnn_cov_calibration: str = "floor"
     groundtruth: str | None = None
     measurement_covs: str | None = None
@@ -380,6 +386,8 @@ def _check_ranges(cfg: "RunConfig") -> None:
         ("input", "feed", i.feed, i.feed in ("fused", "unfused"), "fused or unfused"),
         ("input", "cnn_candidates", i.cnn_candidates, i.cnn_candidates >= 1, ">= 1"),
         ("input", "cnn_feature_width", i.cnn_feature_width, i.cnn_feature_width >= 16, ">= 16"),
+        ("input", "cnn_refine", i.cnn_refine, i.cnn_refine in CNN_REFINE,
+         ", ".join(CNN_REFINE)),
         ("input", "cnn_cov_calibration", i.cnn_cov_calibration,
          i.cnn_cov_calibration in ("none", "floor", "scale"), "none, floor or scale"),
         ("input", "max_time_diff", i.max_time_diff, _positive(i.max_time_diff), "> 0"),

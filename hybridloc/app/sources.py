@@ -307,7 +307,8 @@ def cnn_settings(c: InputConfig):
     from hybridloc.frontends.cnn.source import CNNConfig
     return CNNConfig(feed=c.feed if c.feed in ("fused", "unfused") else "fused",
                      candidates=c.cnn_candidates, select=c.cnn_select,
-                     locator=LocatorConfig(feature_width=c.cnn_feature_width),
+                     locator=LocatorConfig(feature_width=c.cnn_feature_width,
+                                           refine=c.cnn_refine),
                      cov_calibration=c.cnn_cov_calibration)
 
 

@@ -15,6 +15,8 @@ from typing import Sequence
 
 import numpy as np
 
+from hybridloc.defaults import CNN_REFINE
+
 #: Trajectory formats (hybridloc.io.trajectory.FORMATS, listed here so that --help stays light).
 FORMATS = ("tum", "npy", "7scenes", "colmap", "colmap-model", "euroc", "kitti")
 
@@ -63,6 +65,11 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--cnn-feature-width", type=int, help="with --images: SIFT runs on the "
                    "images halved until they are at most this wide (default 320: 640x480 "
                    "images are matched at 320x240; give their width for full resolution)")
+    r.add_argument("--cnn-refine", choices=list(CNN_REFINE),
+                   help="with --images: the locator's refinement of the pose and the "
+                        "triangulated points, on the pose's Schur complement (schur, the "
+                        "default), the same graph in gtsam's optimizer (gtsam), or OpenCV's LM "
+                        "for the pose (opencv)")
     r.add_argument("--cnn-cov-calibration", choices=["none", "floor", "scale"],
                    help="with --images: the unfused covariance calibrated on 40 held-out "
                         "training frames, a floor per axis added (floor, the default) or the "

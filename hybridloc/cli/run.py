@@ -39,7 +39,7 @@ FLAG_FIELDS: dict[str, tuple[str | None, str]] = {
     "max_unmatched": ("input", "max_unmatched"), "times": ("input", "times"),
     "rate": ("input", "rate"),
     "cnn_candidates": ("input", "cnn_candidates"), "cnn_select": ("input", "cnn_select"),
-    "cnn_feature_width": ("input", "cnn_feature_width"),
+    "cnn_feature_width": ("input", "cnn_feature_width"), "cnn_refine": ("input", "cnn_refine"),
     "cnn_cov_calibration": ("input", "cnn_cov_calibration"),
     "motion": ("motion", "source"), "motion_rot_std": ("motion", "rot_std"),
     "motion_trans_std": ("motion", "trans_std"),
