@@ -8,6 +8,7 @@ tracks confirmed by the dense search, the default; SIFT with the dense pose wher
 
     python benchmarks/vo_accuracy.py FOLDER [FOLDER ...] [--frames 100] [--trackers klt,sift]
         [--dense-iters 7,7,7,10 ...] [--dense-points 0.07 ...] [--dense-first none 2,3,5,10 ...]
+        [--klt-corners 500 ...]
 
 FOLDER: a ``hybridloc synth`` output (the covariance floor is learned on its ``train`` folder,
 measured on ``query``) or a TUM RGB-D folder with depth such as
@@ -111,6 +112,9 @@ def main() -> None:
                     help="the cascade's cheaper counts searched first (VOConfig.dense_first, "
                          "the library's default unless given), comma-separated, or none; "
                          "several variants are measured one after another on the same frames")
+    ap.add_argument("--klt-corners", type=int, nargs="+", default=[VOConfig().klt_corners],
+                    help="the KLT corners at most (VOConfig.klt_corners); several values are "
+                         "measured one after another on the same frames")
     ap.add_argument("--trackers", default="klt,sift",
                     help="the feature trackers to compare (VOConfig.tracker), comma-separated")
     a = ap.parse_args()
@@ -121,24 +125,25 @@ def main() -> None:
     def counts(v: str) -> tuple[int, ...] | None:
         return tuple(parse_counts(v)) or None
 
-    variants = [(counts(v), pts, counts(first)) for v in a.dense_iters
-                for pts in a.dense_points for first in a.dense_first]
-    for folder, tracker, (iters, pts, first) in ((f, tr, v) for f in a.folders
-                                                 for tr in trackers for v in variants):
+    variants = [(counts(v), pts, counts(first), nc) for v in a.dense_iters
+                for pts in a.dense_points for first in a.dense_first for nc in a.klt_corners]
+    for folder, tracker, (iters, pts, first, nc) in ((f, tr, v) for f in a.folders
+                                                     for tr in trackers for v in variants):
         fw = {"feature_width": a.feature_width, "tracker": tracker,
               "dense_width": a.dense_width, "dense_points": pts,
-              "dense_iters": iters, "dense_first": first}
+              "dense_iters": iters, "dense_first": first, "klt_corners": nc}
         train, query = split(folder, a.split)
         cal = calibrate_floor(train, VOConfig(**fw))
         print(f"{folder.name}, tracker {tracker}, dense iterations {iters}, points {pts}, "
-              f"first {first}: "
+              f"first {first}, corners {nc}: "
               f"floor learned on "
               f"{cal.pairs} training pairs: "
               f"{cal.floor_rad:.4f} rad, {cal.floor_m * 1e3:.2f} mm, scale {cal.cov_scale:.2f} "
+              f"(dense poses {cal.dense_cov_scale:.3f}, {cal.dense_pairs} pairs) "
               f"(training NEES "
               f"{cal.nees_fit:.1f} -> {cal.nees_calibrated:.1f})")
         floor = {"floor_rad": cal.floor_rad, "floor_m": cal.floor_m,
-                 "cov_scale": cal.cov_scale, **fw}
+                 "cov_scale": cal.cov_scale, "dense_cov_scale": cal.dense_cov_scale, **fw}
         for name, cfg, dense_only in ((f"{tracker}", None, False),
                                       ("dense (cv2.Odometry)", VOConfig(**fw), True),
                                       (f"{tracker} + dense", VOConfig(**floor), False)):

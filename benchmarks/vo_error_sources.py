@@ -23,7 +23,6 @@ The covariance floor is learned on the first part, as ``benchmarks/vo_accuracy.p
 from __future__ import annotations
 
 import argparse
-from dataclasses import replace
 from pathlib import Path
 
 import cv2
@@ -151,7 +150,7 @@ def main() -> None:
     for dense_width in (320, 640):
         cfg = VOConfig(dense_width=dense_width)
         cal = calibrate_floor(train, cfg, a.calibration_pairs)
-        cfg = replace(cfg, floor_rad=cal.floor_rad, floor_m=cal.floor_m, cov_scale=cal.cov_scale)
+        cfg = cal.applied(cfg)
         vo = RGBDOdometry(ds.camera, cfg)
         print(f"-- dense search on images at most {dense_width} px wide")
         for mode in ("none", "oracle", "causal"):

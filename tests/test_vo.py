@@ -20,6 +20,7 @@ from hybridloc.frontends.vo.rgbd import (
     VOConfig,
     VOResult,
     calibrate_floor,
+    calibration_from_pairs,
     failed_result,
     fit_covariance,
     iter_counts_arg,
@@ -197,7 +198,8 @@ def test_the_confirmation_gate_never_takes_a_covariance_scaled_below_the_fit(ren
     assert np.allclose(VOConfig(cov_scale=0.2, floor_rad=0.01, floor_m=0.002)
                        .confirm_covariance(fit), fit + floor)
     ds = read_tum_rgbd(rendered / "query")
-    one, small = RGBDOdometry(ds.camera), RGBDOdometry(ds.camera, VOConfig(cov_scale=0.01))
+    small_cfg = VOConfig(cov_scale=0.01, dense_cov_scale=0.01)
+    one, small = RGBDOdometry(ds.camera), RGBDOdometry(ds.camera, small_cfg)
     paths = set()
     for k in range(len(ds)):
         a, b = one.step(ds.gray(k), ds.depth(k)), small.step(ds.gray(k), ds.depth(k))
@@ -206,7 +208,11 @@ def test_the_confirmation_gate_never_takes_a_covariance_scaled_below_the_fit(ren
         paths.add((a.method, a.tracker))
         assert (a.method, a.tracker) == (b.method, b.tracker)
         assert np.array_equal(a.R, b.R) and np.array_equal(a.t, b.t)
-        assert np.allclose(b.cov, 0.01 * a.cov, rtol=1e-12, atol=0)
+        if a.method == "dense":          # the scaled fit plus the two poses' difference
+            np.testing.assert_allclose(b.cov, 0.01 * a.fit_cov + np.outer(
+                a.dense_offset, a.dense_offset), rtol=1e-10, atol=0)
+        else:
+            assert np.allclose(b.cov, 0.01 * a.cov, rtol=1e-12, atol=0)
     assert ("dense", "klt") in paths
 
 
@@ -353,7 +359,8 @@ def test_dense_search_on_its_thread_gives_what_it_gives_inline(rendered):
     """The dense search runs beside the features, each frame's pyramids prepared once for its
     two pairs: a pair's pose is cv2.Odometry's own result for that pair from its two images
     (called here directly, on this thread) where the pair is ``dense``, and the features' fit
-    otherwise; the features' fit equals a features-only odometry's."""
+    otherwise; the features' fit equals a features-only odometry's, and a dense pose's
+    covariance is that fit's with the two poses' difference."""
     ds = read_tum_rgbd(rendered / "query")
     sift = VOConfig(tracker="sift", dense_first=None)
     vo, feats = RGBDOdometry(ds.camera, sift), \
@@ -367,33 +374,35 @@ def test_dense_search_on_its_thread_gives_what_it_gives_inline(rendered):
         r, f = vo.step(g, d), feats.step(g, d)
         if r is not None:
             methods.append(r.method)
+            assert np.array_equal(r.fit_cov, f.fit_cov)
             if r.method == "dense":
                 Rd, td = ref._dense(*prev, g, dd)
                 assert np.array_equal(r.R, Rd) and np.array_equal(r.t, td)
+                d = G.local_coordinates(Rd, td, f.R, f.t)
+                assert np.array_equal(r.cov, sift.stated_dense_covariance(f.fit_cov, d))
             else:
                 assert np.array_equal(r.R, f.R) and np.array_equal(r.t, f.t)
-            assert np.array_equal(r.cov, f.cov)
+                assert np.array_equal(r.cov, f.cov)
         prev = (g, dd)
     assert "dense" in methods
 
 
 def test_calibration_brings_the_training_nees_to_six(rendered):
     """A conservative fit is scaled down (no floor), an overconfident one gets a floor (scale
-    1); measured again with what was learned, the training pairs' mean NEES is about 6."""
+    1). Measured again with what was learned, the mean NEES of the training pairs is 6, and
+    so it is for each kind of pose (feature fit, dense search) that has 10 pairs or more."""
     train = read_tum_rgbd(rendered / "train")
     cal = calibrate_floor(train)
     assert cal.pairs >= 30
-    if cal.nees_fit < 6:
+    if cal.cov_scale < 1.0:
         assert cal.floor_rad == cal.floor_m == 0.0
-        assert cal.cov_scale == pytest.approx(cal.nees_fit / 6)
     else:
-        assert cal.cov_scale == 1.0 and cal.floor_rad > 0 and cal.floor_m > 0
-        assert cal.nees_calibrated == pytest.approx(6.0, rel=1e-3)
+        assert cal.floor_rad > 0 and cal.floor_m > 0
+    assert cal.nees_calibrated == pytest.approx(6.0, rel=1e-3)
     gt = train.poses()
-    vo = RGBDOdometry(train.camera, VOConfig(floor_rad=cal.floor_rad, floor_m=cal.floor_m,
-                                             cov_scale=cal.cov_scale))
-    nees = []
-    for k in range(len(train)):
+    vo = RGBDOdometry(train.camera, cal.applied(VOConfig()))
+    nees: dict[str, list[float]] = {"dense": [], "features": []}
+    for k in range(min(len(train), 151)):
         if k and train.frames[k].segment != train.frames[k - 1].segment:
             vo.reset()
         r = vo.step(train.gray(k), train.depth(k))
@@ -401,8 +410,72 @@ def test_calibration_brings_the_training_nees_to_six(rendered):
             continue
         Rg, tg = G.between(gt.R[k - 1], gt.t[k - 1], gt.R[k], gt.t[k])
         e = G.local_coordinates(r.R, r.t, Rg, tg)
-        nees.append(e @ np.linalg.solve(r.cov, e))
-    assert 3.0 < np.mean(nees) < 12.0
+        nees[r.method].append(e @ np.linalg.solve(r.cov, e))
+    assert np.mean(nees["dense"] + nees["features"]) == pytest.approx(6.0, rel=1e-3)
+    assert len(nees["dense"]) == cal.dense_pairs
+    for kind in ("dense", "features"):
+        if len(nees[kind]) >= 10:
+            assert np.mean(nees[kind]) == pytest.approx(6.0, rel=1e-3), kind
+
+
+def test_calibration_learns_a_scale_per_kind_of_pose():
+    """The calibration's arithmetic on pairs drawn from known covariances: feature poses whose
+    errors have 0.3 times their fit's covariance and dense poses with 0.05 times the fit's
+    plus their offset's outer product are learned as 0.3 and 0.05 (to the spread of 400
+    draws), and every kind's mean NEES is then 6; with too few dense pairs they take the
+    feature poses' scale."""
+    rng = np.random.default_rng(7)
+    errs, covs, offsets = [], [], []
+    for i in range(800):
+        A = rng.normal(size=(6, 6)) * np.r_[[1e-3] * 3, [3e-3] * 3][:, None]
+        C = A @ A.T + 1e-8 * np.eye(6)
+        if i % 2:
+            d = rng.normal(size=6) * np.r_[[5e-4] * 3, [1e-3] * 3]
+            S = 0.05 * C + np.outer(d, d)
+            offsets.append(d)
+        else:
+            S = 0.3 * C
+            offsets.append(None)
+        errs.append(np.linalg.cholesky(S) @ rng.normal(size=6))
+        covs.append(C)
+    cal = calibration_from_pairs(errs, covs, offsets)
+    assert cal.floor_rad == cal.floor_m == 0.0 and cal.dense_pairs == 400
+    assert cal.cov_scale == pytest.approx(0.3, rel=0.1)
+    assert cal.dense_cov_scale == pytest.approx(0.05, rel=0.15)
+    cfg = cal.applied(VOConfig())
+    for want_dense in (False, True):
+        n = [e @ np.linalg.solve(cfg.stated_dense_covariance(c, d) if d is not None
+                                 else cfg.stated_covariance(c), e)
+             for e, c, d in zip(errs, covs, offsets) if (d is not None) == want_dense]
+        assert np.mean(n) == pytest.approx(6.0, rel=1e-3)
+    few = calibration_from_pairs(errs[:40:2] + errs[1:18:2], covs[:40:2] + covs[1:18:2],
+                                 offsets[:40:2] + offsets[1:18:2])
+    assert few.dense_pairs == 9 and few.dense_cov_scale == few.cov_scale
+
+
+def test_a_dense_pose_states_its_difference_from_the_feature_pose(rendered):
+    """Where the dense search's pose is kept, ``dense_offset`` is ``Log(U_dense^-1 U_fit)``
+    against the SIFT fit's own pose (the same fit without the dense search) and the stated
+    covariance is the closed form ``dense_cov_scale fit + d d^T + floor``."""
+    ds = read_tum_rgbd(rendered / "query")
+    cfg = VOConfig(tracker="sift", dense_first=None, dense_cov_scale=0.3, floor_rad=1e-4,
+                   floor_m=2e-4)
+    with_dense = RGBDOdometry(ds.camera, cfg)
+    fit_only = RGBDOdometry(ds.camera, VOConfig(tracker="sift", dense=False))
+    dense_pairs = 0
+    for k in range(len(ds)):
+        a = with_dense.step(ds.gray(k), ds.depth(k))
+        b = fit_only.step(ds.gray(k), ds.depth(k))
+        if a is None or a.method != "dense":
+            continue
+        dense_pairs += 1
+        d = G.local_coordinates(a.R, a.t, b.R, b.t)
+        np.testing.assert_allclose(a.dense_offset, d, atol=1e-12)
+        floor = np.diag([1e-4 ** 2] * 3 + [2e-4 ** 2] * 3)
+        np.testing.assert_allclose(a.cov, 0.3 * b.fit_cov + np.outer(d, d) + floor,
+                                   rtol=1e-10, atol=0)
+        assert b.dense_offset is None
+    assert dense_pairs >= 1             # 2 on this fast 40-frame loop
 
 
 def test_failures_are_flagged_never_confident(rendered):

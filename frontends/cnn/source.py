@@ -492,7 +492,9 @@ def rgbd_odometry(ds: ImageDataset, train: ImageDataset, progress: bool = False,
     done = [r for r in out if r is not None and r.ok]
     run["trackers"] = {tr: sum(r.tracker == tr for r in done) for tr in ("klt", "sift")}
     info = {"kind": "rgbd", "tracker": config.tracker, "floor_rad": cal.floor_rad,
-            "floor_m": cal.floor_m, "cov_scale": cal.cov_scale, "calibration_pairs": cal.pairs,
+            "floor_m": cal.floor_m, "cov_scale": cal.cov_scale,
+            "dense_cov_scale": cal.dense_cov_scale, "calibration_pairs": cal.pairs,
+            "calibration_dense_pairs": cal.dense_pairs,
             "calibration_nees": cal.nees_calibrated, **run,
             "setup_seconds": time.perf_counter() - t0}
     return out, info

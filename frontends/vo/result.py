@@ -24,7 +24,9 @@ class VOResult:
     translation block of ``cov`` wide). See :mod:`hybridloc.frontends.vo.mono`.
     ``fit_cov``: the RGB-D feature fit's own covariance, before the calibration's scale and
     floor (what :func:`~hybridloc.frontends.vo.rgbd.calibrate_floor` learns from);
-    ``tracker``: which points gave an RGB-D feature fit (``klt`` or ``sift``)."""
+    ``tracker``: which points gave an RGB-D feature fit (``klt`` or ``sift``);
+    ``dense_offset``: for a pose of the dense search, its difference ``Log(U_dense^-1 U_fit)``
+    from the feature fit's pose (gtsam chart; part of its stated covariance)."""
 
     ok: bool
     R: np.ndarray
@@ -37,6 +39,7 @@ class VOResult:
     essential_cov: np.ndarray | None = None
     fit_cov: np.ndarray | None = None
     tracker: str = ""
+    dense_offset: np.ndarray | None = None
 
     @property
     def scale_free(self) -> bool:

@@ -59,7 +59,9 @@ class VOConfig:
     ``floor_rad``, ``floor_m``: standard deviations per axis added to the fit's covariance for
     what the fit cannot see (calibration, depth-to-colour registration, rolling shutter);
     ``cov_scale``: the factor on the fit's covariance where it is conservative (exact rendered
-    depth against the depth-noise model); both learned on posed frames by
+    depth against the depth-noise model); ``dense_cov_scale``: the same for a pose the dense
+    search gave, whose stated covariance also holds the outer product of its difference from
+    the feature pose (:meth:`stated_dense_covariance`); all learned on posed frames by
     :func:`calibrate_floor`; ``feature_width``: SIFT runs on the image halved until it is at most
     this wide (keypoints in full-image pixels; see the CNN locator's ``feature_width``; at
     640x480 the SIFT path, which decides the pairs KLT cannot, runs at 320x240: as accurate on
@@ -97,6 +99,7 @@ class VOConfig:
     floor_rad: float = 0.0
     floor_m: float = 0.0
     cov_scale: float = 1.0
+    dense_cov_scale: float = 1.0
     feature_width: int = 320
     dense_width: int = 320
     dense_points: float = 0.07
@@ -138,6 +141,17 @@ class VOConfig:
         """The covariance a pose is stated with: the fit's (6x6, gtsam chart) scaled by
         ``cov_scale`` plus the floor per rotation and translation axis."""
         return self.cov_scale * fit + np.diag([self.floor_rad ** 2] * 3 + [self.floor_m ** 2] * 3)
+
+    def stated_dense_covariance(self, fit: np.ndarray, d: np.ndarray) -> np.ndarray:
+        """The covariance a pose of the dense search is stated with, ``d`` its difference from
+        the feature pose (gtsam chart): the fit's scaled by ``dense_cov_scale``, the floor,
+        and ``d d^T``. The dense pose has no covariance of its own; the feature fit's says how
+        well the points determine the motion, and where the two estimates of it differ, at
+        least that much is not known (without the term, the dense poses of rendered query
+        loops were stated 3-12 times too confidently on the pairs where they differ most
+        from the KLT pose: docs/RESULTS.md section 6)."""
+        return self.dense_cov_scale * fit + np.outer(d, d) + \
+            np.diag([self.floor_rad ** 2] * 3 + [self.floor_m ** 2] * 3)
 
     def confirm_covariance(self, fit: np.ndarray) -> np.ndarray:
         """The covariance the KLT confirmation gate takes for a pose: the stated one, but never
@@ -473,7 +487,10 @@ class RGBDOdometry:
         # the gate asks whether the dense search found the feature fit's basin: under
         # the fit's own covariance (the calibration changes what is stated, not this)
         if mahalanobis2(dense, fit) <= c.agree_gate:
-            res = VOResult(True, *dense, cov, "dense", len(X), fit_cov=fit, tracker=tracker)
+            Rd, td = dense
+            d = local_coordinates(Rd, td, R, t)
+            res = VOResult(True, Rd, td, c.stated_dense_covariance(fit, d), "dense", len(X),
+                           fit_cov=fit, tracker=tracker, dense_offset=d)
         return res
 
     def _level(self, g: np.ndarray, d: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -577,7 +594,8 @@ class _DensePair:
 @dataclass(frozen=True)
 class FloorCalibration:
     """What :func:`calibrate_floor` learned: the floor per axis (rad, m), the scale on the
-    fit's covariance, the pairs it used, and the mean NEES of those pairs before and after."""
+    fit's covariance of the feature poses and of the dense poses, the pairs it used (of them
+    dense), and the mean NEES of those pairs before (the fit's covariance alone) and after."""
 
     floor_rad: float
     floor_m: float
@@ -585,6 +603,13 @@ class FloorCalibration:
     pairs: int
     nees_fit: float
     nees_calibrated: float
+    dense_cov_scale: float = 1.0
+    dense_pairs: int = 0
+
+    def applied(self, config: VOConfig) -> VOConfig:
+        """``config`` with this calibration's floor and scales."""
+        return replace(config, floor_rad=self.floor_rad, floor_m=self.floor_m,
+                       cov_scale=self.cov_scale, dense_cov_scale=self.dense_cov_scale)
 
 
 #: The mean NEES a calibrated 6-D covariance gives (chi-square with 6 degrees of freedom).
@@ -600,7 +625,11 @@ def calibrate_floor(ds, config: VOConfig = VOConfig(), max_pairs: int = 150
     fit's median variance on that axis, averaged over the three rotation and the three
     translation axes (where that is zero, the fit's median variances), its size found by
     bisection. Where it gives less (conservative: rendered
-    frames with exact depth), the fit's covariance is scaled down instead.
+    frames with exact depth), the fit's covariance is scaled down instead. This is learned on
+    the pairs whose pose is the feature fit's; the pairs whose pose is the dense search's get
+    a scale of their own (``dense_cov_scale``, with their difference from the feature pose in
+    the stated covariance: :meth:`VOConfig.stated_dense_covariance`), the two estimators'
+    errors being their own (:func:`calibration_from_pairs`).
 
     With ``tracker = "klt"`` the covariance also decides which KLT poses the dense search
     confirms, so the calibration runs twice: on the SIFT path first (its floor is the
@@ -610,14 +639,13 @@ def calibrate_floor(ds, config: VOConfig = VOConfig(), max_pairs: int = 150
     if len(keep) < 3:
         raise InputError("the covariance calibration needs posed frames with depth", ds.root)
     sub = ds.subset(keep[:max_pairs + 1])
-    stated = replace(config, floor_rad=0.0, floor_m=0.0, cov_scale=1.0)
+    stated = replace(config, floor_rad=0.0, floor_m=0.0, cov_scale=1.0, dense_cov_scale=1.0)
     if config.tracker == "klt":
         first = calibrate_floor(ds, replace(config, tracker="sift"), max_pairs)
-        stated = replace(config, floor_rad=first.floor_rad, floor_m=first.floor_m,
-                         cov_scale=first.cov_scale)
+        stated = first.applied(config)
     gt = sub.poses()
     vo = RGBDOdometry(sub.camera, stated)
-    errs, fit_var, covs = [], [], []
+    errs, covs, offsets = [], [], []
     for k in range(len(sub)):
         if k > 0 and sub.frames[k].segment != sub.frames[k - 1].segment:
             vo.reset()
@@ -626,36 +654,71 @@ def calibrate_floor(ds, config: VOConfig = VOConfig(), max_pairs: int = 150
             continue
         Rg, tg = between(gt.R[k - 1], gt.t[k - 1], gt.R[k], gt.t[k])
         errs.append(local_coordinates(r.R, r.t, Rg, tg))
-        fit_var.append(np.diag(r.fit_cov))
         covs.append(r.fit_cov)
+        offsets.append(r.dense_offset)
     if len(errs) < 10:
         raise InputError(f"only {len(errs)} frame pairs gave odometry; the covariance "
                          "calibration needs at least 10", ds.root)
-    e, v = np.array(errs), np.array(fit_var)
-    robust = robust_std(e) ** 2
-    extra = np.maximum(0.0, robust - np.median(v, 0))
-    shape = np.diag([extra[:3].mean()] * 3 + [extra[3:].mean()] * 3)
+    return calibration_from_pairs(errs, covs, offsets, config)
 
-    def nees(add: np.ndarray) -> float:
-        return float(np.mean([x @ np.linalg.solve(c + add, x) for x, c in zip(errs, covs)]))
-    # the floor's shape from the robust variances, its size so that the mean NEES over these
-    # pairs is chi-square's mean, 6 (outlier pairs count: the mean is what a graph pays for)
-    scale = 0.0
-    fit = nees(np.zeros((6, 6)))
-    if fit < NEES_TARGET:
-        # conservative fit: scale it down to the target (the dense/feature gate keeps the
-        # fit's own covariance, so the pairs and poses are the same: exact)
-        return FloorCalibration(0.0, 0.0, fit / NEES_TARGET, len(errs), fit, NEES_TARGET)
-    if not shape.any():
-        # the robust errors are inside the fit's variances and a few pairs make the mean:
-        # the floor takes the shape of the fit's own median variances
-        med = np.median(v, 0)
-        shape = np.diag([med[:3].mean()] * 3 + [med[3:].mean()] * 3)
-    if shape.any():
-        scale = bisect_decreasing(lambda s: nees(s * shape), NEES_TARGET)
-    floor = scale * shape
-    return FloorCalibration(float(np.sqrt(floor[0, 0])), float(np.sqrt(floor[3, 3])), 1.0,
-                            len(errs), fit, nees(floor))
+
+def calibration_from_pairs(errs: list[np.ndarray], covs: list[np.ndarray],
+                           offsets: list[np.ndarray | None], config: VOConfig = VOConfig()
+                           ) -> FloorCalibration:
+    """:func:`calibrate_floor`'s arithmetic on its pairs: each pair's error ``Log(U^-1 U_gt)``,
+    the fit's own covariance and, for a dense pose, its difference from the feature pose (None
+    for a feature pose). The feature poses' scale or floor from their pairs (all pairs where
+    fewer than 10), then the dense poses' scale from theirs (with the floor and ``d d^T``;
+    the feature poses' scale where fewer than 10), each bringing its pairs' mean NEES to 6."""
+    is_dense = np.array([d is not None for d in offsets])
+    feat = ~is_dense if (~is_dense).sum() >= 10 else np.ones(len(errs), bool)
+    e = np.array(errs)
+    v = np.array([np.diag(c) for c in covs])
+
+    def nees(idx: np.ndarray, scale: float, add: np.ndarray, offset: bool) -> float:
+        out = []
+        for i in np.flatnonzero(idx):
+            c = scale * covs[i] + add
+            d = offsets[i]
+            if offset and d is not None:
+                c = c + np.outer(d, d)
+            out.append(float(e[i] @ np.linalg.solve(c, e[i])))
+        return float(np.mean(out))
+
+    zero = np.zeros((6, 6))
+    fit = nees(np.ones(len(errs), bool), 1.0, zero, False)
+    fit_feat = nees(feat, 1.0, zero, False)
+    cov_scale, floor = 1.0, zero
+    if fit_feat < NEES_TARGET:
+        # conservative fit: scaled down to the target (the dense/feature gate keeps the fit's
+        # own covariance, so the pairs and poses are the same: exact)
+        cov_scale = fit_feat / NEES_TARGET
+    else:
+        robust = robust_std(e[feat]) ** 2
+        extra = np.maximum(0.0, robust - np.median(v[feat], 0))
+        shape = np.diag([extra[:3].mean()] * 3 + [extra[3:].mean()] * 3)
+        if not shape.any():
+            # the robust errors are inside the fit's variances and a few pairs make the mean:
+            # the floor takes the shape of the fit's own median variances
+            med = np.median(v[feat], 0)
+            shape = np.diag([med[:3].mean()] * 3 + [med[3:].mean()] * 3)
+        if shape.any():
+            # the floor's size so that the mean NEES over these pairs is chi-square's mean, 6
+            # (outlier pairs count: the mean is what a graph pays for)
+            floor = bisect_decreasing(lambda s: nees(feat, 1.0, s * shape, False),
+                                      NEES_TARGET) * shape
+    dense_scale = cov_scale
+    if is_dense.sum() >= 10:
+        dense_scale = bisect_decreasing(lambda s: nees(is_dense, s, floor, True), NEES_TARGET)
+    cal = FloorCalibration(float(np.sqrt(floor[0, 0])), float(np.sqrt(floor[3, 3])),
+                           cov_scale, len(errs), fit, NEES_TARGET, dense_scale,
+                           int(is_dense.sum()))
+    final = cal.applied(config)
+    stated_nees = float(np.mean([
+        x @ np.linalg.solve(final.stated_dense_covariance(c, d) if d is not None
+                            else final.stated_covariance(c), x)
+        for x, c, d in zip(errs, covs, offsets)]))
+    return replace(cal, nees_calibrated=stated_nees)
 
 
 def calibrated_odometry(train, camera: Camera, config: VOConfig = VOConfig()
@@ -663,5 +726,4 @@ def calibrated_odometry(train, camera: Camera, config: VOConfig = VOConfig()
     """An :class:`RGBDOdometry` for ``camera`` with its covariance calibrated on the posed
     frames with depth of ``train`` (:func:`calibrate_floor`), and the calibration."""
     cal = calibrate_floor(train, config)
-    return RGBDOdometry(camera, replace(config, floor_rad=cal.floor_rad, floor_m=cal.floor_m,
-                                        cov_scale=cal.cov_scale)), cal
+    return RGBDOdometry(camera, cal.applied(config)), cal
