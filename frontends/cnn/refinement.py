@@ -13,8 +13,9 @@ inverse of the undamped Schur complement at the result, with the Huber weights t
 
 Why not gtsam itself: the graph has one variable per point (90 in the median query, up to
 200), and gtsam's optimizer pays per variable and per iteration (ordering, elimination, the
-Python loop that builds the graph): 4-6 ms per candidate pose against well under one here,
-for the same optimum (``tests/test_cnn_refinement.py`` holds the two together).
+Python loop that builds the graph), holding the GIL from the other candidate's thread: 4.5-6
+ms per candidate pose against 2.5-3.5 here, a CNN frame 0.84-0.93 of its time, for the same
+optimum (``tests/test_cnn_refinement.py`` holds the two together; docs/PERFORMANCE.md).
 
 Conventions: poses camera-to-world, camera x right, y down, z forward; tangent vectors in
 gtsam's chart ``[rotation, translation]``, body frame (``x Exp(xi)``); pixels undistorted.
