@@ -147,9 +147,9 @@ class VOConfig:
         the feature pose (gtsam chart): the fit's scaled by ``dense_cov_scale``, the floor,
         and ``d d^T``. The dense pose has no covariance of its own; the feature fit's says how
         well the points determine the motion, and where the two estimates of it differ, at
-        least that much is not known (without the term, the dense poses of rendered query
-        loops were stated 3-12 times too confidently on the pairs where they differ most
-        from the KLT pose: docs/RESULTS.md section 6)."""
+        least that much is not known (without the term, rendered room 1's query pairs had a
+        mean NEES of 14.5, the dense poses 0.5-0.7 mm off reaching 67-75 each:
+        docs/RESULTS.md section 6)."""
         return self.dense_cov_scale * fit + np.outer(d, d) + \
             np.diag([self.floor_rad ** 2] * 3 + [self.floor_m ** 2] * 3)
 
