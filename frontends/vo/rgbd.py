@@ -675,50 +675,51 @@ def calibration_from_pairs(errs: list[np.ndarray], covs: list[np.ndarray],
     e = np.array(errs)
     v = np.array([np.diag(c) for c in covs])
 
-    def nees(idx: np.ndarray, scale: float, add: np.ndarray, offset: bool) -> float:
+    def nees(idx: np.ndarray, cfg: VOConfig | None) -> float:
+        """The mean NEES of the pairs ``idx`` under what ``cfg`` states for each kind of
+        pose (None: the fit's own covariance)."""
         out = []
         for i in np.flatnonzero(idx):
-            c = scale * covs[i] + add
             d = offsets[i]
-            if offset and d is not None:
-                c = c + np.outer(d, d)
+            c = covs[i] if cfg is None else cfg.stated_covariance(covs[i]) if d is None \
+                else cfg.stated_dense_covariance(covs[i], d)
             out.append(float(e[i] @ np.linalg.solve(c, e[i])))
         return float(np.mean(out))
 
-    zero = np.zeros((6, 6))
-    fit = nees(np.ones(len(errs), bool), 1.0, zero, False)
-    fit_feat = nees(feat, 1.0, zero, False)
-    cov_scale, floor = 1.0, zero
+    def floored(base: VOConfig, s: float, shape: np.ndarray) -> VOConfig:
+        return replace(base, floor_rad=float(np.sqrt(s * shape[0])),
+                       floor_m=float(np.sqrt(s * shape[1])))
+
+    fit_feat = nees(feat, None)
+    cfg = replace(config, floor_rad=0.0, floor_m=0.0, cov_scale=1.0, dense_cov_scale=1.0)
     if fit_feat < NEES_TARGET:
         # conservative fit: scaled down to the target (the dense/feature gate keeps the fit's
         # own covariance, so the pairs and poses are the same: exact)
-        cov_scale = fit_feat / NEES_TARGET
+        cfg = replace(cfg, cov_scale=fit_feat / NEES_TARGET)
     else:
         robust = robust_std(e[feat]) ** 2
         extra = np.maximum(0.0, robust - np.median(v[feat], 0))
-        shape = np.diag([extra[:3].mean()] * 3 + [extra[3:].mean()] * 3)
+        shape = np.array([extra[:3].mean(), extra[3:].mean()])
         if not shape.any():
             # the robust errors are inside the fit's variances and a few pairs make the mean:
             # the floor takes the shape of the fit's own median variances
             med = np.median(v[feat], 0)
-            shape = np.diag([med[:3].mean()] * 3 + [med[3:].mean()] * 3)
+            shape = np.array([med[:3].mean(), med[3:].mean()])
         if shape.any():
             # the floor's size so that the mean NEES over these pairs is chi-square's mean, 6
             # (outlier pairs count: the mean is what a graph pays for)
-            floor = bisect_decreasing(lambda s: nees(feat, 1.0, s * shape, False),
-                                      NEES_TARGET) * shape
-    dense_scale = cov_scale
+            base = cfg
+            cfg = floored(base, bisect_decreasing(
+                lambda s: nees(feat, floored(base, s, shape)), NEES_TARGET), shape)
+    cfg = replace(cfg, dense_cov_scale=cfg.cov_scale)
     if is_dense.sum() >= 10:
-        dense_scale = bisect_decreasing(lambda s: nees(is_dense, s, floor, True), NEES_TARGET)
-    cal = FloorCalibration(float(np.sqrt(floor[0, 0])), float(np.sqrt(floor[3, 3])),
-                           cov_scale, len(errs), fit, NEES_TARGET, dense_scale,
-                           int(is_dense.sum()))
-    final = cal.applied(config)
-    stated_nees = float(np.mean([
-        x @ np.linalg.solve(final.stated_dense_covariance(c, d) if d is not None
-                            else final.stated_covariance(c), x)
-        for x, c, d in zip(errs, covs, offsets)]))
-    return replace(cal, nees_calibrated=stated_nees)
+        base = cfg
+        cfg = replace(base, dense_cov_scale=bisect_decreasing(
+            lambda s: nees(is_dense, replace(base, dense_cov_scale=s)), NEES_TARGET))
+    everything = np.ones(len(errs), bool)
+    return FloorCalibration(cfg.floor_rad, cfg.floor_m, cfg.cov_scale, len(errs),
+                            nees(everything, None), nees(everything, cfg),
+                            cfg.dense_cov_scale, int(is_dense.sum()))
 
 
 def calibrated_odometry(train, camera: Camera, config: VOConfig = VOConfig()
