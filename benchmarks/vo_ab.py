@@ -29,16 +29,9 @@ from hybridloc.frontends.vo import mono as today_mono
 from hybridloc.frontends.vo import rgbd as today
 from hybridloc.io.datasets import read_tum_rgbd
 
-MODULES = {"rgbd": ("frontends/vo/rgbd.py", "RGBDOdometry", "VOConfig"),
-           "mono": ("frontends/vo/mono.py", "MonoOdometry", "MonoConfig")}
-
-
-def same(a, b) -> bool:
-    """Two odometry results equal to the bit (both None for a stream's first frame)."""
-    if a is None or b is None:
-        return a is None and b is None
-    return (a.ok, a.method, a.tracker) == (b.ok, b.method, b.tracker) and \
-        np.array_equal(a.R, b.R) and np.array_equal(a.t, b.t) and np.array_equal(a.cov, b.cov)
+#: --odometry: today's module, its path in the repository, the odometry and its config
+MODULES = {"rgbd": (today, "frontends/vo/rgbd.py", "RGBDOdometry", "VOConfig"),
+           "mono": (today_mono, "frontends/vo/mono.py", "MonoOdometry", "MonoConfig")}
 
 
 def difference(a, b) -> float:
@@ -55,6 +48,13 @@ def difference(a, b) -> float:
                float(np.abs(a.cov - b.cov).max()) / scale)
 
 
+def same(a, b) -> bool:
+    """Two odometry results equal to the bit, their tracker too (both None for a stream's
+    first frame)."""
+    return difference(a, b) == 0.0 and getattr(a, "tracker", None) == getattr(b, "tracker",
+                                                                               None)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("folders", nargs="+", type=Path)
@@ -64,8 +64,7 @@ def main() -> None:
     ap.add_argument("--reps", type=int, default=3)
     ap.add_argument("--odometry", choices=sorted(MODULES), default="rgbd")
     a = ap.parse_args()
-    path, cls, cfg = MODULES[a.odometry]
-    current = today if a.odometry == "rgbd" else today_mono
+    current, path, cls, cfg = MODULES[a.odometry]
     with tempfile.TemporaryDirectory() as tmp:
         earlier = load_at(a.ref, path, f"{a.odometry}_ref", Path(tmp))
         print(f"{'folder':<20}{a.ref + ' median':>16}{'today median':>14}"
