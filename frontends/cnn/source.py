@@ -28,7 +28,7 @@ from hybridloc.frontends.cnn.calibration import (
     calibrate_locator,
 )
 from hybridloc.frontends.cnn.fusion import MotionFusion, fuse_information
-from hybridloc.frontends.cnn.locator import GeometricLocator, LocatorConfig, LocatorResult
+from hybridloc.frontends.cnn.locator import Features, GeometricLocator, LocatorConfig, LocatorResult
 from hybridloc.frontends.cnn.retrieval import similar_poses
 from hybridloc.frontends.cnn.training import frame_range, load_model
 from hybridloc.frontends.vo.mono import calibrated_mono
@@ -201,18 +201,21 @@ class CNNLocalizer:
         assert self.fusion is not None
         secs = {s: 0.0 for s in CNN_STAGES}
         t0 = time.perf_counter()
+        gray = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)
+        # the query's SIFT does not depend on the retrieval: it runs on a worker while this
+        # thread runs the network (OpenCV and torch both release the GIL)
+        extraction = None if self._pool is None else self._pool.submit(self._extract, gray)
         # one torch thread: the network is small at its input size, and torch's OpenMP threads
         # otherwise wait for cores that OpenCV's and OpenBLAS's pools still hold from the
         # matching of the frame before (on 2 cores, 24-33 ms against 5-8 ms per frame)
+        t1 = time.perf_counter()
         desc = self.model.describe_images([rgb], threads=1)[0]
-        t1 = time.perf_counter()
-        secs["descriptor"] = t1 - t0
+        t2 = time.perf_counter()
+        secs["descriptor"] = t2 - t1
         cands = self.model.database.candidates(desc, k=c.candidates)
-        secs["retrieval"] = time.perf_counter() - t1
-        gray = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)
-        t1 = time.perf_counter()
-        q = self.locator.extract(gray)
-        secs["matching"] += time.perf_counter() - t1
+        secs["retrieval"] = time.perf_counter() - t2
+        q, extract_s = self._extract(gray) if extraction is None else extraction.result()
+        secs["matching"] += extract_s
         res, retrieved = self._locate(gray, q, cands, secs)
         if res.ok and res.cov is not None and self.calibration is not None and \
                 self.calibration is not NO_CALIBRATION:
@@ -245,6 +248,12 @@ class CNNLocalizer:
                          np.array([f.retrieved for f in frames], dtype=np.int64), ms, setup,
                          [f.measurement for f in frames],
                          float(np.mean([f.total_ms for f in frames])) if frames else 0.0)
+
+    def _extract(self, gray: np.ndarray) -> tuple[Features, float]:
+        """The query's features and the seconds they took."""
+        t0 = time.perf_counter()
+        q = self.locator.extract(gray)
+        return q, time.perf_counter() - t0
 
     def _locate(self, gray: np.ndarray, q, cands: list[int], secs: dict[str, float],
                 exclude: np.ndarray | None = None):
