@@ -102,7 +102,10 @@ def sample_pairs(poses: Trajectory, idx: np.ndarray, n: int, cfg: TrainConfig,
 def describe(net: Siamese, images: torch.Tensor, device: str = "cpu", batch: int = 64
              ) -> np.ndarray:
     """Descriptors (N, dim) of preprocessed images, in evaluation mode."""
-    net.eval()
+    if any(m.training for m in net.modules()):
+        # eval() walks and sets every module: about 1 ms of the 6 ms a query frame's network
+        # takes, so it is paid only when something is still in training mode
+        net.eval()
     out = []
     with torch.no_grad():
         for s in range(0, len(images), batch):
