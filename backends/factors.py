@@ -101,6 +101,14 @@ class GraphBuffer:
     def __len__(self) -> int:
         return len(self.valid)
 
+    def set_prior(self, k: int, R: np.ndarray, t: np.ndarray, cov: np.ndarray) -> None:
+        """Give frame k, already appended, the prior ``(R, t)`` with ``cov`` (a measurement
+        let in after its frame)."""
+        self.priors.R[k] = np.asarray(R, dtype=np.float64)
+        self.priors.t[k] = np.asarray(t, dtype=np.float64)
+        self.prior_covs[k] = np.asarray(cov, dtype=np.float64)
+        self.valid[k] = True
+
     def append(self, R: np.ndarray, t: np.ndarray, cov: np.ndarray, valid: bool, motion,
                timestamp: float, segment: int) -> int:
         """Add the next frame; returns its index."""
@@ -147,7 +155,7 @@ def frame_factors(g: GraphInput, k: int, robust: str = "none",
     :data:`VELOCITY_PRIOR_SIGMAS`; no motion input is used)."""
     if motion_factors == "wnoa":
         return _wnoa_frame_factors(g, k, robust, threshold, cv_acc)
-    factors: list[Any] = _prior_factor(g, k, robust, threshold)
+    factors: list[Any] = prior_factor(g, k, robust, threshold)
     m = g.motions[k]
     seg = g.priors.segments
     new_segment = k == 0 or seg[k] != seg[k - 1]
@@ -187,7 +195,7 @@ def frame_factors(g: GraphInput, k: int, robust: str = "none",
     return factors, linked
 
 
-def _prior_factor(g, k: int, robust: str, threshold: float) -> list:
+def prior_factor(g, k: int, robust: str, threshold: float) -> list:
     """Frame k's ``PriorFactorPose3`` (none when it has no prior)."""
     if not g.valid[k]:
         return []
@@ -211,7 +219,7 @@ def _wnoa_frame_factors(g, k: int, robust: str, threshold: float,
                         cv_acc: tuple[float, float]) -> tuple[list, bool]:
     """``frame_factors`` for ``wnoa``: the prior, and the white-noise-on-acceleration factor
     from ``(X(k-1), V(k-1))`` to ``(X(k), V(k))``, or a segment's first velocity prior."""
-    factors = _prior_factor(g, k, robust, threshold)
+    factors = prior_factor(g, k, robust, threshold)
     seg, ts = g.priors.segments, g.priors.timestamps
     if k == 0 or seg[k] != seg[k - 1]:
         sig = np.r_[[VELOCITY_PRIOR_SIGMAS[0]] * 3, [VELOCITY_PRIOR_SIGMAS[1]] * 3]

@@ -39,6 +39,7 @@ from hybridloc.backends.factors import (
     frame_graph,
     indeterminate_hint,
     poses_to_trajectory,
+    prior_factor,
 )
 from hybridloc.defaults import CV_ACC_ROT, CV_ACC_TRANS, HUBER_THRESHOLD
 from hybridloc.errors import BackendError, ConfigError
@@ -145,6 +146,29 @@ class SlidingWindowISAM2:
         cov = self.smoother.marginalCovariance(X(j)) if self.config.covariances else \
             np.full((6, 6), np.nan)
         return FrameEstimate(j, est.atPose3(X(j)), np.asarray(cov), self._anchors[j])
+
+    def add_priors(self, priors: list[tuple[int, np.ndarray, np.ndarray, np.ndarray]]
+                   ) -> list[int]:
+        """Priors ``(frame, R, t, cov)`` for frames added before without one (a measurement
+        let in after its frame), in one update of their own. Only frames still in the window
+        can take one: returns the frames that did."""
+        c = self.config
+        taken, graph = [], gtsam.NonlinearFactorGraph()
+        for j, R, t, cov in priors:
+            if j not in self._in_window or self.buffer.valid[j]:
+                continue
+            self.buffer.set_prior(j, R, t, cov)
+            for f in prior_factor(self.buffer, j, c.robust, c.robust_threshold):
+                graph.add(f)
+            taken.append(j)
+        if taken:
+            try:
+                self.smoother.update(graph, gtsam.Values(),
+                                     gtsam.FixedLagSmootherKeyTimestampMap())
+            except RuntimeError as e:
+                raise BackendError(f"iSAM2 could not solve: {indeterminate_hint(e)}",
+                                   frame=taken[0]) from None
+        return taken
 
     def add(self, R: np.ndarray, t: np.ndarray, cov: np.ndarray, valid: bool, motion,
             timestamp: float, segment: int) -> ISAM2Step:

@@ -81,6 +81,11 @@ class MeasurementPriors:
     N: the last N frames' (a burst of N/2 frames outvotes the filter); 0: none (the filter
     decides alone).
 
+    ``readmit``: when the consensus lets a measurement in, the filter that gated the earlier
+    ones was wrong: the gated measurements of the same chain that agree with it (carried to
+    its frame) are let in too, as priors of their own frames, where the streaming smoother
+    still holds them (its window).
+
     ``shared``: beta of the module docstring, added to the graph streams' covariances."""
 
     calibration: np.ndarray
@@ -88,6 +93,7 @@ class MeasurementPriors:
     gate: float = CHI2_6DOF_999
     consensus: int | None = None
     shared: float = 0.0
+    readmit: bool = True
 
     def __post_init__(self) -> None:
         W = np.asarray(self.calibration, dtype=np.float64).reshape(6, 6)
@@ -112,10 +118,11 @@ class MeasurementPriors:
     @classmethod
     def from_config(cls, calibration: Sequence[float] | None, inflation: float,
                     gate_quantile: float = PRIOR_GATE_QUANTILE, consensus: int | str = "all",
-                    shared: float = 0.0) -> "MeasurementPriors":
+                    shared: float = 0.0, readmit: bool = True) -> "MeasurementPriors":
         """From ``BackendConfig.prior_calibration`` (36 values, row-major; None: identity),
         ``prior_inflation``, ``prior_gate`` (a chi-square quantile; 1: no gate),
-        ``prior_consensus`` (``"all"`` or a number of frames) and ``prior_shared``."""
+        ``prior_consensus`` (``"all"`` or a number of frames), ``prior_shared`` and
+        ``prior_readmit``."""
         W = np.eye(6) if calibration is None else np.asarray(calibration, dtype=np.float64)
         if W.size != 36:
             raise ConfigError(f"prior_calibration needs 36 values (6x6), got {W.size}")
@@ -130,7 +137,7 @@ class MeasurementPriors:
             gate = float(chi2.ppf(gate_quantile, 6))
         return cls(W.reshape(6, 6), float(inflation), gate,
                    None if consensus == "all" else consensus,  # type: ignore[arg-type]
-                   shared)
+                   shared, bool(readmit))
 
     def frame_cov(self, base: np.ndarray) -> np.ndarray:
         """The error covariance of one frame whose measurement covariance is ``base`` (6x6):
@@ -164,20 +171,23 @@ def consensus_votes(z: tuple[np.ndarray, np.ndarray, np.ndarray],
     earlier frame's measurement carried to this frame, with its error covariance plus its motion
     chain's). Two agree where the squared Mahalanobis distance of ``Log(a^-1 b)`` under the
     sum of their covariances is at most ``gate``."""
+    return int(agreeing(z, others, gate).sum()), int(agreeing(estimate, others, gate).sum())
+
+
+def agreeing(a: tuple[np.ndarray, np.ndarray, np.ndarray],
+             others: tuple[np.ndarray, np.ndarray, np.ndarray], gate: float) -> np.ndarray:
+    """Which of ``others`` (stacked ``(R, t, cov)`` of one frame) agree with the pose ``a =
+    (R, t, cov)``: the squared Mahalanobis distance of ``Log(a^-1 b)`` under the sum of the two
+    covariances at most ``gate`` (bool (N,); none where a sum is singular)."""
     R, t, C = (np.asarray(x, dtype=np.float64) for x in others)
     if len(t) == 0:
-        return 0, 0
-
-    def agree(a) -> int:
-        d = local_coordinates(a[0], a[1], R, t)
-        S = C + a[2]
-        try:
-            m2 = np.einsum("ni,ni->n", d, np.linalg.solve(S, d[..., None])[..., 0])
-        except np.linalg.LinAlgError:
-            return 0
-        return int(np.sum(m2 <= gate))
-
-    return agree(z), agree(estimate)
+        return np.zeros(0, dtype=bool)
+    d = local_coordinates(a[0], a[1], R, t)
+    try:
+        m2 = np.einsum("ni,ni->n", d, np.linalg.solve(C + a[2], d[..., None])[..., 0])
+    except np.linalg.LinAlgError:
+        return np.zeros(len(t), dtype=bool)
+    return m2 <= gate
 
 
 @dataclass(frozen=True)

@@ -25,6 +25,7 @@ class EventKind(str, Enum):
     REANCHORED = "re-anchored"           # a smoother's frame had no prior and no motion factor
     PRIOR_GATED = "prior-gated"          # a raw measurement the filter's estimate ruled out
     PRIOR_CONSENSUS = "prior-consensus"  # ruled out by the filter, let in by the recent ones
+    PRIOR_READMITTED = "prior-readmitted"  # ruled out, let in later with a consensus it agrees with
 
 
 @dataclass(frozen=True)

@@ -82,6 +82,35 @@ def test_fixed_lag_with_long_window_equals_batch(rng):
     assert err(b.trajectory) < 0.8 * err(g.priors)
 
 
+def test_priors_added_late_are_the_graph_that_had_them_from_the_start(rng):
+    """Frames 10-14 streamed without priors, given them once frame 19 is in (a measurement let
+    in after its frame): the smoother ends where gtsam's batch optimum of the graph with every
+    prior is. Frames that left the window, or that have a prior, take none."""
+    from hybridloc.backends.factors import GraphBuffer
+    gt, g = chain(rng, 30)
+    s = SlidingWindowISAM2(ISAM2Config(lag_frames=100, relinearize_threshold=0.0,
+                                       final_iterations=5))
+    late = list(range(10, 15))
+    for k in range(30):
+        R, t, cov, valid, m, ts, seg = GraphBuffer.frame_of(g, k)
+        s.add(R, t, cov, valid and k not in late, m, ts, seg)
+        if k == 19:
+            assert s.add_priors([(j, g.priors.R[j], g.priors.t[j], g.prior_covs[j])
+                                 for j in late + [3]]) == late     # frame 3 has its prior
+    final = s.finish()
+    b = BatchSmoother().run(g).streams["batch"]
+    assert np.abs(np.array([f.pose.translation() for f in final]) - b.trajectory.t).max() < 1e-6
+    assert np.abs(np.array([f.pose.rotation().matrix() for f in final])
+                  - b.trajectory.R).max() < 1e-6
+    assert np.abs(np.array([f.cov for f in final]) - b.covs).max() < 1e-6
+    short = SlidingWindowISAM2(ISAM2Config(lag_frames=5))
+    for k in range(20):
+        R, t, cov, valid, m, ts, seg = GraphBuffer.frame_of(g, k)
+        short.add(R, t, cov, valid and k not in late, m, ts, seg)
+    assert short.add_priors([(j, g.priors.R[j], g.priors.t[j], g.prior_covs[j])
+                             for j in late]) == []                # frames 15-19 remain
+
+
 def test_long_window_equals_batch_on_the_oracle_default_graph(rng):
     """The oracle's default graph: a stiff chain (exact motion) and Huber on the priors, with
     two priors 0.3 m off so that the kernel is active."""

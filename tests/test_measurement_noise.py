@@ -259,6 +259,59 @@ def test_consensus_lets_in_what_a_filter_settled_on_a_wrong_start_gates_out():
     assert gated_all < gated0 / 2 and err_all < err0
 
 
+def test_readmission_lets_in_the_gated_measurements_the_consensus_agrees_with():
+    """The burst of the test above with every earlier measurement voting: when the consensus
+    lets a right measurement in, the right ones the filter gated before it are let in too,
+    each as its own frame's prior, where the smoother's 10-frame window still holds the frame:
+    exactly the gated frames of that window (they all agree), none older. The offline graph
+    input takes them as well, and the causal stream leaves the burst sooner (the burst's own
+    priors, marginalized by then, stay)."""
+    from hybridloc.app.localizer import Localizer
+    from hybridloc.app.pipeline import stream_frame
+    from hybridloc.frontends.pf.filter import preset
+    from hybridloc.io.streams import MeasurementStream
+    gt, meas, _ = relocalizer_stream(120, 0.8, seed=7)
+    burst = 15
+    R, t = retract(meas.R[:burst], meas.t[:burst], np.tile([0, 0, 0, 0.4, 0.0, 0.0], (burst, 1)))
+    meas.R[:burst], meas.t[:burst] = R, t
+    n = len(gt)
+    base = np.tile(np.diag([0.01 ** 2] * 3 + [0.02 ** 2] * 3), (n, 1, 1))
+    stream = MeasurementStream(meas, np.ones(n, bool), base, gt)
+    Li = np.diag(1 / np.sqrt(np.diag(base[0])))
+    W = Li @ SIGMA @ Li
+    runs = {}
+    for readmit in (False, True):
+        loc = Localizer(preset("default", n_particles=500), OracleMotion(gt, factor_std=3e-5),
+                        [SlidingWindowISAM2(ISAM2Config(lag_frames=10, robust="huber"))],
+                        "measurement", 0,
+                        prior_model=MeasurementPriors(0.5 * (W + W.T), 5.0, readmit=readmit))
+        for k in range(n):
+            loc.step(stream_frame(stream, k))
+        loc.finish()
+        ev = {j: e[0].kind.value for j, e in loc.events.get("priors", {}).items()}
+        err = np.linalg.norm(loc.streams()["isam2_causal"].trajectory.t - gt.t, axis=1)
+        runs[readmit] = (ev, err, loc.graph_input().valid)
+    ev0, err0, _ = runs[False]
+    ev1, err1, valid1 = runs[True]
+    # the first right measurement let in (the burst's own last frames may be let in as well,
+    # where the filter has begun to leave it)
+    first = min(j for j, v in ev1.items() if v == "prior-consensus" and j >= burst)
+    assert first == min(j for j, v in ev0.items() if v == "prior-consensus" and j >= burst)
+    readmitted = sorted(j for j, v in ev1.items() if v == "prior-readmitted")
+    gated_before = [j for j in range(burst, first) if ev0.get(j) == "prior-gated"]
+    assert len(gated_before) > 9                          # more than the window holds
+    # the window holds the 10 frames added last, first-10 .. first-1, when frame `first`'s
+    # measurement is let in (before the frame itself is added)
+    assert readmitted == [j for j in gated_before if j >= first - 10]
+    assert all(ev0[j] == "prior-gated" for j in readmitted)
+    assert valid1[readmitted].all()                       # the offline graph takes them too
+    assert not valid1[[j for j in gated_before if j < first - 10]].any()
+    # ten more right priors behind the estimate: nearer the truth on every frame after
+    after = slice(first, first + 40)
+    assert np.all(err1[after] < err0[after]) and err1[after].mean() < 0.92 * err0[after].mean()
+    assert np.all(err1[:first] == err0[:first])           # nothing changes before
+
+
 def _shared_bias_run(shared: float, gt: Trajectory, meas: Trajectory, base: np.ndarray,
                      W: np.ndarray, inflation: float, lag: int = 10):
     from hybridloc.app.pipeline import run_pipeline
@@ -404,7 +457,8 @@ def test_a_wrong_first_measurement_is_outvoted_at_the_third_frame():
     the new measurement and frame 1's stand against frame 0's, two to one, and it is let in;
     counting only the earlier ones (one to one) it stayed out until frame 3. The causal stream
     leaves the wrong start a frame sooner (its mean error lower), within 5 mm of the
-    earlier-only rule's where that one has caught up."""
+    earlier-only rule's where that one has caught up. (Readmission off, so that each frame's
+    event is its own vote's.)"""
     from hybridloc.app import localizer as L
     from hybridloc.app.pipeline import run_pipeline
     from hybridloc.frontends.pf.filter import ParticleFilterFrontend, preset
@@ -419,7 +473,7 @@ def test_a_wrong_first_measurement_is_outvoted_at_the_third_frame():
     W = Li @ SIGMA @ Li
 
     def run():
-        model = MeasurementPriors(0.5 * (W + W.T), 5.0)
+        model = MeasurementPriors(0.5 * (W + W.T), 5.0, readmit=False)
         r = run_pipeline(stream, OracleMotion(gt, factor_std=3e-5),
                          ParticleFilterFrontend(preset("default", n_particles=500)),
                          [SlidingWindowISAM2(ISAM2Config(lag_frames=10, robust="huber"))],

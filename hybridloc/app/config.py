@@ -167,6 +167,9 @@ class BackendConfig:
     at least one earlier one agreeing (the filter settled on a
     wrong start; see :class:`~hybridloc.backends.measurement_noise.MeasurementPriors`):
     ``all`` (the default), all of them vote; N, the last N frames'; 0, none.
+    ``prior_readmit``: when the consensus lets a measurement in, the earlier gated
+    measurements of its chain that agree with it are let in too, where the streaming smoother
+    still holds their frames (true, the default; false lets in the one measurement only).
     ``prior_shared``: beta >= 0, the fraction of one frame's error covariance that the frames of
     a segment share (a relocalizer's bias over a scene, which no averaging removes and no
     residual shows): added as ``beta S`` (``S`` the segment's mean frame error covariance) to
@@ -207,6 +210,7 @@ class BackendConfig:
     prior_gate: float = PRIOR_GATE_QUANTILE
     prior_consensus: int | str = "all"
     prior_shared: float | str = "auto"
+    prior_readmit: bool = True
 
 
 #: Motion sources whose graph takes measurement priors by default (``auto``): chosen over the
@@ -406,6 +410,8 @@ def _check_ranges(cfg: "RunConfig") -> None:
         ("backend", "prior_consensus", b.prior_consensus, b.prior_consensus == "all"
          or (isinstance(b.prior_consensus, int) and not isinstance(b.prior_consensus, bool)
              and b.prior_consensus >= 0), '"all" or a whole number of frames >= 0'),
+        ("backend", "prior_readmit", b.prior_readmit, isinstance(b.prior_readmit, bool),
+         "true or false"),
         ("backend", "prior_shared", b.prior_shared, b.prior_shared == "auto" or (
             not isinstance(b.prior_shared, (bool, str)) and isinstance(b.prior_shared, (int, float))
             and _non_negative(b.prior_shared)), '"auto" or a number >= 0'),

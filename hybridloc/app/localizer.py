@@ -34,7 +34,11 @@ from hybridloc.app.registry import make_backends, make_filter_config, prior_mode
 from hybridloc.app.sources import VO_SOURCES, cnn_settings, motion_source, vo_kind
 from hybridloc.backends.factors import GraphInput
 from hybridloc.backends.isam2 import FrameEstimate
-from hybridloc.backends.measurement_noise import MeasurementPriors, consensus_votes
+from hybridloc.backends.measurement_noise import (
+    MeasurementPriors,
+    agreeing,
+    consensus_votes,
+)
 from hybridloc.defaults import CHI2_6DOF_999
 from hybridloc.errors import ConfigError, InputError
 from hybridloc.events import Event, EventKind
@@ -222,6 +226,10 @@ class Localizer:
         self._frame_cov_sums: dict[int, tuple[np.ndarray, int]] = {}
         #: frame -> (R, t, one frame's error covariance) of its measurement
         self._measurements: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
+        # gated measurements let in later (frame -> the frame whose consensus let it in), and
+        # per frame let in by the consensus, the gated ones it would readmit
+        self._readmitted: dict[int, int] = {}
+        self._readmit: dict[int, list[int]] = {}
         self._chains: dict[int, tuple[int, np.ndarray, np.ndarray, np.ndarray]] = {}
         self.pf = ParticleFilter(filter_config, seed=seed, report_updates=priors == "update")
         self.tracker = FilterTracker(self.pf, motion)
@@ -411,6 +419,8 @@ class Localizer:
             if z is None:
                 return e.R, e.t, e.cov, False
             R, t, frame_cov = z
+            if j in self._readmitted:
+                return R, t, self.prior_model.inflation * frame_cov, True
             d = local_coordinates(e.R, e.t, R, t)
             try:
                 m2 = float(d @ np.linalg.solve(e.cov + frame_cov, d))
@@ -457,12 +467,23 @@ class Localizer:
         window = self.prior_model.consensus
         if window == 0:
             return False
-        cid, Rj, tj, Sj = self._chain(j)
+        cid = self._chain(j)[0]
         first = cid if window is None else max(cid, j - window)
         frames = [i for i in range(first, j) if i in self._measurements]
         if not frames:
             return False
-        # measurement i carried to frame j: z_i C_i^-1 C_j (C: the pose on the chain)
+        votes_z, votes_filter = consensus_votes(z, (e.R, e.t, e.cov), self._carried(frames, j),
+                                                self.prior_model.gate)
+        # each side counts the measurements behind it: the filter's earlier ones that agree
+        # with it, and z with the earlier ones that agree with z
+        return votes_z >= 1 and votes_z + 1 > votes_filter
+
+    def _carried(self, frames: list[int], j: int
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The measurements of ``frames`` (earlier frames of frame j's motion chain) carried to
+        frame j: ``z_i C_i^-1 C_j`` (C: the pose on the chain), each with its frame's error
+        covariance plus the chain's between the two frames; stacked ``(R, t, cov)``."""
+        _, Rj, tj, Sj = self._chain(j)
         Ci = [self._chain(i) for i in frames]
         Rz = np.array([self._measurements[i][0] for i in frames])
         tz = np.array([self._measurements[i][1] for i in frames])
@@ -470,11 +491,24 @@ class Localizer:
         Rm, tm = compose(Rz, tz, Rc, tc)
         cov = np.array([self._measurements[i][2] for i in frames]) + \
             (Sj - np.array([c[3] for c in Ci]))
-        votes_z, votes_filter = consensus_votes(z, (e.R, e.t, e.cov), (Rm, tm, cov),
-                                                self.prior_model.gate)
-        # each side counts the measurements behind it: the filter's earlier ones that agree
-        # with it, and z with the earlier ones that agree with z
-        return votes_z >= 1 and votes_z + 1 > votes_filter
+        return Rm, tm, cov
+
+    def _readmissions(self, j: int) -> list[int]:
+        """The gated measurements that frame j's, let in by the consensus, readmits
+        (``prior_model.readmit``): those of its motion chain that agree with it, carried to
+        frame j (the vote that let it in says the filter that gated them was wrong). Computed
+        once per frame; empty for any other frame."""
+        ev = self.events.get("priors", {})
+        if not self.prior_model.readmit or ev.get(j) != [Event(EventKind.PRIOR_CONSENSUS)]:
+            return []
+        if j not in self._readmit:
+            cid = self._chain(j)[0]
+            gated = [i for i in range(cid, j) if ev.get(i) == [Event(EventKind.PRIOR_GATED)]
+                     and i in self._measurements]
+            agree = agreeing(self._measurements[j], self._carried(gated, j),
+                             self.prior_model.gate) if gated else []
+            self._readmit[j] = [i for i, ok in zip(gated, agree) if ok]
+        return self._readmit[j]
 
     def _shared(self, frame: int) -> np.ndarray | None:
         """What the graph streams add to frame ``frame``'s covariance: the error its segment's
@@ -487,6 +521,14 @@ class Localizer:
 
     def _smooth(self, b: StreamingBackend, j: int, out: dict[str, list[PoseEstimate]]) -> None:
         R, t, cov, valid = self._prior(j)
+        late = self._readmissions(j)
+        if late and hasattr(b, "add_priors"):
+            # the smoother takes those whose frames it still holds
+            infl = self.prior_model.inflation
+            for i in b.add_priors([(i, self._measurements[i][0], self._measurements[i][1],
+                                    infl * self._measurements[i][2]) for i in late]):
+                self._readmitted[i] = j
+                self.events.setdefault("priors", {})[i] = [Event(EventKind.PRIOR_READMITTED)]
         rec = self.recorder
         s = b.add(R, t, cov, valid, self.motions[j], rec.timestamps[j], rec.segments[j])
         name = b.backend_name

@@ -114,7 +114,7 @@ def prior_model(backend: BackendConfig) -> MeasurementPriors:
     assert not isinstance(backend.prior_shared, str)
     return MeasurementPriors.from_config(backend.prior_calibration, backend.prior_inflation,
                                          backend.prior_gate, backend.prior_consensus,
-                                         backend.prior_shared)
+                                         backend.prior_shared, backend.prior_readmit)
 
 
 def make_backends(cfg: RunConfig) -> list:
