@@ -214,6 +214,20 @@ def test_consensus_votes_are_the_agreements_under_the_summed_covariances(rng):
     assert consensus_votes(z, est, empty, 22.458) == (0, 0)
 
 
+def burst_stream(n: int, burst: int, seed: int):
+    """A relocalizer stream (``relocalizer_stream`` with rho 0.8) whose first ``burst``
+    measurements are 0.4 m off, consistent among themselves as a relocalizer's wrong burst is:
+    ground truth, the measurement stream and W, the errors whitened by its covariance."""
+    from hybridloc.io.streams import MeasurementStream
+    gt, meas, _ = relocalizer_stream(n, 0.8, seed=seed)
+    R, t = retract(meas.R[:burst], meas.t[:burst], np.tile([0, 0, 0, 0.4, 0.0, 0.0], (burst, 1)))
+    meas.R[:burst], meas.t[:burst] = R, t
+    base = np.tile(np.diag([0.01 ** 2] * 3 + [0.02 ** 2] * 3), (n, 1, 1))
+    Li = np.diag(1 / np.sqrt(np.diag(base[0])))
+    W = Li @ SIGMA @ Li
+    return gt, MeasurementStream(meas, np.ones(n, bool), base, gt), 0.5 * (W + W.T)
+
+
 def test_consensus_lets_in_what_a_filter_settled_on_a_wrong_start_gates_out():
     """A sequence that starts with 15 measurements 0.4 m off (consistent among themselves, as
     a relocalizer's wrong burst is), then right ones: the filter settles on the burst and the
@@ -223,20 +237,13 @@ def test_consensus_lets_in_what_a_filter_settled_on_a_wrong_start_gates_out():
     the causal stream after the burst is nearer the ground truth."""
     from hybridloc.app.pipeline import run_pipeline
     from hybridloc.frontends.pf.filter import ParticleFilterFrontend, preset
-    from hybridloc.io.streams import MeasurementStream
-    gt, meas, motions = relocalizer_stream(200, 0.8, seed=7)
     burst = 15
-    R, t = retract(meas.R[:burst], meas.t[:burst], np.tile([0, 0, 0, 0.4, 0.0, 0.0], (burst, 1)))
-    meas.R[:burst], meas.t[:burst] = R, t
+    gt, stream, W = burst_stream(200, burst, seed=7)
     n = len(gt)
-    base = np.tile(np.diag([0.01 ** 2] * 3 + [0.02 ** 2] * 3), (n, 1, 1))
-    stream = MeasurementStream(meas, np.ones(n, bool), base, gt)
     oracle = OracleMotion(gt, factor_std=3e-5)
-    Li = np.diag(1 / np.sqrt(np.diag(base[0])))
-    W = Li @ SIGMA @ Li                          # the errors whitened by the base covariance
     results = {}
     for window in (0, 10, None):
-        model = MeasurementPriors(0.5 * (W + W.T), 5.0, consensus=window)
+        model = MeasurementPriors(W, 5.0, consensus=window)
         r = run_pipeline(stream, oracle, ParticleFilterFrontend(preset("default",
                                                                        n_particles=500)),
                          [SlidingWindowISAM2(ISAM2Config(lag_frames=10, robust="huber"))],
@@ -269,22 +276,15 @@ def test_readmission_lets_in_the_gated_measurements_the_consensus_agrees_with():
     from hybridloc.app.localizer import Localizer
     from hybridloc.app.pipeline import stream_frame
     from hybridloc.frontends.pf.filter import preset
-    from hybridloc.io.streams import MeasurementStream
-    gt, meas, _ = relocalizer_stream(120, 0.8, seed=7)
     burst = 15
-    R, t = retract(meas.R[:burst], meas.t[:burst], np.tile([0, 0, 0, 0.4, 0.0, 0.0], (burst, 1)))
-    meas.R[:burst], meas.t[:burst] = R, t
+    gt, stream, W = burst_stream(120, burst, seed=7)
     n = len(gt)
-    base = np.tile(np.diag([0.01 ** 2] * 3 + [0.02 ** 2] * 3), (n, 1, 1))
-    stream = MeasurementStream(meas, np.ones(n, bool), base, gt)
-    Li = np.diag(1 / np.sqrt(np.diag(base[0])))
-    W = Li @ SIGMA @ Li
     runs = {}
     for readmit in (False, True):
         loc = Localizer(preset("default", n_particles=500), OracleMotion(gt, factor_std=3e-5),
                         [SlidingWindowISAM2(ISAM2Config(lag_frames=10, robust="huber"))],
                         "measurement", 0,
-                        prior_model=MeasurementPriors(0.5 * (W + W.T), 5.0, readmit=readmit))
+                        prior_model=MeasurementPriors(W, 5.0, readmit=readmit))
         for k in range(n):
             loc.step(stream_frame(stream, k))
         loc.finish()
@@ -462,18 +462,10 @@ def test_a_wrong_first_measurement_is_outvoted_at_the_third_frame():
     from hybridloc.app import localizer as L
     from hybridloc.app.pipeline import run_pipeline
     from hybridloc.frontends.pf.filter import ParticleFilterFrontend, preset
-    from hybridloc.io.streams import MeasurementStream
-    gt, meas, _ = relocalizer_stream(60, 0.8, seed=3)
-    R, t = retract(meas.R[:1], meas.t[:1], np.array([[0, 0, 0, 0.4, 0.0, 0.0]]))
-    meas.R[:1], meas.t[:1] = R, t
-    n = len(gt)
-    base = np.tile(np.diag([0.01 ** 2] * 3 + [0.02 ** 2] * 3), (n, 1, 1))
-    stream = MeasurementStream(meas, np.ones(n, bool), base, gt)
-    Li = np.diag(1 / np.sqrt(np.diag(base[0])))
-    W = Li @ SIGMA @ Li
+    gt, stream, W = burst_stream(60, 1, seed=3)
 
     def run():
-        model = MeasurementPriors(0.5 * (W + W.T), 5.0, readmit=False)
+        model = MeasurementPriors(W, 5.0, readmit=False)
         r = run_pipeline(stream, OracleMotion(gt, factor_std=3e-5),
                          ParticleFilterFrontend(preset("default", n_particles=500)),
                          [SlidingWindowISAM2(ISAM2Config(lag_frames=10, robust="huber"))],
