@@ -20,6 +20,11 @@ from hybridloc.app.sources import seven_scenes_stream
 from hybridloc.evaluation.metrics import frame_errors, running_mean_error
 
 
+def _as_written(x: float) -> float:
+    """``x`` at the precision summary.csv writes its numbers with (6 significant digits)."""
+    return float(f"{x:.6g}")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("sweep", type=Path)
@@ -47,9 +52,12 @@ def main() -> None:
         max_r = max(float(r["translation_max_ratio"]) for r in rs)
         c_mean = max(float(r["translation_mean"]) for r in rs)
         c_max = max(float(r["translation_max"]) for r in rs)
+        # summary.csv holds the causal errors to 6 significant digits: the reference is
+        # compared at the same precision (a sequence's first frame, where both are the raw
+        # measurement, read 0.149572 against 0.1495717 before)
         ok = {"mean <= raw/2": bool(mean_r <= 0.5), "worst <= raw/3": bool(max_r <= 1 / 3),
-              "mean <= reference": bool(c_mean <= ref.mean()),
-              "worst <= reference": bool(c_max <= ref.max())}
+              "mean <= reference": bool(c_mean <= _as_written(ref.mean())),
+              "worst <= reference": bool(c_max <= _as_written(ref.max()))}
         held += all(ok.values())
         report[name] = {"seeds": len(rs), "mean_ratio": mean_r, "max_ratio": max_r,
                         "causal_mean": c_mean, "causal_max": c_max,
