@@ -230,6 +230,7 @@ class Localizer:
         # per frame let in by the consensus, the gated ones it would readmit
         self._readmitted: dict[int, int] = {}
         self._readmit: dict[int, list[int]] = {}
+        self._gated: dict[int, None] = {}            # the gated frames, in order (a set)
         self._chains: dict[int, tuple[int, np.ndarray, np.ndarray, np.ndarray]] = {}
         self.pf = ParticleFilter(filter_config, seed=seed, report_updates=priors == "update")
         self.tracker = FilterTracker(self.pf, motion)
@@ -429,6 +430,7 @@ class Localizer:
             if not m2 <= self.prior_model.gate:
                 if not self._outvotes_filter(j, (R, t, frame_cov), e):
                     self.events.setdefault("priors", {})[j] = [Event(EventKind.PRIOR_GATED)]
+                    self._gated.setdefault(j)
                     return e.R, e.t, e.cov, False
                 self.events.setdefault("priors", {})[j] = [Event(EventKind.PRIOR_CONSENSUS)]
             return R, t, self.prior_model.inflation * frame_cov, True
@@ -503,8 +505,13 @@ class Localizer:
             return []
         if j not in self._readmit:
             cid = self._chain(j)[0]
-            gated = [i for i in range(cid, j) if ev.get(i) == [Event(EventKind.PRIOR_GATED)]
-                     and i in self._measurements]
+            gated = []
+            for i in reversed(self._gated):          # the chain's, newest first
+                if i < cid:
+                    break
+                if i < j and ev.get(i) == [Event(EventKind.PRIOR_GATED)]:
+                    gated.append(i)
+            gated.reverse()
             agree = agreeing(self._measurements[j], self._carried(gated, j),
                              self.prior_model.gate) if gated else []
             self._readmit[j] = [i for i, ok in zip(gated, agree) if ok]
