@@ -137,10 +137,15 @@ class VOConfig:
             raise ConfigError(f"VOConfig.klt_confirm_gate must be > 0, got "
                               f"{self.klt_confirm_gate!r}")
 
+    def floor_covariance(self) -> np.ndarray:
+        """The floor as a covariance (6x6, gtsam chart): ``floor_rad**2`` on each rotation
+        axis, ``floor_m**2`` on each translation axis."""
+        return np.diag([self.floor_rad ** 2] * 3 + [self.floor_m ** 2] * 3)
+
     def stated_covariance(self, fit: np.ndarray) -> np.ndarray:
         """The covariance a pose is stated with: the fit's (6x6, gtsam chart) scaled by
         ``cov_scale`` plus the floor per rotation and translation axis."""
-        return self.cov_scale * fit + np.diag([self.floor_rad ** 2] * 3 + [self.floor_m ** 2] * 3)
+        return self.cov_scale * fit + self.floor_covariance()
 
     def stated_dense_covariance(self, fit: np.ndarray, d: np.ndarray) -> np.ndarray:
         """The covariance a pose of the dense search is stated with, ``d`` its difference from
@@ -150,8 +155,7 @@ class VOConfig:
         least that much is not known (without the term, rendered room 1's query pairs had a
         mean NEES of 14.5, the dense poses 0.5-0.7 mm off reaching 67-75 each:
         docs/RESULTS.md section 6)."""
-        return self.dense_cov_scale * fit + np.outer(d, d) + \
-            np.diag([self.floor_rad ** 2] * 3 + [self.floor_m ** 2] * 3)
+        return self.dense_cov_scale * fit + np.outer(d, d) + self.floor_covariance()
 
     def confirm_covariance(self, fit: np.ndarray) -> np.ndarray:
         """The covariance the KLT confirmation gate takes for a pose: the stated one, but never
@@ -159,8 +163,7 @@ class VOConfig:
         outputs, mostly dense poses that are more accurate than the KLT pose being checked:
         taken into the gate, it rejected correct KLT poses (sub-millimetre from the dense
         pose) on a fifth to a third of the rendered pairs, which then paid for SIFT."""
-        return max(1.0, self.cov_scale) * fit + \
-            np.diag([self.floor_rad ** 2] * 3 + [self.floor_m ** 2] * 3)
+        return max(1.0, self.cov_scale) * fit + self.floor_covariance()
 
 
 TRACKERS = ("klt", "sift")

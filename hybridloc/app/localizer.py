@@ -126,7 +126,9 @@ class StepResult:
 @runtime_checkable
 class StreamingBackend(Protocol):
     """A smoother fed one frame at a time (``isam2``): streams ``<name>_causal``,
-    ``<name>_lagged`` and ``<name>_smoothed``."""
+    ``<name>_lagged`` and ``<name>_smoothed``. Optional: ``add_priors(list of (frame, R, t,
+    cov)) -> frames taken`` for measurements let in after their frame (readmission; a
+    backend without it gets none)."""
 
     backend_name: str
 
@@ -226,9 +228,9 @@ class Localizer:
         self._frame_cov_sums: dict[int, tuple[np.ndarray, int]] = {}
         #: frame -> (R, t, one frame's error covariance) of its measurement
         self._measurements: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
-        # gated measurements let in later (frame -> the frame whose consensus let it in), and
-        # per frame let in by the consensus, the gated ones it would readmit
-        self._readmitted: dict[int, int] = {}
+        # gated measurements let in later, and per frame let in by the consensus, the gated
+        # ones it would readmit
+        self._readmitted: set[int] = set()
         self._readmit: dict[int, list[int]] = {}
         self._gated: dict[int, None] = {}            # the gated frames, in order (a set)
         self._chains: dict[int, tuple[int, np.ndarray, np.ndarray, np.ndarray]] = {}
@@ -534,7 +536,7 @@ class Localizer:
             infl = self.prior_model.inflation
             for i in b.add_priors([(i, self._measurements[i][0], self._measurements[i][1],
                                     infl * self._measurements[i][2]) for i in late]):
-                self._readmitted[i] = j
+                self._readmitted.add(i)
                 self.events.setdefault("priors", {})[i] = [Event(EventKind.PRIOR_READMITTED)]
         rec = self.recorder
         s = b.add(R, t, cov, valid, self.motions[j], rec.timestamps[j], rec.segments[j])
