@@ -9,9 +9,11 @@ writes one report folder per motion.
 ``--model DIR`` takes a model this script trained before (``OUT/model``) instead of training;
 ``--cnn-cov-calibration none|scale`` keeps the CNN's fit covariance or scales it instead of the
 default floor learned on held-out training frames, ``--priors posterior|update`` overrides the
-graph's priors (default: each motion's own). The last lines give, per motion, the range over the
-runs of the causal and lagged median translation over the unfused median, and what limits them:
-the unfused stream's mean world-frame error over the query frames (its bias, which no relative
+graph's priors (default: each motion's own), ``--prior-shared training`` measures the share of
+the error a stretch of frames has in common on the training part (``[backend] prior_shared``;
+default 0.07 with measurement priors). The last lines give, per motion, the range over the runs
+of the causal and lagged median translation over the unfused median, and what limits them: the
+unfused stream's mean world-frame error over the query frames (its bias, which no relative
 motion can see) and the running mean of its raw errors along the ground-truth chain
 (``running_mean_error``, the simplest causal estimator with exact motion). ``--train-seed``
 trains another model (the spread over training seeds is the one that matters here: one sequence,
@@ -61,6 +63,9 @@ def main() -> None:
     ap.add_argument("--cnn-cov-calibration", default=InputConfig().cnn_cov_calibration,
                     choices=["none", "floor", "scale"])
     ap.add_argument("--priors", default="auto", choices=["auto", "posterior", "update"])
+    ap.add_argument("--prior-shared", default="auto",
+                    help='[backend] prior_shared: "auto", "training" (measured on held-out '
+                         "stretches of the training part) or a number")
     ap.add_argument("--train-seed", type=int, default=TrainConfig().seed)
     ap.add_argument("--vo-tracker", default=MotionConfig().vo_tracker, choices=["klt", "sift"],
                     help="the RGB-D odometry's points ([motion] vo_tracker)")
@@ -75,7 +80,9 @@ def main() -> None:
     hist = None if a.model else \
         train(a.data, model, NetConfig(), TrainConfig(epochs=a.epochs, seed=a.train_seed),
               resume=False, fraction=(0.0, a.train_fraction))["history"]
-    stream = CNNMeasurements(a.data, model, CNNConfig(cov_calibration=a.cnn_cov_calibration),
+    shared = a.prior_shared if a.prior_shared in ("auto", "training") else float(a.prior_shared)
+    stream = CNNMeasurements(a.data, model, CNNConfig(cov_calibration=a.cnn_cov_calibration,
+                                                      shared_calibration=shared == "training"),
                              progress=True,
                              fraction=(a.train_fraction, 1.0), odometry=odometry or None,
                              vo_tracker=a.vo_tracker).load()
@@ -94,7 +101,8 @@ def main() -> None:
         cfg = RunConfig(InputConfig(images=str(a.data), model=str(model)),
                         MotionConfig(motion, rot_std=0.3, trans_std=0.2,
                                      vo_tracker=a.vo_tracker), FilterConfig("cnn", {}),
-                        BackendConfig(["isam2"], lag_frames=10, priors=a.priors), a.runs, 0)
+                        BackendConfig(["isam2"], lag_frames=10, priors=a.priors,
+                                      prior_shared=shared), a.runs, 0)
         doc = run_experiment(cfg, stream, a.out / motion, title=f"TUM fr1/rpy, CNN, {motion}",
                              extra_timings=extra)
         summary["motions"][motion] = {

@@ -17,6 +17,7 @@ from hybridloc.app.pipeline import evaluate, run_pipeline
 from hybridloc.app.registry import make_backends, make_frontend, prior_model
 from hybridloc.app.sources import FileMeasurements, make_motion
 from hybridloc.cli.main import main
+from hybridloc.errors import ConfigError
 from hybridloc.io.trajectory import read_tum
 
 STATS = {"min", "max", "mean", "var", "median", "rmse"}
@@ -497,6 +498,35 @@ def test_prior_gate_one_gates_nothing(floor_dir, tmp_path):
     doc = json.loads((out / "metrics.json").read_text())
     assert "priors" not in doc["events"].get("0", {})
     assert config_mod.load(out / "config.toml").backend.prior_gate == 1.0
+
+
+def test_prior_shared_training_takes_the_share_the_cnn_measured(floor_dir):
+    """``prior_shared = "training"`` becomes the beta the CNN stream measured on its training
+    part (what config.toml then records), the default where it measured none, and is refused
+    without an image run (the check names the setting)."""
+    from dataclasses import replace
+
+    from hybridloc.app.config import PRIOR_SHARED
+    from hybridloc.app.experiment import decide_prior_shared, prepare_config
+    base = RunConfig(InputConfig(fused=str(floor_dir / "fused.npy"),
+                                 groundtruth=str(floor_dir / "groundtruth.npy")),
+                     MotionConfig("oracle"), FilterConfig("paper", {"n_particles": 100}),
+                     BackendConfig(["isam2"], prior_shared="training"))
+    with pytest.raises(ConfigError, match="prior_shared.*image run"):
+        prepare_config(base)
+    cfg = resolve_config(replace(base, input=replace(base.input, images="imgs", model="m",
+                                                     fused=None, groundtruth=None)))
+    assert cfg.backend.prior_shared == "training"
+    stream = FileMeasurements(base.input).load()
+    with pytest.raises(ConfigError, match="training part"):
+        decide_prior_shared(cfg, stream)
+    stream.info["cnn_shared_calibration"] = {"beta": 0.21, "block_shares": [0.2, 0.21, 0.3],
+                                             "block_frames": [12, 12, 11]}
+    assert decide_prior_shared(cfg, stream).backend.prior_shared == 0.21
+    stream.info["cnn_shared_calibration"]["beta"] = None
+    assert decide_prior_shared(cfg, stream).backend.prior_shared == PRIOR_SHARED
+    other = replace(cfg, backend=replace(cfg.backend, prior_shared=0.1))
+    assert decide_prior_shared(other, stream) is other
 
 
 def test_too_few_measured_frames_take_posteriors_and_no_shared_error(floor_dir):

@@ -9,7 +9,10 @@ import pytest
 from hybridloc.errors import ConfigError
 from hybridloc.frontends.cnn.calibration import (
     CHI2_6DOF_MEDIAN,
+    SHARED_MIN_FRAMES,
+    block_share,
     floor_from_errors,
+    held_out_blocks,
     held_out_frames,
     scale_from_errors,
 )
@@ -67,6 +70,48 @@ def test_held_out_masks_cover_the_window_of_their_own_segment():
     assert np.flatnonzero(mask).tolist() == [20, 21, 22, 23, 24]
 
 
+def test_block_share_recovers_a_shared_offset_and_ignores_wrong_places(rng):
+    """Blocks whose errors are one offset b plus independent noise of variance s2 per axis:
+    the share is |b|^2 / (|b|^2 + 3 s2) (the expected ratio less the 1/n of independent
+    errors; within the draws' spread over many blocks); without an offset it is near 0; a
+    wrong place (1 m off) in a block does not move it; too few frames give NaN."""
+    def draw(b, n=40, s=0.01):
+        return b + rng.normal(0.0, s, (n, 3))
+    b = np.array([0.01, -0.005, 0.005])          # |b|^2 = 1.5e-4 against 3e-4: 1/3
+    want = (b ** 2).sum() / ((b ** 2).sum() + 3 * 0.01 ** 2)
+    got = [block_share(draw(b)) for _ in range(300)]
+    assert np.mean(got) == pytest.approx(want, abs=0.03)
+    none = [block_share(draw(np.zeros(3))) for _ in range(300)]
+    assert np.mean(none) < 0.02
+    shares = []
+    for _ in range(50):
+        e = draw(b)
+        clean = block_share(e)
+        e[0] = [1.0, 0.0, 0.0]
+        shares.append((clean, block_share(e)))
+    a = np.array(shares)
+    assert np.median(np.abs(a[:, 1] - a[:, 0])) < 0.03
+    assert np.isnan(block_share(draw(b, n=SHARED_MIN_FRAMES - 1)))
+
+
+def test_held_out_blocks_are_contiguous_stretches_of_their_own_segment():
+    """30 frames of one segment and 10 of another at 10 Hz, 4 blocks: runs of 10 frames, each
+    masking its own stretch padded by 0.15 s in its segment only; at most 4 picks per block."""
+    ts = np.r_[np.arange(30) * 0.1, np.arange(10) * 0.1]
+    seg = np.r_[[0] * 30, [1] * 10]
+    blocks = held_out_blocks(ts, seg, 4, per_block=4, pad_s=0.15)
+    assert len(blocks) == 4
+    for frames, mask in blocks:
+        assert len(frames) <= 4 and mask[frames].all()
+        assert len(set(seg[frames])) == 1 and (seg[mask] == seg[frames[0]]).all()
+    frames, mask = blocks[1]                     # frames 10-19 of segment 0, padded by 1 frame
+    assert frames.min() >= 10 and frames.max() <= 19
+    assert np.flatnonzero(mask).tolist() == list(range(9, 21))
+    frames, mask = blocks[3]
+    assert set(frames) <= set(range(30, 40))
+    assert np.flatnonzero(mask).tolist() == list(range(30, 40))
+
+
 def test_calibrated_localizer_states_its_covariance(tmp_path):
     """On a rendered room: with ``floor`` the unfused poses are those without, and each
     covariance is the fit's plus the learned floor; the held-out frames never use themselves."""
@@ -100,3 +145,13 @@ def test_calibrated_localizer_states_its_covariance(tmp_path):
     assert not r.ok and "no retrieval candidate" in r.reason
     with pytest.raises(ConfigError, match="cov_calibration"):
         CNNLocalizer(model, CNNConfig(cov_calibration="median"))
+    # the shared-error calibration measures on held-out stretches and changes no pose
+    shared = CNNLocalizer(model, CNNConfig(cov_calibration="none", shared_calibration=True,
+                                           cov_calibration_window_s=0.1))
+    sh_res = shared.localize(sub)
+    sc = shared.shared
+    assert sc is not None and len(sc.shares) == len(sc.localized)
+    assert all(0.0 <= x <= 1.0 for x in sc.shares)
+    assert np.isnan(sc.beta) if len(sc.shares) < 2 else sc.beta == np.median(sc.shares)
+    for a, b in zip(plain.unfused, sh_res.unfused):
+        assert a.ok == b.ok and (not a.ok or np.array_equal(a.t, b.t))

@@ -150,3 +150,97 @@ def calibrate_locator(loc, frames: int = 40, window_s: float = 1.0, mode: str = 
     return LocatorCalibration(fr, fm, sc, len(picks), len(errs), float(np.median(before)),
                               float(np.median(after)), float(before.mean()),
                               float(after.mean()))
+
+
+#: Blocks of training frames the shared-error calibration holds out (:func:`calibrate_shared`),
+#: and the most frames of each it localizes (evenly spaced in the block).
+SHARED_BLOCKS = 5
+SHARED_FRAMES_PER_BLOCK = 12
+#: The fewest localized frames a block's share is measured from.
+SHARED_MIN_FRAMES = 5
+#: A block's errors beyond this many times their median norm are gross failures, left out of
+#: its share (a few wrong places would otherwise make the mean).
+SHARED_TRIM = 3.0
+
+
+@dataclass(frozen=True)
+class SharedCalibration:
+    """The share of a frame's translation error that a stretch of frames held out from the map
+    has in common (``beta``, what ``prior_shared`` states; NaN where fewer than two blocks
+    gave one), each block's share and its localized frames."""
+
+    beta: float
+    shares: tuple[float, ...]
+    localized: tuple[int, ...]
+
+    def as_dict(self) -> dict:
+        """What a run records (NaN as None)."""
+        return {"beta": self.beta if np.isfinite(self.beta) else None,
+                "block_shares": list(self.shares), "block_frames": list(self.localized)}
+
+
+def held_out_blocks(timestamps: np.ndarray, segments: np.ndarray, blocks: int,
+                    per_block: int, pad_s: float) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Contiguous stretches of training frames: each segment's frames, in time order, cut into
+    runs of ``len(timestamps) / blocks`` frames (about ``blocks`` stretches in all; a
+    segment's last, shorter run joins the one before it). Each stretch gives up to
+    ``per_block`` evenly spaced frames of it, and the mask of the frames they may not use: its
+    segment from ``pad_s`` s before the stretch's first frame to ``pad_s`` s after its last."""
+    size = max(len(timestamps) // max(blocks, 1), SHARED_MIN_FRAMES)
+    out = []
+    for s in np.unique(segments):
+        idx = np.flatnonzero(segments == s)
+        idx = idx[np.argsort(timestamps[idx], kind="stable")]
+        n_runs = max(len(idx) // size, 1)
+        for inside in np.array_split(idx, n_runs):
+            if len(inside) < SHARED_MIN_FRAMES:
+                continue
+            a, b = timestamps[inside].min() - pad_s, timestamps[inside].max() + pad_s
+            mask = (segments == s) & (timestamps >= a) & (timestamps <= b)
+            pick = np.unique(np.linspace(0, len(inside) - 1, min(per_block, len(inside)))
+                             .round().astype(int))
+            out.append((inside[pick], mask))
+    return out
+
+
+def block_share(errors: np.ndarray) -> float:
+    """One block's shared share from its world-frame translation errors (N, 3): ``|mean|^2 /
+    mean(|e|^2)`` over the errors within :data:`SHARED_TRIM` times their median norm, less
+    ``1/n`` (what n independent errors give), at least 0. NaN below
+    :data:`SHARED_MIN_FRAMES` errors."""
+    e = np.asarray(errors, dtype=np.float64).reshape(-1, 3)
+    norm = np.linalg.norm(e, axis=1)
+    e = e[norm <= SHARED_TRIM * np.median(norm)] if len(e) else e
+    if len(e) < SHARED_MIN_FRAMES:
+        return float("nan")
+    share = float((e.mean(0) ** 2).sum() / max((e ** 2).sum(1).mean(), 1e-300))
+    return max(0.0, share - 1.0 / len(e))
+
+
+def calibrate_shared(loc, blocks: int = SHARED_BLOCKS, per_block: int = SHARED_FRAMES_PER_BLOCK,
+                     pad_s: float = 1.0) -> SharedCalibration:
+    """Measure on the training part of a :class:`~hybridloc.frontends.cnn.source.CNNLocalizer`
+    what its query frames share in error: a query is a stretch of frames the map does not
+    hold, so whole stretches of training frames (:func:`held_out_blocks`) are localized
+    against the map without them. The errors of frames held out one at a time with their
+    neighbours share almost nothing, because the frames around the gap keep each pose tied to
+    nearby keyframes. A stretch shares the offset of the map around it. ``beta``: the median
+    of the blocks' shares (:func:`block_share`), in the world frame, where such an offset is
+    one vector. The query frames' ground truth is never read."""
+    train = loc.train
+    ts = np.array([f.timestamp for f in train.frames], dtype=np.float64)
+    seg = np.array([f.segment for f in train.frames])
+    gt = loc.model.database.poses
+    shares, counts = [], []
+    for frames, mask in held_out_blocks(ts, seg, blocks, per_block, pad_s):
+        errs = []
+        for j in frames:
+            res = loc.locate_raw(train.image(int(j)), exclude=mask)
+            if res.ok:
+                errs.append(res.t - gt.t[j])
+        share = block_share(np.array(errs)) if errs else float("nan")
+        if np.isfinite(share):
+            shares.append(share)
+            counts.append(len(errs))
+    beta = float(np.median(shares)) if len(shares) >= 2 else float("nan")
+    return SharedCalibration(beta, tuple(shares), tuple(counts))

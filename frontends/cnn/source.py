@@ -25,7 +25,9 @@ from hybridloc.errors import ConfigError, InputError
 from hybridloc.frontends.cnn.calibration import (
     NO_CALIBRATION,
     LocatorCalibration,
+    SharedCalibration,
     calibrate_locator,
+    calibrate_shared,
 )
 from hybridloc.frontends.cnn.fusion import MotionFusion, fuse_information
 from hybridloc.frontends.cnn.locator import Features, GeometricLocator, LocatorConfig, LocatorResult
@@ -67,7 +69,11 @@ class CNNConfig:
     per rotation and translation axis is added to every unfused covariance) or ``scale`` (the
     fit's covariance is scaled), learned on ``cov_calibration_frames`` held-out training frames,
     each without the map's frames within ``cov_calibration_window_s`` s of it
-    (:mod:`hybridloc.frontends.cnn.calibration`; docs/RESULTS.md measures both)."""
+    (:mod:`hybridloc.frontends.cnn.calibration`; docs/RESULTS.md measures both);
+    ``shared_calibration``: also measure, on stretches of training frames held out from the map,
+    the share of the error that a query's frames have in common
+    (:func:`~hybridloc.frontends.cnn.calibration.calibrate_shared`; ``prior_shared =
+    "training"`` takes it)."""
 
     candidates: int = 5
     select: str = "fuse"
@@ -80,6 +86,7 @@ class CNNConfig:
     cov_calibration: str = "none"
     cov_calibration_frames: int = 40
     cov_calibration_window_s: float = 1.0
+    shared_calibration: bool = False
 
 
 @dataclass
@@ -158,6 +165,7 @@ class CNNLocalizer:
             raise ConfigError(f"cov_calibration must be one of {', '.join(COV_CALIBRATIONS)}, "
                               f"got {config.cov_calibration!r}")
         self.calibration: LocatorCalibration | None = None
+        self.shared: SharedCalibration | None = None
 
     def begin(self, progress: bool = False) -> float:
         """Prepare for a query sequence: the database frames' SIFT features and the
@@ -171,6 +179,8 @@ class CNNLocalizer:
             self.calibration = NO_CALIBRATION if c.cov_calibration == "none" else \
                 calibrate_locator(self, c.cov_calibration_frames, c.cov_calibration_window_s,
                                   c.cov_calibration)
+        if c.shared_calibration and self.shared is None:
+            self.shared = calibrate_shared(self, pad_s=c.cov_calibration_window_s)
         self.fusion = MotionFusion(np.diag([c.rot_std ** 2] * 3 + [c.trans_std ** 2] * 3))
         return time.perf_counter() - t0
 
@@ -409,6 +419,7 @@ class CNNMeasurements:
                 "cnn_database_features_s": res.setup_seconds,
                 "cnn_cov_calibration": None if loc.calibration in (None, NO_CALIBRATION)
                 else loc.calibration.as_dict(),
+                "cnn_shared_calibration": None if loc.shared is None else loc.shared.as_dict(),
                 "retrieval_recall_at_1": None if gt is None else _recall(loc, res, gt)}
         odo = None
         asked = self.odometry if isinstance(self.odometry, tuple) else (self.odometry,)

@@ -176,8 +176,11 @@ class BackendConfig:
     the graph streams' covariances, which then state what a chain of biased measurements can
     know; the estimates do not change. 0 adds nothing; ``auto`` (the default) is
     :data:`PRIOR_SHARED` with measurement priors and 0 with any other (chosen by
-    leave-one-scene-out on the 7-Scenes relocalizers, docs/RESULTS.md section 8). A number
-    above 0 needs measurement priors.
+    leave-one-scene-out on the 7-Scenes relocalizers, docs/RESULTS.md section 8);
+    ``training`` (image runs) measures beta on the model's training part: stretches of
+    training frames held out from the map, localized, and the share of their error they have
+    in common (:func:`~hybridloc.frontends.cnn.calibration.calibrate_shared`; config.toml
+    records the number). A number above 0 needs measurement priors.
     ``motion_factors``: ``between`` (a ``BetweenFactorPose3`` per motion input),
     ``constant-velocity`` (zero-acceleration factors over three frames, velocity change
     ``cv_acc_rot`` rad/s and ``cv_acc_trans`` m/s per sqrt(s)), ``both``, or ``wnoa`` (that
@@ -222,6 +225,8 @@ MEASUREMENT_PRIOR_SOURCES = ("oracle", "vo", "vo-rgbd")
 #: shared 7-Scenes streams (isam2_causal ANEES; 0.07 on three of the four splits, 0.1 on the
 #: fourth), docs/RESULTS.md section 8.
 PRIOR_SHARED = 0.07
+#: ``prior_shared`` measured on the CNN model's training part (an image run).
+PRIOR_SHARED_TRAINING = "training"
 
 
 def resolve_backend(backend: BackendConfig, motion_source: str) -> BackendConfig:
@@ -412,12 +417,15 @@ def _check_ranges(cfg: "RunConfig") -> None:
              and b.prior_consensus >= 0), '"all" or a whole number of frames >= 0'),
         ("backend", "prior_readmit", b.prior_readmit, isinstance(b.prior_readmit, bool),
          "true or false"),
-        ("backend", "prior_shared", b.prior_shared, b.prior_shared == "auto" or (
+        ("backend", "prior_shared", b.prior_shared,
+         b.prior_shared in ("auto", PRIOR_SHARED_TRAINING) or (
             not isinstance(b.prior_shared, (bool, str)) and isinstance(b.prior_shared, (int, float))
-            and _non_negative(b.prior_shared)), '"auto" or a number >= 0'),
+            and _non_negative(b.prior_shared)),
+         f'"auto", "{PRIOR_SHARED_TRAINING}" or a number >= 0'),
         ("backend", "prior_shared", b.prior_shared, b.prior_shared in (0, "auto")
          or b.priors in ("auto", "measurement"), "0 or auto unless priors are measurement "
          "priors"),
+
         ("backend", "prior_calibration", b.prior_calibration,
          b.prior_calibration is None or len(b.prior_calibration) == 36, "36 values (6x6)"),
     ]

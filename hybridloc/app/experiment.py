@@ -27,7 +27,7 @@ from typing import Any, Callable, Sequence
 import numpy as np
 
 from hybridloc.app import config as cfgmod
-from hybridloc.app.config import RunConfig
+from hybridloc.app.config import PRIOR_SHARED, PRIOR_SHARED_TRAINING, RunConfig
 from hybridloc.app.localizer import PRIORS
 from hybridloc.app.pipeline import (
     MeasurementStream,
@@ -80,6 +80,9 @@ def prepare_config(cfg: RunConfig) -> RunConfig:
                               "vo-rgbd also their depth)")
     if cfg.backend.priors not in PRIORS:
         raise ConfigError(f"backend priors must be one of {PRIORS}, got {cfg.backend.priors!r}")
+    if cfg.backend.prior_shared == PRIOR_SHARED_TRAINING and not cfg.input.images:
+        raise ConfigError(f'prior_shared = "{PRIOR_SHARED_TRAINING}" is measured on a CNN '
+                          "model's training part: it needs an image run (--images)")
     return cfg
 
 
@@ -110,6 +113,28 @@ def motion_known_ahead(source: str, motion) -> bool:
         r is not None and r.scale_free for r in motion.results)
 
 
+def decide_prior_shared(cfg: RunConfig, stream: MeasurementStream) -> RunConfig:
+    """``cfg`` with ``prior_shared = "training"`` replaced by the share the CNN measured on its
+    training part (``stream.info["cnn_shared_calibration"]``, :mod:`hybridloc.app.sources`),
+    or by :data:`~hybridloc.app.config.PRIOR_SHARED` with a warning where too few held-out
+    stretches gave one. Otherwise unchanged."""
+    b = cfg.backend
+    if b.prior_shared != PRIOR_SHARED_TRAINING:
+        return cfg
+    cal = stream.info.get("cnn_shared_calibration")
+    if cal is None:
+        raise ConfigError('prior_shared = "training" is measured by the CNN frontend on its '
+                          "training part: an image run (--images) with this setting")
+    beta = cal.get("beta")
+    if beta is None:
+        log.warning("prior_shared: fewer than two stretches of the training part were "
+                    "localized; taking the default %g", PRIOR_SHARED)
+        beta = PRIOR_SHARED
+    log.info("prior_shared %.3f, measured on the training part (block shares %s)", beta,
+             " ".join(f"{x:.3f}" for x in cal.get("block_shares", [])))
+    return replace(cfg, backend=replace(b, prior_shared=float(beta)))
+
+
 def decide_prior_noise(cfg: RunConfig, stream: MeasurementStream) -> RunConfig:
     """``cfg`` with ``prior_calibration``/``prior_inflation`` measured from the stream against
     its motion chain (:func:`~hybridloc.backends.measurement_noise.estimate_measurement_noise`)
@@ -118,7 +143,9 @@ def decide_prior_noise(cfg: RunConfig, stream: MeasurementStream) -> RunConfig:
     A stream with fewer than ``MIN_FRAMES`` measured frames, or metric odometry that is partly
     monocular, takes the filter's posteriors instead, and ``prior_shared`` 0 (it describes the
     measurements' shared error; a warning; config.toml records both).
+    ``prior_shared = "training"`` becomes its measured value first (:func:`decide_prior_shared`).
     Otherwise unchanged."""
+    cfg = decide_prior_shared(cfg, stream)
     b = cfg.backend
     if b.priors != "measurement" or b.prior_noise_source == "config":
         return cfg

@@ -111,7 +111,11 @@ def prior_model(backend: BackendConfig) -> MeasurementPriors:
     if backend.prior_shared == "auto":
         raise ConfigError("prior_shared is still 'auto': resolve the configuration first "
                           "(hybridloc.app.config.resolve)")
-    assert not isinstance(backend.prior_shared, str)
+    if isinstance(backend.prior_shared, str):
+        raise ConfigError(f"prior_shared is still {backend.prior_shared!r}: it is measured on "
+                          "the CNN's training part when the stream is loaded "
+                          "(hybridloc.app.experiment.decide_prior_noise); give the number an "
+                          "earlier run's config.toml recorded")
     return MeasurementPriors.from_config(backend.prior_calibration, backend.prior_inflation,
                                          backend.prior_gate, backend.prior_consensus,
                                          backend.prior_shared, backend.prior_readmit)

@@ -8,13 +8,19 @@ Measurement frames without ground truth are dropped, and counted in ``info``.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Iterable
 
 import numpy as np
 
-from hybridloc.app.config import InputConfig, MotionConfig, RunConfig, dense_first
+from hybridloc.app.config import (
+    PRIOR_SHARED_TRAINING,
+    InputConfig,
+    MotionConfig,
+    RunConfig,
+    dense_first,
+)
 from hybridloc.errors import ConfigError, InputError
 from hybridloc.evaluation.metrics import umeyama
 from hybridloc.extras import require_extra
@@ -325,7 +331,9 @@ def load_stream(cfg: RunConfig, device: str = "cpu", progress: bool = True
         raise ConfigError("--images needs --model (a folder of 'hybridloc train')")
     if not Path(cfg.input.images).is_dir():
         raise InputError("folder not found", cfg.input.images)
-    cnn = cnn_settings(cfg.input)
+    # prior_shared = "training": the CNN measures it on its training part (decide_prior_noise)
+    cnn = replace(cnn_settings(cfg.input),
+                  shared_calibration=cfg.backend.prior_shared == PRIOR_SHARED_TRAINING)
     stream = CNNMeasurements(cfg.input.images, cfg.input.model, cnn, device, progress,
                              max_unmatched=cfg.input.max_unmatched,
                              odometry=vo_kind(cfg.motion.source)
