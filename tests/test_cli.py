@@ -500,6 +500,34 @@ def test_prior_gate_one_gates_nothing(floor_dir, tmp_path):
     assert config_mod.load(out / "config.toml").backend.prior_gate == 1.0
 
 
+def test_a_config_file_that_names_no_preset_keeps_the_image_run_defaults(tmp_path):
+    """--images without a preset or motion named anywhere takes the 'cnn' preset and the
+    image folder's own motion; a config file that names neither (here only a [backend] key)
+    must not turn them into the file defaults ('default', oracle), and one that names them
+    keeps them."""
+    from hybridloc.cli.main import build_parser
+    from hybridloc.cli.run import config_from_args
+    from hybridloc.simulation.synth import SynthConfig, synthesize
+    syn = tmp_path / "syn"
+    synthesize(syn, SynthConfig(frames=10, seed=1), progress=False)
+    part = tmp_path / "part.toml"
+    part.write_text("[backend]\nlag_frames = 12\n")
+    named = tmp_path / "named.toml"
+    named.write_text('[filter]\npreset = "default"\n[motion]\nsource = "constant-velocity"\n')
+    parser = build_parser()
+
+    def cfg(*extra):
+        return config_from_args(parser.parse_args(["run", "--images", str(syn / "query"),
+                                                   "--model", str(tmp_path), "--out",
+                                                   str(tmp_path / "o"), *extra]))
+    plain, partial = cfg(), cfg("--config", str(part))
+    assert plain.filter.preset == partial.filter.preset == "cnn"
+    assert plain.motion.source == partial.motion.source == "vo"
+    assert partial.backend.lag_frames == 12
+    given = cfg("--config", str(named))
+    assert given.filter.preset == "default" and given.motion.source == "constant-velocity"
+
+
 def test_prior_shared_training_takes_the_share_the_cnn_measured(floor_dir):
     """``prior_shared = "training"`` becomes the beta the CNN stream measured on its training
     part (what config.toml then records), the default where it measured none, and is refused

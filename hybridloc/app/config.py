@@ -493,6 +493,15 @@ def load(path: str | Path) -> RunConfig:
         raise ConfigError(f"{path}: not valid TOML ({e})") from None
 
 
+def named_keys(path: str | Path) -> set[tuple[str | None, str]]:
+    """The ``(section, key)`` pairs a TOML run configuration gives (section None for the top
+    level): what a file names, as opposed to what its defaults fill in."""
+    with open(path, "rb") as f:
+        d = tomllib.load(f)
+    return {(k, kk) for k, v in d.items() if isinstance(v, dict) for kk in v} | \
+        {(None, k) for k, v in d.items() if not isinstance(v, dict)}
+
+
 def to_dict(cfg: RunConfig) -> dict[str, Any]:
     d = dataclasses.asdict(cfg)
     f = d.pop("filter")

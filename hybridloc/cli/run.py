@@ -96,6 +96,7 @@ def config_from_args(args) -> C.RunConfig:
         raise ConfigError("--pf-backend is now --pf-engine (the particle filter's array engine; "
                           "'backend' names the graph smoothers)")
     cfg = C.load(args.config) if args.config else C.RunConfig()
+    named = C.named_keys(args.config) if args.config else set()
     sections: dict[str | None, dict] = {"input": {}, "motion": {}, "filter": {}, "backend": {},
                                         None: {}}
     for flag, (section, name) in FLAG_FIELDS.items():
@@ -117,8 +118,10 @@ def config_from_args(args) -> C.RunConfig:
     # CNN streams come with sharp per-frame covariances: without a preset named on the command
     # line or in a config file, --images runs take the 'cnn' preset (the 'default' preset's
     # 1000 particles collapse under them)
-    preset = args.preset or (cfg.filter.preset if args.config or not args.images else "cnn")
-    if args.images and not args.config and "source" not in sections["motion"]:
+    images = args.images or ("input", "images") in named
+    preset = args.preset or (cfg.filter.preset if ("filter", "preset") in named or not images
+                             else "cnn")
+    if args.images and ("motion", "source") not in named and "source" not in sections["motion"]:
         # image runs measure their own motion: RGB-D odometry where every frame has depth (it
         # measured better than constant velocity, docs/RESULTS.md section 6), else constant
         # velocity; never the oracle by default (it reads ground truth)
