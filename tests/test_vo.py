@@ -537,6 +537,43 @@ def test_live_localizer_with_odometry_equals_the_offline_run(rendered, model):
         loc2.step(Frame(ts[1], image=ds.image(1)))
 
 
+def test_prior_shared_measured_on_the_training_part(rendered, model, tmp_path):
+    """``prior_shared = "training"`` in a config file: the image run measures beta on held-out
+    stretches of the model's training part, records that number in config.toml (the block
+    shares in metrics.json), and a live localizer from the same config measures the same
+    beta; a rerun of the recorded config.toml gives the same poses and covariances."""
+    from hybridloc import Localizer
+    from hybridloc.app import config as C
+    shared = tmp_path / "shared.toml"
+    shared.write_text('[backend]\nprior_shared = "training"\n')
+    out = tmp_path / "run"
+    assert main(["run", "--config", str(shared), "--images", str(rendered / "query"),
+                 "--model", str(model), "--motion", "vo", "--backend", "isam2", "--out",
+                 str(out), "--quiet"]) == 0
+    doc = json.loads((out / "metrics.json").read_text())
+    cal = doc["info"]["cnn_shared_calibration"]
+    cfg = C.load(out / "config.toml")
+    beta = cfg.backend.prior_shared
+    assert isinstance(beta, float) and beta >= 0
+    assert beta == (cal["beta"] if cal["beta"] is not None else C.PRIOR_SHARED)
+    assert len(cal["block_shares"]) == len(cal["block_frames"])
+    live = Localizer.from_config(replace_shared(cfg))
+    assert live.prior_model.shared == beta
+    rerun = tmp_path / "rerun"
+    assert main(["run", "--config", str(out / "config.toml"), "--out", str(rerun),
+                 "--quiet"]) == 0
+    a, b = (np.loadtxt(d / "run_000" / "isam2_causal.txt") for d in (out, rerun))
+    assert np.array_equal(a, b)
+    ca, cb = (np.load(d / "run_000" / "isam2_causal_cov.npy") for d in (out, rerun))
+    assert np.array_equal(ca, cb, equal_nan=True)      # the recorded beta states the same
+
+
+def replace_shared(cfg):
+    """``cfg`` with ``prior_shared`` back to "training" (what the user's file said)."""
+    from dataclasses import replace
+    return replace(cfg, backend=replace(cfg.backend, prior_shared="training"))
+
+
 def test_vo_motion_through_the_cli(rendered, model, tmp_path):
     out = tmp_path / "run"
     assert main(["run", "--images", str(rendered / "query"), "--model", str(model), "--motion",

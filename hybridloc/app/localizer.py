@@ -29,7 +29,13 @@ from typing import TYPE_CHECKING, Protocol, Sequence, runtime_checkable
 
 import numpy as np
 
-from hybridloc.app.config import RunConfig, dense_first, resolve
+from hybridloc.app.config import (
+    PRIOR_SHARED,
+    PRIOR_SHARED_TRAINING,
+    RunConfig,
+    dense_first,
+    resolve,
+)
 from hybridloc.app.registry import make_backends, make_filter_config, prior_model
 from hybridloc.app.sources import VO_SOURCES, cnn_settings, motion_source, vo_kind
 from hybridloc.backends.factors import GraphInput
@@ -280,7 +286,15 @@ class Localizer:
         if model:
             require_extra("cnn", "a localizer of image frames (a model folder)")
             from hybridloc.frontends.cnn.source import CNNLocalizer
-            cnn = CNNLocalizer(model, cnn_settings(cfg.input), device)
+            shared = cfg.backend.prior_shared == PRIOR_SHARED_TRAINING
+            cnn = CNNLocalizer(model, replace(cnn_settings(cfg.input), shared_calibration=shared),
+                               device)
+            if shared:
+                # measured on the model's training part before the first frame (begin() once)
+                cnn.begin()
+                assert cnn.shared is not None
+                beta = cnn.shared.beta if np.isfinite(cnn.shared.beta) else PRIOR_SHARED
+                cfg = replace(cfg, backend=replace(cfg.backend, prior_shared=float(beta)))
         odometry: RGBDOdometry | MonoOdometry | None = None
         if motion is None and cfg.motion.source in VO_SOURCES:
             from hybridloc.frontends.vo.mono import calibrated_mono
