@@ -545,6 +545,9 @@ def test_prior_shared_training_takes_the_share_the_cnn_measured(floor_dir):
     cfg = resolve_config(replace(base, input=replace(base.input, images="imgs", model="m",
                                                      fused=None, groundtruth=None)))
     assert cfg.backend.prior_shared == "training"
+    with pytest.raises(ConfigError, match="shared error of measurement priors.*update"):
+        prepare_config(replace(cfg, motion=replace(cfg.motion, source="constant-velocity"),
+                               backend=replace(cfg.backend, priors="auto")))
     stream = FileMeasurements(base.input).load()
     with pytest.raises(ConfigError, match="training part"):
         decide_prior_shared(cfg, stream)

@@ -80,9 +80,14 @@ def prepare_config(cfg: RunConfig) -> RunConfig:
                               "vo-rgbd also their depth)")
     if cfg.backend.priors not in PRIORS:
         raise ConfigError(f"backend priors must be one of {PRIORS}, got {cfg.backend.priors!r}")
-    if cfg.backend.prior_shared == PRIOR_SHARED_TRAINING and not cfg.input.images:
-        raise ConfigError(f'prior_shared = "{PRIOR_SHARED_TRAINING}" is measured on a CNN '
-                          "model's training part: it needs an image run (--images)")
+    if cfg.backend.prior_shared == PRIOR_SHARED_TRAINING:
+        if not cfg.input.images:
+            raise ConfigError(f'prior_shared = "{PRIOR_SHARED_TRAINING}" is measured on a CNN '
+                              "model's training part: it needs an image run (--images)")
+        if cfg.backend.priors != "measurement":
+            raise ConfigError(f'prior_shared = "{PRIOR_SHARED_TRAINING}" states the shared error '
+                              f"of measurement priors; this run's priors are "
+                              f"{cfg.backend.priors!r} (--motion {cfg.motion.source})")
     return cfg
 
 
