@@ -25,11 +25,15 @@ translation]`` chart at the estimate (``x_true = x Exp(xi)``).
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from hybridloc.lie.geometry import local_coordinates
 from hybridloc.numerics import bisect_decreasing, robust_std
+
+if TYPE_CHECKING:
+    from hybridloc.io.trajectory import Trajectory
 
 #: chi-square's median for 6 degrees of freedom: what the median NEES of consistent poses is
 CHI2_6DOF_MEDIAN = 5.348120627447116
@@ -118,15 +122,20 @@ def scale_from_errors(errs: np.ndarray, covs: np.ndarray) -> float:
     return max(1.0, med / CHI2_6DOF_MEDIAN)
 
 
+def _training_frames(loc) -> tuple[np.ndarray, np.ndarray, "Trajectory"]:
+    """The timestamps (s), segments and ground-truth poses of a localizer's training frames."""
+    train = loc.train
+    return (np.array([f.timestamp for f in train.frames], dtype=np.float64),
+            np.array([f.segment for f in train.frames]), loc.model.database.poses)
+
+
 def calibrate_locator(loc, frames: int = 40, window_s: float = 1.0, mode: str = "scale"
                       ) -> LocatorCalibration:
     """Learn the floor of a :class:`~hybridloc.frontends.cnn.source.CNNLocalizer` on its
     training frames (see the module's text): ``frames`` held-out frames, each localized
     without the map's frames within ``window_s`` s of it."""
     train = loc.train
-    ts = np.array([f.timestamp for f in train.frames], dtype=np.float64)
-    seg = np.array([f.segment for f in train.frames])
-    gt = loc.model.database.poses
+    ts, seg, gt = _training_frames(loc)
     errs, covs = [], []
     picks = held_out_frames(ts, seg, frames, window_s)
     for j, mask in picks:
@@ -228,9 +237,7 @@ def calibrate_shared(loc, blocks: int = SHARED_BLOCKS, per_block: int = SHARED_F
     of the blocks' shares (:func:`block_share`), in the world frame, where such an offset is
     one vector. The query frames' ground truth is never read."""
     train = loc.train
-    ts = np.array([f.timestamp for f in train.frames], dtype=np.float64)
-    seg = np.array([f.segment for f in train.frames])
-    gt = loc.model.database.poses
+    ts, seg, gt = _training_frames(loc)
     shares, counts = [], []
     for frames, mask in held_out_blocks(ts, seg, blocks, per_block, pad_s):
         errs = []

@@ -21,6 +21,7 @@ Unknown keys are errors (:class:`~hybridloc.errors.ConfigError`) naming the key.
 from __future__ import annotations
 
 import dataclasses
+import logging
 import math
 import sys
 from dataclasses import dataclass, field, fields, replace
@@ -38,6 +39,8 @@ from hybridloc.defaults import (
 from hybridloc.errors import ConfigError
 from hybridloc.frontends.pf.filter import PFConfig
 from hybridloc.io.files import check_regular_file
+
+log = logging.getLogger("hybridloc")
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -227,6 +230,17 @@ MEASUREMENT_PRIOR_SOURCES = ("oracle", "vo", "vo-rgbd")
 PRIOR_SHARED = 0.07
 #: ``prior_shared`` measured on the CNN model's training part (an image run).
 PRIOR_SHARED_TRAINING = "training"
+
+
+def measured_prior_shared(beta: float | None) -> float:
+    """The ``prior_shared`` a run takes from the CNN's measurement on its training part
+    (``PRIOR_SHARED_TRAINING``): ``beta``, or :data:`PRIOR_SHARED` with a warning where none
+    was measured (None or NaN: fewer than two held-out stretches localized)."""
+    if beta is None or not math.isfinite(beta):
+        log.warning("prior_shared: fewer than two stretches of the training part were "
+                    "localized; taking the default %g", PRIOR_SHARED)
+        return PRIOR_SHARED
+    return float(beta)
 
 
 def resolve_backend(backend: BackendConfig, motion_source: str) -> BackendConfig:
@@ -425,7 +439,6 @@ def _check_ranges(cfg: "RunConfig") -> None:
         ("backend", "prior_shared", b.prior_shared, b.prior_shared in (0, "auto")
          or b.priors in ("auto", "measurement"), "0 or auto unless priors are measurement "
          "priors"),
-
         ("backend", "prior_calibration", b.prior_calibration,
          b.prior_calibration is None or len(b.prior_calibration) == 36, "36 values (6x6)"),
     ]
@@ -480,24 +493,27 @@ def from_dict(d: dict[str, Any]) -> RunConfig:
     return cfg
 
 
-def load(path: str | Path) -> RunConfig:
-    """Read a TOML run configuration."""
+def _read_toml(path: str | Path) -> dict[str, Any]:
     path = Path(path)
     try:
         check_regular_file(path)
         with open(path, "rb") as f:
-            return from_dict(tomllib.load(f))
+            return tomllib.load(f)
     except FileNotFoundError:
         raise ConfigError(f"{path}: config file not found") from None
     except tomllib.TOMLDecodeError as e:
         raise ConfigError(f"{path}: not valid TOML ({e})") from None
 
 
+def load(path: str | Path) -> RunConfig:
+    """Read a TOML run configuration."""
+    return from_dict(_read_toml(path))
+
+
 def named_keys(path: str | Path) -> set[tuple[str | None, str]]:
     """The ``(section, key)`` pairs a TOML run configuration gives (section None for the top
     level): what a file names, as opposed to what its defaults fill in."""
-    with open(path, "rb") as f:
-        d = tomllib.load(f)
+    d = _read_toml(path)
     return {(k, kk) for k, v in d.items() if isinstance(v, dict) for kk in v} | \
         {(None, k) for k, v in d.items() if not isinstance(v, dict)}
 

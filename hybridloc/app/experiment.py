@@ -27,7 +27,7 @@ from typing import Any, Callable, Sequence
 import numpy as np
 
 from hybridloc.app import config as cfgmod
-from hybridloc.app.config import PRIOR_SHARED, PRIOR_SHARED_TRAINING, RunConfig
+from hybridloc.app.config import PRIOR_SHARED_TRAINING, RunConfig
 from hybridloc.app.localizer import PRIORS
 from hybridloc.app.pipeline import (
     MeasurementStream,
@@ -130,14 +130,10 @@ def decide_prior_shared(cfg: RunConfig, stream: MeasurementStream) -> RunConfig:
     if cal is None:
         raise ConfigError('prior_shared = "training" is measured by the CNN frontend on its '
                           "training part: an image run (--images) with this setting")
-    beta = cal.get("beta")
-    if beta is None:
-        log.warning("prior_shared: fewer than two stretches of the training part were "
-                    "localized; taking the default %g", PRIOR_SHARED)
-        beta = PRIOR_SHARED
+    beta = cfgmod.measured_prior_shared(cal.get("beta"))
     log.info("prior_shared %.3f, measured on the training part (block shares %s)", beta,
              " ".join(f"{x:.3f}" for x in cal.get("block_shares", [])))
-    return replace(cfg, backend=replace(b, prior_shared=float(beta)))
+    return replace(cfg, backend=replace(b, prior_shared=beta))
 
 
 def decide_prior_noise(cfg: RunConfig, stream: MeasurementStream) -> RunConfig:

@@ -30,10 +30,10 @@ from typing import TYPE_CHECKING, Protocol, Sequence, runtime_checkable
 import numpy as np
 
 from hybridloc.app.config import (
-    PRIOR_SHARED,
     PRIOR_SHARED_TRAINING,
     RunConfig,
     dense_first,
+    measured_prior_shared,
     resolve,
 )
 from hybridloc.app.registry import make_backends, make_filter_config, prior_model
@@ -293,8 +293,8 @@ class Localizer:
                 # measured on the model's training part before the first frame (begin() once)
                 cnn.begin()
                 assert cnn.shared is not None
-                beta = cnn.shared.beta if np.isfinite(cnn.shared.beta) else PRIOR_SHARED
-                cfg = replace(cfg, backend=replace(cfg.backend, prior_shared=float(beta)))
+                cfg = replace(cfg, backend=replace(
+                    cfg.backend, prior_shared=measured_prior_shared(cnn.shared.beta)))
         odometry: RGBDOdometry | MonoOdometry | None = None
         if motion is None and cfg.motion.source in VO_SOURCES:
             from hybridloc.frontends.vo.mono import calibrated_mono
