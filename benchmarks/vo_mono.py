@@ -8,7 +8,7 @@ perfect and 3-12 is the issue's calibration target, as for the RGB-D odometry).
 Beside it, as a reference, OpenCV 5's ``cv2.slam.VisualOdometry`` (SIFT, brute-force matcher,
 default parameters): its per-frame relative rotation and direction, from ``getLastPose``.
 
-    python benchmarks/vo_mono.py FOLDER [FOLDER ...] [--frames 100] [--opencv]
+    python benchmarks/vo_mono.py FOLDER [FOLDER ...] [--frames 100] [--opencv] [--threads 1]
 
 FOLDER: a ``hybridloc synth`` output (calibrated on ``train``, measured on ``query``) or a TUM
 folder such as ``../shared/data/tum_fr1_rpy_10hz`` (calibrated on its first ``--split``).
@@ -121,8 +121,11 @@ def main() -> None:
     ap.add_argument("--feature-width", type=int, default=MonoConfig().feature_width)
     ap.add_argument("--opencv", action="store_true",
                     help="also cv2.slam.VisualOdometry as it comes")
+    ap.add_argument("--threads", type=int, default=1,
+                    help="OpenCV's worker threads (1: the odometry alone on one core, as beside "
+                         "the CNN in the localizer; 2: both cores of this machine)")
     a = ap.parse_args()
-    cv2.setNumThreads(1)
+    cv2.setNumThreads(a.threads)
     head = ("| folder | estimator | pairs | failed | rotation only | rot med / p90 (deg) | "
             "dir med / p90 (deg, pairs) | NEES (6 ideal) | ms/frame |")
     print(head)

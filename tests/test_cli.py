@@ -212,6 +212,11 @@ def test_a_stream_with_unestimated_frames_is_written_and_read_back_alike(floor_d
         nees.append(e @ np.linalg.solve(covs[k], e))
     assert res["n_frames"] == 47 and res["covariances"].endswith("isam2_causal_cov.npy")
     assert res["nees"]["anees"] == pytest.approx(np.mean(nees), rel=1e-4)
+    from scipy.stats import chi2
+    n_eff = 47 / res["nees"]["tau"]                     # the correlated bounds' definition
+    assert res["nees"]["n_effective"] == pytest.approx(n_eff)
+    assert res["nees"]["anees_bounds_correlated"] == pytest.approx(
+        [chi2.ppf(0.025, 6 * n_eff) / n_eff, chi2.ppf(0.975, 6 * n_eff) / n_eff], rel=1e-6)
 
 
 def test_demo_fast(tmp_path):

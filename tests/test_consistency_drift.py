@@ -5,7 +5,12 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from hybridloc.evaluation.consistency import anees_summary, chi2_interval, nees
+from hybridloc.evaluation.consistency import (
+    anees_summary,
+    chi2_interval,
+    nees,
+    nees_autocorrelation_time,
+)
 from hybridloc.evaluation.drift import kitti_segments, rpe_by_distance
 from hybridloc.io.trajectory import Trajectory
 from hybridloc.lie import geometry as G
@@ -42,6 +47,51 @@ def test_anees_of_a_consistent_stream_is_six_and_scales_with_the_covariance(rng)
     over = anees_summary(nees(est, gt, np.tile(4 * P, (n, 1, 1))))
     assert over["anees"] == pytest.approx(s["anees"] / 4, rel=1e-9)
     assert over["anees"] < over["anees_bounds"][0]              # over-confident -> below
+
+
+def _ar1_nees(rng, n: int, rho: float) -> np.ndarray:
+    """The NEES of a consistent stream whose whitened errors are AR(1) per axis (unit variance,
+    lag-one correlation ``rho``): ``|u_k|^2``, chi-square 6 at every frame."""
+    u = np.empty((n, 6))
+    u[0] = rng.normal(size=6)
+    w = rng.normal(size=(n, 6)) * np.sqrt(1 - rho ** 2)
+    for k in range(1, n):
+        u[k] = rho * u[k - 1] + w[k]
+    return np.sum(u ** 2, 1)
+
+
+@pytest.mark.parametrize("rho", [0.0, 0.9])
+def test_correlated_anees_bounds_hold_a_consistent_correlated_stream(rng, rho):
+    # For Gaussian AR(1) errors, corr(u_k^2, u_{k+l}^2) = rho^(2l), so the NEES series'
+    # integrated autocorrelation time is (1 + rho^2) / (1 - rho^2) (9.53 at rho 0.9). Over 200
+    # consistent streams of 300 frames the correlated bounds must hold about 95% of the ANEES;
+    # the independent frames' bounds hold far fewer once the errors are correlated.
+    closed = (1 + rho ** 2) / (1 - rho ** 2)
+    taus, inside, inside_indep = [], 0, 0
+    for _ in range(200):
+        s = anees_summary(_ar1_nees(rng, 300, rho))
+        lo, hi = s["anees_bounds_correlated"]
+        inside += lo <= s["anees"] <= hi
+        lo, hi = s["anees_bounds"]
+        inside_indep += lo <= s["anees"] <= hi
+        taus.append(s["tau"])
+        assert s["n_effective"] == pytest.approx(300 / s["tau"])
+    assert 0.8 * closed <= np.median(taus) <= 1.2 * closed
+    assert 0.85 <= inside / 200 <= 0.99
+    if rho == 0:
+        assert 0.9 <= inside_indep / 200 <= 0.99
+    else:
+        assert inside_indep / 200 < 0.65
+
+
+def test_nees_autocorrelation_stays_inside_each_segment(rng):
+    # 200 segments of two frames, each frame repeating its segment's value, the segments
+    # independent: within segments the lag-one correlation is 1 and no longer lag exists, so
+    # tau = 1 + 2 * 1 = 3; read across the boundaries, half the lag-one pairs are
+    # uncorrelated and tau is about 1 + 2 * 0.5 = 2
+    e = np.repeat(rng.chisquare(6, 200), 2)
+    assert nees_autocorrelation_time(e, np.repeat(np.arange(200), 2)) == pytest.approx(3, abs=0.05)
+    assert nees_autocorrelation_time(e) == pytest.approx(2, abs=0.4)
 
 
 def test_chi2_bounds_are_the_tabulated_quantiles():

@@ -81,6 +81,8 @@ def test_filter_and_graph_benchmarks_run():
                           "--repeats", "1")
     out = run("benchmarks/karcher_passes.py", "--particles", "2000", "--reps", "1")
     assert "same mean: True" in out and "ratio of the medians" in out
+    out = run("benchmarks/anees_coverage.py", "--streams", "10")
+    assert sum(ln.startswith("| 0.") for ln in out.splitlines()) == 12
 
 
 def test_render_and_cnn_benchmarks_run(tmp_path):

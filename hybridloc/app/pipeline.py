@@ -125,7 +125,7 @@ def evaluate_stream(est: Trajectory, gt: Trajectory, covs: np.ndarray | None = N
     out["recall"] = recall(est, gt)
     out.update(drift_summary(est, gt))
     if covs is not None:
-        out["nees"] = anees_summary(nees(est, gt, covs))
+        out["nees"] = anees_summary(nees(est, gt, covs), segments=est.segments)
     out["n_frames"] = len(est)
     return out
 

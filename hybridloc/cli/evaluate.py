@@ -52,7 +52,8 @@ def evaluate_files(estimate: str, groundtruth: str, fmt: str | None = None,
     out["recall"] = recall(frames, gt_al, thresholds)
     out.update(drift_summary(align(frames, gt_al, alignment), gt_al, delta_m, lengths))
     if P is not None:
-        out["nees"] = anees_summary(nees(frames, gt_al, P[np.asarray(idx)[valid]]))
+        out["nees"] = anees_summary(nees(frames, gt_al, P[np.asarray(idx)[valid]]),
+                                   segments=frames.segments)
         out["covariances"] = info["measurement_covs"]
     return out
 
@@ -168,5 +169,8 @@ def print_one(res: dict[str, Any]) -> None:
     if "nees" in res and res["nees"]:
         n = res["nees"]
         print(f"NEES ({res['covariances']}): ANEES {n['anees']:.2f} (6 when consistent; 95% "
-              f"bounds {n['anees_bounds'][0]:.2f}..{n['anees_bounds'][1]:.2f}), "
+              f"bounds {n['anees_bounds'][0]:.2f}..{n['anees_bounds'][1]:.2f} for independent "
+              f"frames, {n['anees_bounds_correlated'][0]:.2f}.."
+              f"{n['anees_bounds_correlated'][1]:.2f} for the stream's correlation time "
+              f"{n['tau']:.1f} frames), "
               f"{100 * n['fraction_within']:.1f}% of frames within chi2(6) 95%")
