@@ -9,6 +9,7 @@ Beside it, as a reference, OpenCV 5's ``cv2.slam.VisualOdometry`` (SIFT, brute-f
 default parameters): its per-frame relative rotation and direction, from ``getLastPose``.
 
     python benchmarks/vo_mono.py FOLDER [FOLDER ...] [--frames 100] [--opencv] [--threads 1]
+        [--stages]
 
 FOLDER: a ``hybridloc synth`` output (calibrated on ``train``, measured on ``query``) or a TUM
 folder such as ``../shared/data/tum_fr1_rpy_10hz`` (calibrated on its first ``--split``).
@@ -112,6 +113,49 @@ def run_opencv(ds, frames: int, min_baseline: float) -> dict:
     return summary(er, ed, [], [], len(ds) - 1, fails, 0, float(np.mean(ms)))
 
 
+#: The stages ``--stages`` times in place: (module attribute or MonoOdometry method, label).
+STAGES = (("sift_keypoints", "SIFT"), ("MonoOdometry._estimate", "the pair's estimate"),
+          ("MonoOdometry._refine", "refinements (all)"),
+          ("MonoOdometry._choose", "the candidates' choice (its refinements included)"),
+          ("ratio_matches", "ratio test"), ("cv2.recoverPose", "recoverPose"),
+          ("MonoOdometry._homography_candidates", "homography"),
+          ("cv2.findEssentialMat", "essential (USAC)"))
+
+
+def stage_split(ds, frames: int, cfg: MonoConfig) -> tuple[float, dict[str, float]]:
+    """ms per frame of the whole step and of each of :data:`STAGES` (wrapped in place for this
+    run, restored after), the images in memory."""
+    import hybridloc.frontends.vo.mono as M
+    ds = ds.subset(np.flatnonzero(ds.has_pose())[:frames])
+    grays = [ds.gray(k) for k in range(len(ds))]
+    spent = dict.fromkeys([label for _, label in STAGES], 0.0)
+    saved = []
+    for name, label in STAGES:
+        owner_name, _, attr = name.rpartition(".")
+        owner = {"": M, "MonoOdometry": M.MonoOdometry, "cv2": M.cv2}[owner_name]
+        f = getattr(owner, attr)
+        saved.append((owner, attr, f))
+
+        def timed(*a, _f=f, _label=label, **k):
+            t0 = time.perf_counter()
+            try:
+                return _f(*a, **k)
+            finally:
+                spent[_label] += time.perf_counter() - t0
+        setattr(owner, attr, timed)
+    try:
+        vo = MonoOdometry(ds.camera, cfg)
+        t0 = time.perf_counter()
+        for g in grays:
+            vo.step(g)
+        total = time.perf_counter() - t0
+    finally:
+        for owner, attr, f in saved:
+            setattr(owner, attr, f)
+    n = max(1, len(grays) - 1)
+    return total / n * 1e3, {k: v / n * 1e3 for k, v in spent.items()}
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("folders", nargs="+", type=Path)
@@ -124,6 +168,8 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=1,
                     help="OpenCV's worker threads (1: the odometry alone on one core, as beside "
                          "the CNN in the localizer; 2: both cores of this machine)")
+    ap.add_argument("--stages", action="store_true",
+                    help="also where a frame's time goes (each stage timed in place)")
     a = ap.parse_args()
     cv2.setNumThreads(a.threads)
     head = ("| folder | estimator | pairs | failed | rotation only | rot med / p90 (deg) | "
@@ -149,6 +195,10 @@ def main() -> None:
               f"{np.degrees(cal.floor_rad):.3f} deg rotation, {np.degrees(cal.floor_dir):.2f} deg "
               f"direction, from {cal.pairs} pairs ({cal.rotation_pairs} rotation only); NEES "
               f"{cal.nees_fit:.1f} -> {cal.nees_calibrated:.1f} -->")
+        if a.stages:
+            total, parts = stage_split(ds, a.frames, calibrated)
+            print(f"\n{label}, ms per frame ({a.threads} OpenCV thread(s)): total {total:.2f}; "
+                  + "; ".join(f"{k} {v:.2f}" for k, v in parts.items()) + "\n")
 
 
 if __name__ == "__main__":

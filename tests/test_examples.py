@@ -109,8 +109,9 @@ def test_vo_benchmarks_run(tmp_path):
     assert main_synth(syn)
     out = run("benchmarks/vo_accuracy.py", str(syn), "--frames", "12")
     assert "klt + dense" in out and "sift + dense" in out and "floor learned on" in out
-    out = run("benchmarks/vo_mono.py", str(syn), "--frames", "12", "--opencv")
+    out = run("benchmarks/vo_mono.py", str(syn), "--frames", "12", "--opencv", "--stages")
     assert "mono (hybridloc)" in out and "cv2.slam.VisualOdometry" in out
+    assert "ms per frame (1 OpenCV thread(s)): total" in out and "; SIFT " in out
 
 
 def test_vo_error_sources_benchmark_runs():
