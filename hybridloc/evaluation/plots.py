@@ -280,10 +280,17 @@ def recall_curves(errors: Mapping[str, Mapping[str, np.ndarray]], path: str | Pa
 def nees_over_time(nees: Mapping[str, tuple[np.ndarray, np.ndarray]], path: str | Path,
                    bounds: tuple[float, float], dof: int = 6, title: str = "") -> Path:
     """NEES per frame of each stream (``nees[stream] = (frame indices, values)``, log axis),
-    with the consistent value ``dof`` and the per-frame chi-square ``bounds``."""
+    with the consistent value ``dof`` and the per-frame chi-square ``bounds``; each stream's
+    label gives its ANEES and the 95% range of a consistent stream's with the same correlation
+    (``anees_bounds_correlated`` of :func:`~hybridloc.evaluation.consistency.anees_summary`)."""
+    from hybridloc.evaluation.consistency import anees_summary
     fig, ax = plt.subplots(figsize=(11, 4))
     for i, (name, (k, e)) in enumerate(nees.items()):
-        ax.plot(k, e, lw=0.8, color=_color(name, i), label=f"{name} (ANEES {np.mean(e):.2f})")
+        s = anees_summary(e)
+        rng = (f"; consistent: {s['anees_bounds_correlated'][0]:.1f}-"
+               f"{s['anees_bounds_correlated'][1]:.1f}") if s else ""
+        ax.plot(k, e, lw=0.8, color=_color(name, i),
+                label=f"{name} (ANEES {np.mean(e):.2f}{rng})")
     ax.axhline(dof, color="k", lw=1, label=f"{dof} (consistent)")
     for bnd in bounds:
         ax.axhline(bnd, color="k", lw=0.8, ls="--")
