@@ -14,15 +14,11 @@ import argparse
 import numpy as np
 
 from hybridloc.evaluation.consistency import anees_summary
+from hybridloc.simulation.poses import ar1_errors
 
 
 def ar1_nees(rng: np.random.Generator, n: int, rho: float) -> np.ndarray:
-    u = np.empty((n, 6))
-    u[0] = rng.normal(size=6)
-    w = rng.normal(size=(n, 6)) * np.sqrt(1 - rho ** 2)
-    for k in range(1, n):
-        u[k] = rho * u[k - 1] + w[k]
-    return np.sum(u ** 2, 1)
+    return np.sum(ar1_errors(n, rho, np.eye(6), rng) ** 2, 1)
 
 
 def main() -> None:

@@ -14,6 +14,7 @@ from hybridloc.evaluation.consistency import (
 from hybridloc.evaluation.drift import kitti_segments, rpe_by_distance
 from hybridloc.io.trajectory import Trajectory
 from hybridloc.lie import geometry as G
+from hybridloc.simulation.poses import ar1_errors
 
 
 def test_nees_is_the_mahalanobis_norm_of_gtsam_local_coordinates(rng):
@@ -52,12 +53,7 @@ def test_anees_of_a_consistent_stream_is_six_and_scales_with_the_covariance(rng)
 def _ar1_nees(rng, n: int, rho: float) -> np.ndarray:
     """The NEES of a consistent stream whose whitened errors are AR(1) per axis (unit variance,
     lag-one correlation ``rho``): ``|u_k|^2``, chi-square 6 at every frame."""
-    u = np.empty((n, 6))
-    u[0] = rng.normal(size=6)
-    w = rng.normal(size=(n, 6)) * np.sqrt(1 - rho ** 2)
-    for k in range(1, n):
-        u[k] = rho * u[k - 1] + w[k]
-    return np.sum(u ** 2, 1)
+    return np.sum(ar1_errors(n, rho, np.eye(6), rng) ** 2, 1)
 
 
 @pytest.mark.parametrize("rho", [0.0, 0.9])

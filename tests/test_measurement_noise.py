@@ -22,7 +22,7 @@ from hybridloc.evaluation.consistency import nees
 from hybridloc.frontends.pf.motion import OracleMotion
 from hybridloc.io.trajectory import Trajectory
 from hybridloc.lie.geometry import retract
-from hybridloc.simulation.poses import handheld_path
+from hybridloc.simulation.poses import ar1_errors, handheld_path
 
 #: The error covariance of the synthetic relocalizer (gtsam chart [rotation, translation]):
 #: 10 mrad and 20 mm, rotation about x coupled with translation along y (0.8), as a camera's
@@ -35,13 +35,7 @@ SIGMA = CORR * np.outer(SD, SD)
 
 def ar1(n: int, rho: float, cov: np.ndarray, seed: int) -> np.ndarray:
     """A stationary 6-D AR(1) sequence with covariance ``cov`` and lag-1 correlation rho."""
-    rng = np.random.default_rng(seed)
-    L = np.linalg.cholesky(cov)
-    e = np.zeros((n, 6))
-    e[0] = L @ rng.normal(size=6)
-    for k in range(1, n):
-        e[k] = rho * e[k - 1] + np.sqrt(1 - rho ** 2) * (L @ rng.normal(size=6))
-    return e
+    return ar1_errors(n, rho, cov, np.random.default_rng(seed))
 
 
 def relocalizer_stream(n: int, rho: float, seed: int = 0, gross: int = 0):

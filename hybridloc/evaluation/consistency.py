@@ -56,8 +56,8 @@ def nees_autocorrelation_time(e: np.ndarray, segments: np.ndarray | None = None)
     N / tau independent ones), so Sokal's sum over ``L`` lags reads ``tau (1 - 2 L / N)``;
     that factor is divided out (at most doubled, for ``L`` up to ``N / 4``). Measured on
     consistent streams with AR(1) errors, 200-1000 frames, tau 1-20 (``python
-    benchmarks/anees_coverage.py``): the correlated bounds hold 88-97% of their ANEES at 95%,
-    the independent frames' bounds 32-96%."""
+    benchmarks/anees_coverage.py``): the correlated bounds hold 88-96% of their ANEES at 95%,
+    the independent frames' bounds 35-96%."""
     e = np.asarray(e, dtype=np.float64)
     sd = float(e.std())
     if len(e) < 3 or not sd > 0:

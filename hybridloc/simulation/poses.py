@@ -77,3 +77,17 @@ def cnn_like_measurements(gt: Trajectory, noise: NoiseModel = NoiseModel(), seed
         t[g] += noise.gross * np.array([0.6, -0.8, 0.0])
         out[g] = True
     return Trajectory(gt.timestamps, R, t), out
+
+
+def ar1_errors(n: int, rho: float, cov: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """A stationary AR(1) sequence of ``n`` error vectors (N, D): covariance ``cov`` (D x D) at
+    every frame, lag-one correlation ``rho`` on every axis (``e_k = rho e_{k-1} + sqrt(1 -
+    rho^2) L w_k``, ``cov = L L^T``); a relocalizer's slowly varying errors, in tests and
+    benchmarks of the consistency measures."""
+    L = np.linalg.cholesky(np.asarray(cov, dtype=np.float64))
+    d = len(L)
+    e = np.zeros((n, d))
+    e[0] = L @ rng.normal(size=d)
+    for k in range(1, n):
+        e[k] = rho * e[k - 1] + np.sqrt(1 - rho ** 2) * (L @ rng.normal(size=d))
+    return e
