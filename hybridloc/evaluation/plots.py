@@ -15,6 +15,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
+from hybridloc.evaluation.consistency import anees_summary  # noqa: E402
 from hybridloc.io.files import atomic_write  # noqa: E402
 from hybridloc.io.trajectory import Trajectory  # noqa: E402
 
@@ -283,7 +284,6 @@ def nees_over_time(nees: Mapping[str, tuple[np.ndarray, np.ndarray]], path: str 
     with the consistent value ``dof`` and the per-frame chi-square ``bounds``; each stream's
     label gives its ANEES and the 95% range of a consistent stream's with the same correlation
     (``anees_bounds_correlated`` of :func:`~hybridloc.evaluation.consistency.anees_summary`)."""
-    from hybridloc.evaluation.consistency import anees_summary
     fig, ax = plt.subplots(figsize=(11, 4))
     for i, (name, (k, e)) in enumerate(nees.items()):
         s = anees_summary(e)
