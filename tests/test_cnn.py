@@ -502,3 +502,62 @@ def test_a_model_folder_moves_with_its_training_data(rendered, tmp_path):
     m = load_model(final / "model")
     assert m.data.resolve() == (final / "data" / "train").resolve() and m.data.is_dir()
     assert load_model(final / "model", data=syn / "train").data == syn / "train"
+
+
+def _constant_velocity_poses(n: int, stamps: np.ndarray):
+    """Poses of a camera turning and moving at a constant body velocity, at ``stamps`` (s)."""
+    xi = np.array([0.02, -0.01, 0.3, 0.5, 0.1, -0.2])        # per second, gtsam chart
+    return [G.retract(np.eye(3), np.zeros(3), xi * s) for s in stamps[:n]]
+
+
+def test_fusion_predicts_over_each_frame_s_own_interval():
+    # a constant velocity in time, sampled unevenly (a frame skipped at 0.3 s): with the
+    # timestamps the prediction of the frame after the gap is the true pose, without them it
+    # repeats the last interval's motion and falls short
+    stamps = np.array([0.0, 0.1, 0.2, 0.4])
+    poses = _constant_velocity_poses(4, stamps)
+    tiny = 1e-12 * np.eye(6)                   # the locator's poses, all but exact
+    wide = 1e-2 * np.eye(6)                    # the prediction's noise: every pose is let in
+    timed, frames = MotionFusion(wide), MotionFusion(wide)
+    for k in range(3):
+        assert timed.step((*poses[k], tiny), stamps[k]).flag in ("unfused-only", "fused")
+        frames.step((*poses[k], tiny))
+    R, t, _ = timed.predict(stamps[3])
+    assert np.allclose(R, poses[3][0], atol=1e-7) and np.allclose(t, poses[3][1], atol=1e-7)
+    R1, t1, _ = frames.predict()
+    assert np.linalg.norm(t1 - poses[3][1]) > 0.05
+    # the process noise is stated per 0.1 s, grows as the cube of a longer interval and
+    # stays at its floor for a shorter one
+    Q = np.diag([1e-4] * 3 + [4e-4] * 3)
+    f = MotionFusion(Q)
+    f.step((*poses[0], tiny), 0.0)
+    assert np.allclose(f.predict(0.1)[2], tiny + Q, rtol=1e-9)
+    assert np.allclose(f.predict(0.2)[2], tiny + 8 * Q, rtol=1e-9)
+    assert np.allclose(f.predict(1 / 30)[2], tiny + Q, rtol=1e-9)
+    assert np.allclose(f.predict()[2], tiny + Q, rtol=1e-9)      # no time: one frame
+
+
+def test_fusion_at_the_reference_interval_is_the_fusion_by_frames(rng):
+    # at 10 Hz the timed fusion is the frame-counting one, flag for flag and pose for pose
+    stamps = 5000.0 + 0.1 * np.arange(12)
+    poses = _constant_velocity_poses(12, stamps)
+    Q = np.diag([1e-4] * 3 + [1e-4] * 3)
+    cov = np.diag([1e-4] * 3 + [1e-4] * 3)
+    a, b = MotionFusion(Q), MotionFusion(Q)
+    for k, (R, t) in enumerate(poses):
+        z = None if k == 6 else G.retract(R, t, rng.normal(scale=0.01, size=6))
+        za = None if z is None else (*z, cov)
+        fa, fb = a.step(za, stamps[k]), b.step(za)
+        assert fa.flag == fb.flag
+        if fa.R is not None:
+            assert np.allclose(fa.R, fb.R, atol=1e-9) and np.allclose(fa.t, fb.t, atol=1e-9)
+
+
+def test_fusion_starts_afresh_on_a_new_segment():
+    f = MotionFusion(np.diag([1e-4] * 6))
+    cov = np.diag([1e-4] * 6)
+    f.step((np.eye(3), np.zeros(3), cov), 0.0)
+    f.step((np.eye(3), np.array([0.02, 0, 0]), cov), 0.1)
+    far = (np.eye(3), np.array([5.0, 0, 0]), cov)              # another sequence's start
+    assert f.step(far, 0.2, segment=1).flag == "unfused-only"
+    assert f.step(None, 0.3, segment=1).flag == "failed" and f.step(None, 0.4, 2).flag == "none"

@@ -62,9 +62,11 @@ class CNNConfig:
     most inliers; ``first`` the first candidate that succeeds (the fastest);
     ``feed``: ``fused`` or ``unfused`` (the stream the filter gets; with ``fused``, see
     :func:`filter_measurements`); ``rot_std``/``trans_std``: the
-    fusion's constant-velocity process noise per frame (rad, m); ``workers``: threads that
-    locate the candidates of one frame side by side with ``fuse`` and ``inliers`` (0: one per
-    core; OpenCV and numpy release the GIL; the same results as one thread);
+    fusion's constant-velocity process noise over a frame of 0.1 s (rad, m; a longer interval
+    scales its variance by the cube: :mod:`hybridloc.frontends.cnn.fusion`); ``workers``:
+    threads that locate the candidates of one frame side by side with ``fuse`` and
+    ``inliers`` (0: one per core; OpenCV and numpy release the GIL; the same results as one
+    thread);
     ``cov_calibration``: ``none`` (the locator's fit alone, the default), ``floor`` (a floor
     per rotation and translation axis is added to every unfused covariance) or ``scale`` (the
     fit's covariance is scaled), learned on ``cov_calibration_frames`` held-out training frames,
@@ -197,10 +199,12 @@ class CNNLocalizer:
                               {s: 0.0 for s in CNN_STAGES}, exclude)
         return res
 
-    def measure(self, rgb: np.ndarray) -> CNNFrame:
+    def measure(self, rgb: np.ndarray, stamp: float | None = None, segment: int = 0
+                ) -> CNNFrame:
         """One query image (uint8 RGB, the training images' size): descriptor, retrieval,
-        locator (unfused), fusion (fused), and what the filter gets of it
-        (:attr:`CNNFrame.measurement`). Stage times in ms."""
+        locator (unfused), fusion (fused; ``stamp``, the frame's time in seconds, lets its
+        prediction span the frame's own interval, and a new ``segment`` starts it afresh), and
+        what the filter gets of it (:attr:`CNNFrame.measurement`). Stage times in ms."""
         c = self.config
         cam = self.train.camera
         if rgb.ndim != 3 or rgb.shape[2] != 3 or rgb.shape[:2] != (cam.height, cam.width):
@@ -231,7 +235,8 @@ class CNNLocalizer:
                 self.calibration is not NO_CALIBRATION:
             res = replace(res, cov=self.calibration.apply(res.cov))
         t2 = time.perf_counter()
-        fused = self.fusion.step((res.R, res.t, res.cov) if res and res.ok else None)
+        fused = self.fusion.step((res.R, res.t, res.cov) if res and res.ok else None, stamp,
+                                 segment)
         secs["fusion"] = time.perf_counter() - t2
         if c.feed == "fused":
             z = filter_measurement(res, fused)
@@ -250,7 +255,8 @@ class CNNLocalizer:
         if progress:
             it = tqdm(it, desc="CNN localization", unit="frame", leave=False, delay=1.0)
         for k in it:
-            frames.append(self.measure(ds.image(k)))
+            fr = ds.frames[k]
+            frames.append(self.measure(ds.image(k), float(fr.timestamp), fr.segment))
         ms = {s: float(np.mean([f.ms[s] for f in frames])) if frames else 0.0
               for s in CNN_STAGES}
         return CNNResult([f.unfused for f in frames], [f.fused for f in frames],

@@ -336,7 +336,7 @@ class Localizer:
             if self.cnn is None:
                 raise ConfigError("an image frame needs a model folder (Localizer.from_config("
                                   "..., model=...))")
-            r = self.cnn.measure(f.image)
+            r = self.cnn.measure(f.image, f.timestamp, f.segment)
             if r.unfused.ok:
                 out["cnn_unfused"] = [PoseEstimate(k, r.unfused.R, r.unfused.t, r.unfused.cov)]
             if r.fused.R is not None:
