@@ -27,7 +27,14 @@ from pathlib import Path
 
 import numpy as np
 
-from hybridloc.app.config import BackendConfig, FilterConfig, InputConfig, MotionConfig, RunConfig
+from hybridloc.app.config import (
+    IMAGE_FEED,
+    BackendConfig,
+    FilterConfig,
+    InputConfig,
+    MotionConfig,
+    RunConfig,
+)
 from hybridloc.app.experiment import run_experiment
 from hybridloc.evaluation.metrics import running_mean_error
 from hybridloc.frontends.cnn.descriptor import NetConfig
@@ -69,6 +76,8 @@ def main() -> None:
     ap.add_argument("--train-seed", type=int, default=TrainConfig().seed)
     ap.add_argument("--vo-tracker", default=MotionConfig().vo_tracker, choices=["klt", "sift"],
                     help="the RGB-D odometry's points ([motion] vo_tracker)")
+    ap.add_argument("--feed", default=IMAGE_FEED, choices=["fused", "unfused"],
+                    help="the stream the filter gets (default: an image run's, IMAGE_FEED)")
     ap.add_argument("--motions", default=",".join(MOTIONS),
                     help=f"comma-separated, of {', '.join(MOTIONS)} (default: all four)")
     a = ap.parse_args()
@@ -82,7 +91,8 @@ def main() -> None:
               resume=False, fraction=(0.0, a.train_fraction))["history"]
     shared = a.prior_shared if a.prior_shared in ("auto", "training") else float(a.prior_shared)
     stream = CNNMeasurements(a.data, model, CNNConfig(cov_calibration=a.cnn_cov_calibration,
-                                                      shared_calibration=shared == "training"),
+                                                      shared_calibration=shared == "training",
+                                                      feed=a.feed),
                              progress=True,
                              fraction=(a.train_fraction, 1.0), odometry=odometry or None,
                              vo_tracker=a.vo_tracker).load()
@@ -98,7 +108,7 @@ def main() -> None:
     if "vo" in info:
         extra["vo"] = info["vo"]["ms_per_frame"]
     for motion in motions:
-        cfg = RunConfig(InputConfig(images=str(a.data), model=str(model)),
+        cfg = RunConfig(InputConfig(images=str(a.data), model=str(model), feed=a.feed),
                         MotionConfig(motion, rot_std=0.3, trans_std=0.2,
                                      vo_tracker=a.vo_tracker), FilterConfig("cnn", {}),
                         BackendConfig(["isam2"], lag_frames=10, priors=a.priors,

@@ -20,7 +20,14 @@ from pathlib import Path
 import numpy as np
 
 from hybridloc import Frame, Localizer
-from hybridloc.app.config import BackendConfig, FilterConfig, InputConfig, MotionConfig, RunConfig
+from hybridloc.app.config import (
+    IMAGE_FEED,
+    BackendConfig,
+    FilterConfig,
+    InputConfig,
+    MotionConfig,
+    RunConfig,
+)
 from hybridloc.app.localizer import latency_summary
 from hybridloc.cli.run import parse_counts
 from hybridloc.evaluation.metrics import frame_errors
@@ -84,7 +91,7 @@ def main() -> None:
     ts = np.array([f.timestamp for f in ds.frames])
     motion = a.motion or ("vo" if all(f.depth is not None for f in ds.frames) else
                           "constant-velocity")
-    cfg = RunConfig(InputConfig(model=str(model)),
+    cfg = RunConfig(InputConfig(model=str(model), feed=IMAGE_FEED),
                     MotionConfig(motion, rot_std=0.3, trans_std=0.2, vo_tracker=a.vo_tracker,
                                  **({} if a.vo_dense_first is None else
                                     {"vo_dense_first": parse_counts(a.vo_dense_first)})),

@@ -531,6 +531,13 @@ def test_a_config_file_that_names_no_preset_keeps_the_image_run_defaults(tmp_pat
     assert partial.backend.lag_frames == 12
     given = cfg("--config", str(named))
     assert given.filter.preset == "default" and given.motion.source == "constant-velocity"
+    # the filter gets the locator's own poses unless the command line or the file says
+    assert plain.input.feed == partial.input.feed == given.input.feed == "unfused"
+    assert cfg("--feed", "fused").input.feed == "fused"
+    fed = tmp_path / "fed.toml"
+    fed.write_text('[input]\nfeed = "fused"\n')
+    assert cfg("--config", str(fed)).input.feed == "fused"
+    assert RunConfig().input.feed == "fused"        # pose files: the paper's fused stream
 
 
 def test_prior_shared_training_takes_the_share_the_cnn_measured(floor_dir):

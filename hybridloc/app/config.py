@@ -48,11 +48,21 @@ else:  # pragma: no cover
     import tomli as tomllib
 
 
+#: What feeds the filter in an image run (``hybridloc run --images``, the demo) when neither
+#: the command line nor a config file says: the locator's own poses. The CNN frontend's fused
+#: poses hold its constant-velocity prediction from the frames before, which the filter's
+#: motion model counts again; fed the unfused poses, the causal stream is lower on TUM fr1/rpy
+#: on 11 of 12 model x motion runs and as good on the rendered rooms (docs/RESULTS.md section
+#: 4). The paper's pose files keep ``fused``, as the paper feeds its filter.
+IMAGE_FEED = "unfused"
+
+
 @dataclass
 class InputConfig:
     """Files of a run. ``measurements`` feeds the filter; alternatively ``fused`` and ``unfused``
     (both evaluated, ``feed`` says which feeds the filter), or ``images`` (a TUM RGB-D query
-    folder with ground truth) through the CNN of ``model`` (``cnn_fused`` or ``cnn_unfused``);
+    folder with ground truth) through the CNN of ``model`` (``cnn_fused`` or ``cnn_unfused``;
+    ``hybridloc run --images`` and the demo take :data:`IMAGE_FEED` unless told otherwise);
     ``cnn_candidates`` and ``cnn_select``: the retrieval candidates per query image and how the
     unfused pose comes from them (:class:`hybridloc.frontends.cnn.source.CNNConfig`);
     ``cnn_feature_width``: SIFT runs on the query and database images halved until they are at

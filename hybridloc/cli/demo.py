@@ -32,7 +32,7 @@ def demo_config(runs: int, seed: int, images: bool, frames: int = 100) -> C.RunC
     backend = C.BackendConfig(names=["isam2", "batch"], lag_frames=30)
     if images:
         from hybridloc.simulation.synth import SynthConfig
-        inp = C.InputConfig(images="data/query", model="model")
+        inp = C.InputConfig(images="data/query", model="model", feed=C.IMAGE_FEED)
         # RGB-D odometry: measured better than constant velocity on the rendered rooms
         # (docs/RESULTS.md); constant velocity with these noises is its fallback
         motion = C.MotionConfig(source="vo", rot_std=0.3, trans_std=0.2)

@@ -128,6 +128,11 @@ def config_from_args(args) -> C.RunConfig:
         sections["motion"]["source"] = image_motion(args.images)
     elif args.images and sections["motion"].get("source") == "vo":
         sections["motion"]["source"] = image_motion(args.images, "vo")
+    if images and ("input", "feed") not in named and "feed" not in inp:
+        # the filter gets the locator's own poses: the fused ones hold the fusion's
+        # constant-velocity prediction from earlier frames, which the filter's motion model
+        # counts again (measured: docs/RESULTS.md section 4, twenty-eighth session)
+        inp["feed"] = C.IMAGE_FEED
     cfg = replace(cfg, input=replace(cfg.input, **inp),
                   motion=replace(cfg.motion, **sections["motion"]),
                   filter=C.FilterConfig(preset, filt),
