@@ -41,7 +41,8 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--fused", help="fused CNN stream (evaluated; feeds the filter by default)")
     r.add_argument("--unfused", help="unfused CNN stream (evaluated)")
     r.add_argument("--feed", choices=["fused", "unfused"], help="which of fused/unfused (or "
-                   "cnn_fused/cnn_unfused) feeds the filter")
+                   "cnn_fused/cnn_unfused) feeds the filter (default: fused for pose files, "
+                   "unfused for --images)")
     r.add_argument("--groundtruth", help="ground-truth trajectory (optional: without it the run "
                    "writes trajectories, covariances and uncertainty figures, no metrics)")
     r.add_argument("--measurement-covs", help="(N, 6, 6) .npy of per-frame covariances (gtsam "
