@@ -38,7 +38,8 @@ from hybridloc.lie.geometry import (
     compose_with_covariance,
     from_pose3,
     local_coordinates,
-    retract,
+    se3_exp,
+    se3_log,
     to_pose3,
 )
 
@@ -112,8 +113,7 @@ class MotionFusion:
         UR, Ut = between(Ra, ta, Rb, tb)
         last = self._interval(self.stamps[-1], -2)
         if dt is not None and last is not None and abs(dt / last - 1.0) > 1e-9:
-            UR, Ut = retract(np.eye(3), np.zeros(3),
-                             dt / last * local_coordinates(np.eye(3), np.zeros(3), UR, Ut))
+            UR, Ut = se3_exp(dt / last * se3_log(UR, Ut))
         return compose_with_covariance(Rb, tb, Pb, UR, Ut, Q)
 
     def _keep(self, pose: tuple[np.ndarray, np.ndarray, np.ndarray], stamp: float | None
