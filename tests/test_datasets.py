@@ -37,6 +37,9 @@ def write_7scenes(root, rng):
         d.mkdir(parents=True)
         for k in range(3):
             cv2.imwrite(str(d / f"frame-{k:06d}.color.png"), np.zeros((480, 640, 3), np.uint8))
+            depth = np.full((480, 640), 1500 + k, np.uint16)          # millimetres
+            depth[:10] = 65535                                        # no depth there
+            cv2.imwrite(str(d / f"frame-{k:06d}.depth.png"), depth)
             R, t = G.se3_exp(rng.normal(size=6))
             np.savetxt(d / f"frame-{k:06d}.pose.txt", G.as_matrix(R, t))
     (root / "TrainSplit.txt").write_text("sequence1\n")
@@ -53,6 +56,9 @@ def test_7scenes_folder(tmp_path, rng):
     M = np.loadtxt(tmp_path / "seq-02" / "frame-000001.pose.txt")
     assert np.allclose(G.as_matrix(*te.frames[1].pose), M)
     assert te.poses().names[1] == "seq-02/frame-000001.color.png"
+    d = te.depth(2)                                 # millimetres, not TUM's 1/5000 m
+    assert d.dtype == np.float32 and d[100, 100] == np.float32(1.502)
+    assert (d[:10] == 0).all() and (d[10:] > 0).all()          # 65535: no depth
 
 
 def test_synth_writes_tum_folders_the_loader_reads(tmp_path):

@@ -10,7 +10,8 @@ training (database) and query frames.
   distortion are built in by sequence name; a ``calibration.txt`` (``fx fy cx cy``) in the folder
   or an explicit camera overrides them. Depth PNGs are 16 bit, metres x 5000.
 * 7-Scenes (``seq-XX/frame-NNNNNN.color.png`` / ``.depth.png`` / ``.pose.txt``,
-  ``TrainSplit.txt``, ``TestSplit.txt``): the dataset's standard intrinsics (585, 585, 320, 240).
+  ``TrainSplit.txt``, ``TestSplit.txt``): the dataset's standard intrinsics (585, 585, 320, 240);
+  depth PNGs in millimetres, 65535 where there is none.
 """
 from __future__ import annotations
 
@@ -40,6 +41,9 @@ TUM_CAMERAS = {
 }
 SEVEN_SCENES_CAMERA = Camera(640, 480, 585.0, 585.0, 320.0, 240.0)
 TUM_DEPTH_SCALE = 5000.0
+#: 7-Scenes depth PNGs: millimetres, 65535 where the sensor gave none
+SEVEN_SCENES_DEPTH_SCALE = 1000.0
+SEVEN_SCENES_DEPTH_INVALID = 65535
 
 
 
@@ -62,12 +66,16 @@ class Frame:
 
 @dataclass
 class ImageDataset:
-    """Frames of one camera, in time order. ``info`` records what loading found."""
+    """Frames of one camera, in time order. ``info`` records what loading found. Depth PNGs
+    hold ``depth_scale`` units per metre (TUM: 5000, 7-Scenes: 1000, millimetres); the raw
+    value ``depth_invalid`` (7-Scenes: 65535), like 0, marks a pixel without depth."""
 
     camera: Camera
     frames: list[Frame]
     root: Path
     info: dict = field(default_factory=dict)
+    depth_scale: float = TUM_DEPTH_SCALE
+    depth_invalid: int | None = None
 
     def __len__(self) -> int:
         return len(self.frames)
@@ -97,7 +105,10 @@ class ImageDataset:
         d = cv2.imread(str(p), cv2.IMREAD_UNCHANGED)
         if d is None or d.dtype != np.uint16:
             raise InputError("cannot read a 16-bit depth image", p)
-        return d.astype(np.float32) / TUM_DEPTH_SCALE
+        m = d.astype(np.float32) / np.float32(self.depth_scale)
+        if self.depth_invalid is not None:
+            m[d == self.depth_invalid] = 0.0
+        return m
 
     def has_pose(self) -> np.ndarray:
         return np.array([f.pose is not None for f in self.frames])
@@ -264,4 +275,6 @@ def read_7scenes(root: str | Path, split: str = "all", camera: Camera = SEVEN_SC
     if not frames:
         raise InputError("no frame-NNNNNN.color.png images", root)
     return ImageDataset(camera, frames, root, {"camera": "7-Scenes", "frames": len(frames),
-                                               "sequences": [s.name for s in seqs]})
+                                               "sequences": [s.name for s in seqs]},
+                        depth_scale=SEVEN_SCENES_DEPTH_SCALE,
+                        depth_invalid=SEVEN_SCENES_DEPTH_INVALID)
