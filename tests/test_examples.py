@@ -193,3 +193,13 @@ def test_seven_scenes_targets_against_the_running_mean(tmp_path):
     assert rep["targets"]["mean <= reference"] == (0.006 <= rep["reference_mean"])
     assert 0.002 < rep["reference_mean"] < rep["raw_mean"]      # averaging helps, not perfect
     assert "heads_dsac_rgb" in out
+
+
+@pytest.mark.slow
+def test_missing_measurements_keeps_one_in_n_on_every_ground_truth_frame(tmp_path):
+    out = run("examples/missing_measurements.py", str(shared()), "--out", str(tmp_path),
+              "--every", "3", "--frames", "150", "--streams", "heads_as")
+    row = next(line for line in out.splitlines() if line.startswith("| heads_as |"))
+    assert len(row.split("|")) == 9
+    info = json.loads((tmp_path / "heads_as_every3_150_s0" / "metrics.json").read_text())["info"]
+    assert info["frames"] == 150 and info["frames_without_measurement"] == 100

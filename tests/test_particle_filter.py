@@ -286,6 +286,135 @@ def test_constant_velocity_is_exact_on_a_constant_twist_path():
         np.testing.assert_allclose(a.cov, np.eye(6) * 1e-4, atol=1e-15)   # no spread: base
 
 
+def constant_twist_path(v, stamps):
+    """Poses ``Exp(v t)`` at the given times (a constant body velocity ``v``, per second)."""
+    return [G.se3_exp(v * s) for s in stamps]
+
+
+def test_constant_velocity_carries_the_velocity_over_each_frame_s_interval():
+    """Frames at uneven times (a relocalizer that dropped some): the prediction into frame k is
+    ``Exp(v dt_k)`` for the path's constant velocity ``v`` (closed form), its covariance
+    ``cov dt_k / interval``; counting frames instead predicts the window's mean step again."""
+    v = np.array([0.1, -0.2, 0.3, 1.0, 0.0, 0.5])
+    stamps = np.array([0.0, 0.1, 0.3, 0.35, 0.65, 0.75, 1.15])
+    poses = constant_twist_path(v, stamps)
+    base = np.eye(6) * 1e-4
+    for window in (1, 3, 5):
+        for adaptive in (False, True):
+            cv = ConstantVelocityMotion(base, window, adaptive=adaptive, interval=0.1)
+            m = cv.motion(6, poses[:6], stamps)
+            np.testing.assert_allclose(G.se3_log(m.R, m.t), v * 0.4, atol=1e-12)
+            np.testing.assert_allclose(m.cov, base * 4.0, atol=1e-15)   # no spread: base
+            frames = cv.motion(6, poses[:6])                   # no times: the mean step again
+            mean_step = np.diff(stamps[:6])[-window:].mean()
+            np.testing.assert_allclose(G.se3_log(frames.R, frames.t), v * mean_step, atol=1e-12)
+            if not adaptive:               # (adaptive: the uneven steps look like a spread)
+                np.testing.assert_allclose(frames.cov, base)
+    # the identity before two estimates exist, its covariance over the interval as well
+    first = ConstantVelocityMotion(base, interval=0.1).motion(1, poses[:1], stamps[:2])
+    np.testing.assert_allclose(first.t, 0.0)
+    np.testing.assert_allclose(first.cov, base)
+
+
+def test_constant_velocity_on_even_times_is_the_one_by_frames(rng):
+    """At the interval its covariance is stated for, the timed source is the frame-counting
+    one, adaptive spread included (to rounding)."""
+    steps = rng.normal(scale=0.02, size=(6, 6)) + [0.01, 0, 0, 0.1, 0, 0]
+    R, t = [np.eye(3)], [np.zeros(3)]
+    for xi in steps:
+        R1, t1 = G.compose(R[-1], t[-1], *G.se3_exp(xi))
+        R.append(R1)
+        t.append(t1)
+    h = list(zip(R, t))
+    stamps = 5.0 + 0.25 * np.arange(len(h) + 1)
+    for window in (1, 4):
+        for adaptive in (False, True):
+            cv = ConstantVelocityMotion(np.eye(6) * 1e-4, window, adaptive=adaptive,
+                                        interval=0.25)
+            a, b = cv.motion(7, h, stamps), cv.motion(7, h)
+            np.testing.assert_allclose(a.R, b.R, atol=1e-12)
+            np.testing.assert_allclose(a.t, b.t, atol=1e-12)
+            np.testing.assert_allclose(a.cov, b.cov, rtol=1e-9, atol=1e-18)
+
+
+def test_adaptive_constant_velocity_spread_is_of_the_velocities():
+    """Uneven steps of one constant velocity have no spread once divided by their intervals;
+    the spread of velocities that differ is carried over frame k's interval, ``dt_k^2``
+    (computed here with numpy's np.cov)."""
+    v = np.array([0.1, -0.2, 0.3, 1.0, 0.0, 0.5])
+    stamps = np.array([0.0, 0.1, 0.3, 0.35, 0.65, 0.75])
+    base = np.eye(6) * 1e-4
+    cv = ConstantVelocityMotion(base, window=4, adaptive=True, interval=0.1)
+    m = cv.motion(5, constant_twist_path(v, stamps)[:5], stamps)
+    np.testing.assert_allclose(m.cov, base, atol=1e-15)
+    vel = np.array([v, 2 * v, 0.5 * v, -v])
+    R, t = [np.eye(3)], [np.zeros(3)]
+    for u, dt in zip(vel, np.diff(stamps[:5])):
+        R1, t1 = G.compose(R[-1], t[-1], *G.se3_exp(u * dt))
+        R.append(R1)
+        t.append(t1)
+    m = cv.motion(5, list(zip(R, t)), stamps)
+    np.testing.assert_allclose(m.cov, base + 1.25 * 0.1 ** 2 * np.cov(vel.T), rtol=1e-9,
+                               atol=1e-15)
+    np.testing.assert_allclose(G.se3_log(m.R, m.t), vel.mean(0) * 0.1, atol=1e-12)
+
+
+def test_constant_velocity_refuses_times_that_do_not_increase():
+    poses = constant_twist_path(np.full(6, 0.1), [0.0, 0.1, 0.2])
+    with pytest.raises(InputError, match="increase") as e:
+        ConstantVelocityMotion(np.eye(6), interval=0.1).motion(3, poses, [0.0, 0.1, 0.2, 0.2])
+    assert e.value.frame == 3
+
+
+class TimesSpy:
+    """A motion source that records what the filter gives it (and can hide the times)."""
+
+    name = "spy"
+
+    def __init__(self, inner, hide_times=False):
+        self.inner, self.hide, self.calls = inner, hide_times, []
+
+    def motion(self, k, history=(), stamps=()):
+        self.calls.append((k, len(history), list(stamps)))
+        return self.inner.motion(k, history, () if self.hide else stamps)
+
+
+def test_the_filter_gives_the_motion_source_its_frames_times(rng):
+    """The tracker hands the source the times of the history's frames and frame k's (frames
+    without a measurement too), the history restarting at a new segment; on frames at uneven
+    times the timed constant-velocity input is nearer the true motion than the frame-counting
+    one."""
+    v = np.array([0.02, 0.0, 0.01, 0.5, 0.1, 0.0])
+    stamps = np.cumsum(rng.choice([0.1, 0.2, 0.3], size=40))
+    poses = constant_twist_path(v, stamps)
+    seg = (np.arange(40) >= 25).astype(int)
+    gt = Trajectory(stamps, np.array([p[0] for p in poses]), np.array([p[1] for p in poses]),
+                    segments=seg)
+    z = noisy(gt, rng, 1e-3)
+    z.segments = seg
+    valid = np.ones(40, bool)
+    valid[[5, 6, 30]] = False                                     # predict only there
+    dt = np.diff(stamps)
+    uneven = [k for k in range(3, 40) if k not in (5, 6, 7, 8, 25, 26, 27, 30, 31, 32)
+              and abs(dt[k - 1] / dt[k - 2] - 1) > 0.3]              # dt_k unlike dt_k-1
+    errors = []
+    for hide in (False, True):
+        spy = TimesSpy(ConstantVelocityMotion(np.eye(6) * 0.03 ** 2, interval=0.1), hide)
+        res = ParticleFilter(preset("default"), seed=0).run(z, spy, covs=[np.eye(6) * 1e-6] * 40,
+                                                            valid=valid)
+        if not hide:
+            for k, n, given in spy.calls:
+                start = 0 if k < 25 else 25
+                assert n == k - start
+                np.testing.assert_array_equal(given, stamps[start:k + 1])
+            assert 25 not in [c[0] for c in spy.calls]          # no motion into a new segment
+        err = [np.linalg.norm(res.motions[k].t - G.between(gt.R[k - 1], gt.t[k - 1], gt.R[k],
+                                                            gt.t[k])[1])
+               for k in uneven]
+        errors.append(np.mean(err))
+    assert errors[0] < 0.5 * errors[1]
+
+
 def test_adaptive_constant_velocity_covariance_is_the_window_spread(rng):
     """Covariance matching: base covariance + (1 + 1/n) x the sample covariance of the n
     relative motions of the window, computed here independently with numpy's np.cov."""

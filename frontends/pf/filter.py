@@ -562,7 +562,8 @@ class ParticleFilter:
             t0 = time.perf_counter()
             meas = None if (valid is not None and not valid[k]) else \
                 (measurements.R[k], measurements.t[k])
-            done = tracker.step(k, meas, None if covs is None else covs[k], bool(starts[k]))
+            done = tracker.step(k, meas, None if covs is None else covs[k], bool(starts[k]),
+                                float(measurements.timestamps[k]))
             for f in done:
                 ests[f.frame], motions[f.frame] = f.estimate, f.motion
             if done:
@@ -596,22 +597,27 @@ class FilterTracker:
         self.pf = pf
         self.motion = motion
         self.history: list[tuple[np.ndarray, np.ndarray]] = []
+        self.stamps: list[float] = []       # the history's frame times (NaN: not known)
         self.waiting: list[int] = []
         self._seen = False
 
     def step(self, k: int, measurement: tuple[np.ndarray, np.ndarray] | None,
-             cov: np.ndarray | None, new_segment: bool) -> list[TrackedFrame]:
-        """Frame k (``measurement`` camera-to-world or None, ``cov`` gtsam chart or None);
-        returns the frames whose estimate is known now, in frame order (none while waiting
-        for a segment's first measurement)."""
+             cov: np.ndarray | None, new_segment: bool, stamp: float | None = None
+             ) -> list[TrackedFrame]:
+        """Frame k (``measurement`` camera-to-world or None, ``cov`` gtsam chart or None,
+        ``stamp`` its time in seconds or None); returns the frames whose estimate is known now,
+        in frame order (none while waiting for a segment's first measurement). The motion
+        source gets the history's times where every frame of it had one."""
         pf = self.pf
         if new_segment and self._seen:
             if self.waiting:
                 raise InputError("a segment has no measurement at all", frame=self.waiting[0])
             pf.restart(k)
-            self.history = []
+            self.history, self.stamps = [], []
         self._seen = True
-        mi = None if new_segment else self.motion.motion(k, self.history)
+        times = self.stamps + [np.nan if stamp is None else float(stamp)]
+        mi = None if new_segment else self.motion.motion(
+            k, self.history, times if np.isfinite(times).all() else [])
         if pf.R is None and measurement is None:          # nothing to start from yet
             self.waiting.append(k)
             pf.skip()
@@ -623,8 +629,9 @@ class FilterTracker:
                              None) for j in self.waiting]
         self.waiting = []
         if has(e.events, EventKind.RECOVER, EventKind.REINIT):
-            self.history = []          # the jump is no motion: restart the velocity estimate
+            self.history, self.stamps = [], []   # the jump is no motion: restart the velocity
         self.history.append((e.R, e.t))
+        self.stamps.append(times[-1])
         return done + [TrackedFrame(k, e, mi)]
 
     def finish(self) -> None:

@@ -126,14 +126,16 @@ def apply_body_motion(R: np.ndarray, t: np.ndarray, U_R: np.ndarray, U_t: np.nda
 class MotionSource(Protocol):
     """Makes the motion input into frame k (k >= 1) of a stream, or None when it has none.
 
-    ``history`` holds the filter's estimates ``(R, t)`` of frames 0..k-1 (sources that read
-    ground truth or a file ignore it).
+    ``history`` holds the filter's estimates ``(R, t)`` of the segment's frames before k, the
+    last one frame k-1 (sources that read ground truth or a file ignore it). ``stamps``: the
+    times (s) of those frames followed by frame k's, or empty where they are not known (the
+    frames are then taken as evenly spaced).
     """
 
     name: str
 
-    def motion(self, k: int, history: Sequence[tuple[np.ndarray, np.ndarray]]
-               ) -> MotionInput | None: ...
+    def motion(self, k: int, history: Sequence[tuple[np.ndarray, np.ndarray]],
+               stamps: Sequence[float] = ()) -> MotionInput | None: ...
 
 
 @dataclass
@@ -167,7 +169,7 @@ class OracleMotion:
                              f"{MAX_COORDINATE:g} m (wrong units or a corrupt file?)",
                              frame=int(far[0]))
 
-    def motion(self, k, history=()):
+    def motion(self, k, history=(), stamps=()):
         g = self.groundtruth
         if k < 1 or k >= len(g) or g.segments[k] != g.segments[k - 1]:
             return None
@@ -179,36 +181,56 @@ class OracleMotion:
 
 @dataclass
 class ConstantVelocityMotion:
-    """The last relative motion of the filter's own estimates applied again (no ground truth):
-    ``U_k = Exp(mean_j Log(x_{j-1}^-1 x_j))`` over the last ``window`` frames (``window=1``: the
-    last relative motion alone); identity before two estimates exist. ``cov`` in gtsam chart.
+    """The motion of the filter's own estimates carried on (no ground truth): the mean body
+    velocity ``v = mean_j Log(x_{j-1}^-1 x_j) / dt_j`` over the last ``window`` steps
+    (``window=1``: the last step alone), applied over frame k's own interval: ``U_k = Exp(v
+    dt_k)``; identity before two estimates exist. Without ``stamps`` every step counts as one
+    interval (the mean relative motion applied again).
+
+    ``cov`` (gtsam chart) is the input's covariance over ``interval`` seconds, scaled to a step
+    of ``dt_k`` by ``dt_k / interval`` (the random walk of :func:`~hybridloc.app.sources.
+    motion_cov`); ``interval`` None: ``cov`` whatever the step.
 
     ``adaptive``: the input's covariance is ``cov`` plus the covariance that the window's own
-    relative motions show about their mean, times ``1 + 1/n`` for n motions (covariance
-    matching: the error of predicting the next relative motion by the mean of n), so that the
-    input says when the camera's motion is erratic; needs at least 3 relative motions."""
+    velocities show about their mean, times ``(1 + 1/n) dt_k^2`` for n steps (covariance
+    matching: the error of predicting the next motion by the mean of n), so that the input
+    says when the camera's motion is erratic; needs at least 3 steps."""
 
     cov: np.ndarray
     window: int = 1
     name: str = "constant-velocity"
     adaptive: bool = False
+    interval: float | None = None
 
-    def motion(self, k, history=()):
+    def motion(self, k, history=(), stamps=()):
         if k < 1:
             return None
-        if len(history) < 2:
-            I = np.eye(3)
-            return MotionInput(I, np.zeros(3), np.zeros(6), self.cov)
+        n = len(history)
+        dt = np.ones(n)                        # steps into frames k-n+1 .. k
+        if len(stamps):
+            if len(stamps) != n + 1:
+                raise ValueError(f"{len(stamps)} stamps for {n} history poses and frame {k}")
+            dt = np.diff(np.asarray(stamps, dtype=np.float64))
+            bad = np.flatnonzero(~(dt > 0))
+            if len(bad):
+                raise InputError(f"timestamps must increase within a segment for "
+                                 f"constant-velocity motion (step {dt[bad[-1]]:g} s)",
+                                 frame=k - (len(dt) - 1 - int(bad[-1])))
+        dt_k = float(dt[-1]) if n else 1.0
+        cov = self.cov
+        if len(stamps) and self.interval is not None:
+            cov = cov * (dt_k / self.interval)
+        if n < 2:
+            return MotionInput(np.eye(3), np.zeros(3), np.zeros(6), cov)
         h = history[-(self.window + 1):]
         R = np.array([p[0] for p in h])
         t = np.array([p[1] for p in h])
-        steps = se3_log(*between(R[:-1], t[:-1], R[1:], t[1:]))
-        xi = steps.mean(0)
-        cov = self.cov
-        if self.adaptive and len(steps) >= 3:
-            d = steps - xi
-            cov = cov + (1 + 1 / len(steps)) * (d.T @ d) / (len(steps) - 1)
-        U_R, U_t = se3_exp(xi)
+        vel = se3_log(*between(R[:-1], t[:-1], R[1:], t[1:])) / dt[-len(h):-1, None]
+        v = vel.mean(0)
+        if self.adaptive and len(vel) >= 3:
+            d = vel - v
+            cov = cov + (1 + 1 / len(vel)) * dt_k ** 2 * (d.T @ d) / (len(vel) - 1)
+        U_R, U_t = se3_exp(v * dt_k)
         R_next, t_next = compose(R[-1], t[-1], U_R, U_t)
         return motion_from_poses(R[-1], t[-1], R_next, t_next, cov)
 
@@ -227,7 +249,7 @@ class OdometryMotion:
     has: np.ndarray | None = None
     scale: np.ndarray | None = None
 
-    def motion(self, k, history=()):
+    def motion(self, k, history=(), stamps=()):
         o = self.odometry
         if k < 1 or k >= len(o) or o.segments[k] != o.segments[k - 1]:
             return None

@@ -45,14 +45,14 @@ class VisualOdometryMotion:
     #: :meth:`chained`
     scaled: dict[int, tuple[np.ndarray, np.ndarray]] = field(default_factory=dict)
 
-    def motion(self, k: int, history: Sequence[tuple[np.ndarray, np.ndarray]] = ()
-               ) -> MotionInput | None:
+    def motion(self, k: int, history: Sequence[tuple[np.ndarray, np.ndarray]] = (),
+               stamps: Sequence[float] = ()) -> MotionInput | None:
         if k < 1 or k >= len(self.results) or self.results[k] is None:
             return None
         r = self.results[k]
         assert r is not None
         if not r.ok:
-            m = self.fallback.motion(k, history)
+            m = self.fallback.motion(k, history, stamps)
             if m is None:
                 return None
             wide = np.diag([FAILED_SIGMAS[0] ** 2] * 3 + [FAILED_SIGMAS[1] ** 2] * 3)
@@ -60,7 +60,7 @@ class VisualOdometryMotion:
         Ra, ta = history[-1] if len(history) else (np.eye(3), np.zeros(3))
         factor_cov = r.cov
         if r.scale_free:
-            cvm = self.fallback.motion(k, history)
+            cvm = self.fallback.motion(k, history, stamps)
             assert cvm is not None                 # k >= 1
             R, t, cov, essential = scale_free_input(r, cvm.t, cvm.cov)
             self.scaled[k] = (R, t)

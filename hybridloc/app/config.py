@@ -112,8 +112,9 @@ class MotionConfig:
     ``constant-velocity`` or the path of a TUM odometry trajectory. ``noise_fraction`` and
     ``noise_reading``: the paper's 5% motion noise; ``rot_std`` (rad) and ``trans_std`` (m): the
     standard deviations of the constant-velocity and odometry inputs over one second, scaled to
-    a frame by ``sqrt(dt)`` (dt: the stream's median frame interval); ``cv_window``:
-    frames whose relative motions the constant-velocity source averages; ``cv_adaptive``: add
+    a frame by ``sqrt(dt)`` (dt: the stream's median frame interval; the constant-velocity
+    input's by its own frame's interval); ``cv_window``: the steps whose velocities the
+    constant-velocity source averages; ``cv_adaptive``: add
     the spread of those motions to its covariance (see ``ConstantVelocityMotion``);
     ``floor_rad`` and ``floor_m``: the smallest standard deviations of the paper's noise on an
     oracle input (what the particle filter samples); ``oracle_factor_std`` (rad and m per

@@ -378,7 +378,7 @@ class Localizer:
                 acc, n = self._frame_cov_sums.get(frame.segment, (np.zeros((6, 6)), 0))
                 self._frame_cov_sums[frame.segment] = (acc + fc, n + 1)
         t0 = time.perf_counter()
-        done = self.tracker.step(k, meas, cov, new_segment)
+        done = self.tracker.step(k, meas, cov, new_segment, float(frame.timestamp))
         lat["filter"] = (time.perf_counter() - t0) * 1e3
         for d in done:
             e = d.estimate

@@ -186,7 +186,8 @@ def motion_source(cfg: MotionConfig, frame_interval: float,
         return OracleMotion(groundtruth, cfg.noise_fraction, cfg.noise_reading,
                             (cfg.floor_rad, cfg.floor_m), cfg.oracle_factor_std or None)
     if cfg.source == "constant-velocity":
-        return ConstantVelocityMotion(cov, window=cfg.cv_window, adaptive=cfg.cv_adaptive)
+        return ConstantVelocityMotion(cov, window=cfg.cv_window, adaptive=cfg.cv_adaptive,
+                                      interval=dt)
     raise ConfigError(f"motion source {cfg.source!r} needs the whole stream (an odometry file); "
                       "a live localizer takes oracle or constant-velocity")
 
@@ -228,7 +229,7 @@ def make_motion(cfg: MotionConfig, stream: MeasurementStream) -> MotionSource:
                               "RGB-D folder; vo-rgbd also needs depth.txt)" +
                               (f"; this stream has {', '.join(stream.odometries)} odometry"
                                if stream.odometries else ""))
-        cv = ConstantVelocityMotion(motion_cov(cfg, dt), window=cfg.cv_window)
+        cv = ConstantVelocityMotion(motion_cov(cfg, dt), window=cfg.cv_window, interval=dt)
         return VisualOdometryMotion(results, cv)
     cov = motion_cov(cfg, dt)
     p = Path(cfg.source)
