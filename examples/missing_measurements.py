@@ -54,6 +54,8 @@ def main() -> None:
     how.add_argument("--fraction", type=float, help="keep each measurement with this chance")
     ap.add_argument("--streams", nargs="+", default=list(STREAMS))
     ap.add_argument("--seeds", type=int, nargs="+", default=[0])
+    ap.add_argument("--config", type=Path, help="a run configuration (TOML) for every run, "
+                    "e.g. a [filter] table with recover_after = 3")
     ap.add_argument("--frames", type=int, help="only the first N ground-truth frames (a quick "
                     "look; default all)")
     a = ap.parse_args()
@@ -87,7 +89,8 @@ def main() -> None:
         if not (cell / "metrics.json").exists():
             rc = hybridloc(["run", "--measurements", str(f), "--groundtruth", str(gt),
                             "--motion", "constant-velocity", "--backend", "isam2", "--runs", "1",
-                            "--seed", str(seed), "--out", str(cell), "--overwrite", "--quiet"])
+                            "--seed", str(seed), "--out", str(cell), "--overwrite", "--quiet",
+                            *(["--config", str(a.config)] if a.config else [])])
             if rc:
                 raise SystemExit(f"{cell}: hybridloc run failed ({rc})")
         s = json.loads((cell / "metrics.json").read_text())["runs"][0]["streams"]
