@@ -271,18 +271,23 @@ def test_paper_preset_lands_in_papers_range_and_default_beats_best_run(floor_dir
         assert st["translation"]["mean"] < 0.025 and st["rotation"]["mean"] < 0.137
 
 
-def test_constant_velocity_is_exact_on_a_constant_twist_path():
-    xi = np.array([0.01, -0.02, 0.03, 0.1, 0.0, 0.05])
+def chained(steps) -> list:
+    """Poses ``(R, t)`` from the identity by the body steps ``Exp(steps[j])`` in turn."""
     R, t = [np.eye(3)], [np.zeros(3)]
-    for _ in range(8):
+    for xi in steps:
         R1, t1 = G.compose(R[-1], t[-1], *G.se3_exp(xi))
         R.append(R1)
         t.append(t1)
+    return list(zip(R, t))
+
+
+def test_constant_velocity_is_exact_on_a_constant_twist_path():
+    xi = np.array([0.01, -0.02, 0.03, 0.1, 0.0, 0.05])
+    h = chained([xi] * 8)
     for window in (1, 3, 5):
-        m = ConstantVelocityMotion(np.eye(6) * 1e-4, window=window).motion(8, list(zip(R, t)))
+        m = ConstantVelocityMotion(np.eye(6) * 1e-4, window=window).motion(8, h)
         assert np.allclose(G.se3_log(m.R, m.t), xi, atol=1e-12)
-        a = ConstantVelocityMotion(np.eye(6) * 1e-4, window, adaptive=True).motion(8,
-                                                                                 list(zip(R, t)))
+        a = ConstantVelocityMotion(np.eye(6) * 1e-4, window, adaptive=True).motion(8, h)
         np.testing.assert_allclose(a.cov, np.eye(6) * 1e-4, atol=1e-15)   # no spread: base
 
 
@@ -319,13 +324,7 @@ def test_constant_velocity_carries_the_velocity_over_each_frame_s_interval():
 def test_constant_velocity_on_even_times_is_the_one_by_frames(rng):
     """At the interval its covariance is stated for, the timed source is the frame-counting
     one, adaptive spread included (to rounding)."""
-    steps = rng.normal(scale=0.02, size=(6, 6)) + [0.01, 0, 0, 0.1, 0, 0]
-    R, t = [np.eye(3)], [np.zeros(3)]
-    for xi in steps:
-        R1, t1 = G.compose(R[-1], t[-1], *G.se3_exp(xi))
-        R.append(R1)
-        t.append(t1)
-    h = list(zip(R, t))
+    h = chained(rng.normal(scale=0.02, size=(6, 6)) + [0.01, 0, 0, 0.1, 0, 0])
     stamps = 5.0 + 0.25 * np.arange(len(h) + 1)
     for window in (1, 4):
         for adaptive in (False, True):
@@ -348,12 +347,7 @@ def test_adaptive_constant_velocity_spread_is_of_the_velocities():
     m = cv.motion(5, constant_twist_path(v, stamps)[:5], stamps)
     np.testing.assert_allclose(m.cov, base, atol=1e-15)
     vel = np.array([v, 2 * v, 0.5 * v, -v])
-    R, t = [np.eye(3)], [np.zeros(3)]
-    for u, dt in zip(vel, np.diff(stamps[:5])):
-        R1, t1 = G.compose(R[-1], t[-1], *G.se3_exp(u * dt))
-        R.append(R1)
-        t.append(t1)
-    m = cv.motion(5, list(zip(R, t)), stamps)
+    m = cv.motion(5, chained(vel * np.diff(stamps[:5])[:, None]), stamps)
     np.testing.assert_allclose(m.cov, base + 1.25 * 0.1 ** 2 * np.cov(vel.T), rtol=1e-9,
                                atol=1e-15)
     np.testing.assert_allclose(G.se3_log(m.R, m.t), vel.mean(0) * 0.1, atol=1e-12)
@@ -419,15 +413,11 @@ def test_adaptive_constant_velocity_covariance_is_the_window_spread(rng):
     """Covariance matching: base covariance + (1 + 1/n) x the sample covariance of the n
     relative motions of the window, computed here independently with numpy's np.cov."""
     steps = rng.normal(scale=0.02, size=(5, 6)) + [0.01, 0, 0, 0.1, 0, 0]
-    R, t = [np.eye(3)], [np.zeros(3)]
-    for xi in steps:
-        R1, t1 = G.compose(R[-1], t[-1], *G.se3_exp(xi))
-        R.append(R1)
-        t.append(t1)
+    h = chained(steps)
     base = np.eye(6) * 1e-4
-    m = ConstantVelocityMotion(base, window=5, adaptive=True).motion(5, list(zip(R, t)))
+    m = ConstantVelocityMotion(base, window=5, adaptive=True).motion(5, h)
     np.testing.assert_allclose(m.cov, base + 1.2 * np.cov(steps.T), rtol=1e-9, atol=1e-15)
-    short = ConstantVelocityMotion(base, window=5, adaptive=True).motion(2, list(zip(R, t))[:3])
+    short = ConstantVelocityMotion(base, window=5, adaptive=True).motion(2, h[:3])
     np.testing.assert_allclose(short.cov, base)        # two motions: too few for a spread
 
 
