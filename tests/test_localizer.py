@@ -150,3 +150,29 @@ def test_latency_summary_percentiles():
     assert lat["filter"]["p50"] == pytest.approx(np.percentile(np.arange(1, 101), 50))
     assert lat["total"]["p95"] == pytest.approx(2 * np.percentile(np.arange(1, 101), 95))
     assert lat["filter"]["max"] == 100.0
+
+
+def test_the_live_localizer_gives_the_motion_source_its_frames_times(floor_dir):
+    """Frame timestamps reach the motion source, so that a constant-velocity input spans each
+    frame's own interval on a live stream whose frames come at uneven times."""
+    cfg = _cfg(floor_dir, names=("isam2",))
+    stream = FileMeasurements(cfg.input).load()
+    seen: list[tuple[int, list[float]]] = []
+    inner = make_motion(cfg.motion, stream)
+
+    class Spy:
+        name = "spy"
+
+        def motion(self, k, history=(), stamps=()):
+            seen.append((k, list(stamps)))
+            return inner.motion(k, history, stamps)
+
+    loc = Localizer(make_frontend(cfg).config, Spy(), make_backends(cfg), "update", seed=0)
+    times = np.cumsum([0.1, 0.3, 0.1, 0.2, 0.05, 0.4, 0.1, 0.1])
+    for k, ts in enumerate(times):
+        f = stream_frame(stream, k)
+        loc.step(Frame(float(ts), f.pose, f.cov))
+    loc.finish()
+    assert [k for k, _ in seen] == list(range(1, len(times)))
+    for k, stamps in seen:
+        np.testing.assert_array_equal(stamps, times[:k + 1])
