@@ -278,8 +278,9 @@ class Localizer:
                     device: str = "cpu") -> "Localizer":
         """A localizer as ``cfg`` describes it. ``motion``: a motion source (default: the one
         ``cfg.motion`` names, with ``frame_interval`` s per frame for its noise and
-        ``groundtruth`` for the oracle); ``model``: a model folder for image frames (default:
-        ``cfg.input.model``)."""
+        ``groundtruth`` for the oracle; a constant-velocity input scales its noise to each
+        frame's own interval, from the frames' timestamps); ``model``: a model folder for
+        image frames (default: ``cfg.input.model``)."""
         cfg = resolve(cfg)
         cnn = None
         model = model or cfg.input.model
