@@ -20,6 +20,7 @@ from hybridloc.app.pipeline import run_pipeline, stream_frame
 from hybridloc.app.registry import make_backends, make_frontend
 from hybridloc.app.sources import FileMeasurements, make_motion
 from hybridloc.cli.main import main
+from hybridloc.errors import InputError
 
 LAG = 10
 
@@ -176,3 +177,22 @@ def test_the_live_localizer_gives_the_motion_source_its_frames_times(floor_dir):
     assert [k for k, _ in seen] == list(range(1, len(times)))
     for k, stamps in seen:
         np.testing.assert_array_equal(stamps, times[:k + 1])
+
+
+@pytest.mark.parametrize("stamp,says", [(float("nan"), "nan"), (0.2, "does not increase"),
+                                        (0.3, "does not increase"), ("soon", "not a number")])
+def test_a_live_frame_whose_time_is_bad_is_refused_before_anything_is_kept(floor_dir, stamp,
+                                                                         says):
+    cfg = _cfg(floor_dir, names=("isam2",))
+    stream = FileMeasurements(cfg.input).load()
+    loc = Localizer(make_frontend(cfg).config, make_motion(cfg.motion, stream),
+                    make_backends(cfg), "update", seed=0)
+    for k, ts in enumerate((0.1, 0.2, 0.3)):
+        f = stream_frame(stream, k)
+        loc.step(Frame(ts, f.pose, f.cov))
+    f = stream_frame(stream, 3)
+    with pytest.raises(InputError, match=says) as e:
+        loc.step(Frame(stamp, f.pose, f.cov))
+    assert e.value.frame == 3
+    assert loc.step(Frame(0.4, f.pose, f.cov)).frame == 3        # the stream goes on
+    assert loc.step(Frame(0.35, f.pose, f.cov, segment=1)).frame == 4   # a new segment may

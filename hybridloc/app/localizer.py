@@ -355,6 +355,7 @@ class Localizer:
         if self._finished:
             raise ConfigError("the localizer has finished; make a new one for another stream")
         t_start = time.perf_counter()
+        self._check_time(frame)
         k = self.recorder.frame(frame)
         new_segment = self._last_segment is None or frame.segment != self._last_segment
         self._last_segment = frame.segment
@@ -399,6 +400,22 @@ class Localizer:
         lat["total"] = (time.perf_counter() - t_start) * 1e3
         self.latency.append(lat)
         return StepResult(k, out, lat, self.primary)
+
+    def _check_time(self, frame: Frame) -> None:
+        """Refuse, before anything is recorded, a timestamp that is not a finite number or
+        that does not increase within a segment (the motion inputs span the intervals)."""
+        k = len(self.recorder.timestamps)
+        try:
+            ts = float(frame.timestamp)
+        except (TypeError, ValueError):
+            raise InputError(f"frame timestamp {frame.timestamp!r} is not a number",
+                             frame=k) from None
+        if not np.isfinite(ts):
+            raise InputError(f"frame timestamp is {ts}", frame=k)
+        if k and frame.segment == self._last_segment and not ts > self.recorder.timestamps[-1]:
+            raise InputError(f"frame timestamp {ts:.6f} s does not increase within the segment "
+                             f"(the previous frame's: {self.recorder.timestamps[-1]:.6f} s)",
+                             frame=k)
 
     def _timed_odometry(self, k: int, f: Frame, new_segment: bool) -> float:
         t0 = time.perf_counter()
