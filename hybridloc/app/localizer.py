@@ -78,7 +78,8 @@ class Frame:
     """One input frame: an image (``image`` uint8 RGB (H, W, 3), optional ``depth`` in metres)
     or an absolute pose measurement (``pose = (R, t)`` camera-to-world, optional ``cov`` 6x6 in
     gtsam's chart: replaces the configured measurement noise), or neither (predict only).
-    ``timestamp`` in seconds; a change of ``segment`` starts a new trajectory."""
+    ``timestamp`` in seconds, increasing within a segment; a change of ``segment`` starts a
+    new trajectory."""
 
     timestamp: float
     pose: tuple[np.ndarray, np.ndarray] | None = None
