@@ -598,6 +598,7 @@ class FilterTracker:
         self.motion = motion
         self.history: list[tuple[np.ndarray, np.ndarray]] = []
         self.stamps: list[float] = []       # the history's frame times (NaN: not known)
+        self._timed = True                  # whether every one of them is known
         self.waiting: list[int] = []
         self._seen = False
 
@@ -613,14 +614,17 @@ class FilterTracker:
             if self.waiting:
                 raise InputError("a segment has no measurement at all", frame=self.waiting[0])
             pf.restart(k)
-            self.history, self.stamps = [], []
+            self.history, self.stamps, self._timed = [], [], True
         self._seen = True
-        times = self.stamps + [np.nan if stamp is None else float(stamp)]
+        ts = np.nan if stamp is None else float(stamp)
+        self.stamps.append(ts)              # the history's times, then frame k's
+        self._timed = self._timed and bool(np.isfinite(ts))
         mi = None if new_segment else self.motion.motion(
-            k, self.history, times if np.isfinite(times).all() else [])
+            k, self.history, self.stamps if self._timed else [])
         if pf.R is None and measurement is None:          # nothing to start from yet
             self.waiting.append(k)
             pf.skip()
+            self.stamps, self._timed = [], True             # (no history before the first)
             return []
         e = pf.step(measurement, mi, cov)
         done = [TrackedFrame(j, FilterEstimate(e.R, e.t, e.cov, e.paper_mean, e.paper_cov,
@@ -629,9 +633,9 @@ class FilterTracker:
                              None) for j in self.waiting]
         self.waiting = []
         if has(e.events, EventKind.RECOVER, EventKind.REINIT):
-            self.history, self.stamps = [], []   # the jump is no motion: restart the velocity
+            # the jump is no motion: restart the velocity estimate
+            self.history, self.stamps, self._timed = [], [ts], bool(np.isfinite(ts))
         self.history.append((e.R, e.t))
-        self.stamps.append(times[-1])
         return done + [TrackedFrame(k, e, mi)]
 
     def finish(self) -> None:

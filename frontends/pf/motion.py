@@ -129,7 +129,8 @@ class MotionSource(Protocol):
     ``history`` holds the filter's estimates ``(R, t)`` of the segment's frames before k, the
     last one frame k-1 (sources that read ground truth or a file ignore it). ``stamps``: the
     times (s) of those frames followed by frame k's, or empty where they are not known (the
-    frames are then taken as evenly spaced).
+    frames are then taken as evenly spaced). Both are the tracker's own lists, which grow with
+    the segment: a source reads the tail it needs and keeps neither.
     """
 
     name: str
@@ -206,11 +207,13 @@ class ConstantVelocityMotion:
         if k < 1:
             return None
         n = len(history)
-        dt = np.ones(n)                        # steps into frames k-n+1 .. k
+        m = min(n, self.window + 1)            # the history poses the window uses
+        dt = np.ones(m)                        # steps into its last m-1 poses and frame k
         if len(stamps):
             if len(stamps) != n + 1:
                 raise ValueError(f"{len(stamps)} stamps for {n} history poses and frame {k}")
-            dt = np.diff(np.asarray(stamps, dtype=np.float64))
+            # the window's times alone: earlier ones were checked when their frames came
+            dt = np.diff(np.asarray(stamps[len(stamps) - m - 1:], dtype=np.float64))
             bad = np.flatnonzero(~(dt > 0))
             if len(bad):
                 raise InputError(f"timestamps must increase within a segment for "
@@ -222,10 +225,10 @@ class ConstantVelocityMotion:
             cov = cov * (dt_k / self.interval)
         if n < 2:
             return MotionInput(np.eye(3), np.zeros(3), np.zeros(6), cov)
-        h = history[-(self.window + 1):]
+        h = history[n - m:]
         R = np.array([p[0] for p in h])
         t = np.array([p[1] for p in h])
-        vel = se3_log(*between(R[:-1], t[:-1], R[1:], t[1:])) / dt[-len(h):-1, None]
+        vel = se3_log(*between(R[:-1], t[:-1], R[1:], t[1:])) / dt[:-1, None]
         v = vel.mean(0)
         if self.adaptive and len(vel) >= 3:
             d = vel - v
