@@ -120,6 +120,7 @@ class MotionFusion:
               ) -> None:
         self.history.append(pose)
         self.stamps.append(stamp)
+        del self.history[:-2], self.stamps[:-2]       # the prediction reads the last two
 
     def step(self, z: tuple[np.ndarray, np.ndarray, np.ndarray] | None,
              stamp: float | None = None, segment: int = 0) -> FusedPose:
