@@ -80,7 +80,14 @@ def main() -> None:
                     help="the stream the filter gets (default: an image run's, IMAGE_FEED)")
     ap.add_argument("--motions", default=",".join(MOTIONS),
                     help=f"comma-separated, of {', '.join(MOTIONS)} (default: all four)")
+    ap.add_argument("--cv-acc", default=f"{BackendConfig.cv_acc_rot},{BackendConfig.cv_acc_trans}",
+                    help="the constant-velocity graph's velocity change, rad/s and m/s per "
+                         "sqrt(s) ([backend] cv_acc_rot, cv_acc_trans)")
     a = ap.parse_args()
+    try:
+        cv_rot, cv_trans = (float(x) for x in a.cv_acc.split(","))
+    except ValueError:
+        ap.error(f"--cv-acc {a.cv_acc!r}: two numbers ROT,TRANS")
     motions = [m.strip() for m in a.motions.split(",") if m.strip()]
     if not motions or any(m not in MOTIONS for m in motions):
         ap.error(f"--motions {a.motions!r}: a comma-separated list of {', '.join(MOTIONS)}")
@@ -112,7 +119,8 @@ def main() -> None:
                         MotionConfig(motion, rot_std=0.3, trans_std=0.2,
                                      vo_tracker=a.vo_tracker), FilterConfig("cnn", {}),
                         BackendConfig(["isam2"], lag_frames=10, priors=a.priors,
-                                      prior_shared=shared), a.runs, 0)
+                                      prior_shared=shared, cv_acc_rot=cv_rot,
+                                      cv_acc_trans=cv_trans), a.runs, 0)
         doc = run_experiment(cfg, stream, a.out / motion, title=f"TUM fr1/rpy, CNN, {motion}",
                              extra_timings=extra)
         summary["motions"][motion] = {
