@@ -358,6 +358,27 @@ def constant_velocity_factor(k: int, dt01: float, dt12: float, sigmas: np.ndarra
                               gtsam.KeyVector(keys), error)
 
 
+def _velocity_changes(traj: Trajectory, valid: np.ndarray, lag: int) -> np.ndarray:
+    """Over valid frames a, b, c of one segment ``lag`` frames apart, the body velocity change
+    ``Log(x_b^-1 x_c)/dt_bc - Log(x_a^-1 x_b)/dt_ab`` (gtsam's ``[omega, v]``) divided by
+    ``sqrt((dt_ab + dt_bc)/2)``, one row per triple (frame times must increase)."""
+    n = len(traj)
+    seg, ts = traj.segments, traj.timestamps
+    k = np.arange(lag, n - lag)
+    a, c = k - lag, k + lag
+    ok = (valid[a] & valid[k] & valid[c] & (seg[a] == seg[k]) & (seg[k] == seg[c])
+          & (ts[k] > ts[a]) & (ts[c] > ts[k]))
+    k, a, c = k[ok], a[ok], c[ok]
+    dt0, dt1 = ts[k] - ts[a], ts[c] - ts[k]
+    v0 = se3_log(*between(traj.R[a], traj.t[a], traj.R[k], traj.t[k])) / dt0[:, None]
+    v1 = se3_log(*between(traj.R[k], traj.t[k], traj.R[c], traj.t[c])) / dt1[:, None]
+    return (v1 - v0) / np.sqrt(0.5 * (dt0 + dt1))[:, None]
+
+
+def _valid_mask(traj: Trajectory, valid: np.ndarray | None) -> np.ndarray:
+    return np.ones(len(traj), bool) if valid is None else np.asarray(valid, bool)
+
+
 def measured_cv_acc(traj: Trajectory, valid: np.ndarray | None = None, min_triples: int = 10
                     ) -> tuple[float, float]:
     """The accelerations ``(rad, m)`` per s^1.5 that make the zero-acceleration factor's noise
@@ -367,23 +388,68 @@ def measured_cv_acc(traj: Trajectory, valid: np.ndarray | None = None, min_tripl
     deviation (1.4826 MAD), then the root mean square of the three rotation and of the three
     translation components. Measurement noise counts as motion here (a stream's correlated
     errors cannot be told from motion), so on a noisy stream this is an upper estimate: the
-    graph follows the measurements rather than lagging behind the camera."""
-    n = len(traj)
-    valid = np.ones(n, bool) if valid is None else np.asarray(valid, bool)
-    seg, ts = traj.segments, traj.timestamps
-    k = np.arange(1, n - 1)
-    ok = (valid[k - 1] & valid[k] & valid[k + 1] & (seg[k - 1] == seg[k]) & (seg[k] == seg[k + 1])
-          & (ts[k] > ts[k - 1]) & (ts[k + 1] > ts[k]))
-    k = k[ok]
-    if len(k) < min_triples:
-        raise InputError(f"{len(k)} runs of three consecutive valid frames; the measured "
+    graph follows the measurements rather than lagging behind the camera
+    (:func:`motion_cv_acc` separates the two)."""
+    a = _velocity_changes(traj, _valid_mask(traj, valid), 1)
+    if len(a) < min_triples:
+        raise InputError(f"{len(a)} runs of three consecutive valid frames; the measured "
                          f"accelerations need at least {min_triples}")
-    dt0, dt1 = ts[k] - ts[k - 1], ts[k + 1] - ts[k]
-    v0 = se3_log(*between(traj.R[k - 1], traj.t[k - 1], traj.R[k], traj.t[k])) / dt0[:, None]
-    v1 = se3_log(*between(traj.R[k], traj.t[k], traj.R[k + 1], traj.t[k + 1])) / dt1[:, None]
-    a = (v1 - v0) / np.sqrt(0.5 * (dt0 + dt1))[:, None]
     sd = robust_std(a)
     return float(np.sqrt(np.mean(sd[:3] ** 2))), float(np.sqrt(np.mean(sd[3:] ** 2)))
+
+
+#: Lags (frames) at which :func:`motion_cv_acc` measures the velocity changes.
+MOTION_LAGS = (1, 2, 3, 4, 6, 8, 12, 16, 24, 32)
+#: The longest lag (s) it uses: the motion of a hand-held camera stops being a random walk in
+#: velocity beyond about a second (it turns back).
+MOTION_MAX_SECONDS = 1.0
+
+
+def motion_cv_acc(traj: Trajectory, valid: np.ndarray | None = None, min_triples: int = 10,
+                  max_seconds: float = MOTION_MAX_SECONDS) -> tuple[float, float]:
+    """The camera's accelerations ``(rad, m)`` per s^1.5, with the measurement noise taken
+    out: the velocity change of :func:`measured_cv_acc` over triples ``L`` frames apart, for
+    the lags of :data:`MOTION_LAGS` up to ``max_seconds`` (the first three at least). For
+    white noise on acceleration its variance is the same ``q^2`` at every lag (``q``, the
+    value returned: ``sqrt(2/3)`` of the noise's density, as the lag-1 estimate of the same
+    motion gives); the measurements' errors add ``n3 / L^3``
+    (independent per frame: the second difference of a pose's error over ``L`` frames,
+    divided by ``(L dt)^1.5``) and ``n2 / L^2`` (an error that drifts over many frames). A
+    non-negative least-squares fit of ``q^2 + n3 L^-3 + n2 L^-2`` to the robust variances (each
+    equation relative to its own value), per component group (the mean variance of the three
+    rotation and of the three translation components), gives ``q``. Needs ``min_triples``
+    triples at three lags at least. A group whose fitted noise at the longest lag is larger
+    than the motion's variance gives 0: the motion is not resolved there (noise only, or a
+    stream too noisy for its motion, such as a CNN's centimetres against a camera turning in
+    place)."""
+    from scipy.optimize import nnls
+    valid = _valid_mask(traj, valid)
+    ts = traj.timestamps
+    steps = np.diff(ts)[np.diff(traj.segments) == 0]
+    dt = float(np.median(steps)) if len(steps) else 0.0
+    lags: list[float] = []
+    var: list[tuple[float, float]] = []
+    for lag in MOTION_LAGS:
+        if len(lags) >= 3 and lag * dt > max_seconds:
+            break
+        a = _velocity_changes(traj, valid, lag)
+        if len(a) < min_triples:
+            break
+        sd = robust_std(a)
+        lags.append(float(lag))
+        var.append((float(np.mean(sd[:3] ** 2)), float(np.mean(sd[3:] ** 2))))
+    if len(lags) < 3:
+        raise InputError(f"velocity changes at {len(lags)} lags (at least {min_triples} "
+                         f"triples of valid frames each); the motion's accelerations need 3")
+    L, y = np.array(lags), np.array(var)
+    out: list[float] = []
+    for j in range(2):
+        A = np.stack([np.ones_like(L), L ** -3.0, L ** -2.0], 1) / y[:, j:j + 1]
+        (q2, n3, n2), _ = nnls(A, np.ones_like(L))
+        # resolved only where the motion outweighs the fitted noise at the longest lag
+        resolved = q2 > n3 / L[-1] ** 3 + n2 / L[-1] ** 2
+        out.append(float(np.sqrt(q2)) if resolved else 0.0)
+    return out[0], out[1]
 
 
 #: Standard deviations (rad, m) of the weak prior that re-anchors an unconstrained frame.

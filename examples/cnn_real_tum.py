@@ -82,12 +82,17 @@ def main() -> None:
                     help=f"comma-separated, of {', '.join(MOTIONS)} (default: all four)")
     ap.add_argument("--cv-acc", default=f"{BackendConfig.cv_acc_rot},{BackendConfig.cv_acc_trans}",
                     help="the constant-velocity graph's velocity change, rad/s and m/s per "
-                         "sqrt(s) ([backend] cv_acc_rot, cv_acc_trans)")
+                         "sqrt(s) ([backend] cv_acc_rot, cv_acc_trans), or 'measured' or "
+                         "'motion' ([backend] cv_acc_source)")
     a = ap.parse_args()
-    try:
-        cv_rot, cv_trans = (float(x) for x in a.cv_acc.split(","))
-    except ValueError:
-        ap.error(f"--cv-acc {a.cv_acc!r}: two numbers ROT,TRANS")
+    cv = {"measured": {"cv_acc_source": "measurements"},
+          "motion": {"cv_acc_source": "motion"}}.get(a.cv_acc)
+    if cv is None:
+        try:
+            cv_rot, cv_trans = (float(x) for x in a.cv_acc.split(","))
+        except ValueError:
+            ap.error(f"--cv-acc {a.cv_acc!r}: measured, motion or two numbers ROT,TRANS")
+        cv = {"cv_acc_rot": cv_rot, "cv_acc_trans": cv_trans}
     motions = [m.strip() for m in a.motions.split(",") if m.strip()]
     if not motions or any(m not in MOTIONS for m in motions):
         ap.error(f"--motions {a.motions!r}: a comma-separated list of {', '.join(MOTIONS)}")
@@ -119,8 +124,7 @@ def main() -> None:
                         MotionConfig(motion, rot_std=0.3, trans_std=0.2,
                                      vo_tracker=a.vo_tracker), FilterConfig("cnn", {}),
                         BackendConfig(["isam2"], lag_frames=10, priors=a.priors,
-                                      prior_shared=shared, cv_acc_rot=cv_rot,
-                                      cv_acc_trans=cv_trans), a.runs, 0)
+                                      prior_shared=shared, **cv), a.runs, 0)
         doc = run_experiment(cfg, stream, a.out / motion, title=f"TUM fr1/rpy, CNN, {motion}",
                              extra_timings=extra)
         summary["motions"][motion] = {

@@ -674,14 +674,9 @@ def test_stiffness_limit_keeps_a_too_tight_chain_solvable(rng, monkeypatch):
     assert "\n" not in str(e.value)                  # one line on the command line
 
 
-def test_measured_cv_acc_recovers_the_generating_accelerations(rng):
+def _wnoa_path(rng, n: int, acc: np.ndarray, dt: np.ndarray) -> Trajectory:
     """A camera whose body velocity changes by N(0, acc^2 (dt_ab + dt_bc)/2) between
-    consecutive steps (the zero-acceleration factor's own model, irregular frame times): the
-    estimate returns the generating accelerations; invalid frames and a segment start with a
-    jump are left out; too short a stream is refused."""
-    from hybridloc.backends.factors import measured_cv_acc
-    n, acc = 4000, np.array([0.5] * 3 + [0.2] * 3)
-    dt = rng.uniform(0.03, 0.05, n - 1)
+    consecutive steps (the zero-acceleration factor's own model), at frame intervals dt."""
     v = np.zeros((n - 1, 6))
     v[0] = [0.1, 0.0, 0.2, 0.3, 0.0, -0.1]
     for k in range(1, n - 1):
@@ -692,8 +687,17 @@ def test_measured_cv_acc_recovers_the_generating_accelerations(rng):
         Rn, tn = G.compose(R[-1], t[-1], dR, dtr)
         R.append(Rn)
         t.append(tn)
-    seg = np.r_[np.zeros(n // 2, int), np.ones(n - n // 2, int)]
-    tr = Trajectory(np.r_[0.0, np.cumsum(dt)], np.array(R), np.array(t), segments=seg)
+    return Trajectory(np.r_[0.0, np.cumsum(dt)], np.array(R), np.array(t))
+
+
+def test_measured_cv_acc_recovers_the_generating_accelerations(rng):
+    """On the zero-acceleration factor's own model at irregular frame times the estimate
+    returns the generating accelerations; invalid frames and a segment start with a jump are
+    left out; too short a stream is refused."""
+    from hybridloc.backends.factors import measured_cv_acc
+    n, acc = 4000, np.array([0.5] * 3 + [0.2] * 3)
+    tr = _wnoa_path(rng, n, acc, rng.uniform(0.03, 0.05, n - 1))
+    tr.segments = np.r_[np.zeros(n // 2, int), np.ones(n - n // 2, int)]
     tr.t[n // 2:] += 50.0                       # a jump at the segment start: not a motion
     valid = np.ones(n, bool)
     valid[rng.choice(n, 200, replace=False)] = False
@@ -702,3 +706,52 @@ def test_measured_cv_acc_recovers_the_generating_accelerations(rng):
     assert rot == pytest.approx(0.5, rel=0.06) and trans == pytest.approx(0.2, rel=0.06)
     with pytest.raises(InputError, match="at least 10"):
         measured_cv_acc(tr.subset(np.arange(8)))
+
+
+def _continuous_path(rng, n: int, dt: float, q: np.ndarray, substeps: int = 10,
+                     revert: float = 10.0) -> Trajectory:
+    """Frames every ``dt`` s of a camera whose body velocity is a random walk of density
+    ``q`` (per sqrt(s)), integrated on ``substeps`` per frame, with a slow pull back to rest
+    (time constant ``revert`` s, so that it stays a hand-held camera's)."""
+    h = dt / substeps
+    v = np.zeros(6)
+    R, t = np.eye(3), np.zeros(3)
+    Rs, ts = [R], [t]
+    for _ in range(n - 1):
+        for _ in range(substeps):
+            v = v - v * h / revert + rng.normal(size=6) * q * np.sqrt(h)
+            dR, dtr = G.se3_exp(v * h)
+            R, t = G.compose(R, t, dR, dtr)
+        Rs.append(R)
+        ts.append(t)
+    return Trajectory(np.arange(n) * dt, np.array(Rs), np.array(ts))
+
+
+def test_motion_cv_acc_takes_the_measurement_noise_out(rng):
+    """A camera at 30 Hz whose velocity is a random walk of density q: every lag's normalized
+    velocity change has the variance (2/3) q^2 (closed form of the second difference of
+    integrated white noise), so both estimates give sqrt(2/3) q on the exact poses. Seen
+    through measurements with independent per-frame errors (2 mrad, 5 mm) and a slow drift,
+    the lag-1 estimate is the noise's (several times the motion) while the fit over lags
+    still returns sqrt(2/3) q; noise alone gives no motion (0), and so does a translation
+    whose noise (10 cm) outweighs its motion at every lag; too short a stream is refused."""
+    from hybridloc.backends.factors import measured_cv_acc, motion_cv_acc
+    n, q = 6000, np.array([0.3] * 3 + [0.2] * 3)
+    tr = _continuous_path(rng, n, 1 / 30, q)
+    expect = np.sqrt(2 / 3) * np.array([0.3, 0.2])
+    assert measured_cv_acc(tr) == pytest.approx(expect, rel=0.08)
+    assert motion_cv_acc(tr) == pytest.approx(expect, rel=0.1)
+    drift = np.cumsum(rng.normal(scale=2e-4, size=(n, 6)), axis=0)   # a random walk
+    e = rng.normal(size=(n, 6)) * ([2e-3] * 3 + [5e-3] * 3) + drift
+    noisy = Trajectory(tr.timestamps, *G.retract(tr.R, tr.t, e))
+    lag1 = measured_cv_acc(noisy)
+    assert lag1[0] > 3 * expect[0] and lag1[1] > 10 * expect[1]
+    assert motion_cv_acc(noisy) == pytest.approx(expect, rel=0.15)
+    rest = Trajectory(tr.timestamps, *G.retract(np.repeat(np.eye(3)[None], n, 0),
+                                                np.zeros((n, 3)), e))
+    assert motion_cv_acc(rest) == (0.0, 0.0)
+    coarse = Trajectory(tr.timestamps, *G.retract(tr.R, tr.t, e * np.r_[[1.0] * 3, [20.0] * 3]))
+    rot, trans = motion_cv_acc(coarse)        # 10 cm per frame: more than a second's motion
+    assert rot == pytest.approx(expect[0], rel=0.15) and trans == 0.0
+    with pytest.raises(InputError, match="need 3"):
+        motion_cv_acc(tr.subset(np.arange(12)))

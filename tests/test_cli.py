@@ -398,9 +398,10 @@ def test_oracle_factor_std_is_recorded_and_checked(floor_dir, tmp_path, capsys):
 
 
 def test_cv_acc_flag_measured_or_given(floor_dir, tmp_path, capsys):
-    """--cv-acc measured records the accelerations measured on the fed stream (the same as the
-    library function on it); ROT,TRANS is taken as given; anything else is refused."""
-    from hybridloc.backends.factors import measured_cv_acc
+    """--cv-acc measured and motion record the accelerations measured on the fed stream (the
+    same as the library functions on it); ROT,TRANS is taken as given; anything else is
+    refused."""
+    from hybridloc.backends.factors import measured_cv_acc, motion_cv_acc
     base = ["run", "--fused", str(floor_dir / "fused.npy"), "--groundtruth",
             str(floor_dir / "groundtruth.npy"), "--motion", "constant-velocity", "--particles",
             "200", "--backend", "isam2", "--quiet"]
@@ -411,6 +412,11 @@ def test_cv_acc_flag_measured_or_given(floor_dir, tmp_path, capsys):
     assert b.cv_acc_source == "measurements"
     assert (b.cv_acc_rot, b.cv_acc_trans) == pytest.approx(measured_cv_acc(stream.frames,
                                                                            stream.valid))
+    assert main([*base, "--cv-acc", "motion", "--out", str(tmp_path / "mo")]) == 0
+    b = config_mod.load(tmp_path / "mo" / "config.toml").backend
+    assert b.cv_acc_source == "motion"
+    assert (b.cv_acc_rot, b.cv_acc_trans) == pytest.approx(motion_cv_acc(stream.frames,
+                                                                         stream.valid))
     assert main([*base, "--cv-acc", "0.5,0.2", "--out", str(tmp_path / "g")]) == 0
     b = config_mod.load(tmp_path / "g" / "config.toml").backend
     assert (b.cv_acc_source, b.cv_acc_rot, b.cv_acc_trans) == ("config", 0.5, 0.2)

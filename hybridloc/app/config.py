@@ -200,9 +200,11 @@ class BackendConfig:
     ``cv_acc_rot`` rad/s and ``cv_acc_trans`` m/s per sqrt(s)), ``both``, or ``wnoa`` (that
     model as gtsam's white-noise-on-acceleration factor over a body velocity variable per
     frame, acceleration spectral density ``cv_acc**2``). ``cv_acc_source``:
-    ``config`` (those two values) or ``measurements`` (estimated from the measurement stream's
-    own velocity changes before the run, :func:`hybridloc.backends.factors.measured_cv_acc`;
-    config.toml records the values used).
+    ``config`` (those two values), ``measurements`` (estimated from the measurement stream's
+    own velocity changes before the run, its noise counted as motion,
+    :func:`hybridloc.backends.factors.measured_cv_acc`) or ``motion`` (the same over lags up
+    to a second, the noise fitted out, :func:`hybridloc.backends.factors.motion_cv_acc`);
+    config.toml records the values used.
 
     ``auto`` (the default of ``priors``, ``robust`` and ``motion_factors``; see
     :func:`resolve_backend`): with a constant-velocity motion source the constant-velocity

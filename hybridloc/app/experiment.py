@@ -38,7 +38,7 @@ from hybridloc.app.pipeline import (
 )
 from hybridloc.app.registry import make_backends, make_frontend, prior_model
 from hybridloc.app.sources import make_motion, vo_kind
-from hybridloc.backends.factors import measured_cv_acc
+from hybridloc.backends.factors import measured_cv_acc, motion_cv_acc
 from hybridloc.backends.measurement_noise import MIN_FRAMES, estimate_measurement_noise
 from hybridloc.errors import ConfigError
 from hybridloc.evaluation import plots, recording
@@ -60,7 +60,7 @@ SCHEMA_VERSION = 1
 resolve_config = cfgmod.resolve
 
 
-CV_ACC_SOURCES = ("config", "measurements")
+CV_ACC_SOURCES = ("config", "measurements", "motion")
 
 
 def prepare_config(cfg: RunConfig) -> RunConfig:
@@ -93,17 +93,21 @@ def prepare_config(cfg: RunConfig) -> RunConfig:
 
 def decide_cv_acc(cfg: RunConfig, stream: MeasurementStream) -> RunConfig:
     """``cfg`` with ``cv_acc_rot``/``cv_acc_trans`` measured from the stream's measurements
-    when ``cv_acc_source = "measurements"`` (:func:`~hybridloc.backends.factors.measured_cv_acc`),
-    else unchanged."""
+    when ``cv_acc_source`` is ``measurements`` (:func:`~hybridloc.backends.factors.
+    measured_cv_acc`: the noise counted as motion) or ``motion`` (:func:`~hybridloc.backends.
+    factors.motion_cv_acc`: the noise taken out over lags), else unchanged. A group the fit
+    finds no motion in keeps its configured value."""
     b = cfg.backend
     if b.cv_acc_source not in CV_ACC_SOURCES:
         raise cfgmod.ConfigError(f"cv_acc_source must be one of {CV_ACC_SOURCES}, got "
                                  f"{b.cv_acc_source!r}")
     if b.cv_acc_source == "config":
         return cfg
-    rot, trans = measured_cv_acc(stream.frames, stream.valid)
-    log.info("accelerations measured from the stream: %.4g rad/s and %.4g m/s per sqrt(s)",
-             rot, trans)
+    measure = measured_cv_acc if b.cv_acc_source == "measurements" else motion_cv_acc
+    rot, trans = measure(stream.frames, stream.valid)
+    rot, trans = rot if rot > 0 else b.cv_acc_rot, trans if trans > 0 else b.cv_acc_trans
+    log.info("accelerations measured from the stream (%s): %.4g rad/s and %.4g m/s per "
+             "sqrt(s)", b.cv_acc_source, rot, trans)
     return replace(cfg, backend=replace(b, cv_acc_rot=rot, cv_acc_trans=trans))
 
 

@@ -131,10 +131,12 @@ def build_parser() -> argparse.ArgumentParser:
                         "as gtsam's white-noise-on-acceleration prior over a velocity per "
                         "frame; auto, the default: zero-acceleration with --motion "
                         "constant-velocity, else between)")
-    r.add_argument("--cv-acc", metavar="measured|ROT,TRANS",
+    r.add_argument("--cv-acc", metavar="measured|motion|ROT,TRANS",
                    help="velocity change of the zero-acceleration factors, rad/s and m/s per "
                         "sqrt(s) (default 0.3,0.15), or 'measured': from the measurement "
-                        "stream's own velocity changes (recorded in config.toml)")
+                        "stream's own velocity changes, or 'motion': the same over lags up to "
+                        "a second with the measurement noise fitted out (both recorded in "
+                        "config.toml)")
     r.add_argument("--priors", choices=["auto", "posterior", "update", "measurement"],
                    help="backend priors: the filter's estimates (posterior), its measurement "
                         "updates (update: no double counting of the motion) or the raw "

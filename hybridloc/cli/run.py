@@ -13,15 +13,18 @@ from hybridloc.io.files import OutputFolder
 
 
 def parse_cv_acc(text: str) -> dict:
-    """``--cv-acc``: ``measured`` or ``ROT,TRANS`` (rad/s and m/s per sqrt(s), both > 0)."""
+    """``--cv-acc``: ``measured``, ``motion`` or ``ROT,TRANS`` (rad/s and m/s per sqrt(s),
+    both > 0)."""
     if text.strip() == "measured":
         return {"cv_acc_source": "measurements"}
+    if text.strip() == "motion":
+        return {"cv_acc_source": "motion"}
     parts = text.split(",")
     try:
         rot, trans = (float(x) for x in parts)
     except ValueError:
-        raise ConfigError(f"--cv-acc {text!r}: expected 'measured' or ROT,TRANS (two numbers)"
-                          ) from None
+        raise ConfigError(f"--cv-acc {text!r}: expected 'measured', 'motion' or ROT,TRANS "
+                          "(two numbers)") from None
     if not (rot > 0 and trans > 0):
         raise ConfigError(f"--cv-acc {text!r}: both accelerations must be > 0")
     return {"cv_acc_source": "config", "cv_acc_rot": rot, "cv_acc_trans": trans}
