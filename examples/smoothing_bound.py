@@ -24,7 +24,12 @@ import numpy as np
 from hybridloc.app.config import MotionConfig
 from hybridloc.app.sources import make_motion, seven_scenes_stream
 from hybridloc.backends.batch import BatchConfig, BatchSmoother
-from hybridloc.backends.factors import MAX_STIFFNESS, GraphInput, measured_cv_acc
+from hybridloc.backends.factors import (
+    MAX_STIFFNESS,
+    GraphInput,
+    measured_cv_acc,
+    motion_cv_acc,
+)
 from hybridloc.evaluation.metrics import frame_errors, running_mean_error
 
 
@@ -85,8 +90,12 @@ def main() -> None:
                   f"frames {' '.join(f'{x:.2f}' for x in ac)}")
             gr, gtr = measured_cv_acc(s.groundtruth)
             mr, mtr = measured_cv_acc(s.frames, s.valid)
+            fr, ftr = motion_cv_acc(s.groundtruth)
+            nr, ntr = motion_cv_acc(s.frames, s.valid)
             print(f"{'':<20}accelerations (rad/s, m/s per sqrt(s)): ground truth {gr:.2f} "
-                  f"{gtr:.2f}, measurements {mr:.2f} {mtr:.2f}")
+                  f"{gtr:.2f}, measurements {mr:.2f} {mtr:.2f}; fitted over lags "
+                  f"(--cv-acc motion): ground truth {fr:.2f} {ftr:.2f}, measurements "
+                  f"{nr:.2f} {ntr:.2f}")
 
 
 if __name__ == "__main__":
