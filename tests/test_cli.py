@@ -400,8 +400,9 @@ def test_oracle_factor_std_is_recorded_and_checked(floor_dir, tmp_path, capsys):
 def test_cv_acc_flag_measured_or_given(floor_dir, tmp_path, capsys):
     """--cv-acc measured and motion record the accelerations measured on the fed stream (the
     same as the library functions on it); ROT,TRANS is taken as given; anything else is
-    refused."""
+    refused; a group the fit does not resolve keeps the configured value."""
     from hybridloc.backends.factors import measured_cv_acc, motion_cv_acc
+    from hybridloc.defaults import CV_ACC_TRANS
     base = ["run", "--fused", str(floor_dir / "fused.npy"), "--groundtruth",
             str(floor_dir / "groundtruth.npy"), "--motion", "constant-velocity", "--particles",
             "200", "--backend", "isam2", "--quiet"]
@@ -415,8 +416,9 @@ def test_cv_acc_flag_measured_or_given(floor_dir, tmp_path, capsys):
     assert main([*base, "--cv-acc", "motion", "--out", str(tmp_path / "mo")]) == 0
     b = config_mod.load(tmp_path / "mo" / "config.toml").backend
     assert b.cv_acc_source == "motion"
-    assert (b.cv_acc_rot, b.cv_acc_trans) == pytest.approx(motion_cv_acc(stream.frames,
-                                                                         stream.valid))
+    rot, trans = motion_cv_acc(stream.frames, stream.valid)
+    assert rot > 0 and trans == 0.0             # this 1 Hz stream's translation: not resolved
+    assert (b.cv_acc_rot, b.cv_acc_trans) == pytest.approx((rot, CV_ACC_TRANS))   # kept
     assert main([*base, "--cv-acc", "0.5,0.2", "--out", str(tmp_path / "g")]) == 0
     b = config_mod.load(tmp_path / "g" / "config.toml").backend
     assert (b.cv_acc_source, b.cv_acc_rot, b.cv_acc_trans) == ("config", 0.5, 0.2)
