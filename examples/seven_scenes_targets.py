@@ -3,7 +3,8 @@ sweep over ``<scene>_<method>`` streams with oracle motion): per stream, over it
 worst ratio of ``isam2_causal`` to the raw relocalizer (mean and worst frame; targets at most
 0.5 and a third), and the causal reference it must never lose to: the running mean of the raw
 translation errors along the rigid ground-truth chain from each sequence's start
-(``examples/smoothing_bound.py``), its mean and worst frame.
+(``examples/smoothing_bound.py``), its mean and worst frame; and, where the sweep has it,
+``isam2_causal``'s ANEES over the seeds against issue 18's 3-12.
 
     hybridloc sweep examples/grids/seven_scenes.toml --out out/7s
     python examples/seven_scenes_targets.py out/7s --data ../shared/data
@@ -59,7 +60,10 @@ def main() -> None:
               "mean <= reference": bool(c_mean <= _as_written(ref.mean())),
               "worst <= reference": bool(c_max <= _as_written(ref.max()))}
         held += all(ok.values())
+        anees = [float(r["anees"]) for r in rs if r.get("anees")]
         report[name] = {"seeds": len(rs), "mean_ratio": mean_r, "max_ratio": max_r,
+                        "anees": [min(anees), max(anees)] if anees else None,
+                        "anees_in_3_12": bool(anees) and 3 <= min(anees) and max(anees) <= 12,
                         "causal_mean": c_mean, "causal_max": c_max,
                         "raw_mean": float(raw["translation"].mean()),
                         "raw_max": float(raw["translation"].max()),
@@ -69,6 +73,12 @@ def main() -> None:
               f"{ref.mean():>9.4f}{c_max:>11.3f}{ref.max():>8.3f}  "
               + ", ".join(f"{k} {'ok' if v else 'MISSED'}" for k, v in ok.items()))
     print(f"\n{held} of {len(report)} streams meet all four targets on every seed")
+    rated = {n: r for n, r in report.items() if r["anees"]}
+    if rated:
+        print("isam2_causal ANEES over the seeds (issue 18: between 3 and 12): " + ", ".join(
+            f"{n} {r['anees'][0]:.1f}-{r['anees'][1]:.1f}" for n, r in rated.items()))
+        print(f"{sum(r['anees_in_3_12'] for r in rated.values())} of {len(rated)} streams "
+              "inside 3-12 on every seed")
     (a.sweep / "targets_7scenes.json").write_text(json.dumps(report, indent=2) + "\n")
 
 

@@ -183,8 +183,8 @@ def test_leave_one_scene_out_by_log_distance_to_a_target(tmp_path):
 def test_seven_scenes_targets_against_the_running_mean(tmp_path):
     rows = [{"cell": f"c{k}", "stream": "heads_dsac_rgb", "motion.source": "oracle",
              "estimate": "isam2_causal", "translation_mean": m, "translation_max": 0.01,
-             "translation_mean_ratio": r, "translation_max_ratio": 0.2}
-            for k, (m, r) in enumerate([(0.004, 0.33), (0.006, 0.49)])]
+             "translation_mean_ratio": r, "translation_max_ratio": 0.2, "anees": a}
+            for k, (m, r, a) in enumerate([(0.004, 0.33, 4.0), (0.006, 0.49, 13.5)])]
     _summary(tmp_path, rows)
     out = run("examples/seven_scenes_targets.py", str(tmp_path), "--data", str(shared()))
     rep = json.loads((tmp_path / "targets_7scenes.json").read_text())["heads_dsac_rgb"]
@@ -192,7 +192,8 @@ def test_seven_scenes_targets_against_the_running_mean(tmp_path):
     assert rep["targets"]["mean <= raw/2"] and rep["targets"]["worst <= raw/3"]
     assert rep["targets"]["mean <= reference"] == (0.006 <= rep["reference_mean"])
     assert 0.002 < rep["reference_mean"] < rep["raw_mean"]      # averaging helps, not perfect
-    assert "heads_dsac_rgb" in out
+    assert rep["anees"] == [4.0, 13.5] and rep["anees_in_3_12"] is False   # one seed over 12
+    assert "heads_dsac_rgb" in out and "0 of 1 streams inside 3-12" in out
 
 
 @pytest.mark.slow
