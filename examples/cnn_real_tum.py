@@ -36,6 +36,8 @@ from hybridloc.app.config import (
     RunConfig,
 )
 from hybridloc.app.experiment import run_experiment
+from hybridloc.cli.run import parse_cv_acc
+from hybridloc.errors import ConfigError
 from hybridloc.evaluation.metrics import running_mean_error
 from hybridloc.frontends.cnn.descriptor import NetConfig
 from hybridloc.frontends.cnn.source import CNNConfig, CNNMeasurements
@@ -85,14 +87,10 @@ def main() -> None:
                          "sqrt(s) ([backend] cv_acc_rot, cv_acc_trans), or 'measured' or "
                          "'motion' ([backend] cv_acc_source)")
     a = ap.parse_args()
-    cv = {"measured": {"cv_acc_source": "measurements"},
-          "motion": {"cv_acc_source": "motion"}}.get(a.cv_acc)
-    if cv is None:
-        try:
-            cv_rot, cv_trans = (float(x) for x in a.cv_acc.split(","))
-        except ValueError:
-            ap.error(f"--cv-acc {a.cv_acc!r}: measured, motion or two numbers ROT,TRANS")
-        cv = {"cv_acc_rot": cv_rot, "cv_acc_trans": cv_trans}
+    try:
+        cv = parse_cv_acc(a.cv_acc)                  # hybridloc run's own --cv-acc
+    except ConfigError as e:
+        ap.error(str(e))
     motions = [m.strip() for m in a.motions.split(",") if m.strip()]
     if not motions or any(m not in MOTIONS for m in motions):
         ap.error(f"--motions {a.motions!r}: a comma-separated list of {', '.join(MOTIONS)}")
